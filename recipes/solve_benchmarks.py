@@ -1,0 +1,81 @@
+"""Build the finite benchmarks and report their exact constrained and unconstrained optima.
+
+Usage::
+
+    python -m recipes.solve_benchmarks --out runs/optima
+
+Writes ``optima.json`` into ``--out`` and prints one line per benchmark.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+
+import envs
+from safe_cce.solvers import solve_cmdp_lp
+
+
+def solve_all(names: list[str]) -> dict:
+    """Exact LP optima (constrained at the default thresholds, and unconstrained) of each benchmark."""
+    out = {}
+    for name in names:
+        env = envs.make(name)
+        model = env.model.to(dtype=torch.float64)
+        start = time.perf_counter()
+        constrained = solve_cmdp_lp(model, env.thresholds.double())
+        unconstrained = solve_cmdp_lp(model, None)
+        out[name] = {
+            "config": env.config,
+            "num_states": env.num_states,
+            "num_actions": env.num_actions,
+            "num_constraints": env.num_constraints,
+            "gamma": env.gamma,
+            "maximize": model.maximize,
+            "thresholds": env.thresholds.tolist(),
+            "constrained": {
+                "status": constrained.status,
+                "value": constrained.value,
+                "constraint": None if constrained.constraint is None else constrained.constraint.tolist(),
+            },
+            "unconstrained": {
+                "status": unconstrained.status,
+                "value": unconstrained.value,
+                "constraint": None if unconstrained.constraint is None else unconstrained.constraint.tolist(),
+            },
+            "solve_seconds": time.perf_counter() - start,
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("runs/optima"), help="output folder (default: %(default)s)")
+    parser.add_argument(
+        "--benchmarks", nargs="+", default=sorted(envs.BENCHMARKS), choices=sorted(envs.BENCHMARKS),
+        help="which benchmarks (default: all)",
+    )
+    args = parser.parse_args(argv)
+    results = solve_all(args.benchmarks)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "optima.json"
+    path.write_text(json.dumps(results, indent=2))
+    for name, r in results.items():
+        c, u = r["constrained"], r["unconstrained"]
+        fmt = lambda v: "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"  # noqa: E731
+        print(
+            f"{name:14s} S={r['num_states']:4d} A={r['num_actions']} K={r['num_constraints']} gamma={r['gamma']} "
+            f"{'max' if r['maximize'] else 'min'} alpha={r['thresholds']}: "
+            f"constrained V*={fmt(c['value'])} G={c['constraint']} ({c['status']}); "
+            f"unconstrained V*={fmt(u['value'])} G={u['constraint']}"
+        )
+    print(f"wrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

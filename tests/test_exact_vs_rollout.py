@@ -1,0 +1,39 @@
+"""Exact policy evaluation (a linear solve) against batched Monte Carlo rollouts of the env."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import envs
+from safe_cce.exact import evaluate_policy
+from safe_cce.features import OneHotFeatures
+from safe_cce.policies import SoftmaxPopulation
+
+
+@pytest.mark.parametrize(
+    "name, kwargs",
+    [
+        ("random_mdp", dict(num_states=12, num_actions=3, seed=3, num_constraints=2)),
+        ("chain_walk", dict(num_states=320, seed=1, gamma=0.9, initial_state=290)),
+        ("threshold_mdp", dict()),
+    ],
+)
+def test_exact_value_matches_monte_carlo(name, kwargs):
+    B, H = 2000, 160  # gamma^H <= 0.9^160 ~ 5e-8: the truncated tail is negligible
+    env = envs.make(name, batch_size=[B], horizon=H, **kwargs)
+    pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+    theta = torch.randn(pop.param_dim, generator=torch.Generator().manual_seed(0))
+    table = pop.probs_table(theta, env.num_states)[0]
+    exact = evaluate_policy(env.model.to(dtype=torch.float64), table.double())
+
+    env.set_seed(5)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        td = env.rollout(H, pop.actor(theta), break_when_any_done=False)
+    discount = env.gamma ** torch.arange(H, dtype=torch.float64)
+    returns = (td["next", "reward"].squeeze(-1).double() * discount).sum(-1)  # [B]
+    cost_returns = (td["next", "cost"].double() * discount[:, None]).sum(1)  # [B, K]
+    for sample, truth in [(returns, exact["value"]), *zip(cost_returns.T, exact["constraint"])]:
+        se = sample.std() / B**0.5
+        # 4.5 standard errors: a false alarm has probability < 1e-5 per comparison
+        assert abs(sample.mean() - truth) < 4.5 * se + 1e-6, (name, sample.mean().item(), truth.item(), se.item())
