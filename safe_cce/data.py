@@ -1,0 +1,347 @@
+"""Behaviour datasets: one fixed set of transitions in a TorchRL replay buffer.
+
+Layout (TorchRL's TED convention), one row per transition ``t``::
+
+    observation, action, behaviour_prob (mu(a_t|s_t)), behaviour_probs ([A], mu(.|s_t)),
+    is_init (True where a trajectory starts), next/{observation, reward [1], cost [K],
+    done, terminated, truncated}
+
+Rows are stored trajectory by trajectory, so walking the buffer in insertion order
+(``dataset.transitions()`` or an in-order sampler) gives the time order TD needs; the
+trajectories of B parallel env copies follow one another, each opened by ``is_init``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from tqdm.auto import trange
+
+__all__ = [
+    "BehaviourDataset",
+    "TabularBehaviour",
+    "UniformBehaviour",
+    "PopulationBehaviour",
+    "collect",
+    "validate_transitions",
+    "DatasetError",
+]
+
+METADATA_FILE = "safe_cce_dataset.json"
+FORMAT_VERSION = 1
+REQUIRED_KEYS = (
+    "observation",
+    "action",
+    "behaviour_prob",
+    "is_init",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "cost"),
+    ("next", "terminated"),
+)
+
+
+class DatasetError(ValueError):
+    """A behaviour dataset is malformed, inconsistent or corrupt."""
+
+
+# --------------------------------------------------------------------------- behaviour policies
+class TabularBehaviour:
+    """A randomized behaviour policy mu given as a table ``[S, A]`` over state indices.
+
+    Args:
+        probs: ``[S, A]`` with non-negative rows summing to 1.
+
+    Examples:
+        >>> mu = TabularBehaviour(torch.full((3, 2), 0.5))
+        >>> mu(torch.tensor([0, 2]))
+        tensor([[0.5000, 0.5000],
+                [0.5000, 0.5000]])
+    """
+
+    def __init__(self, probs: torch.Tensor) -> None:
+        probs = torch.as_tensor(probs, dtype=torch.float32)
+        if probs.dim() != 2:
+            raise ValueError(f"probs must be [S, A], got shape {tuple(probs.shape)}.")
+        if (probs < 0).any() or not torch.allclose(probs.sum(-1), torch.ones(probs.shape[0]), atol=1e-5):
+            raise ValueError("probs rows must be non-negative and sum to 1.")
+        self.probs = probs
+        self.num_actions = probs.shape[1]
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.probs[obs.long()]
+
+    def describe(self) -> dict:
+        return {"kind": "tabular", "probs": self.probs.tolist()}
+
+
+class UniformBehaviour:
+    """mu(a|s) = 1/A for every state: full coverage, the simplest safe default."""
+
+    def __init__(self, num_actions: int) -> None:
+        self.num_actions = int(num_actions)
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        batch = obs.shape if not obs.is_floating_point() else obs.shape[:-1]
+        return torch.full((*batch, self.num_actions), 1.0 / self.num_actions)
+
+    def describe(self) -> dict:
+        return {"kind": "uniform", "num_actions": self.num_actions}
+
+
+class PopulationBehaviour:
+    """One member of a policy population mixed with the uniform policy.
+
+    mu = (1 - epsilon) * pi_theta + epsilon / A, so every action keeps probability at least
+    epsilon / A and any softmax target policy stays covered.
+
+    Args:
+        population: a :class:`~safe_cce.policies.PolicyPopulation`.
+        theta: ``[d]`` parameters of the member.
+        epsilon: uniform mixing weight in ``(0, 1]``.
+    """
+
+    def __init__(self, population, theta: torch.Tensor, epsilon: float = 0.1) -> None:
+        if not 0 < epsilon <= 1:
+            raise ValueError(f"epsilon must be in (0, 1] so that every action is covered; got {epsilon}.")
+        self.population, self.theta, self.epsilon = population, population.check_theta(theta), float(epsilon)
+        self.num_actions = population.num_actions
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            pi = self.population.log_probs(self.theta, obs)[0].exp()
+        return (1 - self.epsilon) * pi + self.epsilon / self.num_actions
+
+    def describe(self) -> dict:
+        return {"kind": "population", "population": type(self.population).__name__,
+                "theta": self.theta[0].tolist(), "epsilon": self.epsilon}
+
+
+# --------------------------------------------------------------------------- validation
+def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None) -> None:
+    """Check a transitions TensorDict ``[T]`` against the dataset layout; raise :class:`DatasetError`.
+
+    Checks: 1-D batch, required keys, shapes, NaN/inf in floating entries, behaviour
+    probabilities in ``(0, 1]`` for every taken action, actions in range, and that
+    ``behaviour_probs`` (when present) is a distribution agreeing with ``behaviour_prob``.
+    """
+    if td.batch_dims != 1:
+        raise DatasetError(f"transitions must have one batch dimension [T]; got batch_size {tuple(td.batch_size)}.")
+    T = td.batch_size[0]
+    if T == 0:
+        raise DatasetError("the dataset holds no transitions.")
+    keys = set(td.keys(include_nested=True, leaves_only=True))
+    missing = [k for k in REQUIRED_KEYS if k not in keys]
+    if missing:
+        raise DatasetError(
+            f"missing keys {missing}; a behaviour dataset needs {list(REQUIRED_KEYS)} "
+            "(collect it with safe_cce.data.collect)."
+        )
+    for key in keys:
+        value = td.get(key)
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            t = (~torch.isfinite(value)).reshape(T, -1).any(-1).nonzero()[0].item()
+            raise DatasetError(f"{key!r} contains NaN or inf (first at transition {t}); clean or re-collect the data.")
+    reward, cost = td.get(("next", "reward")), td.get(("next", "cost"))
+    if reward.shape != (T, 1):
+        raise DatasetError(f"('next', 'reward') must be [T, 1] = [{T}, 1]; got {tuple(reward.shape)}.")
+    if cost.dim() != 2 or cost.shape[0] != T:
+        raise DatasetError(f"('next', 'cost') must be [T, K]; got {tuple(cost.shape)}.")
+    prob = td.get("behaviour_prob")
+    if prob.shape != (T,):
+        raise DatasetError(f"'behaviour_prob' must be [T] = [{T}]; got {tuple(prob.shape)}.")
+    bad = (prob <= 0) | (prob > 1 + 1e-6)
+    if bad.any():
+        t = bad.nonzero()[0].item()
+        raise DatasetError(
+            f"behaviour_prob[{t}] = {prob[t].item():.3g}: the behaviour probability of a taken action must lie in "
+            "(0, 1]; importance ratios pi/mu are undefined otherwise. Record mu(a_t|s_t) of the policy that acted."
+        )
+    action = td.get("action")
+    if action.shape != (T,) or action.is_floating_point():
+        raise DatasetError(f"'action' must be integer indices [T] = [{T}]; got {action.dtype} {tuple(action.shape)}.")
+    if "behaviour_probs" in keys:
+        probs = td.get("behaviour_probs")
+        if probs.dim() != 2 or probs.shape[0] != T:
+            raise DatasetError(f"'behaviour_probs' must be [T, A]; got {tuple(probs.shape)}.")
+        num_actions = num_actions or probs.shape[1]
+        if probs.shape[1] != num_actions:
+            raise DatasetError(f"'behaviour_probs' has {probs.shape[1]} actions, expected {num_actions}.")
+        if (probs < 0).any() or not torch.allclose(probs.sum(-1), torch.ones_like(probs[:, 0]), atol=1e-4):
+            raise DatasetError("'behaviour_probs' rows must be non-negative and sum to 1.")
+        if not torch.allclose(probs.gather(-1, action.long().clamp(0, num_actions - 1)[:, None])[:, 0], prob, atol=1e-5):
+            raise DatasetError("'behaviour_prob' disagrees with 'behaviour_probs' at the taken actions.")
+    if num_actions is not None and action.numel() and (action.min() < 0 or action.max() >= num_actions):
+        raise DatasetError(f"actions must lie in [0, {num_actions}); got range [{action.min()}, {action.max()}].")
+    if not bool(td.get("is_init").reshape(T)[0]):
+        raise DatasetError("the first transition must open a trajectory (is_init[0] is False): data out of order?")
+
+
+def _digest(td: TensorDictBase) -> str:
+    """A content hash of every leaf, so a corrupt or edited file is never used silently."""
+    h = hashlib.sha256()
+    for key in sorted(td.keys(include_nested=True, leaves_only=True), key=str):
+        h.update(str(key).encode())
+        h.update(td.get(key).contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------- dataset
+@dataclass
+class BehaviourDataset:
+    """A behaviour dataset: a ``TensorDictReplayBuffer`` of transitions plus what it is.
+
+    Args:
+        buffer: the replay buffer holding the transitions in trajectory order.
+        metadata: env name and arguments, behaviour policy, seed, sizes, library version.
+
+    Examples:
+        >>> # ds = collect(env, UniformBehaviour(env.num_actions), num_steps=1000, seed=0)
+        >>> # ds.save("data/threshold"); BehaviourDataset.load("data/threshold")
+    """
+
+    buffer: TensorDictReplayBuffer
+    metadata: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_transitions(cls, td: TensorDictBase, metadata: dict | None = None, *, memmap: bool = False):
+        """Wrap a transitions TensorDict ``[T]`` (validated) in an in-order replay buffer."""
+        validate_transitions(td)
+        T = td.batch_size[0]
+        storage = LazyMemmapStorage(T) if memmap else LazyTensorStorage(T)
+        buffer = TensorDictReplayBuffer(
+            storage=storage, sampler=SamplerWithoutReplacement(shuffle=False, drop_last=False), batch_size=T
+        )
+        buffer.extend(td)
+        meta = dict(metadata or {})
+        meta.setdefault("num_transitions", T)
+        meta["num_constraints"] = td.get(("next", "cost")).shape[-1]
+        return cls(buffer, meta)
+
+    def __len__(self) -> int:
+        return len(self.buffer)
+
+    def transitions(self) -> TensorDict:
+        """All transitions ``[T]`` in stored (time) order."""
+        return self.buffer[:]
+
+    @property
+    def num_constraints(self) -> int:
+        return int(self.metadata["num_constraints"])
+
+    def save(self, path: str | Path) -> Path:
+        """Write the buffer with its own ``dumps`` (memmap) and a metadata record beside it."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        self.buffer.dumps(path / "buffer")
+        meta = dict(self.metadata, format_version=FORMAT_VERSION, digest=_digest(self.transitions()))
+        (path / METADATA_FILE).write_text(json.dumps(meta, indent=1))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "BehaviourDataset":
+        """Load a dataset written by :meth:`save`, validating layout, values and content hash.
+
+        Raises:
+            DatasetError: missing or unreadable files, a layout error, or a content hash
+                mismatch (a corrupt or modified dataset).
+        """
+        path = Path(path)
+        meta_file = path / METADATA_FILE
+        if not meta_file.is_file():
+            raise DatasetError(f"{path} is not a safe_cce dataset: {METADATA_FILE} is missing.")
+        try:
+            meta = json.loads(meta_file.read_text())
+            T = int(meta["num_transitions"])
+        except (json.JSONDecodeError, KeyError, ValueError, TypeError) as err:
+            raise DatasetError(f"{meta_file} is corrupt ({err}); re-collect or restore the dataset.") from err
+        buffer = TensorDictReplayBuffer(
+            storage=LazyMemmapStorage(T), sampler=SamplerWithoutReplacement(shuffle=False, drop_last=False),
+            batch_size=T,
+        )
+        try:
+            buffer.loads(path / "buffer")
+            td = buffer[:]
+        except Exception as err:  # torchrl raises many kinds here; all mean the same to the user
+            raise DatasetError(f"cannot read the replay buffer under {path / 'buffer'}: {err}") from err
+        if len(buffer) != T:
+            raise DatasetError(f"{path} holds {len(buffer)} transitions but its metadata says {T}: truncated file?")
+        validate_transitions(td)
+        if meta.get("digest") != _digest(td):
+            raise DatasetError(f"the content of {path} does not match its recorded hash: the dataset is corrupt or was modified.")
+        return cls(buffer, meta)
+
+
+# --------------------------------------------------------------------------- collection
+def collect(
+    env,
+    behaviour: Callable[[torch.Tensor], torch.Tensor],
+    num_steps: int,
+    *,
+    seed: int = 0,
+    progress: bool = False,
+    metadata: dict[str, Any] | None = None,
+) -> BehaviourDataset:
+    """Run a behaviour policy in a (batched) env and store every transition.
+
+    Each of the env's B copies takes ``num_steps`` steps (``B * num_steps`` transitions);
+    copies that hit the horizon are reset and a new trajectory opens (``is_init``). Actions
+    are drawn with one ``torch.multinomial`` call per step from a generator seeded by
+    ``seed`` (the env is seeded with it too), so the same seed gives the same dataset.
+
+    Args:
+        env: a TorchRL env of this library (a discrete ``"action"``, a reward spec with cost).
+        behaviour: maps observations ``[*B, ...]`` to action probabilities ``[*B, A]``
+            (e.g. :class:`TabularBehaviour`); its ``describe()`` goes into the metadata.
+        num_steps: steps per env copy.
+        seed: seed of the env and of the action draws.
+        progress: show a tqdm bar.
+        metadata: extra entries for the metadata record.
+
+    Returns:
+        a :class:`BehaviourDataset` in trajectory order.
+    """
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}.")
+    import safe_cce
+
+    gen = torch.Generator().manual_seed(int(seed))
+    env.set_seed(int(seed))
+    batch = env.batch_size
+    td = env.reset()
+    is_init = torch.ones(*batch, 1, dtype=torch.bool)
+    frames = []
+    for _ in trange(num_steps, disable=not progress, desc="collect", leave=False):
+        probs = behaviour(td.get("observation")).to(torch.float32)
+        flat = probs.reshape(-1, probs.shape[-1])
+        action = torch.multinomial(flat, 1, generator=gen).reshape(batch)
+        td.set("action", action)
+        td.set("behaviour_probs", probs)
+        td.set("behaviour_prob", flat.gather(-1, action.reshape(-1, 1)).reshape(batch))
+        td.set("is_init", is_init)
+        td, nxt = env.step_and_maybe_reset(td)
+        frames.append(td.exclude("logits", inplace=False))
+        is_init = td.get(("next", "done")).clone()
+        td = nxt
+    data = torch.stack(frames, dim=len(batch))  # [*B, T]: one trajectory per copy, in time order
+    data = data.reshape(-1)
+    data.set("is_init", data.get("is_init").reshape(-1))
+    meta = {
+        "env": getattr(env, "config", {"name": type(env).__name__}),
+        "behaviour": behaviour.describe() if hasattr(behaviour, "describe") else {"kind": type(behaviour).__name__},
+        "seed": int(seed),
+        "num_steps": int(num_steps),
+        "num_envs": int(torch.Size(batch).numel()),
+        "library_version": safe_cce.__version__,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    meta.update(metadata or {})
+    return BehaviourDataset.from_transitions(data, meta)
