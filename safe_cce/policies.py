@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import ProbabilisticActor
 
-from safe_cce.features import StateFeatures
+from safe_cce.features import OneHotFeatures, StateFeatures
 
 __all__ = ["PolicyPopulation", "SoftmaxPopulation", "NeuralPopulation"]
 
@@ -140,9 +140,17 @@ class SoftmaxPopulation(PolicyPopulation):
         self.param_dim = self.num_actions * self.feature_dim
 
     def preprocess(self, obs: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.features, OneHotFeatures):
+            # tabular: keep the (validated) state indices; a gather replaces the one-hot matmul
+            if obs.numel() and (obs.min() < 0 or obs.max() >= self.feature_dim):
+                raise ValueError(f"state index out of range [0, {self.feature_dim}).")
+            return obs.long()
         return self.features.features(obs)
 
     def logits_from(self, theta: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.features, OneHotFeatures):
+            w = theta.reshape(theta.shape[0], self.num_actions, self.feature_dim)
+            return w[:, :, inputs].movedim(1, -1) / self.temperature
         if inputs.shape[-1] != self.feature_dim:
             raise ValueError(f"features have size {inputs.shape[-1]}, the population expects {self.feature_dim}.")
         w = theta.reshape(theta.shape[0], self.num_actions, self.feature_dim).to(inputs.dtype)
