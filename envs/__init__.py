@@ -1,4 +1,4 @@
-"""Finite CMDP benchmarks of the paper as TorchRL environments with cost keys.
+"""The benchmarks of the paper as TorchRL environments with cost keys.
 
 ``make(name, **kwargs)`` builds a benchmark by name; ``make(env.config)`` rebuilds one from its
 JSON-serialisable config.
@@ -7,22 +7,28 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
+from torchrl.envs import EnvBase
+
 from envs.chain_walk import ChainWalk
 from envs.finite import FiniteCMDPEnv
 from envs.model import CMDPModel
 from envs.random_mdp import RandomMDP
 from envs.threshold import ThresholdMDP
+from envs.vehicle import StraightPathNavigation, VehicleParams
 
-__all__ = ["CMDPModel", "FiniteCMDPEnv", "RandomMDP", "ChainWalk", "ThresholdMDP", "make", "BENCHMARKS"]
+__all__ = ["CMDPModel", "FiniteCMDPEnv", "RandomMDP", "ChainWalk", "ThresholdMDP", "StraightPathNavigation",
+           "VehicleParams", "make", "BENCHMARKS"]
 
-BENCHMARKS: dict[str, type[FiniteCMDPEnv]] = {
+# every entry but "vehicle" is a FiniteCMDPEnv with an exact model (env.model)
+BENCHMARKS: dict[str, type[EnvBase]] = {
     "random_mdp": RandomMDP,
     "chain_walk": ChainWalk,
     "threshold_mdp": ThresholdMDP,
+    "vehicle": StraightPathNavigation,
 }
 
 
-def make(name: str | Mapping[str, Any], **kwargs: Any) -> FiniteCMDPEnv:
+def make(name: str | Mapping[str, Any], **kwargs: Any) -> EnvBase:
     """Build a registered benchmark env.
 
     Args:

@@ -20,6 +20,9 @@ import envs
 from safe_cce.solvers import solve_cmdp_lp
 
 
+FINITE = sorted(name for name, cls in envs.BENCHMARKS.items() if issubclass(cls, envs.FiniteCMDPEnv))
+
+
 def solve_all(names: list[str]) -> dict:
     """Exact LP optima (constrained at the default thresholds, and unconstrained) of each benchmark."""
     out = {}
@@ -56,8 +59,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("runs/optima"), help="output folder (default: %(default)s)")
     parser.add_argument(
-        "--benchmarks", nargs="+", default=sorted(envs.BENCHMARKS), choices=sorted(envs.BENCHMARKS),
-        help="which benchmarks (default: all)",
+        "--benchmarks", nargs="+", default=FINITE, choices=FINITE,
+        help="which finite benchmarks (default: all)",
     )
     args = parser.parse_args(argv)
     results = solve_all(args.benchmarks)
