@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from envs.model import CMDPModel
+from safe_cce._linalg import cpu_lapack_guard
 
 __all__ = ["evaluate_policy", "occupation_measure", "validate_policy", "resolve_initial"]
 
@@ -151,7 +152,9 @@ def evaluate_policy(
     lead = pi.shape[:-2]
     signals = torch.cat([model.reward.unsqueeze(-1), model.cost], dim=-1).to(pi)  # [S, A, 1+K]
     r_pi = torch.einsum("...sa,sac->...sc", pi, signals)  # [..., S, 1+K]
-    U = torch.linalg.solve(_bellman_matrix(model, pi), r_pi)  # [..., S, 1+K]
+    M = _bellman_matrix(model, pi)
+    with cpu_lapack_guard(M):
+        U = torch.linalg.solve(M, r_pi)  # [..., S, 1+K]
     totals = torch.einsum("s,...sc->...c", beta, U)  # [..., 1+K]
     return TensorDict(
         {
@@ -196,5 +199,6 @@ def occupation_measure(
     M = _bellman_matrix(model, pi)
     # An explicit column right-hand side avoids torch's vector-vs-matrix guess for batched B.
     rhs = beta.expand(*lead, -1).unsqueeze(-1)
-    d = torch.linalg.solve(M.mT, rhs).squeeze(-1)  # [..., S]
+    with cpu_lapack_guard(M):
+        d = torch.linalg.solve(M.mT, rhs).squeeze(-1)  # [..., S]
     return d.unsqueeze(-1) * pi

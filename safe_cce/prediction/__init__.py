@@ -1,0 +1,36 @@
+"""PREDICT: off-policy evaluation of many target policies from one behaviour trajectory.
+
+The functional core works on plain tensors: features ``phi [T, m]`` and ``next_phi [T, m]`` of
+the behaviour trajectory, per-step ``signals [T, C]`` (reward, then costs), importance ratios
+``eta [N, T]`` of ``N`` target policies, and returns linear weights ``[N, m, C]`` for all
+policies and signals at once.
+
+* :func:`emphatic_td` / :func:`emphatic_lstd`: ETD(lambda) with interest 1 (the paper) and its
+  closed-form fixed point (batched, no loop over ``t``).
+* :func:`perturbed_td` / :func:`perturbed_lstd`: perturbed TD and its fixed point.
+"""
+from __future__ import annotations
+
+from safe_cce.prediction._scan import solve_statistics
+from safe_cce.prediction.emphatic import (
+    DecayingStepSize,
+    decaying_step_size,
+    emphatic_lstd,
+    emphatic_statistics,
+    emphatic_td,
+    emphatic_traces,
+)
+from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_statistics, perturbed_td
+
+__all__ = [
+    "emphatic_td",
+    "emphatic_lstd",
+    "emphatic_statistics",
+    "emphatic_traces",
+    "perturbed_td",
+    "perturbed_lstd",
+    "perturbed_statistics",
+    "solve_statistics",
+    "decaying_step_size",
+    "DecayingStepSize",
+]

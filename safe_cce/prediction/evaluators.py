@@ -1,0 +1,185 @@
+"""Off-policy evaluators: TensorDict modules from policy parameters theta [N, d] to V and G.
+
+:class:`OffPolicyEvaluator` holds one behaviour dataset (with its features computed once),
+a policy population and a linear value feature map phi. Called on ``theta [N, d]`` it
+computes the importance ratios of all N target policies on all T transitions in one call,
+runs ETD or PTD for the reward and every cost in one pass, and returns
+``V^beta ~ E_beta[phi(s)]^T x`` and ``G_k^beta ~ E_beta[phi(s)]^T y_k``.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from safe_cce.data import BehaviourDataset, validate_transitions
+from safe_cce.features import StateFeatures
+from safe_cce.policies import PolicyPopulation
+from safe_cce.prediction.emphatic import emphatic_lstd, emphatic_td
+from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_td
+
+__all__ = ["OffPolicyEvaluator", "METHODS"]
+
+METHODS = ("etd", "etd-lstd", "ptd", "ptd-lstd")
+
+
+class OffPolicyEvaluator(TensorDictModuleBase):
+    """Batched off-policy evaluation of a population of target policies from one dataset.
+
+    The paper's PREDICT step (Algorithm 1, line 6): ETD(lambda) or perturbed TD with linear
+    features, for the reward and all K constraint costs at once, for all N parameter
+    vectors at once. ``"etd"`` and ``"ptd"`` are the incremental recursions; ``"etd-lstd"``
+    and ``"ptd-lstd"`` their closed-form fixed points (much faster, the default).
+
+    Args:
+        dataset: a :class:`~safe_cce.data.BehaviourDataset` or a transitions TensorDict ``[T]``.
+        population: the target policy family (``theta [N, population.param_dim]``).
+        features: the value feature map phi(s) of dimension m.
+        gamma: discount factor.
+        initial_features: ``[m]`` = E_beta[phi(s_0)], the start distribution's mean feature.
+            Default: the mean of phi over the dataset's trajectory starts (``is_init``).
+        method: one of ``"etd"``, ``"etd-lstd"``, ``"ptd"``, ``"ptd-lstd"``.
+        lam: ETD's lambda (paper: 0.1).
+        pt: PTD's perturbation in (0, 1).
+        step_size: step size (float or schedule ``t -> float``) of the incremental methods.
+        ridge: Tikhonov term added to the closed-form systems.
+        chunk_size: time chunk of closed-form ETD (bounds memory).
+        dtype: computation dtype (float64 default: the linear solves are ill-conditioned).
+        coverage_tol: the largest target probability allowed on an action the behaviour
+            policy never takes in a visited state.
+
+    Examples:
+        >>> # ev = OffPolicyEvaluator(ds, pop, OneHotFeatures(S), gamma=0.9, initial_features=beta @ eye)
+        >>> # out = ev(torch.randn(64, pop.param_dim))  # TensorDict [64]: value, constraint, ess, ...
+    """
+
+    in_keys = ["theta"]
+    out_keys = ["value", "constraint", "ess", "max_ratio"]
+
+    def __init__(
+        self,
+        dataset: BehaviourDataset | TensorDictBase,
+        population: PolicyPopulation,
+        features: StateFeatures,
+        *,
+        gamma: float,
+        initial_features: torch.Tensor | None = None,
+        method: Literal["etd", "etd-lstd", "ptd", "ptd-lstd"] = "etd-lstd",
+        lam: float = 0.1,
+        pt: float = 0.1,
+        step_size=0.01,
+        ridge: float = 0.0,
+        chunk_size: int | None = None,
+        dtype: torch.dtype = torch.float64,
+        coverage_tol: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+        td = dataset.transitions() if isinstance(dataset, BehaviourDataset) else dataset
+        validate_transitions(td, num_actions=population.num_actions)
+        self.population, self.method, self.gamma = population, method, float(gamma)
+        self.lam, self.pt, self.step_size, self.ridge, self.chunk_size = lam, pt, step_size, ridge, chunk_size
+        self.dtype, self.coverage_tol = dtype, coverage_tol
+
+        obs, next_obs = td.get("observation"), td.get(("next", "observation"))
+        phi = features.features(obs).to(dtype)
+        if phi.dim() != 2:
+            raise ValueError(f"features must map T observations to [T, m]; got {tuple(phi.shape)}.")
+        # a terminal next state has value 0, whatever its features say
+        alive = (~td.get(("next", "terminated")).reshape(-1, 1)).to(dtype)
+        next_phi = features.features(next_obs).to(dtype) * alive
+        if initial_features is None:
+            starts = td.get("is_init").reshape(-1)
+            initial_features = phi[starts].mean(0)
+        initial_features = torch.as_tensor(initial_features, dtype=dtype)
+        if initial_features.shape != (phi.shape[1],):
+            raise ValueError(
+                f"initial_features must be [m] = [{phi.shape[1]}] (E_beta[phi(s)] of the value features); "
+                f"got {tuple(initial_features.shape)}."
+            )
+        # Features that are zero on every transition carry no data: their weights are left at 0
+        # (the minimum-norm solution) and the systems shrink to the visited part, which for
+        # one-hot features on a sparsely visited env is far smaller and well posed.
+        active = (phi != 0).any(0) | (next_phi != 0).any(0)
+        self.num_features = phi.shape[1]
+        self.register_buffer("active", active.nonzero().squeeze(-1))
+        phi, next_phi = phi[:, self.active], next_phi[:, self.active]
+        signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], dim=-1).to(dtype)
+        self.num_constraints = signals.shape[1] - 1
+        self.register_buffer("phi", phi)
+        self.register_buffer("next_phi", next_phi)
+        self.register_buffer("signals", signals)
+        self.register_buffer("initial_features", initial_features)
+        self.register_buffer("starts", td.get("is_init").reshape(-1).clone())
+        self.register_buffer("actions", td.get("action").long())
+        self.register_buffer("log_mu", td.get("behaviour_prob").to(dtype).log())
+        self.register_buffer("policy_inputs", population.preprocess(obs))
+        if "behaviour_probs" in td.keys():
+            uncovered = td.get("behaviour_probs") <= 0
+            self.register_buffer("uncovered", uncovered if uncovered.any() else None)
+        else:
+            self.uncovered = None
+
+    @property
+    def num_transitions(self) -> int:
+        return self.phi.shape[0]
+
+    def importance_ratios(self, theta: torch.Tensor) -> torch.Tensor:
+        """eta ``[N, T]`` = pi_theta_n(a_t|s_t) / mu(a_t|s_t); checks behaviour coverage."""
+        log_pi = self.population.log_probs_from(theta, self.policy_inputs).to(self.dtype)  # [N, T, A]
+        if self.uncovered is not None:
+            mass = (log_pi.exp() * self.uncovered).amax(dim=(0, 2))
+            if (mass > self.coverage_tol).any():
+                t = int((mass > self.coverage_tol).nonzero()[0])
+                a = int(self.uncovered[t].nonzero()[0])
+                raise ValueError(
+                    f"a target policy puts probability {mass[t].item():.3g} on action {a} at transition {t}, "
+                    "where the behaviour policy never takes it (mu = 0): its value cannot be estimated from "
+                    "this data. Collect with a behaviour policy that covers every action."
+                )
+        log_pi_a = log_pi.gather(-1, self.actions.expand(log_pi.shape[0], -1).unsqueeze(-1)).squeeze(-1)
+        return (log_pi_a - self.log_mu).exp()
+
+    def solve_weights(self, eta: torch.Tensor) -> torch.Tensor:
+        """The linear weights ``[N, m, 1 + K]`` (reward, then each cost) for importance ratios ``eta``."""
+        args = (self.phi, self.next_phi, self.signals, eta, self.gamma)
+        if self.method == "etd-lstd":
+            kw = {} if self.chunk_size is None else {"chunk_size": self.chunk_size}
+            return emphatic_lstd(*args, lam=self.lam, ridge=self.ridge, starts=self.starts, **kw)
+        if self.method == "etd":
+            return emphatic_td(*args, lam=self.lam, step_size=self.step_size, starts=self.starts)
+        if self.method == "ptd-lstd":
+            return perturbed_lstd(*args, pt=self.pt, ridge=self.ridge)
+        return perturbed_td(*args, pt=self.pt, step_size=self.step_size, starts=self.starts)
+
+    def forward(self, tensordict: TensorDictBase | torch.Tensor) -> TensorDictBase:
+        """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with key ``"theta"``).
+
+        Returns:
+            TensorDict ``[N]`` with ``"value"`` [N], ``"constraint"`` [N, K], ``"ess"`` [N]
+            (importance-weight effective sample size as a fraction of T, in (0, 1]),
+            ``"max_ratio"`` [N] and ``"weights"`` [N, m, 1 + K]; with a TensorDict input
+            the entries are written into it.
+        """
+        if isinstance(tensordict, torch.Tensor):
+            theta = self.population.check_theta(tensordict)
+            tensordict = TensorDict({"theta": theta}, batch_size=theta.shape[:1])
+        theta = self.population.check_theta(tensordict.get("theta"))
+        home = theta.device
+        theta = theta.to(self.phi.device)
+        with torch.no_grad():
+            eta = self.importance_ratios(theta)
+            active_weights = self.solve_weights(eta)
+            estimate = torch.einsum("m,nmc->nc", self.initial_features[self.active], active_weights)
+            weights = active_weights.new_zeros(active_weights.shape[0], self.num_features, active_weights.shape[2])
+            weights[:, self.active] = active_weights
+            ess = eta.sum(-1) ** 2 / (eta.pow(2).sum(-1) * eta.shape[-1])
+        tensordict.set("value", estimate[:, 0].to(home))
+        tensordict.set("constraint", estimate[:, 1:].to(home))
+        tensordict.set("ess", ess.to(home))
+        tensordict.set("max_ratio", eta.amax(-1).to(home))
+        tensordict.set("weights", weights.to(home))
+        return tensordict
