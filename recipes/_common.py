@@ -1,0 +1,92 @@
+"""Shared command-line plumbing of the finite-benchmark recipes."""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
+from safe_cce.prediction.evaluators import METHODS
+
+
+def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentParser:
+    """The common flags; ``defaults`` overrides FiniteCCEConfig's and the env's defaults."""
+    base = FiniteCCEConfig()
+    d = {**base.to_dict(), **defaults}
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path(out), help="output folder (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d["seed"], help="seed of data collection and CEM (default: %(default)s)")
+    p.add_argument("--iterations", type=int, default=d["iterations"], help="CE iterations (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=d["samples"], help="policy samples per iteration n_j (default: %(default)s)")
+    p.add_argument("--elite-fraction", type=float, default=d["elite_fraction"], help="rho (default: %(default)s)")
+    p.add_argument("--gamma", type=float, default=d.get("gamma"), help="discount (default: the benchmark's)")
+    p.add_argument("--alpha", type=float, nargs="+", default=d.get("alpha"),
+                   help="constraint thresholds, one per constraint (default: %(default)s)")
+    p.add_argument("--evaluator", choices=METHODS, default=d["evaluator"],
+                   help="off-policy evaluator inside CCE (default: %(default)s)")
+    p.add_argument("--data-steps", type=int, default=d["data_steps"], help="behaviour transitions per trajectory (default: %(default)s)")
+    p.add_argument("--data-envs", type=int, default=d["data_envs"], help="behaviour trajectories (default: %(default)s)")
+    p.add_argument("--dataset", type=str, default=None, help="reuse a saved behaviour dataset (a folder)")
+    p.add_argument("--covariance", choices=["identity", "diagonal"], default=d["covariance"],
+                   help="search covariance: the paper's identity or a refit diagonal (default: %(default)s)")
+    p.add_argument("--weighting", choices=["uniform", "value", "rank"], default=d["weighting"],
+                   help="elite weights of the mean update (default: %(default)s)")
+    p.add_argument("--infeasible-rank", choices=["objective", "violation"], default=d["infeasible_rank"],
+                   help="how infeasible samples fill the elite set (default: %(default)s, the paper's)")
+    p.add_argument("--margin", type=float, default=d.get("margin", 0.0),
+                   help="learn against alpha - margin, a safety margin for estimation error (default: %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device of the evaluator (default: %(default)s)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> FiniteCCEConfig:
+    env_kwargs = dict(env_kwargs)
+    if args.gamma is not None:
+        env_kwargs["gamma"] = args.gamma
+    if args.alpha is not None:
+        env_kwargs["alpha"] = args.alpha
+    fields = dict(
+        benchmark=benchmark, env_kwargs=env_kwargs, seed=args.seed, iterations=args.iterations,
+        samples=args.samples, elite_fraction=args.elite_fraction, evaluator=args.evaluator,
+        data_steps=args.data_steps, data_envs=args.data_envs, dataset=args.dataset,
+        covariance=args.covariance, weighting=args.weighting, infeasible_rank=args.infeasible_rank,
+        margin=args.margin, device=args.device,
+    )
+    fields.update(overrides)
+    return FiniteCCEConfig(**fields)
+
+
+def run(config: FiniteCCEConfig, out: Path, args) -> dict:
+    """Run one configuration, turning Ctrl-C into a resumable stop with a message."""
+    try:
+        return run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the run in {out} resumes from its last finished iteration with --resume", file=sys.stderr)
+        raise SystemExit(130)
+
+
+def report(name: str, summary: dict, out: Path) -> None:
+    """Print the headline numbers of a run."""
+    fmt = lambda v: "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"  # noqa: E731
+    print(
+        f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = "
+        f"{[round(g, 4) for g in summary['final_exact_constraint']]} (alpha {summary['thresholds']}, "
+        f"feasible: {summary['final_feasible']}); LP optimum V* = {fmt(summary['lp_value'])}, "
+        f"gap {fmt(summary['optimality_gap'])}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
+    )
+    print(f"[{name}] outputs in {out}")
+
+
+def read_rows(out: Path) -> list[dict]:
+    import csv
+
+    with open(out / "metrics.csv") as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def write_json(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj, indent=2))

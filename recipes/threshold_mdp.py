@@ -1,0 +1,92 @@
+"""Off-Pol-CCE on the threshold MDP (the paper's Figs. 4, 5 and 7).
+
+    python -m recipes.threshold_mdp --out runs/threshold_mdp
+
+Runs constrained CEM with the chosen evaluator (ETD by default) from one uniform-behaviour
+dataset, then:
+  fig4_value_constraint.png   V and G of the mean policy over CE iterations (exact and
+                              estimated), with the threshold alpha and the LP optimum;
+  fig5_state_visits.png       state-visit proportions over 4000 steps of the learned policy
+                              and of Q-learning trained on as many samples as CCE used;
+  fig7_etd_vs_ptd.png         the same CCE run with the other evaluator (PTD vs ETD).
+Each run's metrics.csv, summary.json and final_policy.pt are in its subfolder; the
+recipe's summary.json gathers them.
+"""
+from __future__ import annotations
+
+import sys
+
+import torch
+
+import envs
+from recipes._common import config_from_args, finite_parser, read_rows, report, run, write_json
+from safe_cce.evaluation import table_actor, visit_proportions
+from safe_cce.exact import evaluate_policy
+from safe_cce.plotting import plot_curves, plot_visits
+from safe_cce.qlearning import q_learning
+
+DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.5)
+
+
+def curves_panels(runs: dict, alpha: float, lp_value: float, exact_only: bool = False) -> list[dict]:
+    value, constraint = {}, {}
+    for name, rows in runs.items():
+        x = [r["iteration"] for r in rows]
+        value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
+        constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
+        if not exact_only:
+            value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
+            constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
+    return [
+        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
+        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
+    ]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = finite_parser(__doc__, out="runs/threshold_mdp", defaults=DEFAULTS)
+    parser.add_argument("--visit-steps", type=int, default=4000, help="steps of the Fig. 5 visit count (default: %(default)s)")
+    parser.add_argument("--no-compare", action="store_true", help="skip the second-evaluator run of Fig. 7")
+    args = parser.parse_args(argv)
+    out = args.out
+    main_cfg = config_from_args(args, "threshold_mdp", {})
+    summary = run(main_cfg, out / main_cfg.evaluator, args)
+    report(main_cfg.evaluator, summary, out / main_cfg.evaluator)
+    runs = {f"{main_cfg.evaluator.upper()}-OffPol-CCE": read_rows(out / main_cfg.evaluator)}
+    alpha, lp_value = summary["thresholds"][0], summary["lp_value"]
+    plot_curves(out / "fig4_value_constraint.png", curves_panels(runs, alpha, lp_value),
+                title=f"Threshold MDP: Off-Pol-CCE with {main_cfg.evaluator.upper()}")
+
+    # Fig. 5: visits of the learned policy vs Q-learning with as many samples as CCE's dataset
+    env = envs.make("threshold_mdp", **main_cfg.env_kwargs, batch_size=[1], horizon=args.visit_steps)
+    policy = torch.load(out / main_cfg.evaluator / "final_policy.pt")["probs"]
+    samples = summary["dataset_transitions"]
+    ql = q_learning(envs.make("threshold_mdp", **main_cfg.env_kwargs, batch_size=[1]), samples, seed=args.seed)
+    ql_policy = ql["policy"][0]
+    visits = {
+        "Off-Pol-CCE": visit_proportions(env, table_actor(policy), args.visit_steps, seed=args.seed).numpy(),
+        "Q-learning": visit_proportions(env, table_actor(ql_policy), args.visit_steps, seed=args.seed).numpy(),
+    }
+    plot_visits(out / "fig5_state_visits.png", visits, title=f"Threshold MDP: state visits over {args.visit_steps} steps")
+    ql_exact = evaluate_policy(env.model.to(dtype=torch.float64), ql_policy)
+    blocks = {name: [float(v[100 * b : 100 * (b + 1)].sum()) for b in range(4)] for name, v in visits.items()}
+
+    result = {"main": summary, "q_learning": {"samples": samples, "exact_value": float(ql_exact["value"]),
+                                              "exact_constraint": ql_exact["constraint"].tolist()},
+              "visit_share_by_block": blocks}
+    if not args.no_compare:
+        other = "ptd-lstd" if main_cfg.evaluator.startswith("etd") else "etd-lstd"
+        cmp_cfg = config_from_args(args, "threshold_mdp", {}, evaluator=other, dataset=str(out / main_cfg.evaluator / "dataset"))
+        cmp_summary = run(cmp_cfg, out / other, args)
+        report(other, cmp_summary, out / other)
+        runs[f"{other.upper()}-OffPol-CCE"] = read_rows(out / other)
+        plot_curves(out / "fig7_etd_vs_ptd.png", curves_panels(runs, alpha, lp_value, exact_only=True),
+                    title="Threshold MDP: ETD vs PTD inside Off-Pol-CCE (exact V and G of the mean policy)")
+        result["compare"] = cmp_summary
+    write_json(out / "summary.json", result)
+    print(f"figures and summary in {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,303 @@
+"""Off-Pol-CCE on a finite benchmark, end to end, checkpointed every iteration.
+
+``run_finite_cce(config, out)`` builds the env, collects (or loads) the behaviour dataset,
+builds the policy population, the batched off-policy evaluator and the constrained-CEM
+trainer, and runs it, writing into ``out``::
+
+    metrics.csv       per iteration: estimated and exact V and G of the mean policy, ...
+    summary.json      config, wall time, final exact V and G, the LP optimum and the gap
+    final_policy.pt   {"probs": pi [S, A] of the final mean policy, "theta": ..., "config": ...}
+    checkpoint.pt     trainer state + history (resume with ``resume=True``)
+    dataset/          the behaviour dataset (reused on resume)
+
+Recipes and the command line are thin layers over this function.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+import envs
+from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
+from safe_cce.checkpoint import load_checkpoint, save_checkpoint
+from safe_cce.data import BehaviourDataset, TabularBehaviour, UniformBehaviour, collect
+from safe_cce.exact import evaluate_policy
+from safe_cce.features import ChebyshevFeatures, OneHotFeatures
+from safe_cce.policies import SoftmaxPopulation
+from safe_cce.prediction.evaluators import OffPolicyEvaluator
+from safe_cce.solvers import solve_cmdp_lp
+
+__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "write_metrics_csv"]
+
+
+@dataclass
+class FiniteCCEConfig:
+    """Settings of one Off-Pol-CCE run on a finite benchmark (all JSON-serialisable).
+
+    Args:
+        benchmark: ``"threshold_mdp"``, ``"chain_walk"`` or ``"random_mdp"``.
+        env_kwargs: benchmark constructor arguments (gamma, alpha, seed, initial_state, ...).
+        seed: seeds data collection and the CEM sampler.
+        iterations: CE iterations M.
+        samples: n_j, parameter samples per iteration (> 10).
+        elite_fraction: rho_j.
+        evaluator: ``"etd-lstd"`` (closed-form ETD, default), ``"etd"``, ``"ptd"``, ``"ptd-lstd"``.
+        lam, pt, ridge, step_size: evaluator settings (see OffPolicyEvaluator).
+        data_steps, data_envs: behaviour data size: ``data_envs`` trajectories of ``data_steps``.
+        data_horizon: behaviour trajectory length before a reset (default: ``data_steps``).
+        behaviour: ``"uniform"`` or ``"lp-mixture"`` (the LP optimum mixed with uniform, 50/50).
+        dataset: path of a saved dataset to use instead of collecting one.
+        policy_features: ``"onehot"`` (tabular softmax) or ``"chebyshev"``.
+        order: Chebyshev order.
+        temperature: softmax temperature tau.
+        covariance, init_std, min_std, smoothing, std_smoothing: search distribution.
+        weighting, infeasible_rank, strict: elite selection / mean update.
+        margin: CEM selects against ``alpha - margin``, a safety margin that absorbs the
+            off-policy estimation error; the exact check uses alpha itself.
+        device: torch device of the evaluator.
+    """
+
+    benchmark: str = "threshold_mdp"
+    env_kwargs: dict = field(default_factory=dict)
+    seed: int = 0
+    iterations: int = 50
+    samples: int = 100
+    elite_fraction: float = 0.1
+    evaluator: str = "etd-lstd"
+    lam: float = 0.1
+    pt: float = 0.1
+    ridge: float = 1e-6
+    step_size: float = 0.01
+    data_steps: int = 20_000
+    data_envs: int = 1
+    data_horizon: int | None = None
+    behaviour: str = "uniform"
+    dataset: str | None = None
+    policy_features: str = "onehot"
+    order: int = 4
+    temperature: float = 1.0
+    covariance: str = "diagonal"
+    init_std: float = 1.0
+    min_std: float = 0.05
+    smoothing: float = 0.7
+    std_smoothing: float = 0.5
+    weighting: str = "uniform"
+    infeasible_rank: str = "objective"
+    strict: bool = True
+    margin: float = 0.0
+    device: str = "cpu"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _behaviour(config: FiniteCCEConfig, env):
+    if config.behaviour == "uniform":
+        return UniformBehaviour(env.num_actions)
+    if config.behaviour == "lp-mixture":
+        lp = solve_cmdp_lp(env.model.to(dtype=torch.float64), env.thresholds.double())
+        if not lp.feasible:
+            raise ValueError("behaviour 'lp-mixture' needs a feasible LP; use 'uniform'.")
+        return TabularBehaviour((0.5 * lp.policy + 0.5 / env.num_actions).float())
+    raise ValueError(f"behaviour must be 'uniform' or 'lp-mixture', got {config.behaviour!r}.")
+
+
+def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progress: bool = False):
+    """Build env, dataset, population, evaluator and trainer for ``config``.
+
+    The dataset is loaded from ``config.dataset`` or ``out/dataset`` when present, else
+    collected (and saved to ``out/dataset`` when ``out`` is given).
+
+    Returns:
+        dict with ``env``, ``dataset``, ``population``, ``evaluator``, ``trainer``.
+    """
+    env = envs.make(config.benchmark, **config.env_kwargs)
+    data_path = Path(config.dataset) if config.dataset else (out / "dataset" if out is not None else None)
+    if data_path is not None and (data_path / "safe_cce_dataset.json").is_file():
+        dataset = BehaviourDataset.load(data_path)
+        if dataset.num_constraints != env.num_constraints:
+            raise ValueError(
+                f"dataset {data_path} has {dataset.num_constraints} constraint(s), the env {env.num_constraints}."
+            )
+    elif config.dataset:
+        raise FileNotFoundError(f"no dataset at {config.dataset}; collect one first (safe-cce collect).")
+    else:
+        horizon = config.data_horizon or config.data_steps
+        data_env = envs.make(config.benchmark, **{**config.env_kwargs, "batch_size": [config.data_envs],
+                                                  "horizon": horizon})
+        dataset = collect(data_env, _behaviour(config, env), config.data_steps, seed=config.seed, progress=progress)
+        if data_path is not None:
+            dataset.save(data_path)
+
+    S = env.num_states
+    if config.policy_features == "onehot":
+        pfeat = OneHotFeatures(S)
+    elif config.policy_features == "chebyshev":
+        pfeat = ChebyshevFeatures(config.order, low=[0.0], high=[float(S - 1)])
+    else:
+        raise ValueError(f"policy_features must be 'onehot' or 'chebyshev', got {config.policy_features!r}.")
+    population = SoftmaxPopulation(pfeat, env.num_actions, temperature=config.temperature)
+    vfeat = OneHotFeatures(S)
+    initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()
+    evaluator = OffPolicyEvaluator(
+        dataset, population, vfeat, gamma=env.gamma, initial_features=initial, method=config.evaluator,
+        lam=config.lam, pt=config.pt, ridge=config.ridge, step_size=config.step_size,
+    ).to(config.device)
+    distribution = GaussianSearchDistribution(
+        torch.zeros(population.param_dim), std=config.init_std, covariance=config.covariance,
+        smoothing=config.smoothing, std_smoothing=config.std_smoothing, min_std=config.min_std,
+    )
+    trainer = ConstrainedCEM(
+        evaluator, distribution, env.thresholds - config.margin, num_samples=config.samples,
+        elite_fraction=config.elite_fraction, maximize=env.model.maximize,
+        infeasible_rank=config.infeasible_rank, weighting=config.weighting, strict=config.strict,
+        seed=config.seed,
+    )
+    return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator, "trainer": trainer}
+
+
+def _row(metrics, exact, K: int, wall: float) -> dict[str, float]:
+    row = {"iteration": int(metrics["iteration"]) + 1}
+    row["estimated_value"] = float(metrics["mean_value"])
+    for k in range(K):
+        row[f"estimated_constraint_{k}"] = float(metrics["mean_constraint"][k])
+    row["exact_value"] = float(exact["value"])
+    for k in range(K):
+        row[f"exact_constraint_{k}"] = float(exact["constraint"][k])
+    for key in ("num_feasible", "elite_value_mean", "value_q10", "value_q50", "value_q90", "std_mean",
+                "ess_mean", "max_ratio_mean"):
+        if key in metrics.keys():
+            row[key] = float(metrics[key])
+    row["wall_seconds"] = wall
+    return row
+
+
+def write_metrics_csv(rows: list[dict], path: Path) -> None:
+    """Write per-iteration rows (dicts with the same keys) as CSV."""
+    if not rows:
+        return
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def run_finite_cce(
+    config: FiniteCCEConfig,
+    out: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = False,
+    on_iteration: Callable[[dict], None] | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) Off-Pol-CCE on a finite benchmark and write its outputs into ``out``.
+
+    The checkpoint is written after every iteration; a run stopped at any point (Ctrl-C,
+    a kill) resumes from the last finished iteration with ``resume=True`` and continues
+    exactly as the uninterrupted run would (same seed, same numbers).
+
+    Args:
+        config: the run's settings.
+        out: output folder.
+        resume: continue from ``out/checkpoint.pt`` (its config must match, except
+            ``iterations``, which may grow).
+        progress: show tqdm bars.
+        on_iteration: called with each iteration's metrics row.
+
+    Returns:
+        the summary dict (also written to ``out/summary.json``).
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    rows: list[dict] = []
+    state = None
+    if resume and ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path)
+        saved = dict(state["config"], iterations=config.iterations)
+        if saved != config.to_dict():
+            diff = {k: (saved[k], v) for k, v in config.to_dict().items() if saved.get(k) != v}
+            raise ValueError(f"--resume with a different configuration than the checkpoint: {diff}")
+        rows = state["rows"]
+    elif ckpt_path.is_file() and not resume:
+        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose another --out.")
+
+    parts = build_finite_cce(config, out, progress=progress)
+    env, population, trainer = parts["env"], parts["population"], parts["trainer"]
+    model64 = env.model.to(dtype=torch.float64)
+    K = env.num_constraints
+    if state is not None:
+        trainer.load_state_dict(state["trainer"])
+    elapsed = state["elapsed"] if state is not None else 0.0
+
+    bar = tqdm(total=config.iterations, initial=trainer.iteration, disable=not progress, desc=config.benchmark)
+    try:
+        while trainer.iteration < config.iterations:
+            start = time.perf_counter()
+            metrics = trainer.step()
+            table = population.probs_table(trainer.mean, env.num_states)[0].double()
+            exact = evaluate_policy(model64, table)
+            elapsed += time.perf_counter() - start
+            row = _row(metrics, exact, K, elapsed)
+            rows.append(row)
+            save_checkpoint(
+                {"config": config.to_dict(), "trainer": trainer.state_dict(), "rows": rows, "elapsed": elapsed},
+                ckpt_path,
+            )
+            bar.update(1)
+            bar.set_postfix(V=f"{row['exact_value']:.3f}", G=f"{row['exact_constraint_0']:.3f}")
+            if on_iteration is not None:
+                on_iteration(row)
+    finally:
+        bar.close()
+        write_metrics_csv(rows, out / "metrics.csv")
+
+    final_theta = trainer.mean.clone()
+    table = population.probs_table(final_theta, env.num_states)[0].double()
+    final = evaluate_policy(model64, table)
+    lp = solve_cmdp_lp(model64, env.thresholds.double())
+    value = float(final["value"])
+    constraint = [float(c) for c in final["constraint"]]
+    feasible = all(c <= a + 1e-9 for c, a in zip(constraint, env.thresholds.tolist()))
+    gap = value - lp.value if lp.feasible else math.nan
+    summary = {
+        "benchmark": config.benchmark,
+        "config": config.to_dict(),
+        "env": env.config,
+        "seed": config.seed,
+        "iterations": trainer.iteration,
+        "wall_seconds": elapsed,
+        "dataset_transitions": len(parts["dataset"]),
+        "thresholds": env.thresholds.tolist(),
+        "maximize": model64.maximize,
+        "final_exact_value": value,
+        "final_exact_constraint": constraint,
+        "final_feasible": feasible,
+        "lp_value": lp.value,
+        "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
+        "optimality_gap": gap,
+        "fraction_of_lp_optimum": value / lp.value if lp.feasible and lp.value and model64.maximize else math.nan,
+        "iterations_infeasible_after_first_feasible": _infeasible_after_first(rows, env.thresholds.tolist()),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    torch.save({"probs": table.float(), "theta": final_theta, "config": config.to_dict()}, out / "final_policy.pt")
+    return summary
+
+
+def _infeasible_after_first(rows: list[dict], thresholds: list[float]) -> int:
+    """Iterations whose mean policy is infeasible (exactly) after the first feasible one."""
+    feas = [all(r[f"exact_constraint_{k}"] <= a + 1e-9 for k, a in enumerate(thresholds)) for r in rows]
+    if True not in feas:
+        return 0
+    first = feas.index(True)
+    return sum(not f for f in feas[first:])

@@ -1,0 +1,66 @@
+"""The finite-benchmark pipeline: outputs, exact resume, and corrupt-checkpoint detection."""
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from safe_cce.checkpoint import CheckpointError
+from safe_cce.exact import evaluate_policy
+from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
+
+import envs
+
+
+def _config(**kw):
+    base = dict(benchmark="threshold_mdp", iterations=4, samples=20, data_steps=2000, seed=3)
+    base.update(kw)
+    return FiniteCCEConfig(**base)
+
+
+def test_outputs_are_written_and_consistent(tmp_path):
+    summary = run_finite_cce(_config(), tmp_path / "run")
+    out = tmp_path / "run"
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4]
+    assert {"estimated_value", "exact_value", "estimated_constraint_0", "exact_constraint_0"} <= set(rows[0])
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["lp_value"] == pytest.approx(50.0) and saved["iterations"] == 4
+    policy = torch.load(out / "final_policy.pt")
+    assert policy["probs"].shape == (400, 4)
+    # the summary's exact numbers are those of the saved policy table
+    model = envs.make("threshold_mdp").model.to(dtype=torch.float64)
+    exact = evaluate_policy(model, policy["probs"].double())
+    assert float(exact["value"]) == pytest.approx(summary["final_exact_value"], abs=1e-4)
+    assert float(rows[-1]["exact_value"]) == pytest.approx(summary["final_exact_value"], abs=1e-4)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    full = run_finite_cce(_config(iterations=5), tmp_path / "full")
+    run_finite_cce(_config(iterations=2), tmp_path / "part")
+    resumed = run_finite_cce(_config(iterations=5), tmp_path / "part", resume=True)
+    a = list(csv.DictReader(open(tmp_path / "full" / "metrics.csv")))
+    b = list(csv.DictReader(open(tmp_path / "part" / "metrics.csv")))
+    drop = lambda r: {k: v for k, v in r.items() if k != "wall_seconds"}  # noqa: E731
+    assert [drop(r) for r in a] == [drop(r) for r in b]
+    assert resumed["final_exact_value"] == full["final_exact_value"]
+    pa, pb = (torch.load(tmp_path / d / "final_policy.pt")["theta"] for d in ("full", "part"))
+    assert torch.equal(pa, pb)
+
+
+def test_resume_refuses_other_config_and_existing_run(tmp_path):
+    run_finite_cce(_config(iterations=1), tmp_path / "r")
+    with pytest.raises(ValueError, match="different configuration"):
+        run_finite_cce(_config(iterations=2, samples=30), tmp_path / "r", resume=True)
+    with pytest.raises(FileExistsError, match="resume"):
+        run_finite_cce(_config(iterations=2), tmp_path / "r")
+
+
+def test_corrupt_checkpoint_is_detected(tmp_path):
+    run_finite_cce(_config(iterations=1), tmp_path / "r")
+    ckpt = tmp_path / "r" / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:-100])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        run_finite_cce(_config(iterations=2), tmp_path / "r", resume=True)
