@@ -1,0 +1,286 @@
+"""Bad inputs and what the user sees, through the public API and the `safe-cce` command line;
+and a training process killed mid-run (SIGKILL) that resumes to the uninterrupted result."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium
+import pytest
+import torch
+
+import envs
+import safe_cce.gym_envs  # noqa: F401
+from safe_cce.checkpoint import load_checkpoint
+from safe_cce.cli import main
+from safe_cce.data import DatasetError, TabularBehaviour, UniformBehaviour, collect
+from safe_cce.exact import evaluate_policy
+from safe_cce.features import OneHotFeatures
+from safe_cce.policies import SoftmaxPopulation
+from safe_cce.prediction.evaluators import OffPolicyEvaluator
+
+SMALL = ["--samples", "12", "--data-steps", "300", "--no-progress"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def cli_error(argv, capsys) -> str:
+    """Run the CLI, expect exit status 1, return the one-line message the user sees."""
+    capsys.readouterr()
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("safe-cce: error: ") and "Traceback" not in err
+    return err
+
+
+@pytest.fixture(scope="module")
+def small_data():
+    """A small dataset [T] of the 6-state random MDP with uniform behaviour."""
+    env = envs.make("random_mdp", num_states=6, num_actions=3, batch_size=[2], horizon=100)
+    ds = collect(env, UniformBehaviour(3), 100, seed=0)
+    return ds.transitions()
+
+
+def _evaluator(td, **kw):
+    pop = SoftmaxPopulation(OneHotFeatures(6), 3)
+    return OffPolicyEvaluator(td, pop, OneHotFeatures(6), gamma=0.9, **kw)
+
+
+# ----------------------------------------------------------------------------- names and arguments
+def test_unknown_benchmark(capsys):
+    err = cli_error(["solve", "thresold_mdp"], capsys)
+    assert "unknown benchmark 'thresold_mdp'; choose one of ['chain_walk', 'random_mdp', 'threshold_mdp', 'vehicle']" in err
+
+
+def test_unknown_env_argument(capsys):
+    err = cli_error(["solve", "threshold_mdp", "--env-arg", "num_state=10"], capsys)
+    assert "benchmark 'threshold_mdp' takes no argument ['num_state']; its arguments are ['num_states'," in err
+
+
+def test_malformed_env_argument(capsys):
+    assert "--env-arg expects key=value (e.g. --env-arg gamma=0.95), got 'gamma'" in cli_error(
+        ["solve", "threshold_mdp", "--env-arg", "gamma"], capsys)
+
+
+def test_thresholds_of_the_wrong_length(tmp_path, capsys):
+    err = cli_error(["train", "cce", "threshold_mdp", "--alpha", "0", "1", "--out", str(tmp_path / "r"), *SMALL], capsys)
+    assert "thresholds has shape (2,) but the model has 1 constraint(s); expected K=1 values" in err
+
+
+def test_non_integer_flag_is_a_usage_error(capsys):
+    assert main(["train", "cce", "threshold_mdp", "--out", "x", "--iterations", "ten"]) == 2
+    assert "argument --iterations: invalid int value: 'ten'" in capsys.readouterr().err
+
+
+def test_collect_zero_steps(tmp_path, capsys):
+    assert "steps must be an int >= 1, got 0" in cli_error(
+        ["collect", "threshold_mdp", "--steps", "0", "--out", str(tmp_path / "d")], capsys)
+
+
+# ----------------------------------------------------------------------------- data
+def test_missing_keys(small_data):
+    with pytest.raises(DatasetError, match=r"missing keys \['behaviour_prob'\]; a behaviour dataset needs"):
+        _evaluator(small_data.exclude("behaviour_prob"))
+
+
+def test_wrong_reward_shape(small_data):
+    td = small_data.clone()
+    td["next", "reward"] = td["next", "reward"][:, 0]
+    with pytest.raises(DatasetError, match=r"\('next', 'reward'\) must be \[T, 1\] = \[200, 1\]; got \(200,\)"):
+        _evaluator(td)
+
+
+def test_zero_behaviour_probability_of_a_taken_action(small_data):
+    td = small_data.clone()
+    td["behaviour_prob"][5] = 0.0
+    with pytest.raises(DatasetError, match=r"behaviour_prob\[5\] = 0: the behaviour probability of a taken action "
+                                           r"must lie in \(0, 1\]; importance ratios pi/mu are undefined"):
+        _evaluator(td)
+
+
+def test_nan_rewards(small_data):
+    td = small_data.clone()
+    td["next", "reward"][3] = float("nan")
+    with pytest.raises(DatasetError, match=r"\('next', 'reward'\) contains NaN or inf \(first at transition 3\)"):
+        _evaluator(td)
+
+
+def test_action_index_out_of_range_in_data(small_data):
+    td = small_data.clone().exclude("behaviour_probs")
+    td["action"][7] = 3
+    with pytest.raises(DatasetError, match=r"actions must lie in \[0, 3\); got range \[0, 3\]"):
+        _evaluator(td)
+
+
+def test_target_needs_an_action_the_behaviour_never_took():
+    env = envs.make("random_mdp", num_states=6, num_actions=3, batch_size=[2], horizon=100)
+    mu = torch.tensor([[0.5, 0.5, 0.0]] * 6)  # action 2 never taken
+    data = collect(env, TabularBehaviour(mu), 100, seed=0).transitions()
+    theta = torch.zeros(1, 18)
+    with pytest.raises(ValueError, match=r"puts probability 0.333 on action 2 .* the behaviour policy never takes it"):
+        _evaluator(data)(theta)
+
+
+def test_corrupt_dataset_file(tmp_path, capsys):
+    data = tmp_path / "data"
+    assert main(["collect", "threshold_mdp", "--steps", "300", "--out", str(data), "--no-progress"]) == 0
+    cost = data / "buffer" / "storage" / "next" / "cost.memmap"
+    raw = bytearray(cost.read_bytes())
+    raw[400:416] = bytes(16)  # four costs become 0.0: valid numbers, different data
+    cost.write_bytes(bytes(raw))
+    err = cli_error(["train", "cce", "threshold_mdp", "--dataset", str(data), "--out", str(tmp_path / "r"), *SMALL], capsys)
+    assert "does not match its recorded hash: the dataset is corrupt or was modified" in err
+    (data / "safe_cce_dataset.json").write_text("{ not json")
+    err = cli_error(["train", "cce", "threshold_mdp", "--dataset", str(data), "--out", str(tmp_path / "r"), *SMALL], capsys)
+    assert "safe_cce_dataset.json is corrupt" in err and "re-collect or restore the dataset" in err
+
+
+def test_missing_dataset_folder(tmp_path, capsys):
+    err = cli_error(["train", "cce", "threshold_mdp", "--dataset", str(tmp_path / "nowhere"), "--out",
+                     str(tmp_path / "r"), *SMALL], capsys)
+    assert "nowhere; collect one first (safe-cce collect)" in err
+
+
+def test_dataset_of_another_benchmark(tmp_path, capsys):
+    data = tmp_path / "thr"
+    assert main(["collect", "threshold_mdp", "--steps", "100", "--out", str(data), "--no-progress"]) == 0
+    err = cli_error(["train", "cce", "chain_walk", "--dataset", str(data), "--out", str(tmp_path / "r"), *SMALL], capsys)
+    assert "was collected on 'threshold_mdp', not 'chain_walk'" in err
+    cw = tmp_path / "cw"
+    assert main(["collect", "chain_walk", "--steps", "100", "--out", str(cw), "--no-progress"]) == 0
+    err = cli_error(["train", "cce", "chain_walk", "--dataset", str(cw), "--env-arg", "seed=1", "--out",
+                     str(tmp_path / "r2"), *SMALL], capsys)
+    assert "was collected on another chain_walk model" in err and "'seed': (0, 1)" in err
+
+
+# ----------------------------------------------------------------------------- runs and checkpoints
+def test_truncated_checkpoint(tmp_path, capsys):
+    out = tmp_path / "r"
+    argv = ["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL]
+    assert main(argv) == 0
+    ckpt = out / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:-200])
+    err = cli_error([*argv[:-len(SMALL)], "--iterations", "2", "--resume", *SMALL], capsys)
+    assert "checkpoint.pt does not match its checksum: the file is truncated or corrupt" in err
+
+
+def test_resume_with_a_different_config_and_rerun_without_resume(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL]) == 0
+    err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "2", "--resume",
+                     *SMALL, "--samples", "16"], capsys)
+    assert "--resume with a different configuration than the checkpoint: {'samples': (12, 16)}" in err
+    err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "2", *SMALL], capsys)
+    assert "already holds a run; pass resume=True (--resume) or choose another --out" in err
+
+
+# ----------------------------------------------------------------------------- policies
+def test_theta_of_the_wrong_width(small_data):
+    with pytest.raises(ValueError, match=r"theta must have shape \[N, 18\] for this population "
+                                         r"\(SoftmaxPopulation\); got \(4, 5\)"):
+        _evaluator(small_data)(torch.zeros(4, 5))
+
+
+def test_action_out_of_range_in_the_env():
+    env = envs.make("threshold_mdp")
+    td = env.reset()
+    td["action"] = torch.tensor(9)
+    with pytest.raises(ValueError, match=r"action 9 out of range: valid actions are 0..3"):
+        env.step(td)
+    genv = gymnasium.make("safe_cce/ThresholdMDP-v0").unwrapped
+    genv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"action 9 is not in the action space Discrete\(4\)"):
+        genv.step(9)
+
+
+def test_policy_table_of_the_wrong_shape(tmp_path, capsys):
+    path = tmp_path / "p.pt"
+    torch.save({"probs": torch.full((3, 4), 0.25)}, path)
+    err = cli_error(["evaluate", str(path), "--benchmark", "threshold_mdp"], capsys)
+    assert "policy has shape (3, 4) but the model needs [..., S, A] = [..., 400, 4]" in err
+
+
+def test_policy_rows_not_summing_to_one():
+    model = envs.make("threshold_mdp").model
+    with pytest.raises(ValueError, match=r"policy rows must sum to 1; row \(0,\) .* sums to 2"):
+        evaluate_policy(model, torch.full((400, 4), 0.5))
+
+
+def test_unreadable_and_mismatched_policy_files(tmp_path, capsys):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a torch file")
+    assert "cannot read policy file" in cli_error(["evaluate", str(junk), "--benchmark", "threshold_mdp"], capsys)
+    out = tmp_path / "r"
+    assert main(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL]) == 0
+    policy = out / "final_policy.pt"
+    assert "was trained on 'threshold_mdp', not 'chain_walk'" in cli_error(
+        ["evaluate", str(policy), "--benchmark", "chain_walk"], capsys)
+    policy.write_bytes(policy.read_bytes()[:100])  # truncated
+    assert "cannot read policy file" in cli_error(["evaluate", str(policy)], capsys)
+
+
+def test_gymnasium_env_is_unbatched():
+    with pytest.raises(ValueError, match="gymnasium envs are unbatched: drop batch_size"):
+        gymnasium.make("safe_cce/ThresholdMDP-v0", batch_size=[4])
+
+
+# ----------------------------------------------------------------------------- a real kill
+def _table(path: Path) -> list[dict]:
+    with open(path) as f:
+        return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in csv.DictReader(f)]
+
+
+def _summary(path: Path) -> dict:
+    s = json.loads((path / "summary.json").read_text())
+    s.pop("wall_seconds")
+    return s
+
+
+def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
+    args = ["train", "cce", "threshold_mdp", "--iterations", "40", "--samples", "12", "--data-steps", "300",
+            "--seed", "1", "--no-progress"]
+    killed, ref = tmp_path / "killed", tmp_path / "ref"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    log = open(tmp_path / "log.txt", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "safe_cce", "--threads", "1", *args, "--out", str(killed)],
+                            stdout=log, stderr=subprocess.STDOUT, env=env)
+    ckpt = killed / "checkpoint.pt"
+    deadline = time.monotonic() + 90
+    done = 0
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if ckpt.is_file():
+                try:
+                    done = len(load_checkpoint(ckpt)["rows"])
+                except Exception:  # noqa: BLE001 - caught between the data and checksum renames
+                    done = 0
+                if done >= 3:
+                    break
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+        log.close()
+    assert proc.returncode == -signal.SIGKILL, (tmp_path / "log.txt").read_text()
+    assert 3 <= done < 40 and not (killed / "summary.json").exists()
+
+    assert main([*args, "--out", str(killed), "--resume"]) == 0  # picks up after the last finished iteration
+    assert main([*args, "--out", str(ref)]) == 0  # the uninterrupted run
+    assert len(_table(killed / "metrics.csv")) == 40
+    assert _table(killed / "metrics.csv") == _table(ref / "metrics.csv")
+    a, b = _summary(killed), _summary(ref)
+    assert a == b
+    pa, pb = (torch.load(d / "final_policy.pt") for d in (killed, ref))
+    assert torch.equal(pa["theta"], pb["theta"]) and torch.equal(pa["probs"], pb["probs"])
