@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 OUT ?= runs/main
 
-.PHONY: setup run test test-slow clean
+.PHONY: setup run test test-slow reproduce clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -17,13 +17,16 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 run: setup
-	$(BIN)/python -m recipes.solve_benchmarks --out $(OUT)
+	$(BIN)/python -m recipes.threshold_mdp --out $(OUT)
 
 test: setup
 	$(BIN)/python -m pytest -q
 
 test-slow: setup
 	$(BIN)/python -m pytest -q -m slow
+
+reproduce: setup
+	$(BIN)/safe-cce reproduce --out runs/paper
 
 clean:
 	rm -rf $(VENV) runs

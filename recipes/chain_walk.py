@@ -14,7 +14,10 @@ from recipes._common import config_from_args, finite_parser, read_rows, report, 
 from recipes.threshold_mdp import curves_panels
 from safe_cce.plotting import plot_curves
 
-DEFAULTS = dict(iterations=60, samples=100, elite_fraction=0.1, alpha=[8.0], data_envs=20, data_steps=2000, margin=0.3)
+# The uniform-policy start has no feasible sample (G ~ 10.5 > 8): the paper's objective ranking of
+# infeasible samples then ignores the constraint, so we rank them by least violation (Wen & Topcu).
+DEFAULTS = dict(iterations=60, samples=100, elite_fraction=0.1, alpha=[8.0], data_envs=20, data_steps=2000, margin=0.3,
+                infeasible_rank="violation")
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -25,7 +25,10 @@ from safe_cce.exact import evaluate_policy
 from safe_cce.plotting import plot_curves, plot_visits
 from safe_cce.qlearning import q_learning
 
-DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.5)
+# 200 uniform-behaviour paths of 100 steps from state 0 (20,000 transitions): short paths keep the
+# variance of ETD's follow-on trace down; the margin absorbs the remaining estimation error of G.
+DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=1.0,
+                data_envs=200, data_steps=100)
 
 
 def curves_panels(runs: dict, alpha: float, lp_value: float, exact_only: bool = False) -> list[dict]:

@@ -28,7 +28,8 @@ import torch
 import envs
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.checkpoint import load_checkpoint, save_checkpoint
-from safe_cce.data import BehaviourDataset, TabularBehaviour, UniformBehaviour, collect
+from safe_cce.data import BehaviourDataset, collect
+from safe_cce.datasets import make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
@@ -99,17 +100,6 @@ class FiniteCCEConfig:
         return dataclasses.asdict(self)
 
 
-def _behaviour(config: FiniteCCEConfig, env):
-    if config.behaviour == "uniform":
-        return UniformBehaviour(env.num_actions)
-    if config.behaviour == "lp-mixture":
-        lp = solve_cmdp_lp(env.model.to(dtype=torch.float64), env.thresholds.double())
-        if not lp.feasible:
-            raise ValueError("behaviour 'lp-mixture' needs a feasible LP; use 'uniform'.")
-        return TabularBehaviour((0.5 * lp.policy + 0.5 / env.num_actions).float())
-    raise ValueError(f"behaviour must be 'uniform' or 'lp-mixture', got {config.behaviour!r}.")
-
-
 def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progress: bool = False):
     """Build env, dataset, population, evaluator and trainer for ``config``.
 
@@ -133,7 +123,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         horizon = config.data_horizon or config.data_steps
         data_env = envs.make(config.benchmark, **{**config.env_kwargs, "batch_size": [config.data_envs],
                                                   "horizon": horizon})
-        dataset = collect(data_env, _behaviour(config, env), config.data_steps, seed=config.seed, progress=progress)
+        dataset = collect(data_env, make_behaviour(config.behaviour, env), config.data_steps, seed=config.seed, progress=progress)
         if data_path is not None:
             dataset.save(data_path)
 

@@ -8,6 +8,8 @@ policies and signals at once.
 * :func:`emphatic_td` / :func:`emphatic_lstd`: ETD(lambda) with interest 1 (the paper) and its
   closed-form fixed point (batched, no loop over ``t``).
 * :func:`perturbed_td` / :func:`perturbed_lstd`: perturbed TD and its fixed point.
+* :class:`OffPolicyEvaluator`: the TensorDict module over a dataset, a policy population and
+  value features that runs one of them for a whole population (``theta [N, d]``).
 """
 from __future__ import annotations
 
@@ -21,8 +23,11 @@ from safe_cce.prediction.emphatic import (
     emphatic_traces,
 )
 from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_statistics, perturbed_td
+from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator  # noqa: E402  (uses the core above)
 
 __all__ = [
+    "OffPolicyEvaluator",
+    "METHODS",
     "emphatic_td",
     "emphatic_lstd",
     "emphatic_statistics",

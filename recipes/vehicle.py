@@ -1,0 +1,220 @@
+"""Off-Pol-CCE vs constrained actor-critic on the straight-path vehicle (the paper's Fig. 9).
+
+    python -m recipes.vehicle --out runs/vehicle
+
+Collects one behaviour dataset (a feedback steering controller mixed with uniform, from the
+fixed start state of beta), runs Off-Pol-CCE on it (ETD inside constrained CEM over a small
+MLP softmax policy) and CAC online (as many env samples as the dataset holds, by default),
+then evaluates both learned policies and the behaviour policy with Monte Carlo runs from
+the start state (10 runs of 400 steps, gamma 0.9, alpha_1 = 1) and writes into --out:
+
+  fig9_value_constraint.png   discounted V and G accumulated over the first --plot-steps
+                              steps (mean +- standard error over the runs)
+  fig9_trajectories.png       y over x for a few runs of each policy
+  metrics.csv                 the training history of both methods (column "method")
+  curves.csv                  the Fig. 9 curves (mean and SE per step and policy)
+  summary.json                config, final Monte Carlo V and G of each policy, samples used,
+                              wall times
+  cce/, cac/                  each method's checkpoint.pt, metrics.csv, final_policy.pt
+  dataset/                    the behaviour dataset (reused by --resume)
+
+An interrupted run continues with --resume (same arguments; --iterations and --cac-steps may
+grow). Settings beyond the flags are the defaults of safe_cce.vehicle_experiment.VehicleConfig.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from safe_cce.plotting import plot_curves, plot_trajectories
+from safe_cce.vehicle_experiment import (
+    VehicleConfig,
+    initial_theta,
+    make_behaviour,
+    make_vehicle_env,
+    monte_carlo,
+    run_vehicle_cac,
+    run_vehicle_cce,
+    vehicle_dataset,
+    vehicle_policy,
+    write_rows_csv,
+)
+
+TRAJECTORIES_PER_POLICY = 3
+
+
+def parser() -> argparse.ArgumentParser:
+    d = VehicleConfig()
+    p = argparse.ArgumentParser(prog="python -m recipes.vehicle", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/vehicle"), help="output folder (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of data, CEM, CAC and evaluation (default: %(default)s)")
+    p.add_argument("--iterations", type=int, default=d.iterations, help="CE iterations (default: %(default)s)")
+    p.add_argument("--samples", type=int, default=d.samples, help="policy samples per CE iteration n_j (default: %(default)s)")
+    p.add_argument("--data-steps", type=int, default=d.data_steps,
+                   help="behaviour steps per data env; the dataset holds data-envs x data-steps transitions (default: %(default)s)")
+    p.add_argument("--data-envs", type=int, default=d.data_envs, help="parallel behaviour cars (default: %(default)s)")
+    p.add_argument("--cac-steps", type=int, default=d.cac_steps,
+                   help="CAC env steps (x2 simulations = samples; a multiple of --cac-steps-per-iteration) (default: %(default)s)")
+    p.add_argument("--cac-steps-per-iteration", type=int, default=d.cac_steps_per_iteration,
+                   help="CAC steps between checkpoints (default: %(default)s)")
+    p.add_argument("--init", choices=["clone", "zeros", "network"], default=d.init,
+                   help="initial policy of both methods (default: %(default)s, the cloned behaviour)")
+    p.add_argument("--epsilon", type=float, default=d.epsilon, help="uniform mixing of the behaviour policy (default: %(default)s)")
+    p.add_argument("--min-ess", type=float, default=d.min_ess,
+                   help="CEM rejects samples whose importance-weight ESS fraction is lower (default: %(default)s; 0 = off)")
+    p.add_argument("--margin", type=float, default=d.margin, help="CEM learns against alpha - margin (default: %(default)s)")
+    p.add_argument("--mc-runs", type=int, default=d.mc_runs, help="Monte Carlo runs per policy (default: %(default)s)")
+    p.add_argument("--eval-steps", type=int, default=d.eval_steps, help="steps per Monte Carlo run (default: %(default)s)")
+    p.add_argument("--plot-steps", type=int, default=100, help="steps shown in Fig. 9 (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (default: %(default)s: the env steps and small solves are many tiny "
+                        "ops that extra threads only slow down; 0 keeps torch's default)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoints")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def config_from_args(args) -> VehicleConfig:
+    return VehicleConfig(seed=args.seed, iterations=args.iterations, samples=args.samples,
+                         data_steps=args.data_steps, data_envs=args.data_envs, cac_steps=args.cac_steps,
+                         cac_steps_per_iteration=args.cac_steps_per_iteration, init=args.init,
+                         epsilon=args.epsilon, min_ess=args.min_ess, margin=args.margin,
+                         mc_runs=args.mc_runs, eval_steps=args.eval_steps)
+
+
+def _stats(mc: dict) -> dict:
+    return {"value_mean": float(mc["value_mean"]), "value_se": float(mc["value_se"]),
+            "constraint_mean": mc["constraint_mean"].tolist(), "constraint_se": mc["constraint_se"].tolist(),
+            "runs": int(mc["value"].shape[0]), "steps": int(mc["value_curve"].shape[1])}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parser().parse_args(argv)
+    threads = torch.get_num_threads()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    try:
+        return _main(args)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _main(args) -> dict:
+    if args.plot_steps < 1:
+        raise SystemExit("--plot-steps must be >= 1")
+    config = config_from_args(args)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    progress = not args.no_progress
+    started = time.perf_counter()
+    timings: dict[str, float] = {}
+    try:
+        t = time.perf_counter()
+        dataset = vehicle_dataset(config, out / "dataset", progress=progress)
+        timings["data"] = time.perf_counter() - t
+        probe = make_vehicle_env(config, 1)
+        population = vehicle_policy(probe, hidden=config.hidden, factorized=config.factorized,
+                                    temperature=config.temperature, seed=config.seed)
+        t = time.perf_counter()
+        # the clone is deterministic; it is recomputed on resume (cheap), so both methods start alike
+        theta0 = initial_theta(config, population, dataset)
+        timings["initial_policy"] = time.perf_counter() - t
+        t = time.perf_counter()
+        cce = run_vehicle_cce(config, out / "cce", dataset=dataset, theta0=theta0, resume=args.resume, progress=progress)
+        timings["cce"] = time.perf_counter() - t
+        t = time.perf_counter()
+        cac = run_vehicle_cac(config, out / "cac", theta0=theta0, resume=args.resume, progress=progress)
+        timings["cac"] = time.perf_counter() - t
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: the run in {out} resumes from its last finished iteration with --resume", file=sys.stderr)
+        raise SystemExit(130)
+
+    t = time.perf_counter()
+    behaviour = make_behaviour(config, probe)
+    actors = {"Off-Pol-CCE": cce["population"].actor(cce["theta"]), "CAC": cac["population"].actor(cac["theta"]),
+              "behaviour": behaviour.actor()}
+    mc = {name: monte_carlo(config, actor) for name, actor in actors.items()}
+    mc_initial = monte_carlo(config, population.actor(theta0))
+    timings["evaluation"] = time.perf_counter() - t
+
+    # ---- figures and tables
+    alpha = float(probe.thresholds[0])
+    h = min(args.plot_steps, config.eval_steps)
+    steps = list(range(1, h + 1))
+    value_curves = {n: (r["value_curve"][:, :h].mean(0).numpy(), _se(r["value_curve"][:, :h]).numpy()) for n, r in mc.items()}
+    cost_curves = {n: (r["constraint_curve"][:, :h, 0].mean(0).numpy(), _se(r["constraint_curve"][:, :h, 0]).numpy())
+                   for n, r in mc.items()}
+    plot_curves(out / "fig9_value_constraint.png", [
+        {"ylabel": "V^beta (discounted reward so far)", "curves": value_curves, "x": steps},
+        {"ylabel": "G^beta (discounted cost so far)", "curves": cost_curves, "hlines": {"alpha_1": alpha}, "x": steps},
+    ], xlabel="decision step", title=f"Straight-path vehicle: {config.mc_runs} Monte Carlo runs, gamma {probe.gamma}")
+    paths = {n: [(r["x"][i, : h + 1].numpy(), r["y"][i, : h + 1].numpy())
+                 for i in range(min(TRAJECTORIES_PER_POLICY, r["x"].shape[0]))] for n, r in mc.items()}
+    plot_trajectories(out / "fig9_trajectories.png", paths,
+                      title=f"Straight-path vehicle: first {h} steps of {TRAJECTORIES_PER_POLICY} runs per policy")
+    rows = [{"method": "Off-Pol-CCE", **r} for r in cce["history"]] + [{"method": "CAC", **r} for r in cac["history"]]
+    write_rows_csv(rows, out / "metrics.csv")
+    with open(out / "curves.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        names = list(mc)
+        w.writerow(["step"] + [f"{n}_{q}" for n in names for q in ("value", "value_se", "constraint", "constraint_se")])
+        for i in range(config.eval_steps):
+            w.writerow([i + 1] + [float(v) for n in names for v in (
+                mc[n]["value_curve"][:, i].mean(), _se(mc[n]["value_curve"][:, i]),
+                mc[n]["constraint_curve"][:, i, 0].mean(), _se(mc[n]["constraint_curve"][:, i, 0]))])
+
+    wall = time.perf_counter() - started
+    summary = {
+        "config": config.to_dict(),
+        "env": probe.config,
+        "thresholds": probe.thresholds.tolist(),
+        "gamma": probe.gamma,
+        "monte_carlo": {**{n: _stats(r) for n, r in mc.items()}, "initial policy": _stats(mc_initial)},
+        "feasible": {n: bool(r["constraint_mean"][0] <= alpha) for n, r in mc.items()},
+        "samples_used": {"Off-Pol-CCE": cce["samples_used"], "CAC": cac["samples_used"]},
+        "iterations": {"Off-Pol-CCE": cce["iterations"], "CAC": cac["iterations"]},
+        "final_estimates": {"Off-Pol-CCE": _last(cce["history"]), "CAC": _last(cac["history"])},
+        "training_seconds": {"Off-Pol-CCE": cce["wall_seconds"], "CAC": cac["wall_seconds"]},
+        "stage_seconds": timings,
+        "wall_seconds": wall,
+        "resumed": bool(args.resume),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    report(summary, out)
+    return summary
+
+
+def _se(t: torch.Tensor) -> torch.Tensor:
+    n = t.shape[0]
+    return t.std(0) / n**0.5 if n > 1 else torch.zeros_like(t[0])
+
+
+def _last(history: list[dict]) -> dict:
+    if not history:
+        return {}
+    return {k: v for k, v in history[-1].items() if k.startswith("estimated_")}
+
+
+def report(summary: dict, out: Path) -> None:
+    """Print the headline numbers."""
+    alpha = summary["thresholds"][0]
+    print(f"[vehicle] Monte Carlo from the start state ({summary['config']['mc_runs']} runs x "
+          f"{summary['config']['eval_steps']} steps, gamma {summary['gamma']}, alpha_1 = {alpha}):")
+    for name, s in summary["monte_carlo"].items():
+        used = summary["samples_used"].get(name)
+        tail = f", {used} samples" if used is not None else ""
+        print(f"  {name:14s} V = {s['value_mean']:8.4f} +- {s['value_se']:.4f}   "
+              f"G = {s['constraint_mean'][0]:.4f} +- {s['constraint_se'][0]:.4f}{tail}")
+    print(f"  wall time {summary['wall_seconds']:.1f} s "
+          f"({', '.join(f'{k} {v:.1f} s' for k, v in summary['stage_seconds'].items())}); outputs in {out}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
