@@ -111,6 +111,8 @@ def _main(args) -> dict:
         raise SystemExit("--plot-steps must be >= 1")
     config = config_from_args(args)
     out: Path = args.out
+    if not args.resume and any((out / m / "checkpoint.pt").is_file() for m in ("cce", "cac")):
+        raise FileExistsError(f"{out} already holds a run; pass --resume or choose another --out.")
     out.mkdir(parents=True, exist_ok=True)
     progress = not args.no_progress
     started = time.perf_counter()

@@ -218,7 +218,8 @@ class NeuralPopulation(PolicyPopulation):
         chunks = theta.split(self._numels, dim=-1)
         out = TensorDict({}, batch_size=[n])
         for key, shape, chunk in zip(self._keys, self._shapes, chunks):
-            out.set(key, chunk.reshape(n, *shape))
+            # the search distribution may work in float64; the network keeps its own dtype
+            out.set(key, chunk.reshape(n, *shape).to(self._template.get(key).dtype))
         return out
 
     def preprocess(self, obs: torch.Tensor) -> torch.Tensor:

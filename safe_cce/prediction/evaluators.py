@@ -129,7 +129,7 @@ class OffPolicyEvaluator(TensorDictModuleBase):
 
     def importance_ratios(self, theta: torch.Tensor) -> torch.Tensor:
         """eta ``[N, T]`` = pi_theta_n(a_t|s_t) / mu(a_t|s_t); checks behaviour coverage."""
-        log_pi = self.population.log_probs_from(theta, self.policy_inputs).to(self.dtype)  # [N, T, A]
+        log_pi = self.population.log_probs_from(theta, self.policy_inputs)  # [N, T, A], population dtype
         if self.uncovered is not None:
             mass = (log_pi.exp() * self.uncovered).amax(dim=(0, 2))
             if (mass > self.coverage_tol).any():
@@ -140,8 +140,9 @@ class OffPolicyEvaluator(TensorDictModuleBase):
                     "where the behaviour policy never takes it (mu = 0): its value cannot be estimated from "
                     "this data. Collect with a behaviour policy that covers every action."
                 )
+        # gather before casting: the full [N, T, A] table in float64 can be hundreds of MB
         log_pi_a = log_pi.gather(-1, self.actions.expand(log_pi.shape[0], -1).unsqueeze(-1)).squeeze(-1)
-        return (log_pi_a - self.log_mu).exp()
+        return (log_pi_a.to(self.dtype) - self.log_mu).exp()
 
     def solve_weights(self, eta: torch.Tensor) -> torch.Tensor:
         """The linear weights ``[N, m, 1 + K]`` (reward, then each cost) for importance ratios ``eta``."""

@@ -1,0 +1,190 @@
+"""The vehicle experiment (Fig. 9): behaviour policy, representations, CCE vs behaviour, resume, recipe."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import pytest
+import torch
+
+from safe_cce.checkpoint import load_checkpoint
+from safe_cce.vehicle_experiment import (
+    VEHICLE_START,
+    FactorizedPolicyNet,
+    ReliableEvaluator,
+    SteeringControllerBehaviour,
+    VehicleConfig,
+    make_behaviour,
+    make_vehicle_env,
+    monte_carlo,
+    run_vehicle_cac,
+    run_vehicle_cce,
+    vehicle_policy,
+    vehicle_value_features,
+)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # env steps are thousands of tiny ops: on a shared 2-core box extra threads only contend
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _tiny(**kw) -> VehicleConfig:
+    base = dict(seed=0, data_envs=8, data_steps=40, clone_steps=30, iterations=2, samples=12,
+                cac_steps=64, cac_steps_per_iteration=32, mc_runs=3, eval_steps=30)
+    base.update(kw)
+    return VehicleConfig(**base)
+
+
+# ----------------------------------------------------------------------------- pieces
+def test_behaviour_covers_every_action_and_follows_the_controller():
+    env = make_vehicle_env(VehicleConfig(), 1)
+    mu = SteeringControllerBehaviour.from_env(env, epsilon=0.2)
+    obs = torch.tensor([VEHICLE_START, [0.0, -0.1, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
+    p = mu(obs)
+    A = env.num_actions
+    assert p.shape == (3, A)
+    assert torch.allclose(p.sum(-1), torch.ones(3), atol=1e-6)
+    assert (p >= 0.2 / A - 1e-7).all()
+    speed, steer = env.action_values(p.argmax(-1))
+    assert torch.equal(speed, torch.ones(3))  # the target speed v_f = 1
+    u = mu.steering(obs)  # -2 y - psi: -0.7 (clamped to -0.4), +0.2, 0
+    assert torch.allclose(u, torch.tensor([-0.4, 0.2, 0.0]), atol=1e-6)
+    assert torch.allclose(steer, u, atol=0.4 / 6 / 2 + 1e-6)  # the nearest grid value
+    with pytest.raises(ValueError):
+        SteeringControllerBehaviour.from_env(env, epsilon=0.0)
+
+
+def test_features_and_policy_shapes():
+    phi = vehicle_value_features()
+    obs = torch.tensor([VEHICLE_START, VEHICLE_START])
+    obs[1, 0] = 30.0  # x is not read
+    f = phi.features(obs)
+    assert f.shape == (2, 5 * 5 * 3 + 1) and torch.equal(f[0], f[1])
+    assert vehicle_value_features("chebyshev", order=3).dim == 1 + 3 * 3
+    env = make_vehicle_env(VehicleConfig(), 1)
+    pop = vehicle_policy(env)
+    assert pop.param_dim == 8 * 5 + 8 + 9 * 23 == 255
+    theta = torch.randn(4, pop.param_dim, generator=torch.Generator().manual_seed(0))
+    lp = pop.log_probs(theta, obs)
+    assert lp.shape == (4, 2, env.num_actions) and torch.allclose(lp.exp().sum(-1), torch.ones(4, 2), atol=1e-5)
+    # factorized head: pi(speed, steer) is a product of its marginals
+    p = lp[0, 0].exp().reshape(10, 13)
+    assert torch.allclose(p, p.sum(1, keepdim=True) * p.sum(0, keepdim=True), atol=1e-6)
+    joint = FactorizedPolicyNet(10, 13, factorized=False)
+    assert joint(torch.zeros(3, 6)).shape == (3, 130)
+
+
+def test_reliable_evaluator_rejects_out_of_range_and_low_ess():
+    class Fake(torch.nn.Module):
+        def forward(self, theta):
+            from tensordict import TensorDict
+            n = theta.shape[0]
+            return TensorDict(value=theta[:, 0].double(), constraint=theta[:, 1:2].double(),
+                              ess=theta[:, 2].double(), weights=torch.zeros(n, 1, 2), batch_size=[n])
+
+    ev = ReliableEvaluator(Fake(), min_ess=0.4, chunk=2)
+    theta = torch.tensor([[-1.0, 0.1, 0.9],   # fine
+                          [0.5, 0.1, 0.9],    # V > 0 is impossible (rewards <= 0)
+                          [-1.0, -0.5, 0.9],  # G < 0 is impossible (costs >= 0)
+                          [-1.0, 0.1, 0.2],   # outside the trust region
+                          [-1.0, 0.1, 0.3]])  # less far outside
+    out = ev(theta)
+    assert out["rejected"].tolist() == [0.0, 1.0, 1.0, 1.0, 1.0]
+    assert out["value"][0] == -1.0 and (out["value"][1:] <= -100).all()
+    assert out["value"][4] > out["value"][3]  # nearer the trust region ranks first
+    assert (out["constraint"][1:] == 8.0).all() and out["raw_value"][1] == 0.5
+
+
+# ----------------------------------------------------------------------------- CCE vs behaviour
+def test_cce_beats_behaviour_and_meets_the_constraint(tmp_path):
+    """A short Off-Pol-CCE run (3 200 behaviour transitions, 10 CE iterations of 32 samples).
+
+    Monte Carlo from the start state with 64 paths of 60 steps per policy (seeded, so the test
+    is deterministic; the margins below make the conclusion statistically sound, not just
+    reproducible). Truncation at 60 steps changes a discounted sum by at most
+    gamma^60 * max|per-step signal| / (1 - gamma): 0.0018 * 8 = 0.015 for the cost
+    (``c <= 2 * 0.4``); for the reward the truncated tail is <= 0 and tiny for both policies
+    (the car is on the line at speed 1 by then), so it cannot flip the comparison at the
+    margin required. Requirements, with SE the standard error over the 64 paths:
+
+    - reward: ``V_cce - V_mu > 3 * sqrt(SE_cce^2 + SE_mu^2)`` (a one-sided 3-sigma test; this
+      run gives about -1.31 vs -1.72 with SE 0.02 and 0.06, a 6-sigma gap);
+    - constraint: ``G_cce + 3 SE + 0.015 <= alpha = 1`` (this run: G ~ 0.05).
+    """
+    cfg = VehicleConfig(seed=0, data_envs=32, data_steps=100, clone_steps=100, iterations=10, samples=32)
+    result = run_vehicle_cce(cfg, tmp_path / "cce")
+    assert result["samples_used"] == 3200 and result["iterations"] == 10
+    env = make_vehicle_env(cfg, 1)
+    alpha = float(env.thresholds[0])
+    runs, steps = 64, 60
+    cce = monte_carlo(cfg, result["population"].actor(result["theta"]), runs=runs, steps=steps, seed=1)
+    mu = monte_carlo(cfg, make_behaviour(cfg, env).actor(), runs=runs, steps=steps, seed=1)
+    gap = float(cce["value_mean"] - mu["value_mean"])
+    se = math.hypot(float(cce["value_se"]), float(mu["value_se"]))
+    assert gap > 3 * se, (float(cce["value_mean"]), float(mu["value_mean"]), se)
+    tail = env.gamma**steps * 0.8 / (1 - env.gamma)
+    g, g_se = float(cce["constraint_mean"][0]), float(cce["constraint_se"][0])
+    assert g + 3 * g_se + tail <= alpha, (g, g_se)
+    # the learning curve is logged and the estimate of the final mean policy is feasible
+    rows = list(csv.DictReader(open(tmp_path / "cce" / "metrics.csv")))
+    assert len(rows) == 10 and float(rows[-1]["estimated_constraint_0"]) < alpha
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    cfg = _tiny(iterations=3)
+    full = run_vehicle_cce(cfg, tmp_path / "a")
+    run_vehicle_cce(_tiny(iterations=1), tmp_path / "b")
+    with pytest.raises(FileExistsError):
+        run_vehicle_cce(cfg, tmp_path / "b")
+    with pytest.raises(ValueError, match="different configuration"):
+        run_vehicle_cce(_tiny(iterations=3, samples=16), tmp_path / "b", resume=True)
+    resumed = run_vehicle_cce(cfg, tmp_path / "b", resume=True)
+    assert torch.equal(full["theta"], resumed["theta"])
+    assert [r["estimated_value"] for r in full["history"]] == [r["estimated_value"] for r in resumed["history"]]
+    # CAC: the cars' states, critics and generators are checkpointed too
+    cfg = _tiny(cac_steps=96)
+    full = run_vehicle_cac(cfg, tmp_path / "c")
+    run_vehicle_cac(_tiny(cac_steps=32), tmp_path / "d")
+    resumed = run_vehicle_cac(cfg, tmp_path / "d", resume=True)
+    assert torch.equal(full["theta"], resumed["theta"]) and resumed["samples_used"] == 2 * 96
+    assert load_checkpoint(tmp_path / "d" / "checkpoint.pt")["trainer"]["iteration"] == 3
+
+
+# ----------------------------------------------------------------------------- recipe
+def test_recipe_end_to_end(tmp_path, capsys):
+    from recipes.vehicle import main
+
+    out = tmp_path / "run"
+    args = ["--out", str(out), "--data-envs", "8", "--data-steps", "40", "--iterations", "2", "--samples", "12",
+            "--cac-steps", "64", "--cac-steps-per-iteration", "32", "--mc-runs", "3", "--eval-steps", "30",
+            "--plot-steps", "20", "--no-progress"]
+    summary = main(args)
+    for name in ("metrics.csv", "curves.csv", "summary.json", "fig9_value_constraint.png", "fig9_trajectories.png",
+                 "cce/final_policy.pt", "cac/final_policy.pt", "dataset/safe_cce_dataset.json"):
+        assert (out / name).is_file(), name
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["samples_used"] == {"Off-Pol-CCE": 320, "CAC": 128}
+    assert saved["thresholds"] == [1.0] and saved["gamma"] == 0.9
+    for name in ("Off-Pol-CCE", "CAC", "behaviour", "initial policy"):
+        s = saved["monte_carlo"][name]
+        assert s["runs"] == 3 and s["steps"] == 30
+        assert s["value_mean"] <= 0 and s["constraint_mean"][0] >= 0  # rewards <= 0, costs >= 0
+    assert set(saved["feasible"]) == {"Off-Pol-CCE", "CAC", "behaviour"}
+    assert saved["wall_seconds"] > 0 and saved["iterations"] == {"Off-Pol-CCE": 2, "CAC": 2}
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [r["method"] for r in rows] == ["Off-Pol-CCE"] * 2 + ["CAC"] * 2
+    curves = list(csv.DictReader(open(out / "curves.csv")))
+    assert len(curves) == 30 and "CAC_constraint_se" in curves[0]
+    assert "Off-Pol-CCE" in capsys.readouterr().out
+    assert summary["monte_carlo"]["CAC"] == saved["monte_carlo"]["CAC"]
+    # an existing run is not overwritten; --resume extends it
+    with pytest.raises(FileExistsError):
+        main(args)
+    again = main(args[:7] + ["3"] + args[8:] + ["--resume"])
+    assert again["iterations"]["Off-Pol-CCE"] == 3
