@@ -16,7 +16,9 @@ from recipes._common import config_from_args, finite_parser, read_rows, report, 
 from recipes.threshold_mdp import curves_panels
 from safe_cce.plotting import plot_curves
 
-DEFAULTS = dict(iterations=100, samples=100, elite_fraction=0.1, alpha=[0.0], data_envs=20, data_steps=1000)
+# 1000 behaviour paths of 20 steps from state 0: long paths made ETD's estimates overfit
+# (estimated -1.07 vs exact -0.02 with 20 x 1000-step paths, measured in the Fig. 8 recipe).
+DEFAULTS = dict(iterations=100, samples=100, elite_fraction=0.1, alpha=[0.0], data_envs=1000, data_steps=20)
 
 
 def main(argv: list[str] | None = None) -> dict:

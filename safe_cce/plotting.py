@@ -60,15 +60,7 @@ def plot_curves(
     return path
 
 
-def plot_visits(path: str | Path, proportions: Mapping[str, np.ndarray], *, title: str | None = None) -> Path:
-    """Bar chart of state-visit proportions for several policies (the paper's Fig. 5)."""
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    n = len(proportions)
-    for i, (name, p) in enumerate(proportions.items()):
-        p = np.asarray(p, dtype=float)
-        ax.bar(np.arange(len(p)) + (i - (n - 1) / 2) * 0.8 / n, p, width=max(0.8 / n, 1.0), label=name, alpha=0.7)
-    ax.set_xlabel("state")
-    ax.set_ylabel("proportion of visits")
+def _finish(fig, ax, path, title) -> Path:
     ax.grid(alpha=0.3)
     ax.legend()
     if title:
@@ -78,6 +70,18 @@ def plot_visits(path: str | Path, proportions: Mapping[str, np.ndarray], *, titl
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_visits(path: str | Path, proportions: Mapping[str, np.ndarray], *, title: str | None = None) -> Path:
+    """Bar chart of state-visit proportions for several policies (the paper's Fig. 5)."""
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    n = len(proportions)
+    for i, (name, p) in enumerate(proportions.items()):
+        p = np.asarray(p, dtype=float)
+        ax.bar(np.arange(len(p)) + (i - (n - 1) / 2) * 0.8 / n, p, width=max(0.8 / n, 1.0), label=name, alpha=0.7)
+    ax.set_xlabel("state")
+    ax.set_ylabel("proportion of visits")
+    return _finish(fig, ax, path, title)
 
 
 def plot_trajectories(path: str | Path, paths: Mapping[str, Sequence[tuple[np.ndarray, np.ndarray]]], *,
@@ -90,12 +94,4 @@ def plot_trajectories(path: str | Path, paths: Mapping[str, Sequence[tuple[np.nd
     ax.axhline(0.0, color="k", linestyle="--", linewidth=1, label="target y = 0")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    if title:
-        ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _finish(fig, ax, path, title)
