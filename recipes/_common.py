@@ -31,6 +31,8 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
     p.add_argument("--dataset", type=str, default=None, help="reuse a saved behaviour dataset (a folder)")
     p.add_argument("--covariance", choices=["identity", "diagonal"], default=d["covariance"],
                    help="search covariance: the paper's identity or a refit diagonal (default: %(default)s)")
+    p.add_argument("--std-smoothing", type=float, default=d["std_smoothing"],
+                   help="smoothing of the diagonal std refit; lower shrinks slower (default: %(default)s)")
     p.add_argument("--weighting", choices=["uniform", "value", "rank"], default=d["weighting"],
                    help="elite weights of the mean update (default: %(default)s)")
     p.add_argument("--infeasible-rank", choices=["objective", "violation"], default=d["infeasible_rank"],
@@ -53,7 +55,7 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
         benchmark=benchmark, env_kwargs=env_kwargs, seed=args.seed, iterations=args.iterations,
         samples=args.samples, elite_fraction=args.elite_fraction, evaluator=args.evaluator,
         data_steps=args.data_steps, data_envs=args.data_envs, dataset=args.dataset,
-        covariance=args.covariance, weighting=args.weighting, infeasible_rank=args.infeasible_rank,
+        covariance=args.covariance, std_smoothing=args.std_smoothing, weighting=args.weighting, infeasible_rank=args.infeasible_rank,
         margin=args.margin, device=args.device,
     )
     fields.update(overrides)

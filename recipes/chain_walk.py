@@ -16,8 +16,9 @@ from safe_cce.plotting import plot_curves
 
 # The uniform-policy start has no feasible sample (G ~ 10.5 > 8): the paper's objective ranking of
 # infeasible samples then ignores the constraint, so we rank them by least violation (Wen & Topcu).
-DEFAULTS = dict(iterations=60, samples=100, elite_fraction=0.1, alpha=[8.0], data_envs=20, data_steps=2000, margin=0.3,
-                infeasible_rank="violation")
+# A slowly shrinking std (std_smoothing 0.2) and 20% elites keep the 900-dimensional search moving.
+DEFAULTS = dict(iterations=60, samples=100, elite_fraction=0.2, alpha=[8.0], data_envs=20, data_steps=2000, margin=0.3,
+                infeasible_rank="violation", std_smoothing=0.2)
 
 
 def main(argv: list[str] | None = None) -> dict:
