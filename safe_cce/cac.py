@@ -41,6 +41,7 @@ from torchrl.envs import EnvBase
 
 from safe_cce.features import StateFeatures
 from safe_cce.policies import PolicyPopulation
+from safe_cce._loop import run_steps
 
 __all__ = [
     "PowerSchedule",
@@ -556,17 +557,7 @@ class ConstrainedActorCritic:
             iterations: number of :meth:`step` calls.
             callback: called with each step's metrics; returning True stops early.
         """
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-            raise ValueError(f"iterations must be a non-negative int; got {iterations!r}.")
-        history = []
-        for _ in range(iterations):
-            metrics = self.step()
-            history.append(metrics)
-            if callback is not None and callback(metrics):
-                break
-        if not history:
-            return TensorDict({}, batch_size=[0])
-        return torch.stack(history)
+        return run_steps(self.step, iterations, callback)
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:

@@ -11,6 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from .distribution import GaussianSearchDistribution
 from .schedules import ScheduleLike, as_schedule, check_elite_fraction, check_num_samples
 from .selection import InfeasibleRank, WeightScheme, elite_count, elite_weights, select_elites
+from safe_cce._loop import run_steps
 
 __all__ = ["ConstrainedCEM"]
 
@@ -278,17 +279,7 @@ class ConstrainedCEM:
             callback: called with each step's metrics (e.g. to update a progress bar);
                 returning True stops early.
         """
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-            raise ValueError(f"iterations must be a non-negative int; got {iterations!r}.")
-        history = []
-        for _ in range(iterations):
-            metrics = self.step()
-            history.append(metrics)
-            if callback is not None and callback(metrics):
-                break
-        if not history:
-            return TensorDict({}, batch_size=[0])
-        return torch.stack(history)
+        return run_steps(self.step, iterations, callback)
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:
