@@ -131,15 +131,6 @@ def _read_json(path: Path, what: str) -> dict:
         raise CLIError(f"{what} {path} is not valid JSON ({err}).") from None
 
 
-def _write_rows(rows: list[dict], path: Path) -> None:
-    if not rows:
-        return
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def _print_run(name: str, summary: dict, out: Path) -> None:
     print(
         f"[{name}] final exact V = {_fmt(summary['final_exact_value'])}, G = {_fmt(summary['final_exact_constraint'])} "
@@ -334,12 +325,12 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
     checkpoint (every iteration) includes the env's state and generators, so a resumed run
     continues exactly.
     """
-    from tqdm.auto import tqdm
 
     import torch
 
     from safe_cce.cac import ConstrainedActorCritic
-    from safe_cce.checkpoint import load_checkpoint, save_checkpoint
+    from safe_cce.checkpoint import load_checkpoint
+    from safe_cce.runloop import run_checkpointed
     from safe_cce.exact import evaluate_policy
     from safe_cce.features import OneHotFeatures
     from safe_cce.policies import SoftmaxPopulation
@@ -373,27 +364,20 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
         cac.load_state_dict(state["trainer"])
     elapsed = state["elapsed"] if state is not None else 0.0
     model64 = env.model.to(dtype=torch.float64)
-    bar = tqdm(total=config.iterations, initial=cac.iteration, disable=not progress, desc=f"cac {config.benchmark}")
-    try:
-        while cac.iteration < config.iterations:
-            start = time.perf_counter()
-            m = cac.step()
-            exact = evaluate_policy(model64, cac.policy_table(S).double())
-            elapsed += time.perf_counter() - start
-            row = {"iteration": int(m["iteration"]) + 1, "env_steps": int(m["env_steps"]),
-                   "estimated_value": float(m["value_estimate"])}
-            row.update({f"estimated_constraint_{k}": float(m["constraint_estimate"][k]) for k in range(K)})
-            row["exact_value"] = float(exact["value"].mean())
-            row.update({f"exact_constraint_{k}": float(exact["constraint"][..., k].mean()) for k in range(K)})
-            row.update({f"multiplier_{k}": float(m["multiplier"][k]) for k in range(K)})
-            row["wall_seconds"] = elapsed
-            rows.append(row)
-            save_checkpoint({"config": config.to_dict(), "trainer": cac.state_dict(), "rows": rows,
-                             "elapsed": elapsed}, ckpt_path)
-            bar.update(1)
-    finally:
-        bar.close()
-        _write_rows(rows, out / "metrics.csv")
+    def make_row(m) -> dict:
+        exact = evaluate_policy(model64, cac.policy_table(S).double())
+        row = {"iteration": int(m["iteration"]) + 1, "env_steps": int(m["env_steps"]),
+               "estimated_value": float(m["value_estimate"])}
+        row.update({f"estimated_constraint_{k}": float(m["constraint_estimate"][k]) for k in range(K)})
+        row["exact_value"] = float(exact["value"].mean())
+        row.update({f"exact_constraint_{k}": float(exact["constraint"][..., k].mean()) for k in range(K)})
+        row.update({f"multiplier_{k}": float(m["multiplier"][k]) for k in range(K)})
+        return row
+
+    elapsed = run_checkpointed(
+        cac, config.iterations, ckpt_path, config=config.to_dict(), make_row=make_row, rows=rows,
+        elapsed=elapsed, metrics_csv=out / "metrics.csv", progress=progress, desc=f"cac {config.benchmark}",
+    )
 
     tables = cac.policy_table(S).double()
     final = evaluate_policy(model64, tables)

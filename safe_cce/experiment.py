@@ -14,11 +14,9 @@ Recipes and the command line are thin layers over this function.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -27,16 +25,17 @@ import torch
 
 import envs
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.checkpoint import load_checkpoint, save_checkpoint
+from safe_cce.checkpoint import load_checkpoint
 from safe_cce.data import BehaviourDataset, collect
 from safe_cce.datasets import make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.prediction.evaluators import OffPolicyEvaluator
+from safe_cce.runloop import run_checkpointed
 from safe_cce.solvers import solve_cmdp_lp
 
-__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "write_metrics_csv"]
+__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce"]
 
 
 @dataclass
@@ -154,7 +153,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator, "trainer": trainer}
 
 
-def _row(metrics, exact, K: int, wall: float) -> dict[str, float]:
+def _row(metrics, exact, K: int) -> dict[str, float]:
     row = {"iteration": int(metrics["iteration"]) + 1}
     row["estimated_value"] = float(metrics["mean_value"])
     for k in range(K):
@@ -166,18 +165,7 @@ def _row(metrics, exact, K: int, wall: float) -> dict[str, float]:
                 "ess_mean", "max_ratio_mean"):
         if key in metrics.keys():
             row[key] = float(metrics[key])
-    row["wall_seconds"] = wall
     return row
-
-
-def write_metrics_csv(rows: list[dict], path: Path) -> None:
-    """Write per-iteration rows (dicts with the same keys) as CSV."""
-    if not rows:
-        return
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
 
 
 def run_finite_cce(
@@ -205,8 +193,6 @@ def run_finite_cce(
     Returns:
         the summary dict (also written to ``out/summary.json``).
     """
-    from tqdm.auto import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
@@ -230,27 +216,15 @@ def run_finite_cce(
         trainer.load_state_dict(state["trainer"])
     elapsed = state["elapsed"] if state is not None else 0.0
 
-    bar = tqdm(total=config.iterations, initial=trainer.iteration, disable=not progress, desc=config.benchmark)
-    try:
-        while trainer.iteration < config.iterations:
-            start = time.perf_counter()
-            metrics = trainer.step()
-            table = population.probs_table(trainer.mean, env.num_states)[0].double()
-            exact = evaluate_policy(model64, table)
-            elapsed += time.perf_counter() - start
-            row = _row(metrics, exact, K, elapsed)
-            rows.append(row)
-            save_checkpoint(
-                {"config": config.to_dict(), "trainer": trainer.state_dict(), "rows": rows, "elapsed": elapsed},
-                ckpt_path,
-            )
-            bar.update(1)
-            bar.set_postfix(V=f"{row['exact_value']:.3f}", G=f"{row['exact_constraint_0']:.3f}")
-            if on_iteration is not None:
-                on_iteration(row)
-    finally:
-        bar.close()
-        write_metrics_csv(rows, out / "metrics.csv")
+    def make_row(metrics) -> dict:
+        table = population.probs_table(trainer.mean, env.num_states)[0].double()
+        return _row(metrics, evaluate_policy(model64, table), K)
+
+    elapsed = run_checkpointed(
+        trainer, config.iterations, ckpt_path, config=config.to_dict(), make_row=make_row, rows=rows,
+        elapsed=elapsed, metrics_csv=out / "metrics.csv", progress=progress, desc=config.benchmark,
+        postfix=("exact_value", "exact_constraint_0"), on_iteration=on_iteration,
+    )
 
     final_theta = trainer.mean.clone()
     table = population.probs_table(final_theta, env.num_states)[0].double()

@@ -45,7 +45,6 @@ Design (the paper gives the benchmark, not these settings):
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -63,7 +62,8 @@ from torchrl.modules import ProbabilisticActor
 import envs
 from safe_cce.cac import ConstrainedActorCritic, PowerSchedule
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.checkpoint import load_checkpoint, save_checkpoint
+from safe_cce.checkpoint import load_checkpoint
+from safe_cce.runloop import run_checkpointed, write_rows_csv
 from safe_cce.data import BehaviourDataset, collect
 from safe_cce.features import ChebyshevFeatures, RadialBasisFeatures, StateFeatures
 from safe_cce.policies import NeuralPopulation
@@ -568,19 +568,6 @@ def initial_theta(config: VehicleConfig, population: NeuralPopulation, dataset: 
     raise ValueError(f"init must be 'clone', 'zeros' or 'network', got {config.init!r}.")
 
 
-def write_rows_csv(rows: list[dict], path: str | Path) -> None:
-    """Write rows (dicts) as CSV; the header is the union of their keys in first-seen order."""
-    if not rows:
-        return
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=keys, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 # settings that only the evaluation or only the other method reads: a resumed run may change them
 _EVAL_FIELDS = ("mc_runs", "eval_steps")
 _CCE_FIELDS = ("iterations", "samples", "elite_fraction", "init_std", "min_std", "smoothing", "std_smoothing",
@@ -644,7 +631,7 @@ def build_vehicle_cce(config: VehicleConfig, dataset: BehaviourDataset, theta0: 
             "thresholds": probe.thresholds.tolist()}
 
 
-def _cce_row(metrics, K: int, samples: int, wall: float) -> dict:
+def _cce_row(metrics, K: int, samples: int) -> dict:
     row = {"iteration": int(metrics["iteration"]) + 1, "samples_used": samples,
            "estimated_value": float(metrics["mean_raw_value"])}
     for k in range(K):
@@ -654,7 +641,6 @@ def _cce_row(metrics, K: int, samples: int, wall: float) -> dict:
     for key in ("num_feasible", "elite_value_mean", "value_q50", "value_q90", "std_mean", "ess_mean", "rejected_mean"):
         if key in metrics.keys():
             row[key] = float(metrics[key])
-    row["wall_seconds"] = wall
     return row
 
 
@@ -687,7 +673,6 @@ def run_vehicle_cce(
         ``"population"``, ``"samples_used"`` (dataset transitions), ``"wall_seconds"``,
         ``"iterations"`` and ``"best_feasible"`` (the trainer's record, or None).
     """
-    from tqdm.auto import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -709,23 +694,12 @@ def run_vehicle_cce(
         trainer.load_state_dict(state["trainer"])
         rows, elapsed = state["rows"], state["elapsed"]
     samples = len(dataset)
-    bar = tqdm(total=config.iterations, initial=trainer.iteration, disable=not progress, desc="Off-Pol-CCE")
-    try:
-        while trainer.iteration < config.iterations:
-            t0 = time.perf_counter()
-            metrics = trainer.step()
-            elapsed += time.perf_counter() - t0
-            row = _cce_row(metrics, K, samples, elapsed)
-            rows.append(row)
-            save_checkpoint({"config": config.to_dict(), "trainer": trainer.state_dict(), "rows": rows,
-                             "elapsed": elapsed}, out / "checkpoint.pt")
-            bar.update(1)
-            bar.set_postfix(V=f"{row['estimated_value']:.3f}", G=f"{row['estimated_constraint_0']:.3f}")
-            if on_iteration is not None:
-                on_iteration(row)
-    finally:
-        bar.close()
-        write_rows_csv(rows, out / "metrics.csv")
+    elapsed = run_checkpointed(
+        trainer, config.iterations, out / "checkpoint.pt", config=config.to_dict(),
+        make_row=lambda m: _cce_row(m, K, samples), rows=rows, elapsed=elapsed, metrics_csv=out / "metrics.csv",
+        progress=progress, desc="Off-Pol-CCE", postfix=("estimated_value", "estimated_constraint_0"),
+        on_iteration=on_iteration,
+    )
     theta = trainer.mean.clone()
     torch.save({"theta": theta, "config": config.to_dict()}, out / "final_policy.pt")
     best = trainer.best_feasible
@@ -787,7 +761,6 @@ def run_vehicle_cac(
         ``"history"``, ``"population"``, ``"samples_used"`` (env samples over both simulations
         and all replicas), ``"wall_seconds"`` and ``"iterations"``.
     """
-    from tqdm.auto import tqdm
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -811,30 +784,22 @@ def run_vehicle_cac(
         rows, elapsed = state["rows"], state["elapsed"]
     total = config.cac_steps // config.cac_steps_per_iteration
     K = cac.num_constraints
-    bar = tqdm(total=total, initial=cac.iteration, disable=not progress, desc="CAC")
-    try:
-        while cac.iteration < total:
-            t0 = time.perf_counter()
-            m = cac.step()
-            elapsed += time.perf_counter() - t0
-            row = {"iteration": int(m["iteration"]) + 1, "samples_used": int(m["env_steps"]),
-                   "estimated_value": float(m["value_estimate"])}
-            for k in range(K):
-                row[f"estimated_constraint_{k}"] = float(m["constraint_estimate"][k])
-            for k in range(K):
-                row[f"multiplier_{k}"] = float(m["multiplier"][k])
-            row.update(lagrangian=float(m["lagrangian"]), theta_norm=float(m["theta_norm"]),
-                       actor_updates=int(m["actor_updates"]), wall_seconds=elapsed)
-            rows.append(row)
-            save_checkpoint({"config": config.to_dict(), "trainer": cac.state_dict(), "rows": rows,
-                             "elapsed": elapsed}, out / "checkpoint.pt")
-            bar.update(1)
-            bar.set_postfix(V=f"{row['estimated_value']:.3f}", G=f"{row['estimated_constraint_0']:.3f}")
-            if on_iteration is not None:
-                on_iteration(row)
-    finally:
-        bar.close()
-        write_rows_csv(rows, out / "metrics.csv")
+    def make_row(m) -> dict:
+        row = {"iteration": int(m["iteration"]) + 1, "samples_used": int(m["env_steps"]),
+               "estimated_value": float(m["value_estimate"])}
+        for k in range(K):
+            row[f"estimated_constraint_{k}"] = float(m["constraint_estimate"][k])
+        for k in range(K):
+            row[f"multiplier_{k}"] = float(m["multiplier"][k])
+        row.update(lagrangian=float(m["lagrangian"]), theta_norm=float(m["theta_norm"]),
+                   actor_updates=int(m["actor_updates"]))
+        return row
+
+    elapsed = run_checkpointed(
+        cac, total, out / "checkpoint.pt", config=config.to_dict(), make_row=make_row, rows=rows,
+        elapsed=elapsed, metrics_csv=out / "metrics.csv", progress=progress, desc="CAC",
+        postfix=("estimated_value", "estimated_constraint_0"), on_iteration=on_iteration,
+    )
     thetas = cac.theta.clone()
     torch.save({"theta": thetas[0], "thetas": thetas, "config": config.to_dict()}, out / "final_policy.pt")
     return {"theta": thetas[0], "thetas": thetas, "history": rows, "population": population,
