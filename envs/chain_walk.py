@@ -26,6 +26,8 @@ def chain_walk_model(
     cost_base: float = 0.1,
     cost_peak: float = 4.0,
     cost_width: float = 60.0,
+    goal_state: int = GOAL_STATE,
+    penalty_state: int = PENALTY_STATE,
     dtype: torch.dtype = torch.float32,
 ) -> CMDPModel:
     """Build the Chain Walk CMDP: a hallway of ``S`` cells, actions ``L=0`` / ``R=1``.
@@ -57,12 +59,16 @@ def chain_walk_model(
     start, which matches the paper's Fig. 3 value "normalised by the number of states".
 
     Args:
-        num_states: ``S`` (paper: 450); must exceed 299 so that the goal exists.
+        num_states: ``S`` (paper: 450); must exceed ``goal_state`` and ``penalty_state``.
         gamma: discount factor.
         seed: seed of the cost draw.
         initial_state: a start index; None (default) gives a uniform start distribution.
         slip: probability of moving against the chosen direction (paper: 0.1).
         cost_base, cost_peak, cost_width: the hazard profile ``h`` above.
+        goal_state, penalty_state: 0-based indices of the +100 and -10 cells (paper: 299 and
+            149); the hazard is centred on ``goal_state``. Smaller chains of the same family
+            (e.g. ``num_states=60, goal_state=39, penalty_state=19, cost_width=8``) make
+            reduced test settings.
         dtype: floating dtype of the returned tensors.
 
     Returns:
@@ -73,9 +79,15 @@ def chain_walk_model(
         >>> m.transition[0, LEFT, :2].tolist(), m.transition[0, RIGHT, :2].tolist()
         ([0.8999999761581421, 0.10000000149011612], [0.10000000149011612, 0.8999999761581421])
     """
-    S = int(num_states)
-    if S <= GOAL_STATE:
-        raise ValueError(f"num_states must be at least {GOAL_STATE + 1} (the goal is index {GOAL_STATE}), got {S}.")
+    S, goal, penalty = int(num_states), int(goal_state), int(penalty_state)
+    for name, idx_ in (("goal_state", goal), ("penalty_state", penalty)):
+        if not 0 <= idx_ < S:
+            raise ValueError(
+                f"{name} must be a cell index in [0, {S}), got {idx_}; a chain with the default goal "
+                f"(index {GOAL_STATE}) needs num_states >= {GOAL_STATE + 1}, or pass goal_state/penalty_state."
+            )
+    if goal == penalty:
+        raise ValueError(f"goal_state and penalty_state must differ, both are {goal}.")
     if not 0.0 <= slip <= 1.0:
         raise ValueError(f"slip must be a probability, got {slip}.")
     if cost_width <= 0:
@@ -90,9 +102,9 @@ def chain_walk_model(
     P.index_put_((idx, torch.full_like(idx, RIGHT), right), torch.full((S,), 1 - slip, dtype=torch.float64), accumulate=True)
     P.index_put_((idx, torch.full_like(idx, RIGHT), left), torch.full((S,), slip, dtype=torch.float64), accumulate=True)
     arrive = torch.full((S,), -1.0, dtype=torch.float64)
-    arrive[PENALTY_STATE], arrive[GOAL_STATE] = -10.0, 100.0
+    arrive[penalty], arrive[goal] = -10.0, 100.0
     g = torch.Generator().manual_seed(int(seed))
-    hazard = cost_base + cost_peak * torch.exp(-(((idx - GOAL_STATE) / cost_width) ** 2)).to(torch.float64)
+    hazard = cost_base + cost_peak * torch.exp(-(((idx - goal) / cost_width) ** 2)).to(torch.float64)
     c = torch.rand(S, generator=g, dtype=torch.float64) * hazard
     return CMDPModel(P, P @ arrive, (P @ c).unsqueeze(-1), beta, gamma).to(dtype=dtype)
 
@@ -104,8 +116,9 @@ class ChainWalk(FiniteCMDPEnv):
     sampling generator.
 
     Args:
-        num_states, gamma, seed, initial_state, slip, cost_base, cost_peak, cost_width: as in
-            :func:`chain_walk_model` (defaults 450, 0.95, 0, uniform, 0.1, 0.1, 4.0, 60.0).
+        num_states, gamma, seed, initial_state, slip, cost_base, cost_peak, cost_width,
+            goal_state, penalty_state: as in :func:`chain_walk_model` (defaults 450, 0.95, 0,
+            uniform, 0.1, 0.1, 4.0, 60.0, 299, 149).
         alpha: constraint threshold (paper: 8).
         horizon, batch_size, one_hot, device: as in :class:`FiniteCMDPEnv`.
         env_seed: seed of the sampling generator; defaults to ``seed``.
@@ -127,6 +140,8 @@ class ChainWalk(FiniteCMDPEnv):
         cost_base: float = 0.1,
         cost_peak: float = 4.0,
         cost_width: float = 60.0,
+        goal_state: int = GOAL_STATE,
+        penalty_state: int = PENALTY_STATE,
         alpha: float | Sequence[float] = 8.0,
         horizon: int = 1000,
         batch_size: Sequence[int] = (),
@@ -135,12 +150,14 @@ class ChainWalk(FiniteCMDPEnv):
         env_seed: int | None = None,
     ) -> None:
         model = chain_walk_model(num_states, gamma=gamma, seed=seed, initial_state=initial_state, slip=slip,
-                                 cost_base=cost_base, cost_peak=cost_peak, cost_width=cost_width)
+                                 cost_base=cost_base, cost_peak=cost_peak, cost_width=cost_width,
+                                 goal_state=goal_state, penalty_state=penalty_state)
         super().__init__(model, thresholds=alpha, horizon=horizon, batch_size=batch_size,
                          one_hot=one_hot, device=device, seed=seed if env_seed is None else env_seed)
         self.config = {
             "name": "chain_walk", "num_states": num_states, "gamma": gamma, "seed": seed,
             "initial_state": initial_state, "slip": slip, "cost_base": cost_base, "cost_peak": cost_peak,
-            "cost_width": cost_width, "alpha": self.thresholds.tolist(), "horizon": horizon,
+            "cost_width": cost_width, "goal_state": goal_state, "penalty_state": penalty_state,
+            "alpha": self.thresholds.tolist(), "horizon": horizon,
             "batch_size": list(batch_size), "one_hot": one_hot, "env_seed": env_seed,
         }

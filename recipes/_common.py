@@ -7,8 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
-from safe_cce.prediction.evaluators import METHODS
+from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, run_finite_cce
 
 
 def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentParser:
@@ -24,13 +23,16 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
     p.add_argument("--gamma", type=float, default=d.get("gamma"), help="discount (default: the benchmark's)")
     p.add_argument("--alpha", type=float, nargs="+", default=d.get("alpha"),
                    help="constraint thresholds, one per constraint (default: %(default)s)")
-    p.add_argument("--evaluator", choices=METHODS, default=d["evaluator"],
-                   help="off-policy evaluator inside CCE (default: %(default)s)")
+    p.add_argument("--evaluator", choices=EVALUATORS, default=d["evaluator"],
+                   help="off-policy evaluator inside CCE; 'exact' is the model-based oracle for ablations "
+                        "(default: %(default)s)")
     p.add_argument("--data-steps", type=int, default=d["data_steps"], help="behaviour transitions per trajectory (default: %(default)s)")
     p.add_argument("--data-envs", type=int, default=d["data_envs"], help="behaviour trajectories (default: %(default)s)")
     p.add_argument("--dataset", type=str, default=None, help="reuse a saved behaviour dataset (a folder)")
     p.add_argument("--covariance", choices=["identity", "diagonal"], default=d["covariance"],
                    help="search covariance: the paper's identity or a refit diagonal (default: %(default)s)")
+    p.add_argument("--smoothing", type=float, default=d["smoothing"],
+                   help="smoothing of the mean update in (0, 1]; 1 moves to the elite mean (default: %(default)s)")
     p.add_argument("--std-smoothing", type=float, default=d["std_smoothing"],
                    help="smoothing of the diagonal std refit; lower shrinks slower (default: %(default)s)")
     p.add_argument("--weighting", choices=["uniform", "value", "rank"], default=d["weighting"],
@@ -55,7 +57,8 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
         benchmark=benchmark, env_kwargs=env_kwargs, seed=args.seed, iterations=args.iterations,
         samples=args.samples, elite_fraction=args.elite_fraction, evaluator=args.evaluator,
         data_steps=args.data_steps, data_envs=args.data_envs, dataset=args.dataset,
-        covariance=args.covariance, std_smoothing=args.std_smoothing, weighting=args.weighting, infeasible_rank=args.infeasible_rank,
+        covariance=args.covariance, smoothing=args.smoothing, std_smoothing=args.std_smoothing,
+        weighting=args.weighting, infeasible_rank=args.infeasible_rank,
         margin=args.margin, device=args.device,
     )
     fields.update(overrides)

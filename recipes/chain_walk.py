@@ -5,6 +5,10 @@
 Constrained CEM with ETD from one uniform-behaviour dataset; writes metrics.csv,
 summary.json, final_policy.pt and fig3_value_constraint.png (exact and estimated V and G of
 the mean policy over CE iterations, with the threshold alpha = 8 and the LP optimum).
+A smaller chain of the same family (the reduced test setting) is one flag set away:
+
+    python -m recipes.chain_walk --num-states 60 --goal-state 39 --penalty-state 19 --cost-width 8 \\
+        --samples 100 --iterations 50 --data-envs 200 --data-steps 50 --margin 0.2 --out runs/chain_walk_60
 """
 from __future__ import annotations
 
@@ -16,20 +20,37 @@ from safe_cce.plotting import plot_curves
 
 # The uniform-policy start has no feasible sample (G ~ 10.5 > 8): the paper's objective ranking of
 # infeasible samples then ignores the constraint, so we rank them by least violation (Wen & Topcu).
-# A slowly shrinking std (std_smoothing 0.2) and 20% elites keep the 900-dimensional search moving.
-DEFAULTS = dict(iterations=60, samples=100, elite_fraction=0.2, alpha=[8.0], data_envs=20, data_steps=2000, margin=0.3,
-                infeasible_rank="violation", std_smoothing=0.2)
+# The optimal policy is unstructured (it dodges costly cells one by one), so the search runs over
+# all 900 tabular logits: rank-weighted elites with no mean smoothing and a slowly shrinking std
+# (std_smoothing 0.2) move it fastest (with exact evaluation in place of ETD, 150 iterations of
+# 200 samples reach 95.1% of the LP optimum; uniform weights with mean smoothing 0.7, 93.2%).
+# Short behaviour trajectories from the uniform start (400 x 100) cover every cell; 20 walks of
+# 2000 steps left 9% of the cells unseen.
+DEFAULTS = dict(iterations=150, samples=200, elite_fraction=0.1, alpha=[8.0], data_envs=400, data_steps=100,
+                margin=0.3, infeasible_rank="violation", weighting="rank", smoothing=1.0, std_smoothing=0.2)
+
+
+def parser():
+    p = finite_parser(__doc__, out="runs/chain_walk", defaults=DEFAULTS)
+    g = p.add_argument_group("chain (see envs.chain_walk.chain_walk_model)")
+    g.add_argument("--num-states", type=int, default=450, help="cells S (default: %(default)s, the paper's)")
+    g.add_argument("--goal-state", type=int, default=299, help="0-based +100 cell (default: %(default)s)")
+    g.add_argument("--penalty-state", type=int, default=149, help="0-based -10 cell (default: %(default)s)")
+    g.add_argument("--cost-width", type=float, default=60.0, help="width of the hazard around the goal (default: %(default)s)")
+    return p
 
 
 def main(argv: list[str] | None = None) -> dict:
-    args = finite_parser(__doc__, out="runs/chain_walk", defaults=DEFAULTS).parse_args(argv)
-    cfg = config_from_args(args, "chain_walk", {})
+    args = parser().parse_args(argv)
+    chain = dict(num_states=args.num_states, goal_state=args.goal_state, penalty_state=args.penalty_state,
+                 cost_width=args.cost_width)
+    cfg = config_from_args(args, "chain_walk", chain)
     summary = run(cfg, args.out, args)
     report("chain_walk", summary, args.out)
     rows = {f"{cfg.evaluator.upper()}-OffPol-CCE": read_rows(args.out)}
     plot_curves(args.out / "fig3_value_constraint.png",
                 curves_panels(rows, summary["thresholds"][0], summary["lp_value"]),
-                title="Chain walk: Off-Pol-CCE")
+                title=f"Chain walk ({args.num_states} cells): Off-Pol-CCE")
     return summary
 
 

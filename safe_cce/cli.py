@@ -39,7 +39,7 @@ __all__ = ["main", "run", "build_parser", "FiniteCACConfig", "run_finite_cac", "
 # kept static so that `safe-cce --help` does not import torch; tests check it equals envs.BENCHMARKS
 BENCHMARK_NAMES = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")
 FINITE_NAMES = ("chain_walk", "random_mdp", "threshold_mdp")
-EVALUATORS = ("etd", "etd-lstd", "ptd", "ptd-lstd")
+EVALUATORS = ("etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
 
 
 class CLIError(Exception):
@@ -182,8 +182,8 @@ _CCE_FLAGS = {
     "evaluator": "evaluator", "lam": "lam", "pt": "pt", "ridge": "ridge", "data_steps": "data_steps",
     "data_envs": "data_envs", "data_horizon": "data_horizon", "behaviour": "behaviour", "dataset": "dataset",
     "policy_features": "policy_features", "order": "order", "temperature": "temperature",
-    "covariance": "covariance", "init_std": "init_std", "min_std": "min_std", "weighting": "weighting",
-    "infeasible_rank": "infeasible_rank", "margin": "margin", "device": "device",
+    "covariance": "covariance", "init_std": "init_std", "min_std": "min_std", "smoothing": "smoothing",
+    "std_smoothing": "std_smoothing", "weighting": "weighting", "infeasible_rank": "infeasible_rank", "margin": "margin", "device": "device",
 }
 _CAC_FLAGS = {
     "iterations": "iterations", "seed": "seed", "steps_per_iteration": "steps_per_iteration",
@@ -933,7 +933,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dataset", default=None, help="a dataset folder (safe-cce collect); default: collect one into OUT/dataset")
     c.add_argument("--samples", type=int, default=None, help="policy samples per CE iteration n_j")
     c.add_argument("--elite-fraction", type=float, default=None, help="rho")
-    c.add_argument("--evaluator", choices=EVALUATORS, default=None, help="off-policy evaluator (default: etd-lstd)")
+    c.add_argument("--evaluator", choices=EVALUATORS, default=None,
+                   help="off-policy evaluator (default: etd-lstd); exact: the model-based oracle, for ablations")
     c.add_argument("--lam", type=float, default=None, help="ETD lambda")
     c.add_argument("--pt", type=float, default=None, help="PTD perturbation")
     c.add_argument("--ridge", type=float, default=None, help="ridge term of the closed-form solves")
@@ -947,6 +948,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--covariance", choices=("identity", "diagonal"), default=None, help="search covariance")
     c.add_argument("--init-std", type=float, default=None, help="initial search std")
     c.add_argument("--min-std", type=float, default=None, help="search std floor")
+    c.add_argument("--smoothing", type=float, default=None, help="mean smoothing in (0, 1]; 1: move to the elite mean")
+    c.add_argument("--std-smoothing", type=float, default=None, help="smoothing of the diagonal std refit in (0, 1]")
     c.add_argument("--weighting", choices=("uniform", "value", "rank"), default=None, help="elite weights")
     c.add_argument("--infeasible-rank", choices=("objective", "violation"), default=None,
                    help="how infeasible samples fill the elite set")

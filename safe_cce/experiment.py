@@ -31,11 +31,15 @@ from safe_cce.datasets import make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
-from safe_cce.prediction.evaluators import OffPolicyEvaluator
+from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
+from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.runloop import run_checkpointed
 from safe_cce.solvers import solve_cmdp_lp
 
-__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce"]
+__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "EVALUATORS"]
+
+# the off-policy methods, plus the model-based oracle for ablations (search error vs estimation error)
+EVALUATORS = (*METHODS, "exact")
 
 
 @dataclass
@@ -49,7 +53,9 @@ class FiniteCCEConfig:
         iterations: CE iterations M.
         samples: n_j, parameter samples per iteration (> 10).
         elite_fraction: rho_j.
-        evaluator: ``"etd-lstd"`` (closed-form ETD, default), ``"etd"``, ``"ptd"``, ``"ptd-lstd"``.
+        evaluator: ``"etd-lstd"`` (closed-form ETD, default), ``"etd"``, ``"ptd"``, ``"ptd-lstd"``, or
+            ``"exact"``: the model-based :class:`~safe_cce.prediction.ExactEvaluator`, which uses
+            no data (an oracle for ablations, not an offline method).
         lam, pt, ridge, step_size: evaluator settings (see OffPolicyEvaluator).
         data_steps, data_envs: behaviour data size: ``data_envs`` trajectories of ``data_steps``.
         data_horizon: behaviour trajectory length before a reset (default: ``data_steps``).
@@ -103,12 +109,20 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     """Build env, dataset, population, evaluator and trainer for ``config``.
 
     The dataset is loaded from ``config.dataset`` or ``out/dataset`` when present, else
-    collected (and saved to ``out/dataset`` when ``out`` is given).
+    collected (and saved to ``out/dataset`` when ``out`` is given); the ``"exact"`` evaluator
+    needs none (``dataset`` is then None).
 
     Returns:
         dict with ``env``, ``dataset``, ``population``, ``evaluator``, ``trainer``.
     """
+    if config.evaluator not in EVALUATORS:
+        raise ValueError(f"evaluator must be one of {EVALUATORS}, got {config.evaluator!r}.")
     env = envs.make(config.benchmark, **config.env_kwargs)
+    population = _population(config, env)
+    if config.evaluator == "exact":
+        evaluator = ExactEvaluator(env.model, population)
+        return {"env": env, "dataset": None, "population": population, "evaluator": evaluator,
+                "trainer": _trainer(config, env, population, evaluator)}
     data_path = Path(config.dataset) if config.dataset else (out / "dataset" if out is not None else None)
     if data_path is not None and (data_path / "safe_cce_dataset.json").is_file():
         dataset = BehaviourDataset.load(data_path)
@@ -127,30 +141,38 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
             dataset.save(data_path)
 
     S = env.num_states
-    if config.policy_features == "onehot":
-        pfeat = OneHotFeatures(S)
-    elif config.policy_features == "chebyshev":
-        pfeat = ChebyshevFeatures(config.order, low=[0.0], high=[float(S - 1)])
-    else:
-        raise ValueError(f"policy_features must be 'onehot' or 'chebyshev', got {config.policy_features!r}.")
-    population = SoftmaxPopulation(pfeat, env.num_actions, temperature=config.temperature)
     vfeat = OneHotFeatures(S)
     initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()
     evaluator = OffPolicyEvaluator(
         dataset, population, vfeat, gamma=env.gamma, initial_features=initial, method=config.evaluator,
         lam=config.lam, pt=config.pt, ridge=config.ridge, step_size=config.step_size,
     ).to(config.device)
+    return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator,
+            "trainer": _trainer(config, env, population, evaluator)}
+
+
+def _population(config: FiniteCCEConfig, env) -> SoftmaxPopulation:
+    S = env.num_states
+    if config.policy_features == "onehot":
+        pfeat = OneHotFeatures(S)
+    elif config.policy_features == "chebyshev":
+        pfeat = ChebyshevFeatures(config.order, low=[0.0], high=[float(S - 1)])
+    else:
+        raise ValueError(f"policy_features must be 'onehot' or 'chebyshev', got {config.policy_features!r}.")
+    return SoftmaxPopulation(pfeat, env.num_actions, temperature=config.temperature)
+
+
+def _trainer(config: FiniteCCEConfig, env, population, evaluator) -> ConstrainedCEM:
     distribution = GaussianSearchDistribution(
         torch.zeros(population.param_dim), std=config.init_std, covariance=config.covariance,
         smoothing=config.smoothing, std_smoothing=config.std_smoothing, min_std=config.min_std,
     )
-    trainer = ConstrainedCEM(
+    return ConstrainedCEM(
         evaluator, distribution, env.thresholds - config.margin, num_samples=config.samples,
         elite_fraction=config.elite_fraction, maximize=env.model.maximize,
         infeasible_rank=config.infeasible_rank, weighting=config.weighting, strict=config.strict,
         seed=config.seed,
     )
-    return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator, "trainer": trainer}
 
 
 def _row(metrics, exact, K: int) -> dict[str, float]:
@@ -241,7 +263,7 @@ def run_finite_cce(
         "seed": config.seed,
         "iterations": trainer.iteration,
         "wall_seconds": elapsed,
-        "dataset_transitions": len(parts["dataset"]),
+        "dataset_transitions": 0 if parts["dataset"] is None else len(parts["dataset"]),
         "thresholds": env.thresholds.tolist(),
         "maximize": model64.maximize,
         "final_exact_value": value,

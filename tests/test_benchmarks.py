@@ -82,6 +82,30 @@ def test_chain_walk_constraint_binds_at_alpha_8():
     assert g_con[0] == pytest.approx(8.0, abs=1e-6)
 
 
+def test_chain_walk_smaller_chain_moves_goal_penalty_and_hazard():
+    m = chain_walk_model(60, goal_state=39, penalty_state=19, cost_width=8.0)
+    assert m.transition.shape == (60, 2, 60)
+    assert m.reward[38, R].item() == pytest.approx(0.9 * 100 + 0.1 * -1)  # into the goal, index 39
+    assert m.reward[18, R].item() == pytest.approx(0.9 * -10 + 0.1 * -1)  # into the penalty, index 19
+    assert m.reward[5, R].item() == pytest.approx(-1.0)  # far from both
+    c = m.cost[..., 0]
+    assert c[30:50].mean() > 5 * c[:10].mean()  # hazard centred on the moved goal
+    m64 = m.to(dtype=torch.float64)
+    v_star, _ = occupancy_lp(m64)
+    v_con, g_con = occupancy_lp(m64, alpha=8.0)
+    assert v_con < v_star - 50.0 and g_con[0] == pytest.approx(8.0, abs=1e-6)  # alpha = 8 binds here too
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(num_states=200), "goal_state must be a cell index in \\[0, 200\\)"),
+    (dict(num_states=60, goal_state=39), "penalty_state must be a cell index"),
+    (dict(num_states=60, goal_state=19, penalty_state=19), "must differ"),
+])
+def test_chain_walk_rejects_cells_outside_the_chain(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        chain_walk_model(**kwargs)
+
+
 # -- Threshold MDP (Table 2) -----------------------------------------------------------------
 def test_threshold_table2_entries():
     m = threshold_model()

@@ -71,6 +71,12 @@ def test_static_benchmark_names_match_the_registry():
     assert finite == cli.FINITE_NAMES
 
 
+def test_static_evaluator_names_match_the_pipeline():
+    from safe_cce.experiment import EVALUATORS
+
+    assert cli.EVALUATORS == EVALUATORS
+
+
 # ----------------------------------------------------------------------------- collect + train cce
 def test_collect_then_train_equals_training_on_its_own_data(tmp_path, capsys):
     data = tmp_path / "data"

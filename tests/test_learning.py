@@ -1,7 +1,8 @@
 """Learning quality of Off-Pol-CCE, checked by exact evaluation against the LP optimum.
 
-The default suite runs a reduced threshold-MDP setting (the recipe's defaults, fewer
-iterations); the full settings of the recipes are marked slow (``make test-slow``).
+The default suite runs reduced settings: the threshold-MDP recipe with fewer iterations, and
+the chain-walk recipe on a 60-cell chain of the same family (its own LP optimum); the full
+settings of the recipes are marked slow (``make test-slow``).
 """
 from __future__ import annotations
 
@@ -37,6 +38,21 @@ def test_threshold_mdp_full_run_within_5_percent(tmp_path):
     assert s["final_exact_value"] >= 0.95 * s["lp_value"], s["final_exact_value"]
 
 
+# The recipe's docstring command for the reduced chain: 60 cells, 120 logits, 10,000 transitions.
+CHAIN_60 = dict(num_states=60, goal_state=39, penalty_state=19, cost_width=8.0)
+
+
+def test_chain_walk_reduced_run_is_feasible_and_within_5_percent(tmp_path):
+    cfg = _config("chain_walk", CHAIN_DEFAULTS, samples=100, iterations=50, data_envs=200, data_steps=50, margin=0.2)
+    cfg.env_kwargs.update(CHAIN_60)
+    s = run_finite_cce(cfg, tmp_path)
+    assert s["lp_value"] == pytest.approx(175.485, abs=1e-2)
+    assert s["final_feasible"], s["final_exact_constraint"]
+    # measured: V = 170.3 (97.0%), G = 7.86; every iteration after the first feasible one feasible
+    assert s["final_exact_value"] >= 0.95 * s["lp_value"], s["final_exact_value"]
+    assert s["iterations_infeasible_after_first_feasible"] == 0
+
+
 @pytest.fixture(scope="module")
 def chain_walk_run(tmp_path_factory):
     return run_finite_cce(_config("chain_walk", CHAIN_DEFAULTS), tmp_path_factory.mktemp("chain"))
@@ -46,11 +62,22 @@ def chain_walk_run(tmp_path_factory):
 def test_chain_walk_full_run_is_feasible_and_improves(chain_walk_run):
     s = chain_walk_run
     assert s["final_feasible"]
-    # the uniform start policy has exact V ~ -10 and G ~ 10.5 > alpha; measured: V = 7.8, G = 7.6
-    assert s["final_exact_value"] > 0.0, s["final_exact_value"]
+    assert s["iterations_infeasible_after_first_feasible"] == 0
+    # the uniform start policy has exact V = -15.9 and G = 10.55 > alpha; measured: V = 25.49 (79.2%), G = 7.71
+    assert s["final_exact_value"] > 0.7 * s["lp_value"], s["final_exact_value"]
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="open: 60 iterations reach V = 7.8 of the LP optimum 32.2 (issue 4)", strict=False)
+@pytest.mark.xfail(reason="open (issue 4): with ETD on 40,000 uniform transitions the full chain reaches "
+                          "79% of the LP optimum (V = 25.5 of 32.2); the search alone (exact evaluator) reaches 95%", strict=False)
 def test_chain_walk_full_run_within_5_percent(chain_walk_run):
     assert chain_walk_run["final_exact_value"] >= 0.95 * chain_walk_run["lp_value"]
+
+
+@pytest.mark.slow
+def test_chain_walk_search_alone_reaches_5_percent_with_the_exact_evaluator(tmp_path):
+    """The recipe's search settings with the model-based oracle in place of ETD: the gap above is
+    estimation error, not search (measured: 150 iterations V = 30.63, 95.1% of 32.19; 200: V = 30.85, 95.8%, G = 7.9997; 234 s)."""
+    s = run_finite_cce(_config("chain_walk", CHAIN_DEFAULTS, evaluator="exact", margin=0.0, iterations=200), tmp_path)
+    assert s["final_feasible"], s["final_exact_constraint"]
+    assert s["final_exact_value"] >= 0.95 * s["lp_value"], s["final_exact_value"]
