@@ -237,31 +237,6 @@ def _resolve(cls, args, flags: dict[str, str], *, recipe_settings: bool) -> Any:
     return cls(**values)
 
 
-_MODEL_FREE_KEYS = {"batch_size", "horizon", "alpha", "gamma", "one_hot", "env_seed", "thresholds", "name"}
-
-
-def _check_dataset_matches(dataset: str, benchmark: str, env_kwargs: dict) -> None:
-    """Refuse a dataset collected on another benchmark or another model of it."""
-    from safe_cce.data import METADATA_FILE
-
-    meta_file = Path(dataset) / METADATA_FILE
-    try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
-        return  # missing or corrupt: BehaviourDataset.load reports it with the right message
-    env_cfg = meta.get("env") or {}
-    name = meta.get("benchmark") or env_cfg.get("name")
-    if name is not None and name != benchmark:
-        raise CLIError(f"dataset {dataset} was collected on {name!r}, not {benchmark!r}; "
-                       f"collect one with: safe-cce collect {benchmark} --out DIR")
-    ref = _make_env(benchmark, env_kwargs).config
-    skip = set(_MODEL_FREE_KEYS) | ({"seed"} if benchmark == "threshold_mdp" else set())
-    diff = {k: (env_cfg[k], ref[k]) for k in ref if k not in skip and k in env_cfg and env_cfg[k] != ref[k]}
-    if diff:
-        raise CLIError(f"dataset {dataset} was collected on another {benchmark} model: {{setting: (dataset, "
-                       f"training)}} = {diff}; pass matching --env-arg values or collect a new dataset.")
-
-
 def cmd_train(args) -> dict:
     _check_benchmark(args.benchmark)
     if args.benchmark == "vehicle":
@@ -274,8 +249,6 @@ def cmd_train(args) -> dict:
 
         config = _resolve(FiniteCCEConfig, args, _CCE_FLAGS, recipe_settings=True)
         _make_env(config.benchmark, config.env_kwargs)  # bad env arguments fail here, with context
-        if config.dataset:
-            _check_dataset_matches(config.dataset, config.benchmark, config.env_kwargs)
         summary = run_finite_cce(config, Path(args.out), resume=args.resume, progress=not args.no_progress)
         _print_run("cce", summary, Path(args.out))
         return summary

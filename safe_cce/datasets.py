@@ -43,11 +43,51 @@ __all__ = [
     "collect_benchmark",
     "make_behaviour",
     "transitions_from_rollout",
+    "check_dataset_matches",
     "BEHAVIOURS",
     "default_root",
 ]
 
 BEHAVIOURS = ("uniform", "lp-mixture")
+
+# env settings that change how data is sampled or judged, not the model the data comes from
+_MODEL_FREE_KEYS = {"batch_size", "horizon", "alpha", "gamma", "one_hot", "env_seed", "thresholds", "name"}
+
+
+def check_dataset_matches(metadata: dict, env, source: str | Path = "the dataset") -> None:
+    """Refuse a dataset collected on another benchmark, or on another model of it.
+
+    Off-policy estimates from another model's data are silently wrong, so this compares the
+    dataset's metadata record (written by :func:`~safe_cce.data.collect`) with ``env.config``
+    on every setting that defines the model (costs seed, sizes, cells, ...). Discount,
+    thresholds, horizon and batch shape may differ. Records without env information pass.
+
+    Args:
+        metadata: :attr:`BehaviourDataset.metadata <safe_cce.data.BehaviourDataset.metadata>`.
+        env: the benchmark env to train on (its ``config`` dict).
+        source: where the dataset came from, for the message.
+
+    Raises:
+        ValueError: naming the mismatching settings as ``{setting: (dataset, env)}``.
+
+    Examples:
+        >>> import envs
+        >>> check_dataset_matches({"env": {"name": "chain_walk", "seed": 0}}, envs.make("chain_walk"))
+    """
+    env_cfg = metadata.get("env") or {}
+    ref = dict(getattr(env, "config", {}) or {})
+    benchmark = ref.get("name")
+    name = metadata.get("benchmark") or env_cfg.get("name")
+    if name is not None and benchmark is not None and name != benchmark:
+        raise ValueError(f"dataset {source} was collected on {name!r}, not {benchmark!r}; "
+                         f"collect one on {benchmark} (safe-cce collect {benchmark} --out DIR).")
+    # the threshold MDP has no random part: its seed only seeds sampling
+    skip = _MODEL_FREE_KEYS | ({"seed"} if benchmark == "threshold_mdp" else set())
+    diff = {k: (env_cfg[k], ref[k]) for k in ref if k not in skip and k in env_cfg and env_cfg[k] != ref[k]}
+    if diff:
+        raise ValueError(f"dataset {source} was collected on another {benchmark} model: {{setting: (dataset, "
+                         f"training)}} = {diff}; build the env with matching arguments (safe-cce: --env-arg "
+                         "KEY=VALUE) or collect a new dataset.")
 
 
 def default_root() -> Path:

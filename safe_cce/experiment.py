@@ -27,7 +27,7 @@ import envs
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.checkpoint import load_checkpoint
 from safe_cce.data import BehaviourDataset, collect
-from safe_cce.datasets import make_behaviour
+from safe_cce.datasets import check_dataset_matches, make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
@@ -126,6 +126,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     data_path = Path(config.dataset) if config.dataset else (out / "dataset" if out is not None else None)
     if data_path is not None and (data_path / "safe_cce_dataset.json").is_file():
         dataset = BehaviourDataset.load(data_path)
+        check_dataset_matches(dataset.metadata, env, data_path)
         if dataset.num_constraints != env.num_constraints:
             raise ValueError(
                 f"dataset {data_path} has {dataset.num_constraints} constraint(s), the env {env.num_constraints}."

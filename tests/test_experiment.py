@@ -64,3 +64,21 @@ def test_corrupt_checkpoint_is_detected(tmp_path):
     ckpt.write_bytes(ckpt.read_bytes()[:-100])
     with pytest.raises(CheckpointError, match="truncated or corrupt"):
         run_finite_cce(_config(iterations=2), tmp_path / "r", resume=True)
+
+
+def test_library_refuses_a_dataset_of_another_model(tmp_path):
+    """The check lives in build_finite_cce, so library users get it too (not only the CLI)."""
+    from safe_cce.data import collect
+    from safe_cce.datasets import make_behaviour
+    from safe_cce.experiment import build_finite_cce
+
+    env = envs.make("chain_walk", seed=1, batch_size=[4], horizon=20)
+    collect(env, make_behaviour("uniform", env), 20, seed=0).save(tmp_path / "seed1")
+    with pytest.raises(ValueError, match=r"another chain_walk model.*'seed': \(1, 0\)"):
+        build_finite_cce(FiniteCCEConfig(benchmark="chain_walk", dataset=str(tmp_path / "seed1")))
+    with pytest.raises(ValueError, match="collected on 'chain_walk', not 'threshold_mdp'"):
+        build_finite_cce(FiniteCCEConfig(benchmark="threshold_mdp", dataset=str(tmp_path / "seed1")))
+    # the same model with another discount, threshold or horizon is fine
+    parts = build_finite_cce(FiniteCCEConfig(benchmark="chain_walk", env_kwargs={"seed": 1, "gamma": 0.9, "alpha": [7.0]},
+                                             dataset=str(tmp_path / "seed1")))
+    assert len(parts["dataset"]) == 80
