@@ -167,8 +167,8 @@ class SoftmaxPopulation(PolicyPopulation):
 class NeuralPopulation(PolicyPopulation):
     """Softmax policies given by one network architecture and many flat parameter vectors.
 
-    The network maps observations ``[..., D]`` to logits ``[..., A]``. Its parameters are
-    read with ``TensorDict.from_module``; a flat ``theta [N, d]`` is unflattened into a
+    The network maps observations ``[..., D]`` to logits ``[..., A]``. Its parameters (not its
+    buffers, which all members share) are read with ``TensorDict.from_module``; a flat ``theta [N, d]`` is unflattened into a
     batched parameter TensorDict ``[N]`` and the network is run for all members at once
     with ``torch.vmap`` over ``params.to_module(net)``.
 
@@ -190,7 +190,13 @@ class NeuralPopulation(PolicyPopulation):
         super().__init__(num_actions, temperature)
         self.network = network
         params = TensorDict.from_module(network).detach()
-        self._keys = list(params.keys(include_nested=True, leaves_only=True))
+        # only parameters are searched over; buffers (running statistics, integer counters) stay
+        # the network's own and are shared by every member
+        names = {tuple(name.split(".")) for name, _ in network.named_parameters()}
+        self._keys = [k for k in params.keys(include_nested=True, leaves_only=True)
+                      if (k if isinstance(k, tuple) else (k,)) in names]
+        if not self._keys:
+            raise ValueError(f"{type(network).__name__} has no parameters to search over.")
         self._shapes = [params.get(k).shape for k in self._keys]
         self._numels = [math.prod(s) for s in self._shapes]
         self.param_dim = sum(self._numels)

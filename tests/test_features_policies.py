@@ -128,3 +128,32 @@ def test_member_actor_samples_from_the_member():
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         det = actor(TensorDict({"observation": torch.tensor([1])}, [1]))
     assert det["action"].item() == int(theta.view(3, 2)[:, 1].argmax())
+
+
+class _NetWithBuffers(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 2)
+        self.register_buffer("shift", torch.tensor([0.5, -0.5]))
+        self.register_buffer("count", torch.tensor(3, dtype=torch.long))  # an integer buffer
+
+    def forward(self, x):
+        return self.lin(x) + self.shift * self.count
+
+
+def test_neural_population_searches_parameters_only_and_keeps_buffers():
+    net = _NetWithBuffers()
+    pop = NeuralPopulation(net, num_actions=2)
+    assert pop.param_dim == 3 * 2 + 2  # the Linear's weight and bias; no buffer
+    x = torch.randn(5, 3)
+    theta = pop.initial_theta().expand(3, -1).clone()
+    theta[1, -2:] += torch.tensor([1.0, -1.0])  # move member 1's bias only
+    logp = pop.log_probs(theta, x)
+    torch.testing.assert_close(logp[0], torch.log_softmax(net(x), -1))  # buffers still applied
+    shifted = net.lin(x) + torch.tensor([1.0, -1.0]) + net.shift * net.count
+    torch.testing.assert_close(logp[1], torch.log_softmax(shifted, -1))
+
+
+def test_neural_population_without_parameters_is_rejected():
+    with pytest.raises(ValueError, match="no parameters"):
+        NeuralPopulation(nn.Identity(), num_actions=2)
