@@ -599,6 +599,15 @@ def _measure_chain_walk(summary: dict, out: Path) -> dict[str, str]:
               f"{summary.get('iterations_infeasible_after_first_feasible')}"}
 
 
+def _measure_random_mdp_comparison(summary: dict, out: Path) -> dict[str, str]:
+    parts = []
+    for name, r in summary["methods"].items():
+        samples = "model" if r.get("samples") is None else f"{r['samples']} samples"
+        parts.append(f"{name}: V = {_fmt(r['exact_value'])}, G = {_fmt(r['exact_constraint'])} ({samples})")
+    return {"Fig. 8": f"exact cost-to-go V and constraint G (alpha {_fmt(summary['alpha'])}; {summary['note']}) -- "
+                      + "; ".join(parts)}
+
+
 def _measure_threshold(summary: dict, out: Path) -> dict[str, str]:
     main_s = summary["main"]
     ev = main_s["config"]["evaluator"]
@@ -707,7 +716,7 @@ RECIPES: list[Recipe] = [
     Recipe("random_mdp_comparison", ("Fig. 8",), "Random MDP: CAC vs Off-Pol-CCE vs value iteration",
            {"Fig. 8": "cost-to-go over 100 steps, 50 paths: CAC and Off-Pol-CCE are comparable (value iteration, MDPT, "
                       "is optimal); their G (alpha = 100) lies midway between MDPT_MinConstr and MDPT_MaxConstr."},
-           tuple(_FINITE_QUICK), None, ()),
+           tuple(_FINITE_QUICK), _measure_random_mdp_comparison, ()),
     Recipe("vehicle", ("Fig. 9",), "Straight-path vehicle: CAC vs Off-Pol-CCE",
            {"Fig. 9": "alpha = 1, gamma = 0.9, 10 Monte Carlo runs of 400 steps, 1e6 learning iterations each: "
                       "Off-Pol-CCE learns better safe policies than CAC (higher V and lower G)."},

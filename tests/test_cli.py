@@ -215,6 +215,16 @@ def test_reproduce_quick_tolerates_missing_and_failing_recipes(tmp_path, monkeyp
     assert main(["reproduce", "--out", str(out), "--only", "nope"]) == 1
 
 
+def test_fig8_report_row_is_readable():
+    summary = {"alpha": 100.0, "note": "alpha = 100 does not bind", "methods": {
+        "CAC": {"exact_value": 0.0325, "exact_constraint": [-0.016], "samples": 800000},
+        "MDPT": {"exact_value": -1.0737, "exact_constraint": [0.2], "samples": None}}}
+    row = cli._measure_random_mdp_comparison(summary, Path("."))["Fig. 8"]
+    assert "CAC: V = 0.0325, G = [-0.016] (800000 samples)" in row
+    assert "MDPT: V = -1.074, G = [0.2] (model)" in row
+    assert "alpha = 100 does not bind" in row
+
+
 def test_evaluate_a_vehicle_recipe_policy(tmp_path):
     ve = pytest.importorskip("safe_cce.vehicle_experiment")
     config = ve.VehicleConfig(mc_runs=2, eval_steps=5)
