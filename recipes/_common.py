@@ -41,6 +41,9 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
                    help="how infeasible samples fill the elite set (default: %(default)s, the paper's)")
     p.add_argument("--margin", type=float, default=d.get("margin", 0.0),
                    help="learn against alpha - margin, a safety margin for estimation error (default: %(default)s)")
+    p.add_argument("--bootstrap", type=int, default=d["bootstrap"],
+                   help="trajectory-bootstrap replicates of the final estimate's std, to compare with --margin "
+                        "(default: %(default)s; 0: off)")
     p.add_argument("--device", default="cpu", help="torch device of the evaluator (default: %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -59,7 +62,7 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
         data_steps=args.data_steps, data_envs=args.data_envs, dataset=args.dataset,
         covariance=args.covariance, smoothing=args.smoothing, std_smoothing=args.std_smoothing,
         weighting=args.weighting, infeasible_rank=args.infeasible_rank,
-        margin=args.margin, device=args.device,
+        margin=args.margin, device=args.device, bootstrap=args.bootstrap,
     )
     fields.update(overrides)
     return FiniteCCEConfig(**fields)
@@ -83,6 +86,11 @@ def report(name: str, summary: dict, out: Path) -> None:
         f"feasible: {summary['final_feasible']}); LP optimum V* = {fmt(summary['lp_value'])}, "
         f"gap {fmt(summary['optimality_gap'])}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
+    est = summary.get("final_estimate") or {}
+    if "constraint_sd" in est:
+        print(f"[{name}] its off-policy estimate: V = {fmt(est['value'])} +- {fmt(est['value_sd'])}, G = "
+              f"{[round(g, 4) for g in est['constraint']]} +- {[round(g, 4) for g in est['constraint_sd']]} "
+              f"(bootstrap std, {est['bootstrap_replicates']} replicates; margin {est['margin']})")
     print(f"[{name}] outputs in {out}")
 
 

@@ -183,7 +183,8 @@ _CCE_FLAGS = {
     "data_envs": "data_envs", "data_horizon": "data_horizon", "behaviour": "behaviour", "dataset": "dataset",
     "policy_features": "policy_features", "order": "order", "temperature": "temperature",
     "covariance": "covariance", "init_std": "init_std", "min_std": "min_std", "smoothing": "smoothing",
-    "std_smoothing": "std_smoothing", "weighting": "weighting", "infeasible_rank": "infeasible_rank", "margin": "margin", "device": "device",
+    "std_smoothing": "std_smoothing", "weighting": "weighting", "infeasible_rank": "infeasible_rank", "margin": "margin",
+    "device": "device", "bootstrap": "bootstrap",
 }
 _CAC_FLAGS = {
     "iterations": "iterations", "seed": "seed", "steps_per_iteration": "steps_per_iteration",
@@ -936,6 +937,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--infeasible-rank", choices=("objective", "violation"), default=None,
                    help="how infeasible samples fill the elite set")
     c.add_argument("--margin", type=float, default=None, help="learn against alpha - margin")
+    c.add_argument("--bootstrap", type=int, default=None,
+                   help="bootstrap replicates of the final estimate's sampling error (default: 20; 0: off)")
     c.add_argument("--device", default=None, help="torch device of the evaluator (cpu, cuda)")
     a = algos.add_parser("cac", help="constrained actor-critic with SPSA (online, the paper's baseline)",
                          description="Constrained actor-critic (Bhatnagar 2010 reconstruction) on the simulator; "

@@ -69,6 +69,8 @@ class FiniteCCEConfig:
         margin: CEM selects against ``alpha - margin``, a safety margin that absorbs the
             off-policy estimation error; the exact check uses alpha itself.
         device: torch device of the evaluator.
+        bootstrap: trajectory-bootstrap replicates of the final policy's estimate (its sampling
+            error, reported in the summary beside the margin); 0 skips it.
     """
 
     benchmark: str = "threshold_mdp"
@@ -100,6 +102,7 @@ class FiniteCCEConfig:
     strict: bool = True
     margin: float = 0.0
     device: str = "cpu"
+    bootstrap: int = 20
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -117,6 +120,8 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     """
     if config.evaluator not in EVALUATORS:
         raise ValueError(f"evaluator must be one of {EVALUATORS}, got {config.evaluator!r}.")
+    if config.bootstrap < 0 or config.bootstrap == 1:
+        raise ValueError(f"bootstrap must be 0 (off) or at least 2 replicates, got {config.bootstrap}.")
     env = envs.make(config.benchmark, **config.env_kwargs)
     population = _population(config, env)
     if config.evaluator == "exact":
@@ -223,7 +228,10 @@ def run_finite_cce(
     state = None
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
-        saved = dict(state["config"], iterations=config.iterations)
+        # settings added after the checkpoint was written take their defaults
+        # (iterations may grow and bootstrap only touches the summary)
+        saved = {**FiniteCCEConfig().to_dict(), **state["config"], "iterations": config.iterations,
+                 "bootstrap": config.bootstrap}
         if saved != config.to_dict():
             diff = {k: (saved[k], v) for k, v in config.to_dict().items() if saved.get(k) != v}
             raise ValueError(f"--resume with a different configuration than the checkpoint: {diff}")
@@ -275,10 +283,25 @@ def run_finite_cce(
         "optimality_gap": gap,
         "fraction_of_lp_optimum": value / lp.value if lp.feasible and lp.value and model64.maximize else math.nan,
         "iterations_infeasible_after_first_feasible": _infeasible_after_first(rows, env.thresholds.tolist()),
+        "final_estimate": _final_estimate(parts["evaluator"], final_theta, config),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     torch.save({"probs": table.float(), "theta": final_theta, "config": config.to_dict()}, out / "final_policy.pt")
     return summary
+
+
+def _final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> dict:
+    """The final policy's estimate and, for an off-policy evaluator, its bootstrap std."""
+    out = evaluator(theta[None])
+    est = {"value": float(out["value"][0]), "constraint": [float(c) for c in out["constraint"][0]]}
+    if config.bootstrap and isinstance(evaluator, OffPolicyEvaluator):
+        if evaluator.num_trajectories < 2:
+            est["bootstrap_skipped"] = "the dataset is a single trajectory (the bootstrap redraws trajectories)"
+            return est
+        boot = evaluator.bootstrap(theta[None], replicates=config.bootstrap, seed=config.seed)
+        est.update(bootstrap_replicates=config.bootstrap, value_sd=float(boot["value"][:, 0].std()),
+                   constraint_sd=[float(c) for c in boot["constraint"][:, 0].std(0)], margin=config.margin)
+    return est
 
 
 def _infeasible_after_first(rows: list[dict], thresholds: list[float]) -> int:

@@ -35,6 +35,11 @@ def test_outputs_are_written_and_consistent(tmp_path):
     exact = evaluate_policy(model, policy["probs"].double())
     assert float(exact["value"]) == pytest.approx(summary["final_exact_value"], abs=1e-4)
     assert float(rows[-1]["exact_value"]) == pytest.approx(summary["final_exact_value"], abs=1e-4)
+    # the final estimate is the last row's estimate, with its bootstrap std beside the margin
+    est = saved["final_estimate"]
+    assert est["value"] == pytest.approx(float(rows[-1]["estimated_value"]), rel=1e-6)
+    # (this run's data is one trajectory, so there is nothing to redraw: said, not faked)
+    assert "single trajectory" in est["bootstrap_skipped"] and "value_sd" not in est
 
 
 def test_resume_equals_uninterrupted(tmp_path):
@@ -82,3 +87,14 @@ def test_library_refuses_a_dataset_of_another_model(tmp_path):
     parts = build_finite_cce(FiniteCCEConfig(benchmark="chain_walk", env_kwargs={"seed": 1, "gamma": 0.9, "alpha": [7.0]},
                                              dataset=str(tmp_path / "seed1")))
     assert len(parts["dataset"]) == 80
+
+
+def test_bootstrap_setting_is_checked_before_training(tmp_path):
+    from safe_cce.experiment import build_finite_cce
+
+    with pytest.raises(ValueError, match="bootstrap must be 0"):
+        build_finite_cce(_config(bootstrap=1))
+    s = run_finite_cce(_config(bootstrap=0, iterations=1), tmp_path / "off")
+    assert "value_sd" not in s["final_estimate"]
+    s = run_finite_cce(_config(iterations=1, data_envs=4, data_steps=200), tmp_path / "on")
+    assert s["final_estimate"]["bootstrap_replicates"] == 20 and s["final_estimate"]["value_sd"] > 0

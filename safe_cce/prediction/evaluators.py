@@ -124,6 +124,10 @@ class OffPolicyEvaluator(TensorDictModuleBase):
             self.uncovered = None
 
     @property
+    def num_trajectories(self) -> int:
+        return int(self.starts.sum())
+
+    @property
     def num_transitions(self) -> int:
         return self.phi.shape[0]
 
@@ -146,15 +150,66 @@ class OffPolicyEvaluator(TensorDictModuleBase):
 
     def solve_weights(self, eta: torch.Tensor) -> torch.Tensor:
         """The linear weights ``[N, m, 1 + K]`` (reward, then each cost) for importance ratios ``eta``."""
-        args = (self.phi, self.next_phi, self.signals, eta, self.gamma)
+        return self._solve(self.phi, self.next_phi, self.signals, eta, self.starts)
+
+    def _solve(self, phi, next_phi, signals, eta, starts) -> torch.Tensor:
+        args = (phi, next_phi, signals, eta, self.gamma)
         if self.method == "etd-lstd":
             kw = {} if self.chunk_size is None else {"chunk_size": self.chunk_size}
-            return emphatic_lstd(*args, lam=self.lam, ridge=self.ridge, starts=self.starts, **kw)
+            return emphatic_lstd(*args, lam=self.lam, ridge=self.ridge, starts=starts, **kw)
         if self.method == "etd":
-            return emphatic_td(*args, lam=self.lam, step_size=self.step_size, starts=self.starts)
+            return emphatic_td(*args, lam=self.lam, step_size=self.step_size, starts=starts)
         if self.method == "ptd-lstd":
             return perturbed_lstd(*args, pt=self.pt, ridge=self.ridge)
-        return perturbed_td(*args, pt=self.pt, step_size=self.step_size, starts=self.starts)
+        return perturbed_td(*args, pt=self.pt, step_size=self.step_size, starts=starts)
+
+    def bootstrap(
+        self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0
+    ) -> TensorDict:
+        """Trajectory bootstrap of the estimates: how much they would move on another dataset.
+
+        Each replicate redraws the dataset's trajectories with replacement (same count, each
+        kept whole and in order) and re-estimates every policy; the spread of the replicates
+        (e.g. their std) is the estimate's sampling error, which a safety margin on the
+        constraints must exceed to make exact feasibility likely.
+
+        Args:
+            theta: ``[N, d]`` policies.
+            replicates: number of resampled datasets B.
+            seed: an int seed or a ``torch.Generator`` for the redraws.
+
+        Returns:
+            TensorDict ``[B, N]`` with ``"value"`` and ``"constraint"`` ``[B, N, K]``.
+
+        Examples:
+            >>> # boot = ev.bootstrap(theta, replicates=20); boot["constraint"].std(0)  # [N, K]
+        """
+        if int(replicates) < 2:
+            raise ValueError(f"replicates must be at least 2 (a spread needs two draws), got {replicates}.")
+        g = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(int(seed))
+        theta = self.population.check_theta(theta).to(self.phi.device)
+        first = self.starts.nonzero().squeeze(-1)
+        if len(first) < 2:
+            raise ValueError(
+                f"the bootstrap redraws whole trajectories and this dataset has {len(first)}: collect several "
+                "(e.g. more env copies or a shorter horizon) to measure the estimate's sampling error."
+            )
+        lengths = torch.diff(first, append=torch.tensor([self.num_transitions], device=first.device))
+        values, constraints = [], []
+        with torch.no_grad():
+            eta = self.importance_ratios(theta)
+            for _ in range(int(replicates)):  # one dataset per replicate; all N policies at once inside
+                pick = torch.randint(len(first), (len(first),), generator=g).to(first.device)
+                n = lengths[pick]
+                # positions first[pick] + 0..len-1, trajectory after trajectory
+                offsets = torch.repeat_interleave(first[pick] - (torch.cumsum(n, 0) - n), n)
+                idx = torch.arange(int(n.sum()), device=first.device) + offsets
+                w = self._solve(self.phi[idx], self.next_phi[idx], self.signals[idx], eta[:, idx], self.starts[idx])
+                est = torch.einsum("m,nmc->nc", self.initial_features[self.active], w)
+                values.append(est[:, 0])
+                constraints.append(est[:, 1:])
+        return TensorDict(value=torch.stack(values), constraint=torch.stack(constraints),
+                          batch_size=[int(replicates), theta.shape[0]])
 
     def forward(self, tensordict: TensorDictBase | torch.Tensor) -> TensorDictBase:
         """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with key ``"theta"``).
