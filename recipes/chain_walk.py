@@ -8,7 +8,7 @@ the mean policy over CE iterations, with the threshold alpha = 8 and the LP opti
 A smaller chain of the same family (the reduced test setting) is one flag set away:
 
     python -m recipes.chain_walk --num-states 60 --goal-state 39 --penalty-state 19 --cost-width 8 \\
-        --samples 100 --iterations 50 --data-envs 200 --data-steps 50 --margin 0.2 --out runs/chain_walk_60
+        --samples 100 --iterations 50 --data-envs 4000 --data-steps 10 --margin 0.15 --out runs/chain_walk_60
 """
 from __future__ import annotations
 
@@ -24,9 +24,11 @@ from safe_cce.plotting import plot_curves
 # all 900 tabular logits: rank-weighted elites with no mean smoothing and a slowly shrinking std
 # (std_smoothing 0.2) move it fastest (with exact evaluation in place of ETD, 150 iterations of
 # 200 samples reach 95.1% of the LP optimum; uniform weights with mean smoothing 0.7, 93.2%).
-# Short behaviour trajectories from the uniform start (400 x 100) cover every cell; 20 walks of
-# 2000 steps left 9% of the cells unseen.
-DEFAULTS = dict(iterations=150, samples=200, elite_fraction=0.1, alpha=[8.0], data_envs=400, data_steps=100,
+# Behaviour data: 4000 uniform-policy paths of 10 steps from the uniform start. Short paths cover
+# every cell (20 walks of 2000 steps left 9% unseen) and cap ETD's follow-on trace, whose variance
+# is unbounded here (gamma * max ratio = 1.9 > sqrt(2)): on the 60-cell chain, 10-step paths gave
+# 87-98% of the optimum over seeds 0-4 where 50-step paths of the same total gave 71-97%.
+DEFAULTS = dict(iterations=150, samples=200, elite_fraction=0.1, alpha=[8.0], data_envs=4000, data_steps=10,
                 margin=0.3, infeasible_rank="violation", weighting="rank", smoothing=1.0, std_smoothing=0.2)
 
 

@@ -38,17 +38,20 @@ def test_threshold_mdp_full_run_within_5_percent(tmp_path):
     assert s["final_exact_value"] >= 0.95 * s["lp_value"], s["final_exact_value"]
 
 
-# The recipe's docstring command for the reduced chain: 60 cells, 120 logits, 10,000 transitions.
+# The recipe's docstring command for the reduced chain: 60 cells, 120 logits, 40,000 transitions
+# in 10-step paths. Measured over seeds 0/1/2: 96.8% / 97.1% / 94.9% of the LP optimum, all
+# feasible (the seed-to-seed spread is the estimate's: G is estimated to ~0.1 and each 0.1 of G
+# is worth 1.4% of V here).
 CHAIN_60 = dict(num_states=60, goal_state=39, penalty_state=19, cost_width=8.0)
 
 
 def test_chain_walk_reduced_run_is_feasible_and_within_5_percent(tmp_path):
-    cfg = _config("chain_walk", CHAIN_DEFAULTS, samples=100, iterations=50, data_envs=200, data_steps=50, margin=0.2)
+    cfg = _config("chain_walk", CHAIN_DEFAULTS, samples=100, iterations=50, margin=0.15)
     cfg.env_kwargs.update(CHAIN_60)
     s = run_finite_cce(cfg, tmp_path)
     assert s["lp_value"] == pytest.approx(175.485, abs=1e-2)
     assert s["final_feasible"], s["final_exact_constraint"]
-    # measured: V = 170.3 (97.0%), G = 7.86; every iteration after the first feasible one feasible
+    # measured: V = 169.79 (96.8%), G = 7.857; every iteration after the first feasible one feasible
     assert s["final_exact_value"] >= 0.95 * s["lp_value"], s["final_exact_value"]
     assert s["iterations_infeasible_after_first_feasible"] == 0
 
