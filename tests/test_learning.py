@@ -66,13 +66,14 @@ def test_chain_walk_full_run_is_feasible_and_improves(chain_walk_run):
     s = chain_walk_run
     assert s["final_feasible"]
     assert s["iterations_infeasible_after_first_feasible"] == 0
-    # the uniform start policy has exact V = -15.9 and G = 10.55 > alpha; measured: V = 25.49 (79.2%), G = 7.71
+    # the uniform start policy has exact V = -15.9 and G = 10.55 > alpha; measured: V = 27.15 (84.3%), G = 7.77
     assert s["final_exact_value"] > 0.7 * s["lp_value"], s["final_exact_value"]
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason="open (issue 4): with ETD on 40,000 uniform transitions the full chain reaches "
-                          "79% of the LP optimum (V = 25.5 of 32.2); the search alone (exact evaluator) reaches 95%", strict=False)
+                          "84% of the LP optimum (V = 27.15 of 32.19); the search alone (exact evaluator) "
+                          "reaches 95%", strict=False)
 def test_chain_walk_full_run_within_5_percent(chain_walk_run):
     assert chain_walk_run["final_exact_value"] >= 0.95 * chain_walk_run["lp_value"]
 
