@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, run_finite_cce
+from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, run_finite_cce
 
 
 def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentParser:
@@ -86,11 +86,9 @@ def report(name: str, summary: dict, out: Path) -> None:
         f"feasible: {summary['final_feasible']}); LP optimum V* = {fmt(summary['lp_value'])}, "
         f"gap {fmt(summary['optimality_gap'])}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
-    est = summary.get("final_estimate") or {}
-    if "constraint_sd" in est:
-        print(f"[{name}] its off-policy estimate: V = {fmt(est['value'])} +- {fmt(est['value_sd'])}, G = "
-              f"{[round(g, 4) for g in est['constraint']]} +- {[round(g, 4) for g in est['constraint_sd']]} "
-              f"(bootstrap std, {est['bootstrap_replicates']} replicates; margin {est['margin']})")
+    line = describe_final_estimate(summary)
+    if line:
+        print(f"[{name}] {line}")
     print(f"[{name}] outputs in {out}")
 
 

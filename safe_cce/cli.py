@@ -138,6 +138,12 @@ def _print_run(name: str, summary: dict, out: Path) -> None:
         f"V* = {_fmt(summary['lp_value'])}, gap {_fmt(summary['optimality_gap'])}; "
         f"{summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
+    if "final_estimate" in summary:
+        from safe_cce.experiment import describe_final_estimate
+
+        line = describe_final_estimate(summary)
+        if line:
+            print(f"[{name}] {line}")
     print(f"[{name}] outputs in {out}: metrics.csv, summary.json, final_policy.pt, checkpoint.pt")
 
 

@@ -36,7 +36,7 @@ from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.runloop import run_checkpointed
 from safe_cce.solvers import solve_cmdp_lp
 
-__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "EVALUATORS"]
+__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "describe_final_estimate", "EVALUATORS"]
 
 # the off-policy methods, plus the model-based oracle for ablations (search error vs estimation error)
 EVALUATORS = (*METHODS, "exact")
@@ -302,6 +302,23 @@ def _final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> 
         est.update(bootstrap_replicates=config.bootstrap, value_sd=float(boot["value"][:, 0].std()),
                    constraint_sd=[float(c) for c in boot["constraint"][:, 0].std(0)], margin=config.margin)
     return est
+
+
+def describe_final_estimate(summary: dict) -> str | None:
+    """One line on the final policy's estimate and its bootstrap std (None without a bootstrap).
+
+    Examples:
+        >>> describe_final_estimate({"final_estimate": {"value": 1.0, "constraint": [0.5], "value_sd": 0.1,
+        ...     "constraint_sd": [0.2], "bootstrap_replicates": 20, "margin": 0.3}})
+        'its off-policy estimate: V = 1 +- 0.1, G = [0.5] +- [0.2] (bootstrap std, 20 replicates; margin 0.3)'
+    """
+    est = summary.get("final_estimate") or {}
+    if "constraint_sd" not in est:
+        return None
+    r = lambda xs: [float(f"{x:.4g}") for x in xs]  # noqa: E731
+    return (f"its off-policy estimate: V = {est['value']:.4g} +- {est['value_sd']:.4g}, G = {r(est['constraint'])} "
+            f"+- {r(est['constraint_sd'])} (bootstrap std, {est['bootstrap_replicates']} replicates; "
+            f"margin {est['margin']:g})")
 
 
 def _infeasible_after_first(rows: list[dict], thresholds: list[float]) -> int:
