@@ -9,6 +9,7 @@ from torchrl.data import Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.model import CMDPModel
+from envs.seeding import make_generator
 
 __all__ = ["FiniteCMDPEnv"]
 
@@ -214,9 +215,4 @@ class FiniteCMDPEnv(EnvBase):
         return TensorDict(out, batch_size=B, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
-        rng = torch.Generator(device=self.device)
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed(int(seed))
-        self.rng = rng
+        self.rng = make_generator(seed, self.device)

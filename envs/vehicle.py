@@ -18,6 +18,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from envs.seeding import make_generator
+
 __all__ = [
     "StraightPathNavigation",
     "VehicleParams",
@@ -559,9 +561,4 @@ class StraightPathNavigation(EnvBase):
         return TensorDict(out, batch_size=B, device=dev)
 
     def _set_seed(self, seed: int | None) -> None:
-        rng = torch.Generator(device=self.device)
-        if seed is None:
-            rng.seed()
-        else:
-            rng.manual_seed(int(seed))
-        self.rng = rng
+        self.rng = make_generator(seed, self.device)

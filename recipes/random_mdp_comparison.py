@@ -57,6 +57,7 @@ from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
 from safe_cce.features import OneHotFeatures
 from safe_cce.plotting import plot_curves
 from safe_cce.policies import SoftmaxPopulation
+from safe_cce.prediction import METHODS as OFF_POLICY_METHODS
 
 CCE_NAME, CAC_NAME = "Off-Pol-CCE", "CAC"
 METHODS = (CAC_NAME, CCE_NAME, "MDPT", "MDPT_MinConstr", "MDPT_MaxConstr")
@@ -74,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     a("--cce-iterations", type=int, default=30, help="CE iterations (default: %(default)s)")
     a("--samples", type=int, default=100, help="CE policy samples per iteration n_j (default: %(default)s)")
     a("--elite-fraction", type=float, default=0.1, help="rho (default: %(default)s)")
-    a("--evaluator", default="etd-lstd", choices=["etd", "etd-lstd", "ptd", "ptd-lstd"],
+    a("--evaluator", default="etd-lstd", choices=OFF_POLICY_METHODS,
       help="off-policy evaluator inside CCE (default: %(default)s)")
     a("--data-steps", type=int, default=1000, help="behaviour transitions per env copy (default: %(default)s)")
     a("--data-envs", type=int, default=20, help="behaviour env copies (default: %(default)s)")

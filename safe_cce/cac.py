@@ -42,6 +42,7 @@ from torchrl.envs import EnvBase
 from safe_cce.features import StateFeatures
 from safe_cce.policies import PolicyPopulation
 from safe_cce._loop import run_steps
+from envs.seeding import make_generator
 
 __all__ = [
     "PowerSchedule",
@@ -384,14 +385,7 @@ class ConstrainedActorCritic:
         self.observation_key, self.action_key = observation_key, action_key
         self.reward_key, self.cost_key, self.terminated_key = reward_key, cost_key, terminated_key
 
-        if isinstance(seed, torch.Generator):
-            self.generator = seed
-        else:
-            self.generator = torch.Generator(device=self.device)
-            if seed is None:
-                self.generator.seed()
-            else:
-                self.generator.manual_seed(int(seed))
+        self.generator = make_generator(seed, self.device)
 
         d, m = policy.param_dim, features.dim
         self.theta = self._per_replica(initial_theta, (d,), "initial_theta").clamp(-self.theta_max, self.theta_max)

@@ -13,14 +13,7 @@ from safe_cce.policies import SoftmaxPopulation
 from safe_cce.solvers import solve_cmdp_lp, value_iteration
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # The CAC loop is thousands of tiny ops; on a shared 2-core box torch's intra-op threads
-    # only add contention, so run these tests single-threaded and restore the setting after.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 # ----------------------------------------------------------------------------- SPSA

@@ -19,12 +19,7 @@ from safe_cce.cli import main, run
 SMALL = ["--samples", "12", "--data-steps", "300", "--data-envs", "1", "--no-progress"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def _rows(path: Path) -> list[dict]:

@@ -1,6 +1,8 @@
 """The exact (oracle) evaluator: exact V and G of a whole population, and CEM driven by it."""
 from __future__ import annotations
 
+import csv
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -61,8 +63,6 @@ def test_pipeline_with_the_exact_evaluator_uses_no_data_and_tracks_exact_values(
     assert build_finite_cce(cfg)["dataset"] is None
     s = run_finite_cce(cfg, tmp_path)
     assert s["dataset_transitions"] == 0 and not (tmp_path / "dataset").exists()
-    import csv
-
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
     # the estimate IS the exact value: the two columns agree at every iteration
     for r in rows:

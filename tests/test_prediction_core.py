@@ -67,13 +67,7 @@ def _data(P, sig, mu, pi, states, actions):
     return eye[s], eye[states[1:]], sig[s, a], pi[:, s, a] / mu[s, a]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Intra-op threads thrash on small tensors when the 2 shared cores are busy; restored after."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -28,12 +28,7 @@ from safe_cce.prediction.evaluators import OffPolicyEvaluator
 SMALL = ["--samples", "12", "--data-steps", "300", "--no-progress"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def cli_error(argv, capsys) -> str:

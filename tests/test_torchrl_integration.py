@@ -35,12 +35,7 @@ from safe_cce.policies import SoftmaxPopulation
 from safe_cce.prediction.evaluators import OffPolicyEvaluator
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def test_transformed_env_step_counter_and_reward_sum():

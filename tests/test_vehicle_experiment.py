@@ -25,13 +25,7 @@ from safe_cce.vehicle_experiment import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # env steps are thousands of tiny ops: on a shared 2-core box extra threads only contend
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def _tiny(**kw) -> VehicleConfig:

@@ -12,6 +12,7 @@ from .distribution import GaussianSearchDistribution
 from .schedules import ScheduleLike, as_schedule, check_elite_fraction, check_num_samples
 from .selection import InfeasibleRank, WeightScheme, elite_count, elite_weights, select_elites
 from safe_cce._loop import run_steps
+from envs.seeding import make_generator
 
 __all__ = ["ConstrainedCEM"]
 
@@ -120,14 +121,7 @@ class ConstrainedCEM:
         self.strict = bool(strict)
         self.evaluate_mean = bool(evaluate_mean)
         self.value_key, self.constraint_key, self.theta_key = value_key, constraint_key, theta_key
-        if isinstance(seed, torch.Generator):
-            self.generator = seed
-        else:
-            self.generator = torch.Generator(device=device)
-            if seed is None:
-                self.generator.seed()
-            else:
-                self.generator.manual_seed(int(seed))
+        self.generator = make_generator(seed, device)
         self.iteration = 0
         self._best: dict[str, torch.Tensor] | None = None
 

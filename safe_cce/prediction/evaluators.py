@@ -15,6 +15,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from safe_cce.data import BehaviourDataset, validate_transitions
+from envs.seeding import make_generator
 from safe_cce.features import StateFeatures
 from safe_cce.policies import PolicyPopulation
 from safe_cce.prediction.emphatic import emphatic_lstd, emphatic_td
@@ -186,7 +187,7 @@ class OffPolicyEvaluator(TensorDictModuleBase):
         """
         if int(replicates) < 2:
             raise ValueError(f"replicates must be at least 2 (a spread needs two draws), got {replicates}.")
-        g = seed if isinstance(seed, torch.Generator) else torch.Generator().manual_seed(int(seed))
+        g = make_generator(seed)
         theta = self.population.check_theta(theta).to(self.phi.device)
         first = self.starts.nonzero().squeeze(-1)
         if len(first) < 2:
