@@ -989,11 +989,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke test, minutes -> seconds)")
     p.add_argument("--only", nargs="+", default=None, metavar="RECIPE",
                    help="run only these recipes: " + ", ".join(r.name for r in RECIPES))
+
+    from safe_cce.sweep.cli import add_subparser as add_sweep  # torch-free; runs through safe_cce.sweep.cli.run_args
+    add_sweep(sub)
     return parser
 
 
 _COMMANDS = {"collect": cmd_collect, "train": cmd_train, "evaluate": cmd_evaluate, "solve": cmd_solve,
-             "reproduce": cmd_reproduce}
+             "reproduce": cmd_reproduce, "sweep": lambda args: importlib.import_module("safe_cce.sweep.cli").run_args(args)}
 
 
 def run(argv: Sequence[str] | None = None) -> Any:

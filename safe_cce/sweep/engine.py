@@ -1,0 +1,225 @@
+"""Running a sweep's trials: one trial per folder, in this process or as Ray tasks.
+
+``run_trial`` is the unit of work. It skips a trial whose ``summary.json`` exists, resumes one
+whose ``checkpoint.pt`` exists (the pipelines continue exactly, same numbers), and records a
+failure (``error.txt``: the traceback) instead of raising, so one bad trial never stops the others.
+Each trial folder holds ``trial.json`` (what it runs), the pipeline's own files and, once it ended,
+``record.json`` (status, times, the numbers the results tables use).
+
+``run_sweep`` expands a spec, runs the trials with ``engine="local"`` (in this process, one at a
+time) or ``engine="ray"`` (one ``ray.remote(num_cpus=1)`` task each, one torch thread each), and
+writes the results over seeds (:mod:`safe_cce.sweep.results`). Ctrl-C or a kill leaves every
+finished trial in place; running it again resumes.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import time
+import traceback
+from pathlib import Path
+from typing import Callable, Sequence
+
+from safe_cce.sweep import methods as M
+from safe_cce.sweep.spec import SweepSpec, Trial, expand
+
+__all__ = ["run_trial", "run_sweep", "ENGINES"]
+
+ENGINES = ("local", "ray")
+SUMMARY, TRIAL, RECORD, ERROR = "summary.json", "trial.json", "record.json", "error.txt"
+
+
+def _worst_value(summary: dict) -> float:
+    """V_worst: the unconstrained maximum of a minimised objective (NaN for a maximised one)."""
+    if summary.get("maximize", True):
+        return math.nan
+    import torch
+
+    import envs
+    from safe_cce.solvers import value_iteration
+
+    model = envs.make(summary["env"]).model.to(dtype=torch.float64)
+    return float(value_iteration(model, maximize=True).value)
+
+
+def score(summary: dict) -> dict:
+    """The numbers the results use, from a pipeline's summary.
+
+    V/V* is ``V / V*`` when V is maximised and ``(V_worst - V) / (V_worst - V*)`` when it is
+    minimised (V_worst: the largest cost-to-go of any policy), so 1 is the optimum either way.
+    """
+    v, v_star = float(summary["final_exact_value"]), summary.get("lp_value")
+    v_star = math.nan if v_star is None else float(v_star)
+    worst = _worst_value(summary)
+    if summary.get("maximize", True):
+        ratio = v / v_star if v_star and math.isfinite(v_star) else math.nan
+    else:
+        ratio = (worst - v) / (worst - v_star) if math.isfinite(v_star) and worst != v_star else math.nan
+    return {"value": v, "constraint": list(summary["final_exact_constraint"]), "feasible": bool(summary["final_feasible"]),
+            "lp_value": v_star, "worst_value": worst, "ratio": ratio, "wall_seconds": float(summary["wall_seconds"]),
+            "alpha": list(summary["thresholds"]), "maximize": bool(summary.get("maximize", True))}
+
+
+def _read(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _write(path: Path, obj: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)  # a kill never leaves half a JSON file
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(f"{type(err).__name__}: {err}".split())
+
+
+def run_trial(trial: Trial, root: str | Path) -> dict:
+    """Run (or skip, or resume) one trial into ``root/trial.key``; never raises but on Ctrl-C.
+
+    Returns:
+        the record: the trial's labels, ``status`` (``"done"``, ``"skipped"``: finished before,
+        ``"failed"``), ``error`` (one line), ``resumed_from`` (iterations found in a checkpoint),
+        ``started``/``finished`` (Unix times), ``seconds`` (the trial's wall time, set-up
+        included), where it ran (``host``, ``pid``, ``torch_threads``) and the numbers of :func:`score`.
+    """
+    folder = Path(root) / trial.key
+    record = {"key": trial.key, **trial.labels(), "status": "failed", "error": "", "resumed_from": 0}
+    saved = _read(folder / TRIAL)
+    if saved is not None and saved.get("config") != trial.config:
+        diff = sorted(k for k in trial.config if saved.get("config", {}).get(k) != trial.config[k])
+        record["error"] = (f"{folder} holds a trial with other settings ({diff}); use another --out or delete "
+                           "the folder.")
+        return record
+    summary = _read(folder / SUMMARY)
+    if summary is not None:
+        old = _read(folder / RECORD) or {}
+        record.update({k: old[k] for k in ("started", "finished", "seconds", "resumed_from", "host", "pid") if k in old},
+                      status="skipped", **score(summary))
+        return record
+    folder.mkdir(parents=True, exist_ok=True)
+    _write(folder / TRIAL, {"method": trial.method, "labels": trial.labels(), "config": trial.config})
+    (folder / ERROR).unlink(missing_ok=True)
+    ckpt = folder / "checkpoint.pt"
+    if ckpt.is_file():
+        from safe_cce.checkpoint import load_checkpoint
+
+        try:
+            record["resumed_from"] = len(load_checkpoint(ckpt)["rows"])
+        except Exception:  # noqa: BLE001 - an unreadable checkpoint: the pipeline reports it below
+            pass
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one CPU per trial: many trials share the machine
+    record.update(started=time.time(), host=socket.gethostname(), pid=os.getpid(),
+                  torch_threads=torch.get_num_threads())
+    try:
+        config = M.config_class(trial.method)(**trial.config)
+        summary = M.runner(trial.method)(config, folder)
+        record.update(status="done", **score(summary))
+    except Exception as err:  # noqa: BLE001 - recorded, so the other trials go on
+        record["error"] = _one_line(err)
+        (folder / ERROR).write_text(traceback.format_exc())
+    finally:
+        torch.set_num_threads(threads)
+    record["finished"] = time.time()
+    record["seconds"] = record["finished"] - record["started"]
+    _write(folder / RECORD, record)
+    return record
+
+
+def _ray_trial(trial: Trial, root: str) -> dict:
+    return run_trial(trial, root)
+
+
+def _run_local(trials: Sequence[Trial], root: Path, on_trial: Callable | None) -> list[dict]:
+    records = []
+    for trial in trials:
+        records.append(run_trial(trial, root))
+        if on_trial is not None:
+            on_trial(records[-1])
+    return records
+
+
+def _run_ray(trials: Sequence[Trial], root: Path, on_trial: Callable | None, *, num_cpus: int | None,
+             address: str | None) -> list[dict]:
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("--engine ray needs Ray: pip install 'ray>=2.40,<3' (it is a safe_cce dependency).") from None
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            # the workers import this very checkout (not another install) with one BLAS thread each
+            code = str(Path(M.__file__).resolve().parents[2])
+            path = os.pathsep.join(p for p in (code, os.environ.get("PYTHONPATH")) if p)
+            ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
+    try:
+        task = ray.remote(num_cpus=1)(_ray_trial)
+        refs = {task.remote(t, str(root)): i for i, t in enumerate(trials)}
+        records: list[dict | None] = [None] * len(trials)
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            i = refs[done[0]]
+            try:
+                records[i] = ray.get(done[0])
+            except Exception as err:  # noqa: BLE001 - a worker that died (OOM, node lost)
+                records[i] = {"key": trials[i].key, **trials[i].labels(), "status": "failed",
+                              "error": _one_line(err).split("\n")[0], "resumed_from": 0}
+            if on_trial is not None:
+                on_trial(records[i])
+        return records  # type: ignore[return-value]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_sweep(spec: SweepSpec, out: str | Path, *, engine: str = "local", num_cpus: int | None = None,
+              address: str | None = None, on_trial: Callable[[dict], None] | None = None) -> dict:
+    """Run every trial of ``spec`` into ``out/trials/`` and write the results over seeds into ``out``.
+
+    Args:
+        spec: the grid.
+        out: the sweep folder (on a cluster: shared storage, the same path on every node).
+        engine: ``"local"`` (this process) or ``"ray"``.
+        num_cpus: CPUs of the local Ray instance (default: all); ignored with ``address``.
+        address: a running Ray cluster to join (e.g. ``"auto"``).
+        on_trial: called with each trial's record as it ends (progress bars).
+
+    Returns:
+        ``{"records": [...], "results": [...], "files": {...}}``, records in trial order.
+
+    Examples:
+        >>> spec = SweepSpec(["random_mdp"], ["cce-exact"], seeds=[0, 1],
+        ...                  config={"iterations": 2, "samples": 12, "env.num_states": 6})
+        >>> import tempfile; out = run_sweep(spec, tempfile.mkdtemp())
+        >>> [r["status"] for r in out["records"]], out["results"][0]["seeds"]
+        (['done', 'done'], 2)
+    """
+    from safe_cce.sweep.results import write_results
+
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}.")
+    trials = expand(spec)
+    out = Path(out)
+    (out / "trials").mkdir(parents=True, exist_ok=True)
+    _write(out / "sweep.json", {"spec": spec.to_dict(), "trials": [t.key for t in trials]})
+    root = out / "trials"
+    start = time.perf_counter()
+    if engine == "local":
+        records = _run_local(trials, root, on_trial)
+    else:
+        records = _run_ray(trials, root, on_trial, num_cpus=num_cpus, address=address)
+    seconds = time.perf_counter() - start
+    results, files = write_results(records, out)
+    return {"records": records, "results": results, "files": files, "seconds": seconds, "engine": engine}
