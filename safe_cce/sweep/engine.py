@@ -10,6 +10,10 @@ Each trial folder holds ``trial.json`` (what it runs), the pipeline's own files 
 time) or ``engine="ray"`` (one ``ray.remote(num_cpus=1)`` task each, one torch thread each), and
 writes the results over seeds (:mod:`safe_cce.sweep.results`). Ctrl-C or a kill leaves every
 finished trial in place; running it again resumes.
+
+Ray, not a home-made pool: a laptop run is a real one-node cluster (``ray.init(num_cpus=N)``;
+``ray.init(local_mode=True)`` is gone in Ray 2.x, it raises), a cluster run the same code with
+``address="auto"``. Tasks write their own folders, so on a cluster ``out`` is shared storage.
 """
 from __future__ import annotations
 
