@@ -18,6 +18,7 @@ Ray, not a home-made pool: a laptop run is a real one-node cluster (``ray.init(n
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import socket
@@ -160,13 +161,13 @@ def _run_ray(trials: Sequence[Trial], root: Path, on_trial: Callable | None, *, 
     started = not ray.is_initialized()
     if started:
         if address:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False, logging_level=logging.WARNING)
         else:
             # the workers import this very checkout (not another install) with one BLAS thread each
             code = str(Path(M.__file__).resolve().parents[2])
             path = os.pathsep.join(p for p in (code, os.environ.get("PYTHONPATH")) if p)
             ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-                     runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
+                     logging_level=logging.WARNING, runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
     try:
         task = ray.remote(num_cpus=1)(_ray_trial)
         refs = {task.remote(t, str(root)): i for i, t in enumerate(trials)}
