@@ -39,7 +39,7 @@ __all__ = ["main", "run", "build_parser", "FiniteCACConfig", "run_finite_cac", "
 # kept static so that `safe-cce --help` does not import torch; tests check it equals envs.BENCHMARKS
 BENCHMARK_NAMES = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")
 FINITE_NAMES = ("chain_walk", "random_mdp", "threshold_mdp")
-EVALUATORS = ("etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
+EVALUATORS = ("tabular", "tabular-td0", "etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
 
 
 class CLIError(Exception):
@@ -190,7 +190,7 @@ _CCE_FLAGS = {
     "policy_features": "policy_features", "order": "order", "temperature": "temperature",
     "covariance": "covariance", "init_std": "init_std", "min_std": "min_std", "smoothing": "smoothing",
     "std_smoothing": "std_smoothing", "weighting": "weighting", "infeasible_rank": "infeasible_rank", "margin": "margin",
-    "device": "device", "bootstrap": "bootstrap",
+    "device": "device", "bootstrap": "bootstrap", "confidence": "confidence",
 }
 _CAC_FLAGS = {
     "iterations": "iterations", "seed": "seed", "steps_per_iteration": "steps_per_iteration",
@@ -923,7 +923,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--samples", type=int, default=None, help="policy samples per CE iteration n_j")
     c.add_argument("--elite-fraction", type=float, default=None, help="rho")
     c.add_argument("--evaluator", choices=EVALUATORS, default=None,
-                   help="off-policy evaluator (default: etd-lstd); exact: the model-based oracle, for ablations")
+                   help="off-policy evaluator (default: tabular, certainty equivalence from the data's counts); "
+                        "exact: the model-based oracle, for ablations")
     c.add_argument("--lam", type=float, default=None, help="ETD lambda")
     c.add_argument("--pt", type=float, default=None, help="PTD perturbation")
     c.add_argument("--ridge", type=float, default=None, help="ridge term of the closed-form solves")
@@ -943,6 +944,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--infeasible-rank", choices=("objective", "violation"), default=None,
                    help="how infeasible samples fill the elite set")
     c.add_argument("--margin", type=float, default=None, help="learn against alpha - margin")
+    c.add_argument("--confidence", type=float, default=None,
+                   help="test feasibility on the upper bound G + z std at this one-sided level in [0.5, 1) "
+                        "(tabular evaluator; default: off)")
     c.add_argument("--bootstrap", type=int, default=None,
                    help="bootstrap replicates of the final estimate's sampling error (default: 20; 0: off)")
     c.add_argument("--device", default=None, help="torch device of the evaluator (cpu, cuda)")

@@ -19,6 +19,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any, Callable
 
 import torch
@@ -31,15 +32,21 @@ from safe_cce.datasets import check_dataset_matches, make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
+from safe_cce.offline_lp import solve_empirical_lp
+from safe_cce.prediction.counts import STATISTICS_FILE, TabularStatistics
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
 from safe_cce.prediction.oracle import ExactEvaluator
+from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.runloop import run_checkpointed
-from safe_cce.solvers import solve_cmdp_lp
+from safe_cce.solvers import solve_cmdp_lp, value_iteration
 
-__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "describe_final_estimate", "EVALUATORS"]
+__all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "run_empirical_lp", "describe_final_estimate",
+           "EVALUATORS"]
 
+# the tabular sufficient-statistics estimators (TabularEvaluator)
+TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
 # the off-policy methods, plus the model-based oracle for ablations (search error vs estimation error)
-EVALUATORS = (*METHODS, "exact")
+EVALUATORS = (*TABULAR, *METHODS, "exact")
 
 
 @dataclass
@@ -53,9 +60,12 @@ class FiniteCCEConfig:
         iterations: CE iterations M.
         samples: n_j, parameter samples per iteration (> 10).
         elite_fraction: rho_j.
-        evaluator: ``"etd-lstd"`` (closed-form ETD, default), ``"etd"``, ``"ptd"``, ``"ptd-lstd"``, or
-            ``"exact"``: the model-based :class:`~safe_cce.prediction.ExactEvaluator`, which uses
-            no data (an oracle for ablations, not an offline method).
+        evaluator: ``"tabular"`` (default: certainty equivalence from the data's sufficient
+            statistics, :class:`~safe_cce.prediction.TabularEvaluator`), ``"tabular-td0"`` (its
+            importance-weighted TD(0) form), ``"etd-lstd"`` (closed-form ETD), ``"etd"``,
+            ``"ptd"``, ``"ptd-lstd"``, or ``"exact"``: the model-based
+            :class:`~safe_cce.prediction.ExactEvaluator`, which uses no data (an oracle for
+            ablations, not an offline method).
         lam, pt, ridge, step_size: evaluator settings (see OffPolicyEvaluator).
         data_steps, data_envs: behaviour data size: ``data_envs`` trajectories of ``data_steps``.
         data_horizon: behaviour trajectory length before a reset (default: ``data_steps``).
@@ -68,6 +78,9 @@ class FiniteCCEConfig:
         weighting, infeasible_rank, strict: elite selection / mean update.
         margin: CEM selects against ``alpha - margin``, a safety margin that absorbs the
             off-policy estimation error; the exact check uses alpha itself.
+        confidence: CEM tests feasibility against the upper confidence bound ``G + z std``
+            (``"tabular"`` only: its delta-method standard error), a level in ``[0.5, 1)``;
+            None tests the estimate itself. The empirical-model LP baseline uses the same bound.
         device: torch device of the evaluator.
         bootstrap: trajectory-bootstrap replicates of the final policy's estimate (its sampling
             error, reported in the summary beside the margin); 0 skips it.
@@ -79,7 +92,7 @@ class FiniteCCEConfig:
     iterations: int = 50
     samples: int = 100
     elite_fraction: float = 0.1
-    evaluator: str = "etd-lstd"
+    evaluator: str = "tabular"
     lam: float = 0.1
     pt: float = 0.1
     ridge: float = 1e-6
@@ -101,6 +114,7 @@ class FiniteCCEConfig:
     infeasible_rank: str = "objective"
     strict: bool = True
     margin: float = 0.0
+    confidence: float | None = None
     device: str = "cpu"
     bootstrap: int = 20
 
@@ -147,6 +161,13 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
             dataset.save(data_path)
 
     S = env.num_states
+    if config.evaluator in TABULAR:
+        evaluator = TabularEvaluator(
+            _statistics(dataset, env, data_path), population, gamma=env.gamma, initial=env.model.initial.double(),
+            estimator=TABULAR[config.evaluator], maximize=env.model.maximize,
+        )
+        return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator,
+                "trainer": _trainer(config, env, population, evaluator)}
     vfeat = OneHotFeatures(S)
     initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()
     evaluator = OffPolicyEvaluator(
@@ -155,6 +176,18 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     ).to(config.device)
     return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator,
             "trainer": _trainer(config, env, population, evaluator)}
+
+
+def _statistics(dataset: BehaviourDataset, env, data_path: Path | None) -> TabularStatistics:
+    """The dataset's sufficient statistics, read from beside it when saved, else built (and saved)."""
+    if data_path is not None and (data_path / STATISTICS_FILE).is_file():
+        stats = TabularStatistics.load(data_path)
+        if stats.num_transitions == len(dataset):
+            return stats
+    stats = TabularStatistics.from_dataset(dataset, env.num_states, env.num_actions)
+    if data_path is not None and (data_path / "safe_cce_dataset.json").is_file():
+        stats.save(data_path)
+    return stats
 
 
 def _population(config: FiniteCCEConfig, env) -> SoftmaxPopulation:
@@ -177,7 +210,7 @@ def _trainer(config: FiniteCCEConfig, env, population, evaluator) -> Constrained
         evaluator, distribution, env.thresholds - config.margin, num_samples=config.samples,
         elite_fraction=config.elite_fraction, maximize=env.model.maximize,
         infeasible_rank=config.infeasible_rank, weighting=config.weighting, strict=config.strict,
-        seed=config.seed,
+        seed=config.seed, confidence=config.confidence,
     )
 
 
@@ -186,11 +219,14 @@ def _row(metrics, exact, K: int) -> dict[str, float]:
     row["estimated_value"] = float(metrics["mean_value"])
     for k in range(K):
         row[f"estimated_constraint_{k}"] = float(metrics["mean_constraint"][k])
+    if "mean_constraint_bound" in metrics.keys():
+        for k in range(K):
+            row[f"constraint_bound_{k}"] = float(metrics["mean_constraint_bound"][k])
     row["exact_value"] = float(exact["value"])
     for k in range(K):
         row[f"exact_constraint_{k}"] = float(exact["constraint"][k])
     for key in ("num_feasible", "elite_value_mean", "value_q10", "value_q50", "value_q90", "std_mean",
-                "ess_mean", "max_ratio_mean"):
+                "ess_mean", "max_ratio_mean", "mean_coverage"):
         if key in metrics.keys():
             row[key] = float(metrics[key])
     return row
@@ -259,12 +295,7 @@ def run_finite_cce(
 
     final_theta = trainer.mean.clone()
     table = population.probs_table(final_theta, env.num_states)[0].double()
-    final = evaluate_policy(model64, table)
-    lp = solve_cmdp_lp(model64, env.thresholds.double())
-    value = float(final["value"])
-    constraint = [float(c) for c in final["constraint"]]
-    feasible = all(c <= a + 1e-9 for c, a in zip(constraint, env.thresholds.tolist()))
-    gap = value - lp.value if lp.feasible else math.nan
+    reference = optimum_reference(model64, env.thresholds)
     summary = {
         "benchmark": config.benchmark,
         "config": config.to_dict(),
@@ -273,34 +304,127 @@ def run_finite_cce(
         "iterations": trainer.iteration,
         "wall_seconds": elapsed,
         "dataset_transitions": 0 if parts["dataset"] is None else len(parts["dataset"]),
-        "thresholds": env.thresholds.tolist(),
-        "maximize": model64.maximize,
-        "final_exact_value": value,
-        "final_exact_constraint": constraint,
-        "final_feasible": feasible,
-        "lp_value": lp.value,
-        "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
-        "optimality_gap": gap,
-        "fraction_of_lp_optimum": value / lp.value if lp.feasible and lp.value and model64.maximize else math.nan,
+        **policy_report(model64, table, env.thresholds, reference),
         "iterations_infeasible_after_first_feasible": _infeasible_after_first(rows, env.thresholds.tolist()),
         "final_estimate": _final_estimate(parts["evaluator"], final_theta, config),
     }
+    if parts["dataset"] is not None:
+        summary["empirical_lp"] = _empirical_lp(parts, env, config, model64, reference)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     torch.save({"probs": table.float(), "theta": final_theta, "config": config.to_dict()}, out / "final_policy.pt")
     return summary
 
 
+def optimum_reference(model64, thresholds) -> dict:
+    """The LP optimum and, for a minimised objective, the worst unconstrained value (the scale of V/V*)."""
+    lp = solve_cmdp_lp(model64, torch.as_tensor(thresholds).double())
+    worst = None if model64.maximize else float(value_iteration(model64, maximize=True).value)
+    return {"lp": lp, "worst_value": worst}
+
+
+def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, prefix: str = "final_") -> dict:
+    """Exact V and G of a policy table, its feasibility and its distance to the LP optimum.
+
+    ``fraction_of_lp_optimum`` is ``V / V*`` for a maximised objective and
+    ``(V_worst - V) / (V_worst - V*)`` for a minimised one (``V_worst`` the unconstrained
+    maximum of the cost-to-go), so 1 is optimal either way.
+    """
+    exact = evaluate_policy(model64, table)
+    lp, worst = reference["lp"], reference["worst_value"]
+    value = float(exact["value"])
+    constraint = [float(c) for c in exact["constraint"]]
+    alpha = torch.as_tensor(thresholds).tolist()
+    if not lp.feasible:
+        fraction = math.nan
+    elif model64.maximize:
+        fraction = value / lp.value if lp.value else math.nan
+    else:
+        fraction = (worst - value) / (worst - lp.value) if worst != lp.value else math.nan
+    return {
+        "thresholds": alpha,
+        "maximize": model64.maximize,
+        f"{prefix}exact_value": value,
+        f"{prefix}exact_constraint": constraint,
+        f"{prefix}feasible": all(c <= a + 1e-9 for c, a in zip(constraint, alpha)),
+        "lp_value": lp.value,
+        "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
+        "worst_value": worst,
+        "optimality_gap": value - lp.value if lp.feasible else math.nan,
+        "fraction_of_lp_optimum": fraction,
+    }
+
+
+def _empirical_lp(parts: dict, env, config: FiniteCCEConfig, model64, reference: dict) -> dict:
+    """The empirical-model LP on the same data (with the run's confidence bound), judged exactly."""
+    evaluator = parts["evaluator"]
+    stats = (evaluator.statistics if isinstance(evaluator, TabularEvaluator)
+             else TabularStatistics.from_dataset(parts["dataset"], env.num_states, env.num_actions))
+    res = solve_empirical_lp(stats, env.thresholds.double(), gamma=env.gamma, initial=env.model.initial.double(),
+                             maximize=env.model.maximize, confidence=config.confidence)
+    out = {"status": res["status"], "confidence": config.confidence, "thresholds_used": res["thresholds_used"],
+           "estimate": res["estimate"]}
+    if res["policy"] is not None:
+        report = policy_report(model64, res["policy"], env.thresholds, reference)
+        out.update({k: report[k] for k in ("final_exact_value", "final_exact_constraint", "final_feasible",
+                                           "fraction_of_lp_optimum")})
+    return out
+
+
+def run_empirical_lp(config: FiniteCCEConfig, out: str | Path, *, resume: bool = False, progress: bool = False) -> dict:
+    """The empirical-model LP baseline as a run of its own (same data as ``run_finite_cce(config)``).
+
+    Collects (or loads) the dataset exactly as the CCE pipeline does, solves the LP on its
+    certainty-equivalent model (with ``config.confidence``), evaluates the policy exactly and
+    writes ``summary.json`` (the keys of :func:`run_finite_cce`'s summary) and ``final_policy.pt``.
+    ``resume`` returns a finished run's summary unchanged.
+    """
+    import time
+
+    out = Path(out)
+    if resume and (out / "summary.json").is_file():
+        return json.loads((out / "summary.json").read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    parts = build_finite_cce(dataclasses.replace(config, evaluator="tabular"), out, progress=progress)
+    env = parts["env"]
+    model64 = env.model.to(dtype=torch.float64)
+    reference = optimum_reference(model64, env.thresholds)
+    res = solve_empirical_lp(parts["evaluator"].statistics, env.thresholds.double(), gamma=env.gamma,
+                             initial=env.model.initial.double(), maximize=env.model.maximize,
+                             confidence=config.confidence)
+    policy = res["policy"] if res["policy"] is not None else torch.full(
+        (env.num_states, env.num_actions), 1.0 / env.num_actions, dtype=torch.float64)
+    summary = {"benchmark": config.benchmark, "method": "empirical-lp", "config": config.to_dict(), "env": env.config,
+               "seed": config.seed, "dataset_transitions": len(parts["dataset"]), "lp_status": res["status"],
+               "thresholds_used": res["thresholds_used"], "final_estimate": res["estimate"],
+               **policy_report(model64, policy, env.thresholds, reference)}
+    summary["wall_seconds"] = time.perf_counter() - start
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    torch.save({"probs": policy.float(), "config": config.to_dict()}, out / "final_policy.pt")
+    return summary
+
+
 def _final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> dict:
-    """The final policy's estimate and, for an off-policy evaluator, its bootstrap std."""
+    """The final policy's estimate and its sampling error: the delta-method std of the tabular
+    evaluator (with the confidence bound used), or a trajectory bootstrap of an off-policy one."""
     out = evaluator(theta[None])
     est = {"value": float(out["value"][0]), "constraint": [float(c) for c in out["constraint"][0]]}
+    if isinstance(evaluator, TabularEvaluator) and evaluator.estimator == "certainty-equivalence":
+        est.update(sd_method="delta", value_sd=float(out["value_std"][0]),
+                   constraint_sd=[float(c) for c in out["constraint_std"][0]], margin=config.margin,
+                   confidence=config.confidence, coverage=float(out["coverage"][0]))
+        if config.confidence is not None:
+            z = NormalDist().inv_cdf(config.confidence)
+            est["constraint_bound"] = [g + z * sd for g, sd in zip(est["constraint"], est["constraint_sd"])]
+        return est
     if config.bootstrap and isinstance(evaluator, OffPolicyEvaluator):
         if evaluator.num_trajectories < 2:
             est["bootstrap_skipped"] = "the dataset is a single trajectory (the bootstrap redraws trajectories)"
             return est
         boot = evaluator.bootstrap(theta[None], replicates=config.bootstrap, seed=config.seed)
         est.update(bootstrap_replicates=config.bootstrap, value_sd=float(boot["value"][:, 0].std()),
-                   constraint_sd=[float(c) for c in boot["constraint"][:, 0].std(0)], margin=config.margin)
+                   constraint_sd=[float(c) for c in boot["constraint"][:, 0].std(0)], margin=config.margin,
+                   sd_method="bootstrap")
     return est
 
 
@@ -316,9 +440,13 @@ def describe_final_estimate(summary: dict) -> str | None:
     if "constraint_sd" not in est:
         return None
     r = lambda xs: [float(f"{x:.4g}") for x in xs]  # noqa: E731
-    return (f"its off-policy estimate: V = {est['value']:.4g} +- {est['value_sd']:.4g}, G = {r(est['constraint'])} "
-            f"+- {r(est['constraint_sd'])} (bootstrap std, {est['bootstrap_replicates']} replicates; "
-            f"margin {est['margin']:g})")
+    head = (f"its off-policy estimate: V = {est['value']:.4g} +- {est['value_sd']:.4g}, G = {r(est['constraint'])} "
+            f"+- {r(est['constraint_sd'])} ")
+    if est.get("sd_method") == "delta":
+        bound = f"; bound G + z std = {r(est['constraint_bound'])} at confidence {est['confidence']:g}" if (
+            est.get("confidence") is not None) else ""
+        return head + f"(delta-method std{bound}; margin {est['margin']:g})"
+    return head + f"(bootstrap std, {est['bootstrap_replicates']} replicates; margin {est['margin']:g})"
 
 
 def _infeasible_after_first(rows: list[dict], thresholds: list[float]) -> int:

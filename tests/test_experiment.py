@@ -15,7 +15,7 @@ import envs
 
 
 def _config(**kw):
-    base = dict(benchmark="threshold_mdp", iterations=4, samples=20, data_steps=2000, seed=3)
+    base = dict(benchmark="threshold_mdp", iterations=4, samples=20, data_steps=2000, seed=3, evaluator="etd-lstd")
     base.update(kw)
     return FiniteCCEConfig(**base)
 

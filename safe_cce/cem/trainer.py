@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
+from statistics import NormalDist
 from typing import Any, Callable, Sequence
 
 import torch
@@ -59,7 +60,13 @@ class ConstrainedCEM:
         seed: an int seed or a ``torch.Generator`` (used, and checkpointed, as is).
         violation_scale: ``[K]`` scales for the ``"violation"`` ranking (default
             ``max(|alpha_k|, 1)``).
-        value_key, constraint_key, theta_key: the evaluator's keys.
+        confidence: test feasibility against the upper confidence bound
+            ``G + z * std`` (``z`` the standard normal quantile of ``confidence``, in
+            ``[0.5, 1)``) instead of the estimate ``G``; the evaluator must return
+            ``constraint_std_key`` ``[N, K]`` (e.g. :class:`~safe_cce.prediction.TabularEvaluator`).
+            None (default) uses ``G`` itself.
+        value_key, constraint_key, theta_key, constraint_std_key: the evaluator's keys (also
+            settable with :meth:`set_keys`).
 
     Examples:
         >>> c = torch.tensor([2.0, 2.0])
@@ -89,9 +96,11 @@ class ConstrainedCEM:
         evaluate_mean: bool = True,
         seed: int | torch.Generator | None = 0,
         violation_scale: torch.Tensor | Sequence[float] | None = None,
+        confidence: float | None = None,
         value_key: str = "value",
         constraint_key: str = "constraint",
         theta_key: str = "theta",
+        constraint_std_key: str = "constraint_std",
     ) -> None:
         if not callable(evaluator):
             raise TypeError("evaluator must be callable: theta [N, d] -> TensorDict.")
@@ -121,6 +130,14 @@ class ConstrainedCEM:
         self.strict = bool(strict)
         self.evaluate_mean = bool(evaluate_mean)
         self.value_key, self.constraint_key, self.theta_key = value_key, constraint_key, theta_key
+        self.constraint_std_key = constraint_std_key
+        if confidence is not None and not 0.5 <= float(confidence) < 1.0:
+            raise ValueError(
+                f"confidence must lie in [0.5, 1) (a one-sided level; below 0.5 the bound would loosen the "
+                f"constraint), got {confidence}."
+            )
+        self.confidence = None if confidence is None else float(confidence)
+        self.z = 0.0 if confidence is None else NormalDist().inv_cdf(self.confidence)
         self.generator = make_generator(seed, device)
         self.iteration = 0
         self._best: dict[str, torch.Tensor] | None = None
@@ -140,6 +157,24 @@ class ConstrainedCEM:
         """Best feasible evaluated mean seen so far (``theta``, ``value``, ``constraint``,
         ``iteration``), or None if none was feasible or ``evaluate_mean`` is off."""
         return None if self._best is None else TensorDict(dict(self._best), batch_size=[])
+
+    def set_keys(self, **kwargs: str) -> "ConstrainedCEM":
+        """Rename the evaluator keys this trainer reads, as TorchRL losses do; returns self.
+
+        Keys: ``theta``, ``value``, ``constraint``, ``constraint_std``.
+
+        Examples:
+            >>> cem = ConstrainedCEM(lambda t: None, GaussianSearchDistribution(torch.zeros(2)), 1.0)
+            >>> cem.set_keys(constraint="cost_return").constraint_key
+            'cost_return'
+        """
+        names = {"theta": "theta_key", "value": "value_key", "constraint": "constraint_key",
+                 "constraint_std": "constraint_std_key"}
+        for name, key in kwargs.items():
+            if name not in names:
+                raise ValueError(f"ConstrainedCEM has no key {name!r}; its keys are {sorted(names)}.")
+            setattr(self, names[name], key)
+        return self
 
     # ------------------------------------------------------------------ evaluation
     def _evaluate(self, theta: torch.Tensor) -> TensorDictBase:
@@ -165,12 +200,26 @@ class ConstrainedCEM:
                 f"evaluator {self.constraint_key!r} must have shape [{n}, {self.num_constraints}] "
                 f"(K from thresholds); got {tuple(constraint.shape)}."
             )
-        return out.set(self.constraint_key, constraint)
+        out.set(self.constraint_key, constraint)
+        if self.confidence is not None:
+            if self.constraint_std_key not in out.keys():
+                raise KeyError(
+                    f"confidence={self.confidence} needs the evaluator's standard error {self.constraint_std_key!r} "
+                    f"[N, K]; it returns {sorted(map(str, out.keys()))}. Use an evaluator that estimates it "
+                    "(TabularEvaluator) or pass confidence=None (and a margin)."
+                )
+            std = out.get(self.constraint_std_key).reshape(n, -1)
+            out.set("constraint_bound", constraint + self.z * std.to(constraint))
+        return out
+
+    def _feasibility_signal(self, out: TensorDictBase) -> torch.Tensor:
+        """What feasibility is tested on: the estimate, or its upper confidence bound."""
+        return out.get("constraint_bound" if self.confidence is not None else self.constraint_key)
 
     def _diagnostics(self, out: TensorDictBase, n: int) -> dict[str, torch.Tensor]:
         diag = {}
         for key in out.keys():
-            if key in (self.value_key, self.constraint_key, self.theta_key):
+            if key in (self.value_key, self.constraint_key, self.theta_key, "constraint_bound"):
                 continue
             t = out.get(key)
             if isinstance(t, torch.Tensor) and t.is_floating_point() and t.shape == (n,):
@@ -203,7 +252,7 @@ class ConstrainedCEM:
         value, constraint = out.get(self.value_key), out.get(self.constraint_key)
         sel = select_elites(
             value,
-            constraint,
+            self._feasibility_signal(out),
             self.thresholds.to(constraint),
             num_elites,
             maximize=self.maximize,
@@ -241,8 +290,11 @@ class ConstrainedCEM:
             mout = self._evaluate(mean_theta[None])
             m_value = mout.get(self.value_key)[0]
             m_constraint = mout.get(self.constraint_key)[0]
+            m_bound = self._feasibility_signal(mout)[0]
             alpha = self.thresholds.to(m_constraint)
-            m_feasible = (m_constraint < alpha).all() if self.strict else (m_constraint <= alpha).all()
+            m_feasible = (m_bound < alpha).all() if self.strict else (m_bound <= alpha).all()
+            if self.confidence is not None:
+                metrics["mean_constraint_bound"] = m_bound
             metrics["mean_value"] = m_value
             metrics["mean_constraint"] = m_constraint
             metrics["mean_feasible"] = m_feasible

@@ -10,6 +10,9 @@ policies and signals at once.
 * :func:`perturbed_td` / :func:`perturbed_lstd`: perturbed TD and its fixed point.
 * :class:`OffPolicyEvaluator`: the TensorDict module over a dataset, a policy population and
   value features that runs one of them for a whole population (``theta [N, d]``).
+* :class:`TabularEvaluator`: the same contract from the data's sufficient statistics
+  (:class:`TabularStatistics`): certainty equivalence with a delta-method standard error, or
+  importance-weighted TD(0); its cost does not grow with the number of transitions.
 * :class:`ExactEvaluator`: the same contract, evaluated exactly on a known finite CMDP (an
   oracle for ablations: it separates CEM's search error from the estimation error).
 """
@@ -27,10 +30,14 @@ from safe_cce.prediction.emphatic import (
 from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_statistics, perturbed_td
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator  # noqa: E402  (uses the core above)
 from safe_cce.prediction.oracle import ExactEvaluator  # noqa: E402
+from safe_cce.prediction.counts import TabularStatistics  # noqa: E402
+from safe_cce.prediction.tabular import TabularEvaluator  # noqa: E402
 
 __all__ = [
     "OffPolicyEvaluator",
     "ExactEvaluator",
+    "TabularEvaluator",
+    "TabularStatistics",
     "METHODS",
     "emphatic_td",
     "emphatic_lstd",

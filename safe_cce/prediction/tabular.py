@@ -1,0 +1,249 @@
+"""Tabular off-policy evaluation from sufficient statistics: certainty equivalence and TD(0).
+
+:class:`TabularEvaluator` has the :class:`~safe_cce.prediction.OffPolicyEvaluator` contract
+(``theta [N, d]`` in; ``value [N]``, ``constraint [N, K]`` and diagnostics out) but reads only
+the :class:`~safe_cce.prediction.counts.TabularStatistics` of the data, so a call costs the
+same for 10^3 or 10^7 transitions: it builds ``P_pi``, ``r_pi`` and ``c_pi`` for all N policies
+and does one batched solve for the reward and every cost.
+
+Two estimators:
+
+* ``"certainty-equivalence"`` (default): evaluate each policy exactly on the empirical model
+  ``P^(s'|s,a) = N(s,a,s') / N(s,a)``, with the signals' empirical means. It also returns the
+  first-order (delta-method) standard error of every estimate,
+  ``Var V^ ~ sum_{s,a} rho(s,a)^2 Var[r + gamma U(s') | s,a] / N(s,a)``, with ``rho`` the
+  policy's discounted occupancy in the empirical model: the uncertainty a confidence bound on
+  the constraints needs, batched over the population at the cost of one more (transposed) solve.
+  Pairs ``(s, a)`` the data never visit are pessimistic: their action value is the worst
+  observed one-step signal forever, ``worst / (1 - gamma)`` (the smallest reward, or the largest
+  cost-to-go, and the largest cost), so missing data never make a constraint look cheaper.
+* ``"td0"``: the importance-weighted TD(0) fixed point with the recorded behaviour
+  probabilities, ``sum_t eta_t phi_t (phi_t - gamma phi_{t+1})^T x = sum_t eta_t phi_t r_t``;
+  with one-hot features it equals the per-transition closed form exactly
+  (``OffPolicyEvaluator(method="ptd-lstd", pt=0)``). It has no standard error and needs
+  coverage: a policy that puts more than ``coverage_tol`` on an action the data never take in a
+  visited state is an error; states never left are valued pessimistically as above.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from safe_cce.policies import PolicyPopulation
+from safe_cce.prediction._policy_solve import Solver, solve_policy_systems
+from safe_cce.prediction.counts import TabularStatistics
+from safe_cce.prediction.keys import KeyedEvaluator
+
+__all__ = ["TabularEvaluator", "ESTIMATORS"]
+
+ESTIMATORS = ("certainty-equivalence", "td0")
+
+
+class TabularEvaluator(KeyedEvaluator):
+    """Batched tabular off-policy evaluation of a policy population from sufficient statistics.
+
+    Args:
+        data: :class:`~safe_cce.prediction.counts.TabularStatistics`, or any dataset form
+            (then ``num_states`` is needed).
+        population: the policy family, evaluated on the state indices ``0..S-1``; None for an
+            evaluator of policy tables only (:meth:`evaluate_tables`).
+
+    Keyword Args:
+        gamma: discount factor.
+        num_states: S (only when ``data`` is a dataset).
+        initial: ``[S]`` start distribution beta; None uses the data's trajectory starts
+            (whose sampling error then enters the standard error).
+        estimator: ``"certainty-equivalence"`` or ``"td0"``.
+        maximize: whether the objective is maximised (sets which reward is the pessimistic one).
+        solver: ``"auto"``, ``"dense"`` or ``"sparse"`` (see ``solve_policy_systems``).
+        coverage_tol: ``"td0"`` only: the largest target probability allowed on an action never
+            taken in a visited state.
+
+    Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
+    ``value_std`` [N] and ``constraint_std`` [N, K] (certainty equivalence; NaN for td0), and
+    ``coverage`` [N], the share of the policy's discounted occupancy on visited pairs.
+
+    Examples:
+        >>> import envs
+        >>> from safe_cce.data import UniformBehaviour, collect
+        >>> from safe_cce.features import OneHotFeatures
+        >>> from safe_cce.policies import SoftmaxPopulation
+        >>> env = envs.ThresholdMDP(batch_size=[200], horizon=20)
+        >>> data = collect(env, UniformBehaviour(4), 20, seed=0)
+        >>> pop = SoftmaxPopulation(OneHotFeatures(400), 4)
+        >>> ev = TabularEvaluator(data, pop, gamma=0.9, num_states=400, initial=env.model.initial)
+        >>> out = ev(torch.zeros(3, pop.param_dim))
+        >>> out["value"].shape, out["constraint_std"].shape
+        (torch.Size([3]), torch.Size([3, 1]))
+    """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        theta: str = "theta"
+        value: str = "value"
+        constraint: str = "constraint"
+        value_std: str = "value_std"
+        constraint_std: str = "constraint_std"
+        coverage: str = "coverage"
+
+    def __init__(
+        self,
+        data,
+        population: PolicyPopulation | None,
+        *,
+        gamma: float,
+        num_states: int | None = None,
+        initial: torch.Tensor | None = None,
+        estimator: Literal["certainty-equivalence", "td0"] = "certainty-equivalence",
+        maximize: bool = True,
+        solver: Solver = "auto",
+        coverage_tol: float = 1e-6,
+    ) -> None:
+        super().__init__()
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}.")
+        if not 0.0 <= float(gamma) < 1.0:
+            raise ValueError(f"gamma must lie in [0, 1), got {gamma}.")
+        if not isinstance(data, TabularStatistics):
+            if num_states is None or population is None:
+                raise ValueError("num_states and a population are needed to build tabular statistics from a dataset.")
+            data = TabularStatistics.from_dataset(data, num_states, population.num_actions)
+        if num_states is not None and int(num_states) != data.num_states:
+            raise ValueError(f"num_states={num_states} but the statistics have {data.num_states} states.")
+        if population is not None and data.num_actions != population.num_actions:
+            raise ValueError(f"the statistics have {data.num_actions} actions, the population {population.num_actions}.")
+        self.statistics, self.population = data, population
+        self.gamma, self.estimator, self.maximize, self.solver = float(gamma), estimator, bool(maximize), solver
+        self.coverage_tol = float(coverage_tol)
+        self.num_constraints = data.num_signals - 1
+        S = data.num_states
+        self.initial_from_data = initial is None
+        if initial is None:
+            if data.start_count.sum() == 0:
+                raise ValueError("the data record no trajectory start (is_init); pass initial=[S] explicitly.")
+            initial = data.start_count / data.start_count.sum()
+        initial = torch.as_tensor(initial, dtype=torch.float64).reshape(-1)
+        if initial.shape != (S,) or (initial < 0).any() or abs(float(initial.sum()) - 1) > 1e-6:
+            raise ValueError(f"initial must be a probability vector [S] = [{S}]; got shape {tuple(initial.shape)}.")
+        self.initial = initial
+        self._init_keys()
+
+    # ------------------------------------------------------------------ helpers
+    def worst_signal(self) -> torch.Tensor:
+        """``[C]`` the pessimistic one-step signal: the worst observed reward, then the largest costs."""
+        st = self.statistics
+        worst = st.signal_max.clone()
+        if self.maximize:
+            worst[0] = st.signal_min[0]
+        return worst
+
+    def policy_tables(self, theta: torch.Tensor) -> torch.Tensor:
+        """``[N, S, A]`` float64 probabilities of each policy on the state indices."""
+        states = torch.arange(self.statistics.num_states)
+        pi = self.population.log_probs(theta.double(), states).exp().double()
+        return pi / pi.sum(-1, keepdim=True)  # exact row sums, so V is the policy's to float64 accuracy
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate_tables(self, policy: torch.Tensor) -> TensorDict:
+        """Estimate V and G of policy tables ``[N, S, A]`` (e.g. an LP's policy).
+
+        Returns:
+            TensorDict ``[N]`` with ``value``, ``constraint`` [N, K], ``value_std``,
+            ``constraint_std`` [N, K], ``coverage`` and the state values ``state_values``
+            [N, S, 1 + K] (under the module's key names except ``state_values``).
+        """
+        st, g = self.statistics, self.gamma
+        S, A = st.num_states, st.num_actions
+        pi = policy.double().reshape(-1, S * A)
+        N = pi.shape[0]
+        n_pair = st.pair_count().reshape(-1)
+        visited = n_pair > 0
+        worst = self.worst_signal() / (1 - g)
+        succ, live = st.successor, st.successor < S
+        pi_e = pi[:, st.pair]  # [N, E]
+        if self.estimator == "certainty-equivalence":
+            weight = st.count / n_pair[st.pair]  # P^(s'|s,a)
+            r_pair = torch.where(visited[:, None], st.pair_sum(st.signal_sum) / n_pair.clamp_min(1)[:, None], worst)
+            diag = torch.ones(N, S, dtype=torch.float64)
+        else:
+            self._check_td0_coverage(pi, visited)
+            weight = st.inv_mu
+            r_pair = st.pair_sum(st.signal_inv_mu)
+            diag = (pi * st.pair_sum(st.inv_mu)).reshape(N, S, A).sum(-1)
+        rhs = torch.einsum("nsa,sac->nsc", pi.reshape(N, S, A), r_pair.reshape(S, A, -1))
+        if self.estimator == "td0":  # states the data never leave: pessimistic, as unvisited pairs
+            never = diag <= 0
+            diag = torch.where(never, torch.ones_like(diag), diag)
+            rhs = torch.where(never[..., None], worst.expand_as(rhs), rhs)
+        U, d = solve_policy_systems(
+            diag, st.state[live], succ[live], (pi_e * weight)[:, live], g, rhs,
+            self.initial.expand(N, S), solver=self.solver,
+        )
+        totals = torch.einsum("s,nsc->nc", self.initial, U)
+        rho = (d.reshape(N, S, 1) * pi.reshape(N, S, A)).reshape(N, S * A)  # discounted occupancy
+        coverage = (1 - g) * (rho * visited).sum(-1)
+        if self.estimator == "certainty-equivalence":
+            std = self._delta_std(U, rho, n_pair)
+        else:
+            std = torch.full_like(totals, math.nan)
+        out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
+               "constraint_std": std[:, 1:], "coverage": coverage}
+        td = TensorDict({getattr(self._tensor_keys, k): v for k, v in out.items()}, batch_size=[N])
+        td.set("state_values", U)
+        return td
+
+    def _delta_std(self, U: torch.Tensor, rho: torch.Tensor, n_pair: torch.Tensor) -> torch.Tensor:
+        """First-order standard error ``[N, C]`` of the certainty-equivalent estimates."""
+        st, g = self.statistics, self.gamma
+        N, S, C = U.shape
+        U_next = torch.cat([U, U.new_zeros(N, 1, C)], 1)[:, st.successor]  # [N, E, C]; terminal = 0
+        count = st.count[:, None]
+        sum_y = st.pair_sum(st.signal_sum)[None] + g * st.pair_sum(count * U_next, dim=1)
+        sum_y2 = (st.pair_sum(st.signal_sq)[None] + 2 * g * st.pair_sum(st.signal_sum * U_next, dim=1)
+                  + g * g * st.pair_sum(count * U_next ** 2, dim=1))
+        n = n_pair[None, :, None]
+        var = ((sum_y2 - sum_y ** 2 / n.clamp_min(1)) / (n - 1).clamp_min(1)).clamp_min(0)
+        # one visit: no sample variance; Popoviciu's bound (range^2 / 4) keeps the error honest
+        span = (st.signal_max - st.signal_min)[None] + g * (U.amax(1) - U.amin(1))  # [N, C]
+        var = torch.where(n == 1, span[:, None] ** 2 / 4, var)
+        var = torch.where(n == 0, torch.zeros_like(var), var)
+        total = (rho[..., None] ** 2 * var / n.clamp_min(1)).sum(1)  # [N, C]
+        if self.initial_from_data:  # the start distribution was estimated too
+            starts = st.start_count.sum()
+            mean = torch.einsum("s,nsc->nc", self.initial, U)
+            total = total + torch.einsum("s,nsc->nc", self.initial, (U - mean[:, None]) ** 2) / starts
+        return total.sqrt()
+
+    def _check_td0_coverage(self, pi: torch.Tensor, visited: torch.Tensor) -> None:
+        S, A = self.statistics.num_states, self.statistics.num_actions
+        state_seen = visited.reshape(S, A).any(-1)
+        gap = (~visited) & state_seen.repeat_interleave(A)
+        if gap.any():
+            mass = (pi * gap).amax(0)
+            if (mass > self.coverage_tol).any():
+                p = int(mass.argmax())
+                raise ValueError(
+                    f"the td0 estimator needs coverage: a target policy puts probability {float(mass[p]):.3g} on "
+                    f"action {p % A} in state {p // A}, which the data never take there. Use the "
+                    "certainty-equivalence estimator (pessimistic on unvisited pairs) or collect covering data."
+                )
+
+    def forward(self, tensordict: TensorDictBase | torch.Tensor) -> TensorDictBase:
+        """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with the ``theta`` key).
+
+        Returns:
+            the TensorDict ``[N]`` with every output key written.
+        """
+        if self.population is None:
+            raise TypeError("this TabularEvaluator has no population: evaluate policy tables with evaluate_tables().")
+        tensordict, theta = self._read_theta(tensordict)
+        home = theta.device
+        with torch.no_grad():
+            out = self.evaluate_tables(self.policy_tables(theta.cpu()))
+        for key in self.out_keys:
+            tensordict.set(key, out.get(key).to(home))
+        return tensordict
