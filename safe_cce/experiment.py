@@ -25,6 +25,9 @@ from typing import Any, Callable
 import torch
 
 import envs
+from envs.finite import FiniteCMDPEnv
+from envs.model import CMDPModel
+from envs.model_file import load_model_file, model_digest
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.checkpoint import load_checkpoint
 from safe_cce.data import BehaviourDataset, collect
@@ -54,8 +57,11 @@ class FiniteCCEConfig:
     """Settings of one Off-Pol-CCE run on a finite benchmark (all JSON-serialisable).
 
     Args:
-        benchmark: ``"threshold_mdp"``, ``"chain_walk"`` or ``"random_mdp"``.
+        benchmark: ``"threshold_mdp"``, ``"chain_walk"`` or ``"random_mdp"``; with ``model`` (or
+            a ``model=`` CMDPModel passed to :func:`run_finite_cce`), any name for the user's CMDP.
         env_kwargs: benchmark constructor arguments (gamma, alpha, seed, initial_state, ...).
+        model: path of a user's CMDP model file (``.pt`` / ``.npz``, see
+            :func:`envs.model_file.load_model_file`) to train on instead of a named benchmark.
         seed: seeds data collection and the CEM sampler.
         iterations: CE iterations M.
         samples: n_j, parameter samples per iteration (> 10).
@@ -88,6 +94,7 @@ class FiniteCCEConfig:
 
     benchmark: str = "threshold_mdp"
     env_kwargs: dict = field(default_factory=dict)
+    model: str | None = None
     seed: int = 0
     iterations: int = 50
     samples: int = 100
@@ -122,12 +129,38 @@ class FiniteCCEConfig:
         return dataclasses.asdict(self)
 
 
-def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progress: bool = False):
+def make_finite_env(config: FiniteCCEConfig, model: CMDPModel | None = None, **overrides) -> FiniteCMDPEnv:
+    """The env of ``config``: a named benchmark, or a user's CMDP (``model``, or ``config.model`` a file).
+
+    A user's model takes its thresholds from ``env_kwargs["alpha"]``, else from its file; its
+    ``env.config`` carries a content hash, so a dataset of another model is refused.
+    """
+    kwargs = {**config.env_kwargs, **overrides}
+    if model is None and config.model is None:
+        return envs.make(config.benchmark, **kwargs)
+    thresholds = None
+    if model is None:
+        model, thresholds = load_model_file(config.model)
+    if "alpha" in kwargs:
+        thresholds = kwargs.pop("alpha")
+    if thresholds is None:
+        raise ValueError("a user's CMDPModel needs thresholds: pass env_kwargs={'alpha': [...]} (one per cost).")
+    unknown = set(kwargs) - {"horizon", "batch_size", "seed"}
+    if unknown:
+        raise ValueError(f"a user's CMDP takes env_kwargs alpha, horizon, batch_size, seed; not {sorted(unknown)}.")
+    env = FiniteCMDPEnv(model, thresholds=thresholds, **kwargs)
+    env.config.update(name=config.benchmark, model_digest=model_digest(model))
+    return env
+
+
+def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progress: bool = False,
+                     model: CMDPModel | None = None):
     """Build env, dataset, population, evaluator and trainer for ``config``.
 
     The dataset is loaded from ``config.dataset`` or ``out/dataset`` when present, else
     collected (and saved to ``out/dataset`` when ``out`` is given); the ``"exact"`` evaluator
-    needs none (``dataset`` is then None).
+    needs none (``dataset`` is then None). ``model`` (a user's :class:`~envs.model.CMDPModel`)
+    replaces the named benchmark, see :func:`make_finite_env`.
 
     Returns:
         dict with ``env``, ``dataset``, ``population``, ``evaluator``, ``trainer``.
@@ -136,7 +169,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         raise ValueError(f"evaluator must be one of {EVALUATORS}, got {config.evaluator!r}.")
     if config.bootstrap < 0 or config.bootstrap == 1:
         raise ValueError(f"bootstrap must be 0 (off) or at least 2 replicates, got {config.bootstrap}.")
-    env = envs.make(config.benchmark, **config.env_kwargs)
+    env = make_finite_env(config, model)
     population = _population(config, env)
     if config.evaluator == "exact":
         evaluator = ExactEvaluator(env.model, population)
@@ -154,8 +187,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         raise FileNotFoundError(f"no dataset at {config.dataset}; collect one first (safe-cce collect).")
     else:
         horizon = config.data_horizon or config.data_steps
-        data_env = envs.make(config.benchmark, **{**config.env_kwargs, "batch_size": [config.data_envs],
-                                                  "horizon": horizon})
+        data_env = make_finite_env(config, model, batch_size=[config.data_envs], horizon=horizon)
         dataset = collect(data_env, make_behaviour(config.behaviour, env), config.data_steps, seed=config.seed, progress=progress)
         if data_path is not None:
             dataset.save(data_path)
@@ -239,6 +271,7 @@ def run_finite_cce(
     resume: bool = False,
     progress: bool = False,
     on_iteration: Callable[[dict], None] | None = None,
+    model: CMDPModel | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) Off-Pol-CCE on a finite benchmark and write its outputs into ``out``.
 
@@ -253,9 +286,23 @@ def run_finite_cce(
             ``iterations``, which may grow).
         progress: show tqdm bars.
         on_iteration: called with each iteration's metrics row.
+        model: a user's finite CMDP in place of the named benchmark (thresholds from
+            ``config.env_kwargs["alpha"]``); resume with the same model.
 
     Returns:
         the summary dict (also written to ``out/summary.json``).
+
+    Examples:
+        >>> import tempfile
+        >>> from envs import CMDPModel
+        >>> P = torch.tensor([[[0.9, 0.1], [0.1, 0.9]], [[0.9, 0.1], [0.1, 0.9]]])  # action a -> state a
+        >>> m = CMDPModel(P, torch.tensor([[0.0, 1.0], [0.0, 1.0]]), torch.tensor([[[0.0], [1.0]], [[0.0], [1.0]]]),
+        ...               torch.tensor([1.0, 0.0]), 0.9)
+        >>> cfg = FiniteCCEConfig(benchmark="my_cmdp", env_kwargs={"alpha": [4.0]}, iterations=5, samples=20,
+        ...                       data_envs=50, data_steps=20)
+        >>> s = run_finite_cce(cfg, tempfile.mkdtemp(), model=m)
+        >>> s["final_feasible"], round(s["lp_value"], 3)
+        (True, 4.0)
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -275,7 +322,7 @@ def run_finite_cce(
     elif ckpt_path.is_file() and not resume:
         raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose another --out.")
 
-    parts = build_finite_cce(config, out, progress=progress)
+    parts = build_finite_cce(config, out, progress=progress, model=model)
     env, population, trainer = parts["env"], parts["population"], parts["trainer"]
     model64 = env.model.to(dtype=torch.float64)
     K = env.num_constraints
@@ -370,7 +417,8 @@ def _empirical_lp(parts: dict, env, config: FiniteCCEConfig, model64, reference:
     return out
 
 
-def run_empirical_lp(config: FiniteCCEConfig, out: str | Path, *, resume: bool = False, progress: bool = False) -> dict:
+def run_empirical_lp(config: FiniteCCEConfig, out: str | Path, *, resume: bool = False, progress: bool = False,
+                     model: CMDPModel | None = None) -> dict:
     """The empirical-model LP baseline as a run of its own (same data as ``run_finite_cce(config)``).
 
     Collects (or loads) the dataset exactly as the CCE pipeline does, solves the LP on its
@@ -385,7 +433,7 @@ def run_empirical_lp(config: FiniteCCEConfig, out: str | Path, *, resume: bool =
         return json.loads((out / "summary.json").read_text())
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    parts = build_finite_cce(dataclasses.replace(config, evaluator="tabular"), out, progress=progress)
+    parts = build_finite_cce(dataclasses.replace(config, evaluator="tabular"), out, progress=progress, model=model)
     env = parts["env"]
     model64 = env.model.to(dtype=torch.float64)
     reference = optimum_reference(model64, env.thresholds)
