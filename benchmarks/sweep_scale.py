@@ -98,7 +98,7 @@ def main(argv=None) -> dict:
     j = sub.add_parser("project", help="per-trial times at recipe settings and a big sweep's wall time")
     j.add_argument("--benchmarks", nargs="+", default=["threshold_mdp", "random_mdp", "chain_walk"],
                    help="(default: %(default)s)")
-    j.add_argument("--methods", nargs="+", default=["cce-etd-lstd", "cce-ptd-lstd", "cac", "empirical-lp"],
+    j.add_argument("--methods", nargs="+", default=["cce-tabular", "cce-etd-lstd", "cac", "empirical-lp"],
                    help="(default: %(default)s)")
     j.add_argument("--iterations", type=int, default=3, help="iterations timed per trial (default: %(default)s)")
     j.add_argument("--seeds", type=int, default=5, help="seeds per benchmark x method (default: %(default)s)")

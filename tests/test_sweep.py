@@ -44,10 +44,10 @@ def _numbers(path: Path) -> list[dict]:
 # ----------------------------------------------------------------------------- the grid
 def test_methods_follow_the_evaluators(monkeypatch):
     assert method_names() == (*(f"cce-{e}" for e in experiment.EVALUATORS), "cac", "empirical-lp")
-    monkeypatch.setattr(experiment, "EVALUATORS", (*experiment.EVALUATORS, "tabular"))
-    assert "cce-tabular" in method_names()
-    config = M.build_config("cce-tabular", "random_mdp", seed=3, threshold=[1.5])
-    assert (config.evaluator, config.seed, config.env_kwargs["alpha"]) == ("tabular", 3, [1.5])
+    monkeypatch.setattr(experiment, "EVALUATORS", (*experiment.EVALUATORS, "brand-new"))
+    assert "cce-brand-new" in method_names()
+    config = M.build_config("cce-brand-new", "random_mdp", seed=3, threshold=[1.5])
+    assert (config.evaluator, config.seed, config.env_kwargs["alpha"]) == ("brand-new", 3, [1.5])
 
 
 def test_expand_counts_axes_and_collapses_fields_a_method_lacks():
@@ -84,33 +84,35 @@ def test_bad_specs_get_one_line_errors(spec, words):
         expand(SweepSpec(**spec))
 
 
-def test_empirical_lp_maps_to_run_empirical_lp_or_says_it_is_missing(monkeypatch):
-    if hasattr(experiment, "run_empirical_lp"):
-        sentinel = lambda config, out, **kw: {"called": (config.seed, str(out), kw)}  # noqa: E731
-        monkeypatch.setattr(experiment, "run_empirical_lp", sentinel)
-        assert M.runner("empirical-lp")(M.build_config("empirical-lp", "random_mdp", seed=4), "x") == {
-            "called": (4, "x", {"resume": True, "progress": False})}
-    monkeypatch.delattr(experiment, "run_empirical_lp", raising=False)
+def test_empirical_lp_runs_run_empirical_lp_and_says_so_when_missing(tmp_path, monkeypatch):
+    spec = SweepSpec(["random_mdp"], ["empirical-lp", "cce-tabular"], seeds=[3], thresholds=[0.5], config=TINY)
+    records = run_sweep(spec, tmp_path / "sweep")["records"]
+    assert [r["status"] for r in records] == ["done", "done"]
+    direct = experiment.run_empirical_lp(experiment.FiniteCCEConfig(**expand(spec)[0].config), tmp_path / "direct")
+    assert (records[0]["value"], records[0]["ratio"]) == (direct["final_exact_value"], direct["fraction_of_lp_optimum"])
+    assert direct["seed"] == 3 and direct["config"]["data_steps"] == TINY["data_steps"]
+    monkeypatch.delattr(experiment, "run_empirical_lp")
     with pytest.raises(M.MethodUnavailable, match="not available in this version"):
         expand(SweepSpec(["random_mdp"], ["empirical-lp"]))
 
 
 # ----------------------------------------------------------------------------- scores and results
-def test_worst_value_and_ratio_against_every_deterministic_policy():
-    """V_worst is the largest cost-to-go over all A^S deterministic policies (brute force)."""
-    env = envs.make("random_mdp", num_states=4, num_actions=2, alpha=[0.0])
+def test_ratio_of_a_summary_without_one_against_every_deterministic_policy(tmp_path):
+    """CAC's summary has no V/V*: the sweep scores its final_policy.pt. At a threshold that never
+    binds, V* and V_worst are the smallest and largest cost-to-go of the A^S deterministic policies."""
+    env = envs.make("random_mdp", num_states=4, num_actions=2, alpha=[100.0])
     model = env.model.to(dtype=torch.float64)
     assert not model.maximize
-    values = [float(evaluate_policy(model, torch.eye(2, dtype=torch.float64)[list(a)])["value"])
-              for a in itertools.product(range(2), repeat=4)]
-    worst, best = max(values), min(values)
-    summary = {"final_exact_value": best, "lp_value": best - 1.0, "final_exact_constraint": [0.0],
-               "final_feasible": True, "wall_seconds": 1.0, "thresholds": [0.0], "maximize": False, "env": env.config}
-    s = score(summary)
-    assert s["worst_value"] == pytest.approx(worst, abs=1e-8)
-    assert s["ratio"] == pytest.approx((worst - best) / (worst - best + 1.0))
-    s = score({**summary, "maximize": True, "final_exact_value": 3.0, "lp_value": 4.0})
-    assert s["ratio"] == 0.75 and math.isnan(s["worst_value"])
+    tables = [torch.eye(2, dtype=torch.float64)[list(a)] for a in itertools.product(range(2), repeat=4)]
+    values = [float(evaluate_policy(model, t)["value"]) for t in tables]
+    for i in (int(np.argmin(values)), int(np.argmax(values)), 5):
+        torch.save({"probs": tables[i].float()}, tmp_path / "final_policy.pt")
+        summary = {"final_exact_value": values[i], "final_exact_constraint": [0.0], "final_feasible": True,
+                   "wall_seconds": 1.0, "thresholds": [100.0], "maximize": False, "env": env.config}
+        s = score(summary, tmp_path)
+        assert s["worst_value"] == pytest.approx(max(values), abs=1e-8)
+        assert s["lp_value"] == pytest.approx(min(values), abs=1e-6)
+        assert s["ratio"] == pytest.approx((max(values) - values[i]) / (max(values) - min(values)), abs=1e-6)
 
 
 def test_local_sweep_equals_direct_runs_and_aggregates_over_seeds(tmp_path):

@@ -36,35 +36,33 @@ ENGINES = ("local", "ray")
 SUMMARY, TRIAL, RECORD, ERROR = "summary.json", "trial.json", "record.json", "error.txt"
 
 
-def _worst_value(summary: dict) -> float:
-    """V_worst: the unconstrained maximum of a minimised objective (NaN for a maximised one)."""
-    if summary.get("maximize", True):
-        return math.nan
+def _report(summary: dict, folder: Path) -> dict:
+    """V/V* and V_worst of a summary that lacks them (CAC's), from its final_policy.pt."""
     import torch
 
     import envs
-    from safe_cce.solvers import value_iteration
+    from safe_cce.experiment import optimum_reference, policy_report
 
     model = envs.make(summary["env"]).model.to(dtype=torch.float64)
-    return float(value_iteration(model, maximize=True).value)
+    probs = torch.load(folder / "final_policy.pt", map_location="cpu", weights_only=False)["probs"].double()
+    return policy_report(model, probs, summary["thresholds"], optimum_reference(model, summary["thresholds"]))
 
 
-def score(summary: dict) -> dict:
-    """The numbers the results use, from a pipeline's summary.
+def score(summary: dict, folder: str | Path) -> dict:
+    """The numbers the results use, from the summary of the pipeline run in ``folder``.
 
-    V/V* is ``V / V*`` when V is maximised and ``(V_worst - V) / (V_worst - V*)`` when it is
-    minimised (V_worst: the largest cost-to-go of any policy), so 1 is the optimum either way.
+    ``ratio`` is the pipelines' ``fraction_of_lp_optimum``: ``V / V*`` when V is maximised and
+    ``(V_worst - V) / (V_worst - V*)`` when it is minimised (V_worst: the largest cost-to-go of
+    any policy), so 1 is the optimum either way.
     """
-    v, v_star = float(summary["final_exact_value"]), summary.get("lp_value")
-    v_star = math.nan if v_star is None else float(v_star)
-    worst = _worst_value(summary)
-    if summary.get("maximize", True):
-        ratio = v / v_star if v_star and math.isfinite(v_star) else math.nan
-    else:
-        ratio = (worst - v) / (worst - v_star) if math.isfinite(v_star) and worst != v_star else math.nan
-    return {"value": v, "constraint": list(summary["final_exact_constraint"]), "feasible": bool(summary["final_feasible"]),
-            "lp_value": v_star, "worst_value": worst, "ratio": ratio, "wall_seconds": float(summary["wall_seconds"]),
-            "alpha": list(summary["thresholds"]), "maximize": bool(summary.get("maximize", True))}
+    if "fraction_of_lp_optimum" not in summary or "worst_value" not in summary:
+        summary = {**summary, **_report(summary, Path(folder))}
+    nan = lambda x: math.nan if x is None else float(x)  # noqa: E731
+    return {"value": float(summary["final_exact_value"]), "constraint": list(summary["final_exact_constraint"]),
+            "feasible": bool(summary["final_feasible"]), "lp_value": nan(summary.get("lp_value")),
+            "worst_value": nan(summary["worst_value"]), "ratio": nan(summary["fraction_of_lp_optimum"]),
+            "wall_seconds": float(summary["wall_seconds"]), "alpha": list(summary["thresholds"]),
+            "maximize": bool(summary.get("maximize", True))}
 
 
 def _read(path: Path) -> dict | None:
@@ -104,8 +102,11 @@ def run_trial(trial: Trial, root: str | Path) -> dict:
     summary = _read(folder / SUMMARY)
     if summary is not None:
         old = _read(folder / RECORD) or {}
-        record.update({k: old[k] for k in ("started", "finished", "seconds", "resumed_from", "host", "pid") if k in old},
-                      status="skipped", **score(summary))
+        record.update({k: old[k] for k in ("started", "finished", "seconds", "resumed_from", "host", "pid") if k in old})
+        try:
+            record.update(status="skipped", **score(summary, folder))
+        except Exception as err:  # noqa: BLE001 - a summary.json of another shape
+            record["error"] = f"cannot score the finished trial's summary.json: {_one_line(err)}"
         return record
     folder.mkdir(parents=True, exist_ok=True)
     _write(folder / TRIAL, {"method": trial.method, "labels": trial.labels(), "config": trial.config})
@@ -127,7 +128,7 @@ def run_trial(trial: Trial, root: str | Path) -> dict:
     try:
         config = M.config_class(trial.method)(**trial.config)
         summary = M.runner(trial.method)(config, folder)
-        record.update(status="done", **score(summary))
+        record.update(status="done", **score(summary, folder))
     except Exception as err:  # noqa: BLE001 - recorded, so the other trials go on
         record["error"] = _one_line(err)
         (folder / ERROR).write_text(traceback.format_exc())
