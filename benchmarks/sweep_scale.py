@@ -11,7 +11,8 @@ each wall time, the medians and their ratio, then the results table.
 ``--iterations`` iterations, splits its time into set-up (data, LP, model) and seconds per
 iteration, and projects the full trial (the recipe's iteration count). A sweep of ``--seeds`` x
 ``--thresholds`` copies of every benchmark x method is then scheduled in trial order on each
-``--cpus`` count, one trial per CPU (as Ray's ``num_cpus=1`` tasks), and its wall time printed.
+``--cpus`` count, one trial per CPU (as Ray's ``num_cpus=1`` tasks), in trial order and longest
+first, and its wall time printed.
 Trial times come from this machine at one torch thread; another CPU scales them.
 """
 from __future__ import annotations
@@ -72,20 +73,27 @@ def project(args) -> dict:
             if rec["status"] != "done":
                 print(f"{benchmark} {method}: {rec['error']}")
                 continue
-            per_iter = rec["wall_seconds"] / args.iterations
-            setup = rec["seconds"] - rec["wall_seconds"]
+            summary = json.loads((root / f"{benchmark}-{method}" / "trials" / rec["key"] / "summary.json").read_text())
+            if "iterations" not in summary:  # no training loop (empirical-lp): the trial is its time
+                full, per_iter, setup = 0, 0.0, rec["seconds"]
+            else:
+                per_iter = rec["wall_seconds"] / args.iterations
+                setup = rec["seconds"] - rec["wall_seconds"]
             per_trial[f"{benchmark} {method}"] = {"setup_s": round(setup, 2), "per_iteration_s": round(per_iter, 3),
                                                   "iterations": full, "trial_s": round(setup + per_iter * full, 1)}
             print(f"{benchmark:14s} {method:14s} set-up {setup:7.2f} s + {full:4d} x {per_iter:7.3f} s "
                   f"= {setup + per_iter * full:8.1f} s", flush=True)
     durations = [v["trial_s"] for v in per_trial.values() for _ in range(args.seeds * args.thresholds)]
     total = sum(durations)
+    longest_first = sorted(durations, reverse=True)
     out = {"per_trial": per_trial, "trials": len(durations), "cpu_seconds": round(total),
-           "wall_s": {c: round(_makespan(durations, c)) for c in args.cpus}}
+           "wall_s": {c: round(_makespan(durations, c)) for c in args.cpus},
+           "wall_s_longest_first": {c: round(_makespan(longest_first, c)) for c in args.cpus}}
     print(json.dumps(out, indent=1))
     for c in args.cpus:
-        print(f"{len(durations)} trials on {c} CPUs: {out['wall_s'][c] / 3600:.2f} h "
-              f"(the work alone: {total / c / 3600:.2f} h)")
+        print(f"{len(durations)} trials on {c} CPUs: {out['wall_s'][c] / 3600:.2f} h in trial order, "
+              f"{out['wall_s_longest_first'][c] / 3600:.2f} h longest first (the work alone: {total / c / 3600:.2f} h, "
+              f"the longest trial {max(durations) / 3600:.2f} h)")
     return out
 
 
