@@ -94,8 +94,10 @@ def run_trial(trial: Trial, root: str | Path) -> dict:
     folder = Path(root) / trial.key
     record = {"key": trial.key, **trial.labels(), "status": "failed", "error": "", "resumed_from": 0}
     saved = _read(folder / TRIAL)
-    if saved is not None and saved.get("config") != trial.config:
-        diff = sorted(k for k in trial.config if saved.get("config", {}).get(k) != trial.config[k])
+    # settings added to the config class since the folder was written take their defaults
+    saved = None if saved is None else {**M.config_class(trial.method)().to_dict(), **saved.get("config", {})}
+    if saved is not None and saved != trial.config:
+        diff = sorted(k for k in trial.config if saved.get(k) != trial.config[k])
         record["error"] = (f"{folder} holds a trial with other settings ({diff}); use another --out or delete "
                            "the folder.")
         return record
@@ -140,10 +142,6 @@ def run_trial(trial: Trial, root: str | Path) -> dict:
     return record
 
 
-def _ray_trial(trial: Trial, root: str) -> dict:
-    return run_trial(trial, root)
-
-
 def _run_local(trials: Sequence[Trial], root: Path, on_trial: Callable | None) -> list[dict]:
     records = []
     for trial in trials:
@@ -170,7 +168,7 @@ def _run_ray(trials: Sequence[Trial], root: Path, on_trial: Callable | None, *, 
             ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
                      logging_level=logging.WARNING, runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
     try:
-        task = ray.remote(num_cpus=1)(_ray_trial)
+        task = ray.remote(num_cpus=1)(run_trial)
         refs = {task.remote(t, str(root)): i for i, t in enumerate(trials)}
         records: list[dict | None] = [None] * len(trials)
         pending = list(refs)
@@ -181,7 +179,7 @@ def _run_ray(trials: Sequence[Trial], root: Path, on_trial: Callable | None, *, 
                 records[i] = ray.get(done[0])
             except Exception as err:  # noqa: BLE001 - a worker that died (OOM, node lost)
                 records[i] = {"key": trials[i].key, **trials[i].labels(), "status": "failed",
-                              "error": _one_line(err).split("\n")[0], "resumed_from": 0}
+                              "error": _one_line(err)[:300], "resumed_from": 0}
             if on_trial is not None:
                 on_trial(records[i])
         return records  # type: ignore[return-value]
