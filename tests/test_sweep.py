@@ -234,3 +234,13 @@ def test_help_in_a_subprocess():
     res = subprocess.run([sys.executable, "-m", "safe_cce.sweep", "--help"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "--engine {local,ray}" in res.stdout and "cce-etd-lstd" in res.stdout and "(default: local)" in res.stdout
+
+
+def test_the_paper_grid_uses_each_recipes_threshold():
+    from safe_cce.sweep.paper import paper_spec
+
+    trials = expand(paper_spec([0, 1], quick=True))
+    assert len(trials) == 3 * 4 * 2
+    alphas = {t.benchmark: t.config["env_kwargs"]["alpha"] for t in trials}
+    assert alphas == {"chain_walk": [8.0], "threshold_mdp": [0.0], "random_mdp": [0.0]}  # recipes/<benchmark>.py
+    assert {t.config["iterations"] for t in trials} == {2}
