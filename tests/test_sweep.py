@@ -4,10 +4,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
-import math
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -230,10 +227,12 @@ def test_command_line_flags_spec_file_and_errors(tmp_path, capsys):
     assert "no sweep spec at" in capsys.readouterr().err
 
 
-def test_help_in_a_subprocess():
-    res = subprocess.run([sys.executable, "-m", "safe_cce.sweep", "--help"], capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
-    assert "--engine {local,ray}" in res.stdout and "cce-etd-lstd" in res.stdout and "(default: local)" in res.stdout
+def test_help_lists_the_methods_and_defaults(capsys):
+    assert sweep_main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: python -m safe_cce.sweep") and "--engine {local,ray}" in out
+    assert "(default: local)" in out and all(m in out for m in method_names() if m.startswith("cce-"))
+    assert cli_main(["sweep", "--help"]) == 0 and capsys.readouterr().out.startswith("usage: safe-cce sweep")
 
 
 def test_the_paper_grid_uses_each_recipes_threshold():
