@@ -810,6 +810,8 @@ def cmd_reproduce(args) -> dict:
             _write_report(out, results, quick=args.quick, seconds=time.perf_counter() - start_all)  # so far
     finally:
         report = _write_report(out, results, quick=args.quick, seconds=time.perf_counter() - start_all)
+    if args.seeds:
+        importlib.import_module("safe_cce.sweep.cli").reproduce_seeds(args, out, report)
     print(f"[reproduce] report: {report}")
     brief = {r["recipe"].name: {"status": r["status"], "detail": r["detail"], "seconds": r["seconds"],
                                 "measured": r["measured"]} for r in results}
@@ -993,6 +995,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke test, minutes -> seconds)")
     p.add_argument("--only", nargs="+", default=None, metavar="RECIPE",
                    help="run only these recipes: " + ", ".join(r.name for r in RECIPES))
+    from safe_cce.sweep.cli import add_reproduce_arguments  # --seeds: the figures over seeds, a sweep
+    add_reproduce_arguments(p)
 
     from safe_cce.sweep.cli import add_subparser as add_sweep  # torch-free; runs through safe_cce.sweep.cli.run_args
     add_sweep(sub)

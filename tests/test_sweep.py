@@ -243,3 +243,16 @@ def test_the_paper_grid_uses_each_recipes_threshold():
     alphas = {t.benchmark: t.config["env_kwargs"]["alpha"] for t in trials}
     assert alphas == {"chain_walk": [8.0], "threshold_mdp": [0.0], "random_mdp": [0.0]}  # recipes/<benchmark>.py
     assert {t.config["iterations"] for t in trials} == {2}
+
+
+def test_reproduce_seeds_adds_the_table_over_seeds(tmp_path, monkeypatch, capsys):
+    from safe_cce.sweep import paper
+
+    monkeypatch.setattr(paper, "FINITE", ("random_mdp",))  # one small benchmark keeps it quick
+    monkeypatch.setitem(paper.QUICK, "env.num_states", 10)
+    out = tmp_path / "paper"
+    assert cli_main(["reproduce", "--out", str(out), "--quick", "--only", "solve_benchmarks", "--seeds", "0", "1"]) == 0
+    rows = _csv(out / "seeds" / "results.csv")
+    assert {(r["benchmark"], r["seeds"]) for r in rows} == {("random_mdp", "2")} and len(rows) == 4
+    report = (out / "report.md").read_text()
+    assert "## Over seeds 0, 1 (`seeds/`, 8 trials" in report and "| random_mdp | cac | 0 | 2 |" in report

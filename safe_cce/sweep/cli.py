@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-__all__ = ["add_arguments", "add_subparser", "build_parser", "spec_from_args", "run_args", "run", "main"]
+__all__ = ["add_arguments", "add_subparser", "add_reproduce_arguments", "reproduce_seeds", "build_parser", "spec_from_args", "run_args", "run", "main"]
 
 DESCRIPTION = """\
 Run a grid benchmark x method x threshold x config fields x seed, one pipeline run per folder
@@ -162,6 +162,33 @@ def run_args(args) -> dict:
     print(f"[sweep] {counts['done']} run, {counts['skipped']} already finished, {counts['failed']} failed, in "
           f"{result['seconds']:.1f} s; results in {args.out}: results.md, results.csv, trials.csv, "
           + ", ".join(p.name for p in result["files"]["figures"]))
+    return result
+
+
+def add_reproduce_arguments(p: argparse.ArgumentParser) -> None:
+    """``safe-cce reproduce``'s --seeds, --engine, --num-cpus and --address (torch-free)."""
+    p.add_argument("--seeds", nargs="+", type=int, default=None, metavar="S",
+                   help="also run the finite figures' methods over these seeds (a sweep into OUT/seeds/) and add "
+                        "their mean +- std table to report.md, e.g. --seeds 0 1 2 3 4")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="the seeds sweep's engine (default: %(default)s)")
+    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance (default: all)")
+    p.add_argument("--address", default=None, help="join a running Ray cluster (e.g. auto)")
+
+
+def reproduce_seeds(args, out: Path, report: Path) -> dict:
+    """Run the figures over ``args.seeds`` into ``out/seeds`` and append its table to ``report``."""
+    from safe_cce.sweep.paper import paper_spec, run_paper_seeds
+    from safe_cce.sweep.spec import expand
+
+    total = len(expand(paper_spec(args.seeds, quick=args.quick)))
+    print(f"[reproduce] seeds {args.seeds}: {total} trials -> {out / 'seeds'} (engine {args.engine})", flush=True)
+    result = run_paper_seeds(out / "seeds", args.seeds, quick=args.quick, engine=args.engine, num_cpus=args.num_cpus,
+                             address=args.address)
+    table = result["markdown"].split("\n", 1)[1]  # without its title
+    report.write_text(report.read_text() + f"\n## Over seeds {', '.join(map(str, args.seeds))} (`seeds/`, "
+                      f"{len(result['records'])} trials in {result['seconds']:.0f} s, engine {args.engine})\n" + table)
+    print(f"[reproduce] seeds: {result['seconds']:.1f} s; table in {report} and {out / 'seeds' / 'results.md'}")
     return result
 
 
