@@ -174,14 +174,13 @@ def expand(spec: SweepSpec) -> list[Trial]:
                     extra = tuple((k, v) for (k, _), v in zip(axes, combo))
                     over = {**spec.config, **spec.method_config.get(method, {}), **dict(extra)}
                     cfg_over, env_over = _split(over)
-                    parts = [benchmark, method, "alpha=" + ("default" if threshold is None else _fmt(threshold))]
-                    parts += [f"{k}={_fmt(v)}" for k, v in extra]
                     for seed in spec.seeds:
-                        key = "/".join(parts + [f"seed={seed}"])
-                        if key in seen:
-                            continue
-                        seen.add(key)
                         config = M.build_config(method, benchmark, seed=seed, threshold=threshold,
-                                                overrides=cfg_over, env_kwargs=env_over)
-                        trials.append(Trial(key, benchmark, method, seed, threshold, extra, config.to_dict()))
+                                                overrides=cfg_over, env_kwargs=env_over).to_dict()
+                        alpha = threshold if threshold is not None else config["env_kwargs"].get("alpha")
+                        parts = [benchmark, method, "alpha=" + ("default" if alpha is None else _fmt(alpha))]
+                        key = "/".join(parts + [f"{k}={_fmt(v)}" for k, v in extra] + [f"seed={seed}"])
+                        if key not in seen:
+                            seen.add(key)
+                            trials.append(Trial(key, benchmark, method, seed, threshold, extra, config))
     return trials
