@@ -41,6 +41,9 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
                    help="how infeasible samples fill the elite set (default: %(default)s, the paper's)")
     p.add_argument("--margin", type=float, default=d.get("margin", 0.0),
                    help="learn against alpha - margin, a safety margin for estimation error (default: %(default)s)")
+    p.add_argument("--confidence", type=float, default=d.get("confidence"),
+                   help="select against the upper bound G + z std at this one-sided level in [0.5, 1) (the tabular "
+                        "evaluator's delta-method std); 0: off, test the estimate itself (default: %(default)s)")
     p.add_argument("--bootstrap", type=int, default=d["bootstrap"],
                    help="trajectory-bootstrap replicates of the final estimate's std, to compare with --margin "
                         "(default: %(default)s; 0: off)")
@@ -63,6 +66,7 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
         covariance=args.covariance, smoothing=args.smoothing, std_smoothing=args.std_smoothing,
         weighting=args.weighting, infeasible_rank=args.infeasible_rank,
         margin=args.margin, device=args.device, bootstrap=args.bootstrap,
+        confidence=args.confidence or None,
     )
     fields.update(overrides)
     return FiniteCCEConfig(**fields)
@@ -86,10 +90,21 @@ def report(name: str, summary: dict, out: Path) -> None:
         f"feasible: {summary['final_feasible']}); LP optimum V* = {fmt(summary['lp_value'])}, "
         f"gap {fmt(summary['optimality_gap'])}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
+    print(f"[{name}] {fmt_fraction(summary)} of the LP optimum (V/V*; (V_worst - V)/(V_worst - V*) when minimised)")
     line = describe_final_estimate(summary)
     if line:
         print(f"[{name}] {line}")
+    lp = summary.get("empirical_lp") or {}
+    if "final_exact_value" in lp:
+        print(f"[{name}] empirical-model LP on the same data (confidence {lp['confidence']}): exact V = "
+              f"{fmt(lp['final_exact_value'])}, G = {[round(g, 4) for g in lp['final_exact_constraint']]}, "
+              f"feasible: {lp['final_feasible']}, {fmt_fraction(lp)} of the optimum")
     print(f"[{name}] outputs in {out}")
+
+
+def fmt_fraction(summary: dict) -> str:
+    f = summary.get("fraction_of_lp_optimum")
+    return "nan" if f is None or (isinstance(f, float) and math.isnan(f)) else f"{100 * f:.1f}%"
 
 
 def read_rows(out: Path) -> list[dict]:
@@ -101,3 +116,19 @@ def read_rows(out: Path) -> list[dict]:
 
 def write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2))
+
+
+def curves_panels(runs: dict, alpha: float, lp_value: float, exact_only: bool = False) -> list[dict]:
+    """Fig. 3/4/6/7 panels: V and G of the mean policy per run (exact, and estimated unless exact_only)."""
+    value, constraint = {}, {}
+    for name, rows in runs.items():
+        x = [r["iteration"] for r in rows]
+        value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
+        constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
+        if not exact_only:
+            value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
+            constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
+    return [
+        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
+        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
+    ]

@@ -2,34 +2,34 @@
 
     python -m recipes.chain_walk --out runs/chain_walk
 
-Constrained CEM with ETD from one uniform-behaviour dataset; writes metrics.csv,
+Constrained CEM with the tabular evaluator from one uniform-behaviour dataset; writes metrics.csv,
 summary.json, final_policy.pt and fig3_value_constraint.png (exact and estimated V and G of
 the mean policy over CE iterations, with the threshold alpha = 8 and the LP optimum).
 A smaller chain of the same family (the reduced test setting) is one flag set away:
 
     python -m recipes.chain_walk --num-states 60 --goal-state 39 --penalty-state 19 --cost-width 8 \\
-        --samples 100 --iterations 50 --data-envs 4000 --data-steps 10 --margin 0.15 --out runs/chain_walk_60
+        --samples 100 --iterations 50 --out runs/chain_walk_60
 """
 from __future__ import annotations
 
 import sys
 
-from recipes._common import config_from_args, finite_parser, read_rows, report, run
-from recipes.threshold_mdp import curves_panels
+from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run
 from safe_cce.plotting import plot_curves
 
 # The uniform-policy start has no feasible sample (G ~ 10.5 > 8): the paper's objective ranking of
 # infeasible samples then ignores the constraint, so we rank them by least violation (Wen & Topcu).
 # The optimal policy is unstructured (it dodges costly cells one by one), so the search runs over
 # all 900 tabular logits: rank-weighted elites with no mean smoothing and a slowly shrinking std
-# (std_smoothing 0.2) move it fastest (with exact evaluation in place of ETD, 150 iterations of
-# 200 samples reach 95.1% of the LP optimum; uniform weights with mean smoothing 0.7, 93.2%).
-# Behaviour data: 4000 uniform-policy paths of 10 steps from the uniform start. Short paths cover
-# every cell (20 walks of 2000 steps left 9% unseen) and cap ETD's follow-on trace, whose variance
-# is unbounded here (gamma * max ratio = 1.9 > sqrt(2)): on the 60-cell chain, 10-step paths gave
-# 87-98% of the optimum over seeds 0-4 where 50-step paths of the same total gave 71-97%.
-DEFAULTS = dict(iterations=150, samples=200, elite_fraction=0.1, alpha=[8.0], data_envs=4000, data_steps=10,
-                margin=0.3, infeasible_rank="violation", weighting="rank", smoothing=1.0, std_smoothing=0.2)
+# (std_smoothing 0.2) move it fastest.
+# Estimation: the tabular evaluator (certainty equivalence on the data's counts) on 10^6 uniform
+# transitions in 10-step paths from the uniform start; a call costs the same at any T (one sparse
+# batched solve), and CEM tests feasibility on G + 1.645 std (95% one-sided, the delta-method std,
+# ~0.015 near the optimum), so no hand-set margin. With ETD-LSTD on 40,000 transitions the same
+# search reached 84% (G estimated to +-0.12, a margin of 0.3 needed).
+DEFAULTS = dict(iterations=150, samples=400, elite_fraction=0.1, alpha=[8.0], data_envs=100_000, data_steps=10,
+                evaluator="tabular", confidence=0.95, margin=0.0, infeasible_rank="violation", weighting="rank",
+                smoothing=1.0, std_smoothing=0.2)
 
 
 def parser():

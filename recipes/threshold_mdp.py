@@ -2,13 +2,14 @@
 
     python -m recipes.threshold_mdp --out runs/threshold_mdp
 
-Runs constrained CEM with the chosen evaluator (ETD by default) from one uniform-behaviour
-dataset, then:
+Runs constrained CEM with the tabular evaluator (certainty equivalence, feasibility tested on
+its 95% upper confidence bound) from one uniform-behaviour dataset, then the same CCE with the
+paper's closed-form ETD and PTD on the same data (no standard error: a fixed --td-margin), and:
   fig4_value_constraint.png   V and G of the mean policy over CE iterations (exact and
-                              estimated), with the threshold alpha and the LP optimum;
+                              estimated) for the tabular and the ETD run, with alpha and the LP optimum;
   fig5_state_visits.png       state-visit proportions over 4000 steps of the learned policy
                               and of Q-learning trained on as many samples as CCE used;
-  fig7_etd_vs_ptd.png         the same CCE run with the other evaluator (PTD vs ETD).
+  fig7_etd_vs_ptd.png         exact V and G of the ETD and PTD runs (the paper's Fig. 7).
 Each run's metrics.csv, summary.json and final_policy.pt are in its subfolder; the
 recipe's summary.json gathers them.
 """
@@ -19,37 +20,29 @@ import sys
 import torch
 
 import envs
-from recipes._common import config_from_args, finite_parser, read_rows, report, run, write_json
+from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
 from safe_cce.evaluation import table_actor, visit_proportions
 from safe_cce.exact import evaluate_policy
 from safe_cce.plotting import plot_curves, plot_visits
 from safe_cce.qlearning import q_learning
 
 # 200 uniform-behaviour paths of 100 steps from state 0 (20,000 transitions): short paths keep the
-# variance of ETD's follow-on trace down; the margin absorbs the remaining estimation error of G.
-DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=1.0,
-                data_envs=200, data_steps=100)
-
-
-def curves_panels(runs: dict, alpha: float, lp_value: float, exact_only: bool = False) -> list[dict]:
-    value, constraint = {}, {}
-    for name, rows in runs.items():
-        x = [r["iteration"] for r in rows]
-        value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
-        constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
-        if not exact_only:
-            value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
-            constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
-    return [
-        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
-        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
-    ]
+# variance of ETD's follow-on trace down. The tabular run: rank-weighted elites moving the mean all the
+# way (smoothing 1) and a slowly shrinking std (seeds 0/1: 99.3%/99.9% of the LP optimum vs 95.7%/98.8%
+# with uniform weights and smoothing 0.7); its bound needs no margin. ETD/PTD have no standard error:
+# their runs keep the settings of the paper-era recipe, with the fixed margin that absorbed their error.
+DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.0,
+                confidence=0.95, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
+TD_MARGIN = 1.0
+TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = finite_parser(__doc__, out="runs/threshold_mdp", defaults=DEFAULTS)
     parser.add_argument("--visit-steps", type=int, default=4000, help="steps of the Fig. 5 visit count (default: %(default)s)")
-    parser.add_argument("--no-compare", action="store_true", help="skip the second-evaluator run of Fig. 7")
+    parser.add_argument("--no-compare", action="store_true", help="skip the ETD and PTD runs (Figs. 4 and 7)")
+    parser.add_argument("--td-margin", type=float, default=TD_MARGIN,
+                        help="safety margin of the ETD/PTD runs, which have no standard error (default: %(default)s)")
     args = parser.parse_args(argv)
     out = args.out
     main_cfg = config_from_args(args, "threshold_mdp", {})
@@ -57,8 +50,20 @@ def main(argv: list[str] | None = None) -> dict:
     report(main_cfg.evaluator, summary, out / main_cfg.evaluator)
     runs = {f"{main_cfg.evaluator.upper()}-OffPol-CCE": read_rows(out / main_cfg.evaluator)}
     alpha, lp_value = summary["thresholds"][0], summary["lp_value"]
-    plot_curves(out / "fig4_value_constraint.png", curves_panels(runs, alpha, lp_value),
-                title=f"Threshold MDP: Off-Pol-CCE with {main_cfg.evaluator.upper()}")
+    compare = {}
+    if not args.no_compare:
+        for other in ("etd-lstd", "ptd-lstd"):
+            if other == main_cfg.evaluator:
+                continue
+            cfg = config_from_args(args, "threshold_mdp", {}, evaluator=other, margin=args.td_margin, **TD_SETTINGS,
+                                   dataset=str(out / main_cfg.evaluator / "dataset"))
+            compare[other] = run(cfg, out / other, args)
+            report(other, compare[other], out / other)
+    fig4 = dict(runs)
+    if "etd-lstd" in compare:
+        fig4["ETD-LSTD-OffPol-CCE"] = read_rows(out / "etd-lstd")
+    plot_curves(out / "fig4_value_constraint.png", curves_panels(fig4, alpha, lp_value),
+                title="Threshold MDP: Off-Pol-CCE (tabular and ETD estimators)")
 
     # Fig. 5: visits of the learned policy vs Q-learning with as many samples as CCE's dataset
     env = envs.make("threshold_mdp", **main_cfg.env_kwargs, batch_size=[1], horizon=args.visit_steps)
@@ -77,15 +82,11 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"main": summary, "q_learning": {"samples": samples, "exact_value": float(ql_exact["value"]),
                                               "exact_constraint": ql_exact["constraint"].tolist()},
               "visit_share_by_block": blocks}
-    if not args.no_compare:
-        other = "ptd-lstd" if main_cfg.evaluator.startswith("etd") else "etd-lstd"
-        cmp_cfg = config_from_args(args, "threshold_mdp", {}, evaluator=other, dataset=str(out / main_cfg.evaluator / "dataset"))
-        cmp_summary = run(cmp_cfg, out / other, args)
-        report(other, cmp_summary, out / other)
-        runs[f"{other.upper()}-OffPol-CCE"] = read_rows(out / other)
-        plot_curves(out / "fig7_etd_vs_ptd.png", curves_panels(runs, alpha, lp_value, exact_only=True),
+    if compare:
+        fig7 = {f"{m.upper()}-OffPol-CCE": read_rows(out / m) for m in ("etd-lstd", "ptd-lstd") if (out / m).is_dir()}
+        plot_curves(out / "fig7_etd_vs_ptd.png", curves_panels(fig7, alpha, lp_value, exact_only=True),
                     title="Threshold MDP: ETD vs PTD inside Off-Pol-CCE (exact V and G of the mean policy)")
-        result["compare"] = cmp_summary
+        result["compare"] = compare
     write_json(out / "summary.json", result)
     print(f"figures and summary in {out}")
     return result

@@ -169,6 +169,12 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         raise ValueError(f"evaluator must be one of {EVALUATORS}, got {config.evaluator!r}.")
     if config.bootstrap < 0 or config.bootstrap == 1:
         raise ValueError(f"bootstrap must be 0 (off) or at least 2 replicates, got {config.bootstrap}.")
+    if config.confidence is not None:
+        if not 0.5 <= config.confidence < 1:
+            raise ValueError(f"confidence must lie in [0.5, 1) (a one-sided level), got {config.confidence}.")
+        if TABULAR.get(config.evaluator) != "certainty-equivalence":
+            raise ValueError(f"confidence needs the standard error of the 'tabular' evaluator; {config.evaluator!r} "
+                             "has none: drop confidence and set a margin instead.")
     env = make_finite_env(config, model)
     population = _population(config, env)
     if config.evaluator == "exact":

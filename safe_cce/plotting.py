@@ -26,7 +26,8 @@ def plot_curves(
         path: PNG file to write.
         panels: each a mapping with ``"ylabel"``, ``"curves"`` (name -> y values, or
             name -> (y, band) with band the half-width of a shaded region) and optionally
-            ``"hlines"`` (name -> y) and ``"x"`` (shared x values).
+            ``"hlines"`` (name -> y), ``"x"`` (shared x values), ``"xs"`` (name -> x values
+            of that curve) and ``"logx"`` (a log-scaled x axis).
         xlabel: x-axis label.
         title: figure title.
 
@@ -40,13 +41,15 @@ def plot_curves(
             if isinstance(ys, tuple):
                 ys, band = ys
             ys = np.asarray(ys, dtype=float)
-            x = np.asarray(panel.get("x", np.arange(len(ys))), dtype=float)
-            (line,) = ax.plot(x, ys, label=name)
+            x = np.asarray(panel.get("xs", {}).get(name, panel.get("x", np.arange(len(ys)))), dtype=float)
+            (line,) = ax.plot(x, ys, label=name, marker="o" if "xs" in panel else None)
             if band is not None:
                 band = np.asarray(band, dtype=float)
                 ax.fill_between(x, ys - band, ys + band, color=line.get_color(), alpha=0.2)
         for i, (name, y) in enumerate(panel.get("hlines", {}).items()):
             ax.axhline(y, linestyle="--", color=f"C{(i + 5) % 10}", label=name)
+        if panel.get("logx"):
+            ax.set_xscale("log")
         ax.set_xlabel(xlabel)
         ax.set_ylabel(panel["ylabel"])
         ax.grid(alpha=0.3)

@@ -51,7 +51,7 @@ def _counted_model(td, model: CMDPModel) -> CMDPModel:
                      maximize=model.maximize)
 
 
-@pytest.mark.parametrize("solver", ["dense", "sparse"])
+@pytest.mark.parametrize("solver", ["dense", "sparse", "banded"])
 def test_certainty_equivalence_is_exact_evaluation_of_the_empirical_model(small, solver):
     env, model, pop, theta = small
     data = collect(env, UniformBehaviour(A), 20, seed=1)
@@ -186,3 +186,16 @@ def test_set_keys_renames_inputs_and_outputs(small):
         ev.set_keys(cost="c")
     with pytest.raises(KeyError, match="reads 'params'"):
         ev(TensorDict(theta=theta, batch_size=[6]))
+
+
+def test_chain_walk_solvers_agree():
+    """The chain's nearest-neighbour dynamics take the banded path under "auto": same numbers as dense LU."""
+    env = envs.ChainWalk(batch_size=[400], horizon=10, seed=0)
+    stats = TabularStatistics.from_dataset(collect(env, UniformBehaviour(2), 10, seed=0), 450, 2)
+    pop = SoftmaxPopulation(OneHotFeatures(450), 2)
+    theta = torch.randn(3, pop.param_dim, generator=torch.Generator().manual_seed(1))
+    outs = {s: TabularEvaluator(stats, pop, gamma=env.gamma, initial=env.model.initial, solver=s)(theta)
+            for s in ("auto", "dense", "sparse")}
+    for s in ("auto", "sparse"):
+        for key in ("value", "constraint", "value_std", "constraint_std"):
+            torch.testing.assert_close(outs[s][key], outs["dense"][key], rtol=0, atol=1e-9)

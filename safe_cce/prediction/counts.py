@@ -177,9 +177,9 @@ class TabularStatistics:
     def pair_sum(self, values: torch.Tensor, dim: int = 0) -> torch.Tensor:
         """Sum ``values`` (triples along ``dim``, size E) over the successors of each pair (size ``S * A``)."""
         dim = dim % values.dim()
-        shape = list(values.shape)
-        shape[dim] = self.num_states * self.num_actions
-        return values.new_zeros(shape).index_add_(dim, self.pair, values)
+        front = values.movedim(dim, 0)  # index_add_ along the leading dim reads contiguous rows: much faster
+        out = front.new_zeros((self.num_states * self.num_actions, *front.shape[1:]))
+        return out.index_add_(0, self.pair, front.contiguous()).movedim(0, dim)
 
     # ------------------------------------------------------------------ files
     def state_dict(self) -> dict:

@@ -200,18 +200,21 @@ class TabularEvaluator(KeyedEvaluator):
         """First-order standard error ``[N, C]`` of the certainty-equivalent estimates."""
         st, g = self.statistics, self.gamma
         N, S, C = U.shape
-        U_next = torch.cat([U, U.new_zeros(N, 1, C)], 1)[:, st.successor]  # [N, E, C]; terminal = 0
-        count = st.count[:, None]
-        sum_y = st.pair_sum(st.signal_sum)[None] + g * st.pair_sum(count * U_next, dim=1)
-        sum_y2 = (st.pair_sum(st.signal_sq)[None] + 2 * g * st.pair_sum(st.signal_sum * U_next, dim=1)
-                  + g * g * st.pair_sum(count * U_next ** 2, dim=1))
-        n = n_pair[None, :, None]
+        # triples along the leading dim throughout: one gather and one index_add over contiguous rows
+        U_t = torch.cat([U, U.new_zeros(N, 1, C)], 1).transpose(0, 1)  # [S + 1, N, C]; terminal = 0
+        U_next = U_t.index_select(0, st.successor)  # [E, N, C]
+        count = st.count[:, None, None]
+        parts = torch.cat([count * U_next, st.signal_sum[:, None] * U_next, count * U_next ** 2], -1)
+        sums = st.pair_sum(parts)  # [SA, N, 3C]
+        s_u, s_ru, s_uu = sums.split(C, -1)
+        sum_y = st.pair_sum(st.signal_sum)[:, None] + g * s_u
+        sum_y2 = st.pair_sum(st.signal_sq)[:, None] + 2 * g * s_ru + g * g * s_uu
+        n = n_pair[:, None, None]
         var = ((sum_y2 - sum_y ** 2 / n.clamp_min(1)) / (n - 1).clamp_min(1)).clamp_min(0)
         # one visit: no sample variance; Popoviciu's bound (range^2 / 4) keeps the error honest
         span = (st.signal_max - st.signal_min)[None] + g * (U.amax(1) - U.amin(1))  # [N, C]
-        var = torch.where(n == 1, span[:, None] ** 2 / 4, var)
-        var = torch.where(n == 0, torch.zeros_like(var), var)
-        total = (rho[..., None] ** 2 * var / n.clamp_min(1)).sum(1)  # [N, C]
+        var = torch.where(n == 1, span[None] ** 2 / 4, var) * (n > 0)
+        total = torch.einsum("pn,pnc->nc", rho.T ** 2, var / n.clamp_min(1))  # [N, C]
         if self.initial_from_data:  # the start distribution was estimated too
             starts = st.start_count.sum()
             mean = torch.einsum("s,nsc->nc", self.initial, U)
