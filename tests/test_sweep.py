@@ -63,9 +63,14 @@ def test_expand_counts_axes_and_collapses_fields_a_method_lacks():
     assert all(t.config["env_kwargs"]["gamma"] == 0.8 for t in trials)
     assert {tuple(t.config["env_kwargs"]["alpha"]) for t in trials if t.benchmark == "threshold_mdp"} == {(2.0,)}
     assert trials[0].key == "random_mdp/cce-ptd/alpha=0/samples=20/env.gamma=0.8/seed=0"
-    # no threshold given: the recipe's alpha (recipes/threshold_mdp.py: [0.0]) and its settings
-    (t,) = expand(SweepSpec(["threshold_mdp"], ["cce-etd"]))
-    assert t.config["env_kwargs"]["alpha"] == [0.0] and t.config["margin"] == 1.0 and t.labels()["threshold"] == [0.0]
+    # no threshold given: the recipe's alpha and settings (recipes/threshold_mdp.py), for ETD/PTD its TD ones
+    from recipes import threshold_mdp as recipe
+
+    tab, etd = expand(SweepSpec(["threshold_mdp"], ["cce-tabular", "cce-etd"]))
+    assert tab.config["env_kwargs"]["alpha"] == recipe.DEFAULTS["alpha"] == tab.labels()["threshold"]
+    assert (tab.config["confidence"], tab.config["weighting"]) == (recipe.DEFAULTS["confidence"], "rank")
+    assert etd.config["margin"] == recipe.TD_MARGIN and etd.config["confidence"] is None
+    assert etd.config["weighting"] == recipe.TD_SETTINGS["weighting"] != "rank"
 
 
 @pytest.mark.parametrize("spec, words", [
@@ -241,7 +246,7 @@ def test_the_paper_grid_uses_each_recipes_threshold():
     trials = expand(paper_spec([0, 1], quick=True))
     assert len(trials) == 3 * 4 * 2
     alphas = {t.benchmark: t.config["env_kwargs"]["alpha"] for t in trials}
-    assert alphas == {"chain_walk": [8.0], "threshold_mdp": [0.0], "random_mdp": [0.0]}  # recipes/<benchmark>.py
+    assert alphas == {b: M.recipe_settings(b)["alpha"] for b in ("chain_walk", "threshold_mdp", "random_mdp")}
     assert {t.config["iterations"] for t in trials} == {2}
 
 
@@ -255,4 +260,5 @@ def test_reproduce_seeds_adds_the_table_over_seeds(tmp_path, monkeypatch, capsys
     rows = _csv(out / "seeds" / "results.csv")
     assert {(r["benchmark"], r["seeds"]) for r in rows} == {("random_mdp", "2")} and len(rows) == 4
     report = (out / "report.md").read_text()
-    assert "## Over seeds 0, 1 (`seeds/`, 8 trials" in report and "| random_mdp | cac | 0 | 2 |" in report
+    alpha = M.recipe_settings("random_mdp")["alpha"][0]
+    assert "## Over seeds 0, 1 (`seeds/`, 8 trials" in report and f"| random_mdp | cac | {alpha:g} | 2 |" in report

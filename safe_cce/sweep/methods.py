@@ -6,9 +6,10 @@
 - ``empirical-lp``: ``safe_cce.experiment.run_empirical_lp`` (the LP on the model estimated from
   the behaviour data) with ``FiniteCCEConfig``.
 
-Settings resolve as in ``safe-cce train``: the config class's defaults < the benchmark recipe's
+Settings resolve as in the figure recipes: the config class's defaults < the benchmark recipe's
 ``DEFAULTS`` (its ``alpha``/``gamma`` always, its training settings for the FiniteCCEConfig
-methods) < the sweep's overrides < the trial's threshold and seed.
+methods; for ETD/PTD its ``TD_SETTINGS``/``TD_MARGIN``, without a confidence bound) < the
+sweep's overrides < the trial's threshold and seed.
 """
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ import dataclasses
 import importlib
 from typing import Any, Callable
 
-__all__ = ["method_names", "config_class", "runner", "build_config", "check_available", "MethodUnavailable"]
+__all__ = ["method_names", "config_class", "runner", "build_config", "recipe_settings", "check_available",
+           "MethodUnavailable"]
 
 CAC = "cac"
 EMPIRICAL_LP = "empirical-lp"
@@ -95,18 +97,37 @@ def runner(method: str) -> Callable[[Any, Any], dict]:
     return lambda config, out: run(config, out, resume=True, progress=False)
 
 
-def recipe_defaults(benchmark: str) -> dict:
-    """The figure recipe's ``DEFAULTS`` for ``benchmark`` (recipes/<benchmark>.py), if any."""
+def _recipe(benchmark: str):
     try:
-        module = importlib.import_module(f"recipes.{benchmark}")
+        return importlib.import_module(f"recipes.{benchmark}")
     except ImportError:
-        return {}
-    return dict(getattr(module, "DEFAULTS", {}))
+        return None
+
+
+def recipe_settings(benchmark: str, evaluator: str | None = None) -> dict:
+    """The figure recipe's settings (recipes/<benchmark>.py) for a run with ``evaluator``.
+
+    Its ``DEFAULTS``; for an evaluator without a standard error, also its ``TD_SETTINGS`` and
+    ``TD_MARGIN`` (the ETD/PTD runs of the figures) and no confidence bound (the bound needs the
+    tabular evaluator's standard error).
+    """
+    from safe_cce.experiment import TABULAR
+    from safe_cce.prediction.evaluators import METHODS
+
+    module = _recipe(benchmark)
+    values = dict(getattr(module, "DEFAULTS", {}))
+    if evaluator is not None and TABULAR.get(evaluator) != "certainty-equivalence":
+        if evaluator in METHODS:
+            values.update(getattr(module, "TD_SETTINGS", {}))
+            if hasattr(module, "TD_MARGIN"):
+                values["margin"] = module.TD_MARGIN
+        values["confidence"] = None
+    return values
 
 
 def build_config(method: str, benchmark: str, *, seed: int, threshold: list[float] | None = None,
                  overrides: dict | None = None, env_kwargs: dict | None = None) -> Any:
-    """The config of one trial.
+    """The config of one trial: the class's defaults < the recipe's settings < ``overrides`` < the trial's.
 
     Args:
         method: a name of :func:`method_names`.
@@ -122,17 +143,18 @@ def build_config(method: str, benchmark: str, *, seed: int, threshold: list[floa
     """
     cls = config_class(method)
     fields = config_fields(method)
-    defaults = recipe_defaults(benchmark)
-    env = {k: defaults.pop(k) for k in ("alpha", "gamma") if k in defaults}
+    evaluator = method[len("cce-"):] if method.startswith("cce-") else None
+    recipe = recipe_settings(benchmark, evaluator)
+    env = {k: recipe.pop(k) for k in ("alpha", "gamma") if k in recipe}
     values = cls().to_dict()
     if cls is not _cac_api()[0]:  # the recipes' training settings are FiniteCCEConfig's
-        values.update({k: v for k, v in defaults.items() if k in fields})
+        values.update({k: v for k, v in recipe.items() if k in fields})
     values.update({k: v for k, v in (overrides or {}).items() if k in fields})
     env.update(values.get("env_kwargs") or {})
     env.update(env_kwargs or {})
     if threshold is not None:
         env["alpha"] = list(threshold)
     values.update(benchmark=benchmark, env_kwargs=env, seed=seed)
-    if method.startswith("cce-"):
-        values["evaluator"] = method[len("cce-"):]
+    if evaluator is not None:
+        values["evaluator"] = evaluator
     return cls(**values)
