@@ -63,6 +63,9 @@ def test_expand_counts_axes_and_collapses_fields_a_method_lacks():
     assert all(t.config["env_kwargs"]["gamma"] == 0.8 for t in trials)
     assert {tuple(t.config["env_kwargs"]["alpha"]) for t in trials if t.benchmark == "threshold_mdp"} == {(2.0,)}
     assert trials[0].key == "random_mdp/cce-ptd/alpha=0/samples=20/env.gamma=0.8/seed=0"
+    per = expand(SweepSpec(["random_mdp", "chain_walk"], {"random_mdp": ["cac"], "chain_walk": ["cce-etd", "cac"]}))
+    assert [(t.benchmark, t.method) for t in per] == [("random_mdp", "cac"), ("chain_walk", "cce-etd"),
+                                                      ("chain_walk", "cac")]
     # no threshold given: the recipe's alpha and settings (recipes/threshold_mdp.py), for ETD/PTD its TD ones
     from recipes import threshold_mdp as recipe
 
@@ -80,6 +83,7 @@ def test_expand_counts_axes_and_collapses_fields_a_method_lacks():
     (dict(benchmarks=["random_mdp"], methods=["cac"], grid={"iterations": 3}), "non-empty list"),
     (dict(benchmarks=["random_mdp"], methods=["cac"], thresholds={"chain_walk": [1]}), "not among the benchmarks"),
     (dict(benchmarks=["random_mdp"], methods=[]), "at least one"),
+    (dict(benchmarks=["random_mdp"], methods={"chain_walk": ["cac"]}), "methods per benchmark"),
 ])
 def test_bad_specs_get_one_line_errors(spec, words):
     with pytest.raises(ValueError, match=words):
@@ -244,7 +248,7 @@ def test_the_paper_grid_uses_each_recipes_threshold():
     from safe_cce.sweep.paper import paper_spec
 
     trials = expand(paper_spec([0, 1], quick=True))
-    assert len(trials) == 3 * 4 * 2
+    assert len(trials) == (2 + 4 + 5) * 2  # chain walk: CCE, LP; threshold MDP: + ETD, PTD; random MDP: + CAC
     alphas = {t.benchmark: t.config["env_kwargs"]["alpha"] for t in trials}
     assert alphas == {b: M.recipe_settings(b)["alpha"] for b in ("chain_walk", "threshold_mdp", "random_mdp")}
     assert {t.config["iterations"] for t in trials} == {2}
@@ -258,7 +262,7 @@ def test_reproduce_seeds_adds_the_table_over_seeds(tmp_path, monkeypatch, capsys
     out = tmp_path / "paper"
     assert cli_main(["reproduce", "--out", str(out), "--quick", "--only", "solve_benchmarks", "--seeds", "0", "1"]) == 0
     rows = _csv(out / "seeds" / "results.csv")
-    assert {(r["benchmark"], r["seeds"]) for r in rows} == {("random_mdp", "2")} and len(rows) == 4
+    assert {(r["benchmark"], r["seeds"]) for r in rows} == {("random_mdp", "2")} and len(rows) == 5
     report = (out / "report.md").read_text()
     alpha = M.recipe_settings("random_mdp")["alpha"][0]
-    assert "## Over seeds 0, 1 (`seeds/`, 8 trials" in report and f"| random_mdp | cac | {alpha:g} | 2 |" in report
+    assert "## Over seeds 0, 1 (`seeds/`, 10 trials" in report and f"| random_mdp | cac | {alpha:g} | 2 |" in report

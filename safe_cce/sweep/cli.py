@@ -137,8 +137,8 @@ def run_args(args) -> dict:
     total = len(expand(spec))
     if args.num_cpus is not None and args.num_cpus < 1:
         raise ValueError(f"--num-cpus must be >= 1, got {args.num_cpus}.")
-    print(f"[sweep] {total} trials ({len(spec.benchmarks)} benchmarks x {len(spec.methods)} methods x thresholds x "
-          f"{len(spec.seeds)} seeds) -> {args.out} (engine {args.engine})", flush=True)
+    print(f"[sweep] {total} trials over {len(spec.benchmarks)} benchmark(s) and {len(spec.seeds)} seed(s) -> {args.out} "
+          f"(engine {args.engine})", flush=True)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=total, disable=args.no_progress, desc="trials")

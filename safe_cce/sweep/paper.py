@@ -1,8 +1,9 @@
 """The paper's finite figures over seeds: the sweep behind ``safe-cce reproduce --seeds``.
 
-One grid over the three finite benchmarks at their recipes' settings and thresholds (chain walk,
-Fig. 3; threshold MDP, Figs. 4 and 7; random MDP, Figs. 6 and 8) with the figures' methods:
-CCE with ETD and with PTD (Figs. 3-7), CAC (Fig. 8) and CCE with the library's default evaluator.
+One grid over the three finite benchmarks at their recipes' settings and thresholds, with each
+figure's methods: CCE with the recipe's evaluator (chain walk, Fig. 3; threshold MDP, Fig. 4;
+random MDP, Fig. 6), CCE with ETD and with PTD (Figs. 4, 6 and 7), CAC (Fig. 8, random MDP), and
+the empirical-model LP as a reference on every benchmark.
 """
 from __future__ import annotations
 
@@ -16,30 +17,27 @@ __all__ = ["paper_spec", "run_paper_seeds", "QUICK"]
 # the reproduce command's --quick settings (a smoke test of the pipelines, not the paper's numbers)
 QUICK = {"iterations": 2, "samples": 12, "data_steps": 200, "data_envs": 1, "steps_per_iteration": 100,
          "bootstrap": 0}
+# the figures' methods beside the recipe's own CCE evaluator
+FIGURE_METHODS = {"chain_walk": [], "threshold_mdp": ["cce-etd-lstd", "cce-ptd-lstd"],
+                  "random_mdp": ["cce-etd-lstd", "cce-ptd-lstd", "cac"]}
 
 
-def paper_spec(seeds: Sequence[int], *, quick: bool = False, methods: Sequence[str] | None = None) -> SweepSpec:
-    """The grid of the finite figures over ``seeds``.
-
-    Args:
-        seeds: config seeds (e.g. 0-4).
-        quick: tiny settings (:data:`QUICK`).
-        methods: instead of the figures' methods.
+def paper_spec(seeds: Sequence[int], *, quick: bool = False) -> SweepSpec:
+    """The grid of the finite figures over ``seeds`` (``quick``: the tiny :data:`QUICK` settings).
 
     Examples:
         >>> spec = paper_spec([0, 1], quick=True)
-        >>> spec.benchmarks, spec.methods[:3], spec.config["iterations"]
-        (['chain_walk', 'random_mdp', 'threshold_mdp'], ['cce-etd-lstd', 'cce-ptd-lstd', 'cac'], 2)
+        >>> spec.benchmarks, spec.methods["random_mdp"], spec.config["iterations"]
+        (['chain_walk', 'random_mdp', 'threshold_mdp'], ['cce-tabular', 'cce-etd-lstd', 'cce-ptd-lstd', 'cac', 'empirical-lp'], 2)
     """
     from safe_cce.experiment import FiniteCCEConfig
+    from safe_cce.sweep.methods import recipe_settings
 
-    if methods is None:
-        methods = ["cce-etd-lstd", "cce-ptd-lstd", "cac"]
-        default = f"cce-{FiniteCCEConfig().evaluator}"
-        methods += [default] if default not in methods else []
-    # the slowest benchmark first: its long trials start at once instead of closing the sweep
-    return SweepSpec(benchmarks=list(FINITE), methods=list(methods), seeds=list(seeds),
-                     config=dict(QUICK) if quick else {})
+    methods = {}
+    for benchmark in FINITE:  # the chain walk first: its long trials start at once instead of closing the sweep
+        main = f"cce-{recipe_settings(benchmark).get('evaluator', FiniteCCEConfig().evaluator)}"
+        methods[benchmark] = list(dict.fromkeys([main, *FIGURE_METHODS.get(benchmark, []), "empirical-lp"]))
+    return SweepSpec(benchmarks=list(FINITE), methods=methods, seeds=list(seeds), config=dict(QUICK) if quick else {})
 
 
 def run_paper_seeds(out: str | Path, seeds: Sequence[int], *, quick: bool = False, engine: str = "local",

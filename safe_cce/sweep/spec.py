@@ -3,7 +3,7 @@
 A spec is a small JSON object (or the equivalent flags of ``python -m safe_cce.sweep``)::
 
     {"benchmarks": ["threshold_mdp", "random_mdp"],
-     "methods": ["cce-etd-lstd", "cac", "empirical-lp"],
+     "methods": ["cce-etd-lstd", "cac", "empirical-lp"],                       # or {benchmark: list}
      "seeds": [0, 1, 2, 3, 4],
      "thresholds": {"threshold_mdp": [0, 1, 2, 4], "random_mdp": [-1, -0.5]},   # or one list for all
      "config": {"iterations": 30, "env.num_states": 100},     # every method that has the field
@@ -36,7 +36,8 @@ class SweepSpec:
 
     Args:
         benchmarks: finite benchmark names.
-        methods: method names (:func:`safe_cce.sweep.methods.method_names`).
+        methods: method names (:func:`safe_cce.sweep.methods.method_names`), or
+            ``{benchmark: names}``.
         seeds: config seeds.
         thresholds: a list of thresholds for every benchmark, or ``{benchmark: list}``; a
             threshold is a number (one constraint) or a list (one per constraint); None or a
@@ -47,7 +48,7 @@ class SweepSpec:
     """
 
     benchmarks: list[str]
-    methods: list[str]
+    methods: list | dict
     seeds: list[int] = field(default_factory=lambda: [0])
     thresholds: list | dict | None = None
     config: dict = field(default_factory=dict)
@@ -123,6 +124,14 @@ def _thresholds(spec: SweepSpec, benchmark: str) -> list[tuple | None]:
     return out
 
 
+def _methods(spec: SweepSpec, benchmark: str) -> list[str]:
+    return spec.methods.get(benchmark, []) if isinstance(spec.methods, dict) else spec.methods
+
+
+def _all_methods(spec: SweepSpec) -> list[str]:
+    return list(dict.fromkeys(m for b in spec.benchmarks for m in _methods(spec, b)))
+
+
 def _fmt(v: Any) -> str:
     text = "_".join(f"{x:g}" for x in v) if isinstance(v, (list, tuple)) else (
         f"{v:g}" if isinstance(v, float) else json.dumps(v) if not isinstance(v, str) else v)
@@ -137,13 +146,18 @@ def _validate(spec: SweepSpec) -> None:
     if bad:
         raise ValueError(f"unknown or non-finite benchmark(s) {bad}; a sweep runs {list(FINITE)} "
                          "(the vehicle has no exact model to score against).")
-    for m in spec.methods:
+    if isinstance(spec.methods, dict):
+        unknown = sorted(set(spec.methods) - set(spec.benchmarks))
+        if unknown or not all(isinstance(v, list) and v for v in spec.methods.values()):
+            raise ValueError(f"methods per benchmark must map benchmarks {spec.benchmarks} to non-empty lists, "
+                             f"got {spec.methods!r}.")
+    for m in _all_methods(spec):
         M.check_available(m)
     if not all(isinstance(s, int) and not isinstance(s, bool) for s in spec.seeds):
         raise ValueError(f"seeds must be integers, got {spec.seeds!r}.")
-    unknown_m = sorted(set(spec.method_config) - set(spec.methods))
+    unknown_m = sorted(set(spec.method_config) - set(_all_methods(spec)))
     if unknown_m:
-        raise ValueError(f"method_config names {unknown_m}, which are not among the methods {spec.methods}.")
+        raise ValueError(f"method_config names {unknown_m}, which are not among the methods {_all_methods(spec)}.")
     # any method's field is accepted (one "config" may serve specs with other methods); typos are not
     known = set().union(*(M.config_fields(m) for m in M.method_names())) - {"benchmark", "seed", "env_kwargs"}
     for where, keys in [("config", spec.config), ("grid", spec.grid)] + [
@@ -166,7 +180,7 @@ def expand(spec: SweepSpec) -> list[Trial]:
     _validate(spec)
     trials, seen = [], set()
     for benchmark in spec.benchmarks:
-        for method in spec.methods:
+        for method in _methods(spec, benchmark):
             fields = M.config_fields(method)
             axes = [(k, v) for k, v in spec.grid.items() if k.startswith(ENV_PREFIX) or k in fields]
             for threshold in _thresholds(spec, benchmark):
