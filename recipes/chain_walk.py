@@ -24,11 +24,14 @@ from safe_cce.plotting import plot_curves
 # (std_smoothing 0.2) move it fastest.
 # Estimation: the tabular evaluator (certainty equivalence on the data's counts) on 10^6 uniform
 # transitions in 10-step paths from the uniform start; a call costs the same at any T (one sparse
-# batched solve), and CEM tests feasibility on G + 1.645 std (95% one-sided, the delta-method std,
-# ~0.015 near the optimum), so no hand-set margin. With ETD-LSTD on 40,000 transitions the same
-# search reached 84% (G estimated to +-0.12, a margin of 0.3 needed).
-DEFAULTS = dict(iterations=150, samples=400, elite_fraction=0.1, alpha=[8.0], data_envs=100_000, data_steps=10,
-                evaluator="tabular", confidence=0.95, margin=0.0, infeasible_rank="violation", weighting="rank",
+# batched solve), and CEM tests feasibility on G + 2.33 std (99% one-sided, the delta-method std,
+# ~0.014 near the optimum), so no hand-set margin. 99%, not 95%: the bound must hold for the policy the
+# search selects among thousands, whose estimate errs low more often than a fixed policy's (on the
+# 60-cell chain at 95% one seed in five ended at G = 8.009, its estimate 2.35 std low; at 99% none).
+# 800 samples: 150 x 400 reached 97.5%, 150 x 800 98.3% (seed 0, 95% bound). With ETD-LSTD on 40,000
+# transitions the search reached 84% (G estimated to +-0.12, a margin of 0.3 needed).
+DEFAULTS = dict(iterations=150, samples=800, elite_fraction=0.1, alpha=[8.0], data_envs=100_000, data_steps=10,
+                evaluator="tabular", confidence=0.99, margin=0.0, infeasible_rank="violation", weighting="rank",
                 smoothing=1.0, std_smoothing=0.2)
 
 

@@ -45,7 +45,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods (default: all)")
     p.add_argument("--iterations", type=int, default=60, help="CE iterations of both CCE runs (default: %(default)s)")
     p.add_argument("--samples", type=int, default=200, help="samples per CE iteration (default: %(default)s)")
-    p.add_argument("--confidence", type=float, default=0.95,
+    p.add_argument("--confidence", type=float, default=0.99,
                    help="one-sided level of the tabular/LP bound in [0.5, 1) (default: %(default)s)")
     p.add_argument("--etd-max-transitions", type=int, default=10_000,
                    help="largest dataset ETD runs on (default: %(default)s)")

@@ -21,7 +21,7 @@ from safe_cce.plotting import plot_curves
 # shrinking std; with the exact evaluator these settings reach 99.9% of the LP optimum in 200 iterations
 # where the paper-style 100 x 100 uniform-weight search reaches 61%.
 DEFAULTS = dict(iterations=200, samples=400, elite_fraction=0.1, alpha=[-0.5], data_envs=5000, data_steps=20,
-                weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.95, margin=0.0,
+                weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0,
                 infeasible_rank="violation")
 # ETD / PTD at the paper's settings on 1000 paths of 20 steps (long paths made ETD's estimates overfit:
 # estimated -1.07 vs exact -0.02 with 20 x 1000-step paths); they have no standard error, so no bound.

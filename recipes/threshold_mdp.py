@@ -32,7 +32,7 @@ from safe_cce.qlearning import q_learning
 # with uniform weights and smoothing 0.7); its bound needs no margin. ETD/PTD have no standard error:
 # their runs keep the settings of the paper-era recipe, with the fixed margin that absorbed their error.
 DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.0,
-                confidence=0.95, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
+                confidence=0.99, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
 TD_MARGIN = 1.0
 TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
 
