@@ -84,8 +84,9 @@ def test_collect_then_train_equals_training_on_its_own_data(tmp_path, capsys):
     assert main(["train", "cce", "threshold_mdp", "--out", str(b), "--iterations", "2", *SMALL]) == 0
     assert _rows(a / "metrics.csv") == _rows(b / "metrics.csv")
     summary = json.loads((a / "summary.json").read_text())
-    # the recipe's defaults apply (recipes/threshold_mdp.py: margin 1.0, gamma 0.9, alpha 0)
-    assert summary["config"]["margin"] == 1.0 and summary["config"]["env_kwargs"] == {"alpha": [0.0], "gamma": 0.9}
+    # the recipe's defaults apply (recipes/threshold_mdp.py: tabular, 99% bound, gamma 0.9, alpha 0)
+    assert summary["config"]["confidence"] == 0.99 and summary["config"]["evaluator"] == "tabular"
+    assert summary["config"]["env_kwargs"] == {"alpha": [0.0], "gamma": 0.9}
     assert summary["lp_value"] == pytest.approx(50.0)
     # collecting into a folder that holds a dataset needs --force
     assert main(["collect", "threshold_mdp", "--steps", "300", "--out", str(data)]) == 1
