@@ -166,3 +166,42 @@ def test_gymnasium_module_form_and_kwargs():
     env.reset(seed=0)
     _, reward, _, _, info = env.step(0)
     assert (reward, info["cost"]) == (10.0, 5.0)
+
+
+def test_torchrl_dataset_and_replay_buffer_go_straight_to_the_evaluators(tmp_path):
+    """load_dataset's result (and any replay buffer of the transitions) is accepted as is."""
+    from safe_cce.data import collect, UniformBehaviour
+    from safe_cce.prediction import OffPolicyEvaluator, TabularEvaluator
+
+    data = load_dataset("safe_cce:threshold_mdp", root=tmp_path, steps=300, envs=4, horizon=75, seed=0)
+    env = envs.make("threshold_mdp")
+    pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+    theta = torch.randn(3, pop.param_dim, generator=torch.Generator().manual_seed(0))
+    own = collect(envs.make("threshold_mdp", batch_size=[4], horizon=75), UniformBehaviour(4), 75, seed=0)
+    for source in (data, own.buffer):
+        tab = TabularEvaluator(source, pop, gamma=env.gamma, num_states=env.num_states, initial=env.model.initial)(theta)
+        etd = OffPolicyEvaluator(source, pop, OneHotFeatures(env.num_states), gamma=env.gamma,
+                                 initial_features=env.model.initial.double())(theta)
+        ref = TabularEvaluator(own, pop, gamma=env.gamma, num_states=env.num_states, initial=env.model.initial)(theta)
+        torch.testing.assert_close(tab["value"], ref["value"])
+        assert etd["value"].shape == (3,) and torch.isfinite(etd["value"]).all()
+
+
+def test_set_keys_on_the_off_policy_evaluator_and_on_cem():
+    from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
+    from safe_cce.data import collect, UniformBehaviour
+    from safe_cce.prediction import OffPolicyEvaluator
+
+    env = envs.make("threshold_mdp", batch_size=[20], horizon=20)
+    pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+    ev = OffPolicyEvaluator(collect(env, UniformBehaviour(4), 20, seed=0), pop, OneHotFeatures(env.num_states),
+                            gamma=env.gamma, initial_features=env.model.initial.double())
+    ev.set_keys(theta="params", value="reward_return", constraint="cost_return")
+    assert ev.in_keys == ["params"] and ev.out_keys == ["reward_return", "cost_return", "ess", "max_ratio", "weights"]
+    cem = ConstrainedCEM(ev, GaussianSearchDistribution(torch.zeros(pop.param_dim)), env.thresholds,
+                         num_samples=20, elite_fraction=0.2)
+    with pytest.raises(KeyError, match="reads 'params'"):
+        cem.step()
+    cem.set_keys(theta="params", value="reward_return", constraint="cost_return")
+    metrics = cem.step()
+    assert metrics["num_samples"] == 20 and torch.isfinite(metrics["mean_value"])

@@ -12,13 +12,15 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+import dataclasses
 
 from safe_cce.data import BehaviourDataset, validate_transitions
 from envs.seeding import make_generator
 from safe_cce.features import StateFeatures
 from safe_cce.policies import PolicyPopulation
 from safe_cce.prediction.emphatic import emphatic_lstd, emphatic_td
+from safe_cce.prediction.counts import as_transitions
+from safe_cce.prediction.keys import KeyedEvaluator
 from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_td
 
 __all__ = ["OffPolicyEvaluator", "METHODS"]
@@ -26,7 +28,7 @@ __all__ = ["OffPolicyEvaluator", "METHODS"]
 METHODS = ("etd", "etd-lstd", "ptd", "ptd-lstd")
 
 
-class OffPolicyEvaluator(TensorDictModuleBase):
+class OffPolicyEvaluator(KeyedEvaluator):
     """Batched off-policy evaluation of a population of target policies from one dataset.
 
     The paper's PREDICT step (Algorithm 1, line 6): ETD(lambda) or perturbed TD with linear
@@ -35,7 +37,9 @@ class OffPolicyEvaluator(TensorDictModuleBase):
     and ``"ptd-lstd"`` their closed-form fixed points (much faster, the default).
 
     Args:
-        dataset: a :class:`~safe_cce.data.BehaviourDataset` or a transitions TensorDict ``[T]``.
+        dataset: a :class:`~safe_cce.data.BehaviourDataset`, the TorchRL dataset class
+            (``torchrl.data.datasets.load_dataset("safe_cce:...")``), any TorchRL replay buffer
+            holding the transitions in time order, or a transitions TensorDict ``[T]``.
         population: the target policy family (``theta [N, population.param_dim]``).
         features: the value feature map phi(s) of dimension m.
         gamma: discount factor.
@@ -56,8 +60,14 @@ class OffPolicyEvaluator(TensorDictModuleBase):
         >>> # out = ev(torch.randn(64, pop.param_dim))  # TensorDict [64]: value, constraint, ess, ...
     """
 
-    in_keys = ["theta"]
-    out_keys = ["value", "constraint", "ess", "max_ratio"]
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        theta: str = "theta"
+        value: str = "value"
+        constraint: str = "constraint"
+        ess: str = "ess"
+        max_ratio: str = "max_ratio"
+        weights: str = "weights"
 
     def __init__(
         self,
@@ -79,11 +89,12 @@ class OffPolicyEvaluator(TensorDictModuleBase):
         super().__init__()
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
-        td = dataset.transitions() if isinstance(dataset, BehaviourDataset) else dataset
+        td = as_transitions(dataset)
         validate_transitions(td, num_actions=population.num_actions)
         self.population, self.method, self.gamma = population, method, float(gamma)
         self.lam, self.pt, self.step_size, self.ridge, self.chunk_size = lam, pt, step_size, ridge, chunk_size
         self.dtype, self.coverage_tol = dtype, coverage_tol
+        self._init_keys()
 
         obs, next_obs = td.get("observation"), td.get(("next", "observation"))
         phi = features.features(obs).to(dtype)
@@ -213,7 +224,7 @@ class OffPolicyEvaluator(TensorDictModuleBase):
                           batch_size=[int(replicates), theta.shape[0]])
 
     def forward(self, tensordict: TensorDictBase | torch.Tensor) -> TensorDictBase:
-        """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with key ``"theta"``).
+        """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with the ``theta`` key; see :meth:`set_keys`).
 
         Returns:
             TensorDict ``[N]`` with ``"value"`` [N], ``"constraint"`` [N, K], ``"ess"`` [N]
@@ -221,10 +232,7 @@ class OffPolicyEvaluator(TensorDictModuleBase):
             ``"max_ratio"`` [N] and ``"weights"`` [N, m, 1 + K]; with a TensorDict input
             the entries are written into it.
         """
-        if isinstance(tensordict, torch.Tensor):
-            theta = self.population.check_theta(tensordict)
-            tensordict = TensorDict({"theta": theta}, batch_size=theta.shape[:1])
-        theta = self.population.check_theta(tensordict.get("theta"))
+        tensordict, theta = self._read_theta(tensordict)
         home = theta.device
         theta = theta.to(self.phi.device)
         with torch.no_grad():
@@ -234,9 +242,10 @@ class OffPolicyEvaluator(TensorDictModuleBase):
             weights = active_weights.new_zeros(active_weights.shape[0], self.num_features, active_weights.shape[2])
             weights[:, self.active] = active_weights
             ess = eta.sum(-1) ** 2 / (eta.pow(2).sum(-1) * eta.shape[-1])
-        tensordict.set("value", estimate[:, 0].to(home))
-        tensordict.set("constraint", estimate[:, 1:].to(home))
-        tensordict.set("ess", ess.to(home))
-        tensordict.set("max_ratio", eta.amax(-1).to(home))
-        tensordict.set("weights", weights.to(home))
+        keys = self._tensor_keys
+        tensordict.set(keys.value, estimate[:, 0].to(home))
+        tensordict.set(keys.constraint, estimate[:, 1:].to(home))
+        tensordict.set(keys.ess, ess.to(home))
+        tensordict.set(keys.max_ratio, eta.amax(-1).to(home))
+        tensordict.set(keys.weights, weights.to(home))
         return tensordict

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+
+from safe_cce.prediction.keys import KeyedEvaluator
 
 from envs.model import CMDPModel
 from safe_cce.exact import evaluate_policy
@@ -19,7 +20,7 @@ from safe_cce.policies import SoftmaxPopulation
 __all__ = ["ExactEvaluator"]
 
 
-class ExactEvaluator(TensorDictModuleBase):
+class ExactEvaluator(KeyedEvaluator):
     """Exact V and G of a population of tabular-state policies on a finite CMDP.
 
     Args:
@@ -38,9 +39,6 @@ class ExactEvaluator(TensorDictModuleBase):
         (torch.Size([3]), torch.Size([3, 1]))
     """
 
-    in_keys = ["theta"]
-    out_keys = ["value", "constraint"]
-
     def __init__(self, model: CMDPModel, population: SoftmaxPopulation, *, chunk: int = 256) -> None:
         super().__init__()
         if not hasattr(population, "probs_table"):
@@ -53,6 +51,7 @@ class ExactEvaluator(TensorDictModuleBase):
         self.model = model.to(dtype=torch.float64)
         self.population = population
         self.chunk = int(chunk)
+        self._init_keys()
 
     def forward(self, tensordict: TensorDictBase | torch.Tensor) -> TensorDictBase:
         """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with key ``"theta"``).
@@ -60,9 +59,7 @@ class ExactEvaluator(TensorDictModuleBase):
         Returns:
             TensorDict ``[N]`` with ``"value"`` [N] and ``"constraint"`` [N, K] (float64).
         """
-        if isinstance(tensordict, torch.Tensor):
-            tensordict = TensorDict({"theta": tensordict}, batch_size=tensordict.shape[:1])
-        theta = self.population.check_theta(tensordict.get("theta"))
+        tensordict, theta = self._read_theta(tensordict)
         S = self.model.num_states
         values, constraints = [], []
         with torch.no_grad():
@@ -70,6 +67,6 @@ class ExactEvaluator(TensorDictModuleBase):
                 ex = evaluate_policy(self.model, self.population.probs_table(part, S).double())
                 values.append(ex["value"])
                 constraints.append(ex["constraint"])
-        tensordict.set("value", torch.cat(values).to(theta.device))
-        tensordict.set("constraint", torch.cat(constraints).to(theta.device))
+        tensordict.set(self._tensor_keys.value, torch.cat(values).to(theta.device))
+        tensordict.set(self._tensor_keys.constraint, torch.cat(constraints).to(theta.device))
         return tensordict
