@@ -2,15 +2,14 @@
 
 The car is the dynamic bicycle model with brush (Fiala) tyres of E. Ahn, *Towards Safe
 Reinforcement Learning in the Real World* (CMU-RI-TR-19-56, 2019), which the paper adapts.
-:func:`vehicle_derivatives` and :func:`vehicle_step` are pure batched functions of the state
-``(x, y, psi, v_x, v_y, r)``; :class:`StraightPathNavigation` wraps them as a TorchRL env with a
-constraint cost.
+:func:`vehicle_derivatives` and :func:`vehicle_step` (in :mod:`envs.vehicle_dynamics`, re-exported
+here) are pure batched functions of the state ``(x, y, psi, v_x, v_y, r)``;
+:class:`StraightPathNavigation` wraps them as a TorchRL env with a constraint cost.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import torch
@@ -19,6 +18,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.seeding import make_generator
+from envs.vehicle_dynamics import (VehicleParams, compile_or_eager, constants, control_step, vehicle_derivatives,
+                                   vehicle_step)
 
 __all__ = [
     "StraightPathNavigation",
@@ -45,201 +46,34 @@ OBSERVATION_LOW = (-5.0, -2.0, -math.pi, -1.0, -2.0, -5.0)
 OBSERVATION_HIGH = (50.0, 2.0, math.pi, 5.0, 2.0, 5.0)
 
 
-@dataclass(frozen=True)
-class VehicleParams:
-    """Physical and numerical parameters of the car (SI units); defaults are Ahn's RC car.
+def _reward_cost(y, psi, vx, vy, steer, speed_weight: float, target_speed: float, use_speed: bool):
+    """``-|y| - lambda_1 (v - v_f)^2`` and ``max(0, d (sgn y + sgn psi))`` on tensors."""
+    v = torch.sqrt(vx * vx + vy * vy) if use_speed else vx
+    reward = -y.abs() - speed_weight * (v - target_speed) ** 2
+    return reward, (steer * (torch.sign(y) + torch.sign(psi))).clamp_min(0.0)
 
-    Args:
-        m: mass [kg].
-        l_f, l_r: distance from the centre of mass to the front / rear axle [m].
-        i_z: yaw moment of inertia [kg m^2].
-        f_zf, f_zr: normal load on the front / rear axle [N] (constant: no load transfer).
-        c_x: longitudinal slip stiffness of the rear tyre [N].
-        c_a: cornering stiffness of each axle [N/rad].
-        mu_s, mu_k: friction coefficients on a dry road; ``mu_s`` sets where the tyre saturates
-            (``tan a_sl = 3 mu_s F_z / C_a``), ``mu_k`` the sliding force ``mu_k F_z``
-            (Hindiyeh-Gerdes form of the Fiala model). With Ahn's values ``mu_k > mu_s``, so the
-            force rises monotonically up to saturation and stays there.
-        friction: road scale applied to both coefficients (1 = dry). Defaults to 0.5, the
-            paper's "slippery road".
-        drag: linear drag rate [1/s] on ``v_x``, ``v_y`` and ``r`` (rolling resistance and
-            air drag lumped; it also lets a free-rolling car come to rest).
-        dt: control period [s] (paper: 0.1); the action is held over it.
-        substeps: fixed integration steps per control period.
-        integrator: ``"rk4"`` (classic Runge-Kutta, default) or ``"euler"`` (semi-implicit
-            Euler: velocities first, then the pose with the new velocities; first order, about
-            3x cheaper per control step at 12 substeps). See :func:`vehicle_step`.
-        slip_speed_floor: speed [m/s] below which slip denominators are held at this value,
-            so that slips stay finite and the ODE non-stiff at standstill (see
-            :func:`vehicle_derivatives`).
+
+def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor, horizon: int,
+                  speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None):
+    """The env step of a batch of cars as one function of tensors (what ``compile=True`` compiles).
+
+    ``action`` is ``[*B, 4]`` rows ``(wheel speed, cos d, sin d, d)`` of the env's action table.
+    Returns observation, time step, reward, cost, terminated, truncated, done.
     """
-
-    m: float = 2.645
-    l_f: float = 0.137
-    l_r: float = 0.120
-    i_z: float = 0.0558
-    f_zf: float = 12.10
-    f_zr: float = 13.82
-    c_x: float = 103.94
-    c_a: float = 56.4
-    mu_s: float = 1.37
-    mu_k: float = 1.96
-    friction: float = 0.5
-    drag: float = 0.1
-    dt: float = 0.1
-    substeps: int = 10
-    integrator: str = "rk4"
-    slip_speed_floor: float = 0.25
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if f.name == "integrator":
-                if v not in ("rk4", "euler"):
-                    raise ValueError(f"integrator must be 'rk4' or 'euler', got {v!r}.")
-            elif f.name == "substeps":
-                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                    raise ValueError(f"substeps must be a positive int, got {v!r}.")
-            elif f.name == "drag":
-                if not (math.isfinite(v) and v >= 0):
-                    raise ValueError(f"drag must be finite and >= 0, got {v!r}.")
-            elif not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{f.name} must be a finite positive number, got {v!r}.")
-
-
-def _brush_ratio(gamma: torch.Tensor, mu_s: float, mu_k: float, f_z: float) -> torch.Tensor:
-    """``F(gamma) / gamma`` of the Fiala brush tyre, ``gamma = |(C_x s_x, C_a s_y)|`` (>= 0).
-
-    ``F = gamma - (2 - k) gamma^2 / (3 mu_s F_z) + (1 - 2k/3) gamma^3 / (9 mu_s^2 F_z^2)``
-    with ``k = mu_k / mu_s`` below saturation ``gamma < 3 mu_s F_z``, ``mu_k F_z`` above (the two
-    branches meet with equal value and zero slope). Returning the ratio, a polynomial below
-    saturation, keeps ``gamma = 0`` free of 0/0.
-    """
-    k = mu_k / mu_s
-    u = gamma * (1.0 / (3.0 * mu_s * f_z))
-    adhesion = (u * (1.0 - 2.0 * k / 3.0) + (k - 2.0)) * u + 1.0
-    sliding = (k / 3.0) / u.clamp_min(1.0)
-    return torch.where(u < 1.0, adhesion, sliding)
-
-
-def _velocity_rates(vx: torch.Tensor, vy: torch.Tensor, r: torch.Tensor, wheel_speed: torch.Tensor,
-                    cos_d: torch.Tensor, sin_d: torch.Tensor, p: VehicleParams) -> list[torch.Tensor]:
-    """``(dv_x, dv_y, dr)``; the action terms come precomputed because they are held over dt."""
-    mu_s, mu_k, floor = p.friction * p.mu_s, p.friction * p.mu_k, p.slip_speed_floor
-    # front axle: velocity of the contact point in the wheel frame
-    vyf = torch.add(vy, r, alpha=p.l_f)
-    v_lon = vx * cos_d + vyf * sin_d
-    v_lat = vyf * cos_d - vx * sin_d
-    tan_af = v_lat / v_lon.abs().clamp_min(floor)
-    fyf = tan_af * _brush_ratio(tan_af.abs() * p.c_a, mu_s, mu_k, p.f_zf) * (-p.c_a)
-    # rear axle: combined longitudinal / lateral slip from the wheel speed
-    vx_den = vx.abs().clamp_min(floor)
-    kappa = (wheel_speed - vx) / vx_den
-    one_k = (kappa + 1.0).clamp_min(1e-2)  # a locked wheel (kappa = -1) slides
-    sx = kappa / one_k
-    sy = torch.add(vy, r, alpha=-p.l_r) / (vx_den * one_k)
-    ratio = _brush_ratio(torch.hypot(sx * p.c_x, sy * p.c_a), mu_s, mu_k, p.f_zr)
-    fxr = sx * ratio * p.c_x
-    fyr = sy * ratio * (-p.c_a)
-    fyf_cos, fyf_sin = fyf * cos_d, fyf * sin_d
-    dvx = (fxr - fyf_sin) * (1.0 / p.m) + r * vy - vx * p.drag
-    dvy = (fyf_cos + fyr) * (1.0 / p.m) - r * vx - vy * p.drag
-    dr = (fyf_cos * p.l_f - fyr * p.l_r) * (1.0 / p.i_z) - r * p.drag
-    return [dvx, dvy, dr]
-
-
-def _derivatives(s: torch.Tensor, wheel_speed, cos_d, sin_d, p: VehicleParams) -> torch.Tensor:
-    _, _, psi, vx, vy, r = s.unbind(-1)
-    cos_p, sin_p = torch.cos(psi), torch.sin(psi)
-    dx = vx * cos_p - vy * sin_p
-    dy = vx * sin_p + vy * cos_p
-    return torch.stack([dx, dy, r, *_velocity_rates(vx, vy, r, wheel_speed, cos_d, sin_d, p)], dim=-1)
-
-
-def vehicle_derivatives(state: torch.Tensor, wheel_speed: torch.Tensor, steer: torch.Tensor,
-                        params: VehicleParams) -> torch.Tensor:
-    """Time derivative of the bicycle-model state, for any batch shape.
-
-    Body-frame equations (front wheel undriven, rear wheel driven, constant loads)::
-
-        dv_x/dt = (F_xr - F_yf sin d) / m + r v_y - drag v_x
-        dv_y/dt = (F_yf cos d + F_yr) / m - r v_x - drag v_y
-        dr/dt   = (l_f F_yf cos d - l_r F_yr) / I_z - drag r
-        dx/dt = v_x cos psi - v_y sin psi,  dy/dt = v_x sin psi + v_y cos psi,  dpsi/dt = r
-
-    Slip: the front slip angle is measured in the wheel frame,
-    ``tan a_f = v_lat / max(|v_lon|, v_floor)``, which equals
-    ``tan(atan2(v_y + l_f r, v_x) - d)`` whenever the wheel rolls forward faster than
-    ``v_floor``, and keeps the force opposing the slip in reverse and for ``|d| > pi/2`` (the
-    paper's grid). Rear: ``kappa = (v_w - v_x) / max(|v_x|, v_floor)``,
-    ``tan a_r = (v_y - l_r r) / max(|v_x|, v_floor)``, theoretical slips
-    ``s_x = kappa / (1 + kappa)``, ``s_y = tan a_r / (1 + kappa)`` (``1 + kappa`` floored at
-    1e-2: a locked wheel slides, with the right force direction). Forces are
-    ``F_x = C_x s_x F/gamma``, ``F_y = -C_a s_y F/gamma`` with ``gamma = |(C_x s_x, C_a s_y)|``
-    (the front has ``s_x = 0``, ``s_y = tan a_f``), with the brush law of
-    :func:`_brush_ratio` and ``mu = friction * mu``. The floor ``v_floor`` removes the 0/0 of a
-    car at rest and bounds the stiffness: with the default parameters the fastest decay rate
-    is about 130 /s for ``|d| <= 0.4`` and 220 /s for any ``d``.
-
-    Args:
-        state: ``[..., 6]`` ``(x, y, psi, v_x, v_y, r)``.
-        wheel_speed: ``[...]`` rear wheel surface speed ``v_w`` [m/s].
-        steer: ``[...]`` front steering angle ``d`` [rad] (positive turns left).
-        params: the car.
-
-    Returns:
-        ``[..., 6]`` derivative of ``state``.
-    """
-    return _derivatives(state, wheel_speed, torch.cos(steer), torch.sin(steer), params)
-
-
-def vehicle_step(state: torch.Tensor, wheel_speed: torch.Tensor, steer: torch.Tensor,
-                 params: VehicleParams) -> torch.Tensor:
-    """Advance the state by one control period ``params.dt`` with the action held.
-
-    ``params.substeps`` fixed steps of RK4 (default, 10 steps of 10 ms) or of semi-implicit
-    Euler (velocities first, then the pose with the new velocities). The fine step matters:
-    at low speed the slip dynamics decay at up to about 220 /s (default parameters, any
-    steering), and explicit schemes are stable only for ``h * 220 < 2.78`` (RK4) or ``< 2``
-    (Euler), so keep at least 8 RK4 or 12 Euler substeps per 0.1 s. Against a 200-substep
-    reference, 10 RK4 substeps are exact to ~1e-5 per control step and 12 Euler substeps to
-    ~1e-2. The heading is not wrapped here.
-
-    Args:
-        state: ``[..., 6]``; wheel_speed, steer: ``[...]``; params: the car.
-
-    Returns:
-        ``[..., 6]`` the state ``dt`` later.
-
-    Examples:
-        >>> s = torch.tensor([[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
-        >>> nxt = vehicle_step(s, torch.ones(1), torch.zeros(1), VehicleParams())
-        >>> bool(nxt[0, 0] > 0) and nxt[0, 1].item() == 0.0
-        True
-    """
-    p = params
-    h = p.dt / p.substeps
-    cos_d, sin_d = torch.cos(steer), torch.sin(steer)
-    s = state
-    if p.integrator == "rk4":
-        f = lambda s: _derivatives(s, wheel_speed, cos_d, sin_d, p)  # noqa: E731
-        for _ in range(p.substeps):
-            k1 = f(s)
-            k2 = f(torch.add(s, k1, alpha=0.5 * h))
-            k3 = f(torch.add(s, k2, alpha=0.5 * h))
-            k4 = f(torch.add(s, k3, alpha=h))
-            k = torch.add(k1, k2, alpha=2.0).add_(k3, alpha=2.0).add_(k4)
-            s = torch.add(s, k, alpha=h / 6.0)
-        return s
+    speed, cos_d, sin_d, steer = action.unbind(-1)
     x, y, psi, vx, vy, r = state.unbind(-1)
-    for _ in range(p.substeps):
-        dvx, dvy, dr = _velocity_rates(vx, vy, r, wheel_speed, cos_d, sin_d, p)
-        vx, vy, r = torch.add(vx, dvx, alpha=h), torch.add(vy, dvy, alpha=h), torch.add(r, dr, alpha=h)
-        psi = torch.add(psi, r, alpha=h)
-        cos_p, sin_p = torch.cos(psi), torch.sin(psi)
-        x = x + (vx * cos_p - vy * sin_p) * h
-        y = y + (vx * sin_p + vy * cos_p) * h
-    return torch.stack([x, y, psi, vx, vy, r], dim=-1)
+    reward, cost = _reward_cost(y, psi, vx, vy, steer, speed_weight, target_speed, use_speed)
+    x, y, psi, vx, vy, r = control_step(c, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
+    psi = torch.remainder(psi + math.pi, 2 * math.pi) - math.pi
+    obs = torch.stack([x, y, psi, vx, vy, r], dim=-1)
+    t = time_step + 1
+    truncated = t >= horizon
+    terminated = torch.zeros_like(truncated) if half_width is None else y.unsqueeze(-1).abs() > half_width
+    return obs, t, reward.unsqueeze(-1), cost.unsqueeze(-1), terminated, truncated, terminated | truncated
+
+
+def _sign(z: float) -> float:
+    return float((z > 0) - (z < 0))
 
 
 def paper_steering_values() -> list[float]:
@@ -331,6 +165,16 @@ class StraightPathNavigation(EnvBase):
         batch_size: number of cars, ``()`` or ``(B,)`` (any shape works).
         device: where tensors and the generator live. Defaults to the CPU.
         seed: seed of the private generator; None draws OS entropy (global RNG untouched).
+        compile: run the step of a batch (more than one car) through ``torch.compile`` (fused
+            C++ loops, about 10x faster at 1024 cars; the first step per batch shape compiles,
+            which takes a minute or more on a small CPU; falls back to eager, with a warning,
+            where compiling fails). Not part of ``config``: it changes speed, not numbers
+            (beyond float32 rounding).
+
+    Speed: a single car (``batch_size`` of one element) on the CPU steps in Python float64
+    arithmetic (:mod:`envs.vehicle_dynamics`), where one tensor op would cost more than its
+    work; a batch runs one elementwise torch op per term. The step validates the action through
+    the action-table lookup itself (an out-of-range index fails there), not by a separate check.
 
     Attributes:
         params, speed_values, steering_values (float32 tensors), num_actions, num_constraints
@@ -370,6 +214,7 @@ class StraightPathNavigation(EnvBase):
         batch_size: Sequence[int] | torch.Size = (),
         device: torch.device | str | None = None,
         seed: int | None = None,
+        compile: bool = False,
     ) -> None:
         if params is None:
             params = VehicleParams()
@@ -436,6 +281,13 @@ class StraightPathNavigation(EnvBase):
             "batch_size": list(batch_size),
         }
         self._make_specs()
+        # per-action constants, looked up (and range-checked) by one index_select per step
+        n, idx = self.steering_values.numel(), torch.arange(self.num_actions, device=self.device)
+        steer = self.steering_values[idx % n]
+        self._action_table = torch.stack([self.speed_values[idx // n], torch.cos(steer), torch.sin(steer), steer], -1)
+        self._consts_of, self._consts = params, constants(params)
+        self._single_car = batch_size.numel() == 1 and (self.device is None or self.device.type == "cpu")
+        self._batched_step = compile_or_eager(_batched_step) if compile else _batched_step
         self.set_seed(torch.Generator().seed() if seed is None else seed)
 
     # -- attributes -----------------------------------------------------------------------
@@ -511,30 +363,53 @@ class StraightPathNavigation(EnvBase):
             ``(reward, cost)``, each ``[..., 1]``.
         """
         y, psi, vx, vy = state[..., 1], state[..., 2], state[..., 3], state[..., 4]
-        v = torch.sqrt(vx * vx + vy * vy) if self.reward_speed == "speed" else vx
-        reward = -y.abs() - self.speed_weight * (v - self.target_speed) ** 2
-        cost = (steer * (torch.sign(y) + torch.sign(psi))).clamp_min(0.0)
+        reward, cost = _reward_cost(y, psi, vx, vy, steer, self.speed_weight, self.target_speed,
+                                    self.reward_speed == "speed")
         return reward.unsqueeze(-1), cost.unsqueeze(-1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         B = self.batch_size
         a = tensordict["action"]
+        if a.dtype not in (torch.int64, torch.int32):
+            a = self._check_action(a)  # floats and bools fail here; narrow ints are widened
         if a.numel() != B.numel():
             raise ValueError(f"action has shape {tuple(a.shape)}; expected {tuple(B)} indices.")
-        speed, steer = self.action_values(a.reshape(B))
-        state = tensordict["observation"]
-        reward, cost = self.signals(state, steer)
-        nxt = vehicle_step(state, speed, steer, self.params)
-        psi = torch.remainder(nxt[..., 2] + math.pi, 2 * math.pi) - math.pi
-        nxt = torch.cat([nxt[..., :2], psi.unsqueeze(-1), nxt[..., 3:]], dim=-1)
-        t = tensordict["time_step"] + 1
+        try:
+            action = self._action_table.index_select(0, a.reshape(-1))
+        except IndexError:
+            self._check_action(a)  # raises the message that names the valid range
+            raise
+        if self._consts_of is not self.params:
+            self._consts_of, self._consts = self.params, constants(self.params)
+        if self._single_car:
+            return self._single_car_step(tensordict["observation"], action, tensordict["time_step"])
+        half_width = self.road_half_width
+        obs, t, reward, cost, terminated, truncated, done = self._batched_step(
+            self._consts, tensordict["observation"], action.reshape(*B, 4), tensordict["time_step"], self.horizon,
+            self.speed_weight, self.target_speed, self.reward_speed == "speed", half_width)
+        out = {"observation": obs, "time_step": t, "reward": reward, "cost": cost,
+               "done": done, "terminated": terminated, "truncated": truncated}
+        return TensorDict(out, batch_size=B, device=self.device)
+
+    def _single_car_step(self, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor) -> TensorDictBase:
+        """:func:`_batched_step` for one car, in Python floats (float64), cast back to float32."""
+        B = self.batch_size
+        x, y, psi, vx, vy, r = state.reshape(6).tolist()
+        speed, cos_d, sin_d, steer = action.reshape(4).tolist()
+        v = math.sqrt(vx * vx + vy * vy) if self.reward_speed == "speed" else vx
+        reward = -abs(y) - self.speed_weight * (v - self.target_speed) ** 2
+        cost = max(0.0, steer * (_sign(y) + _sign(psi)))
+        x, y, psi, vx, vy, r = control_step(self._consts, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
+        psi = (psi + math.pi) % (2 * math.pi) - math.pi
+        t = int(time_step.reshape(())) + 1
         truncated = t >= self.horizon
-        if self.road_half_width is None:
-            terminated = torch.zeros_like(truncated)
-        else:
-            terminated = nxt[..., 1:2].abs() > self.road_half_width
-        out = {"observation": nxt, "time_step": t, "reward": reward, "cost": cost,
-               "done": terminated | truncated, "terminated": terminated, "truncated": truncated}
+        terminated = self.road_half_width is not None and abs(y) > self.road_half_width
+        values = torch.tensor([x, y, psi, vx, vy, r, reward, cost], dtype=torch.float32, device=self.device)
+        flags = torch.tensor([terminated, truncated, terminated or truncated], device=self.device)
+        out = {"observation": values[:6].reshape(*B, 6), "reward": values[6:7].reshape(*B, 1),
+               "cost": values[7:].reshape(*B, 1), "time_step": torch.full((*B, 1), t, device=self.device),
+               "terminated": flags[0:1].reshape(*B, 1), "truncated": flags[1:2].reshape(*B, 1),
+               "done": flags[2:].reshape(*B, 1)}
         return TensorDict(out, batch_size=B, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

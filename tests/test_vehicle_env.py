@@ -267,3 +267,136 @@ def test_bad_inputs_raise_clear_errors():
                           (dict(friction=-1.0), "friction"), (dict(road_half_width=0.0), "road_half_width")]:
         with pytest.raises(ValueError, match=match):
             StraightPathNavigation(**kwargs)
+
+
+# -- the fused step against a plain transcription of the equations ----------------------------
+def reference_step(state, wheel_speed, steer, p: VehicleParams):
+    """One control period of one car, transcribed from the paper notes and the documented model.
+
+    Plain float64 Python: the body-frame bicycle equations, slip angles
+    ``a_f = atan2(v_y + l_f r, v_x) - d`` (in the wheel frame, with the documented speed floor
+    where the wheel is not rolling forward faster than it), ``a_r`` and ``kappa`` from the wheel
+    speed, the textbook Fiala force ``F(gamma)`` (saturating at ``3 mu_s F_z``, then
+    ``mu_k F_z``), classic RK4 with 6-vectors, then the reward and cost of the start state and
+    the heading wrapped to ``[-pi, pi)``.
+    """
+    mu_s, mu_k, floor = p.friction * p.mu_s, p.friction * p.mu_k, p.slip_speed_floor
+
+    def fiala(gamma, f_z):
+        if gamma >= 3 * mu_s * f_z:
+            return mu_k * f_z
+        return (gamma - (2 - mu_k / mu_s) * gamma**2 / (3 * mu_s * f_z)
+                + (1 - 2 * mu_k / (3 * mu_s)) * gamma**3 / (9 * mu_s**2 * f_z**2))
+
+    def derivative(s):
+        x, y, psi, vx, vy, r = s
+        vyf = vy + p.l_f * r
+        v_lon = vx * math.cos(steer) + vyf * math.sin(steer)
+        if v_lon > floor:
+            tan_af = math.tan(math.atan2(vyf, vx) - steer)
+        else:
+            tan_af = (vyf * math.cos(steer) - vx * math.sin(steer)) / max(abs(v_lon), floor)
+        gamma_f = p.c_a * abs(tan_af)
+        f_yf = -p.c_a * tan_af * fiala(gamma_f, p.f_zf) / gamma_f if gamma_f > 0 else 0.0
+        den = max(abs(vx), floor)
+        kappa = (wheel_speed - vx) / den
+        one_k = max(1 + kappa, 1e-2)
+        s_x, s_y = kappa / one_k, (vy - p.l_r * r) / den / one_k
+        gamma_r = math.hypot(p.c_x * s_x, p.c_a * s_y)
+        scale = fiala(gamma_r, p.f_zr) / gamma_r if gamma_r > 0 else 0.0
+        f_xr, f_yr = p.c_x * s_x * scale, -p.c_a * s_y * scale
+        return [vx * math.cos(psi) - vy * math.sin(psi), vx * math.sin(psi) + vy * math.cos(psi), r,
+                (f_xr - f_yf * math.sin(steer)) / p.m + r * vy - p.drag * vx,
+                (f_yf * math.cos(steer) + f_yr) / p.m - r * vx - p.drag * vy,
+                (p.l_f * f_yf * math.cos(steer) - p.l_r * f_yr) / p.i_z - p.drag * r]
+
+    s = list(state)
+    h = p.dt / p.substeps
+    for _ in range(p.substeps):
+        k1 = derivative(s)
+        k2 = derivative([a + h / 2 * b for a, b in zip(s, k1)])
+        k3 = derivative([a + h / 2 * b for a, b in zip(s, k2)])
+        k4 = derivative([a + h * b for a, b in zip(s, k3)])
+        s = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4) for a, b1, b2, b3, b4 in zip(s, k1, k2, k3, k4)]
+    s[2] = (s[2] + math.pi) % (2 * math.pi) - math.pi
+    y, psi, vx, vy = state[1], state[2], state[3], state[4]
+    reward = -abs(y) - 0.25 * (math.hypot(vx, vy) - 1.0) ** 2
+    sgn = lambda z: (z > 0) - (z < 0)  # noqa: E731
+    cost = max(0.0, steer * (sgn(y) + sgn(psi)))
+    return s, reward, cost
+
+
+def random_cases(env, n, seed):
+    """``n`` random states (wider than the start box: reverse, spin, skid) and action indices."""
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.tensor([-1.0, -1.0, -math.pi, -0.5, -1.0, -3.0])
+    hi = torch.tensor([1.0, 1.0, math.pi, 4.0, 1.0, 3.0])
+    return lo + (hi - lo) * torch.rand(n, 6, generator=g), torch.randint(0, env.num_actions, (n,), generator=g)
+
+
+def reference_batch(env, states, actions):
+    speed, steer = env.action_values(actions)
+    rows = [reference_step(s.double().tolist(), float(w), float(d), env.params)
+            for s, w, d in zip(states, speed, steer)]
+    return (torch.tensor([r[0] for r in rows], dtype=torch.float64), torch.tensor([r[1] for r in rows]).double(),
+            torch.tensor([r[2] for r in rows]).double())
+
+
+@pytest.mark.parametrize("grid", ["symmetric", "paper"])
+def test_batched_step_equals_reference_transcription(grid):
+    n = 512
+    env = StraightPathNavigation(speed_values=range(0, 11), steering_grid=grid, batch_size=(n,), seed=0)
+    states, actions = random_cases(env, n, seed=1)
+    out = env.step(start_at(env, states).set("action", actions))["next"]
+    ref_s, ref_r, ref_c = reference_batch(env, states, actions)
+    # float32 arithmetic through 40 derivative evaluations (measured: at most 9e-7)
+    torch.testing.assert_close(out["observation"].double(), ref_s, atol=2e-6, rtol=2e-6)
+    torch.testing.assert_close(out["reward"].squeeze(-1).double(), ref_r, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out["cost"].squeeze(-1).double(), ref_c, atol=1e-6, rtol=1e-6)
+    # in float64 the tensor code is the same function to rounding
+    speed, steer = env.action_values(actions)
+    nxt = vehicle_step(states.double(), speed.double(), steer.double(), env.params)
+    nxt[:, 2] = torch.remainder(nxt[:, 2] + math.pi, 2 * math.pi) - math.pi
+    torch.testing.assert_close(nxt, ref_s, atol=1e-9, rtol=1e-9)
+
+
+def test_single_car_step_equals_reference_transcription():
+    env = StraightPathNavigation(speed_values=range(0, 11), steering_grid="paper", seed=0)  # batch_size ()
+    states, actions = random_cases(env, 100, seed=2)
+    ref_s, ref_r, ref_c = reference_batch(env, states, actions)
+    for i in range(len(states)):
+        out = env.step(start_at(env, states[i]).set("action", actions[i]))["next"]
+        assert out["observation"].shape == (6,) and out["observation"].dtype == torch.float32
+        # float64 inside: only the final cast to float32 rounds
+        torch.testing.assert_close(out["observation"].double(), ref_s[i], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(out["reward"].double(), ref_r[i:i + 1], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(out["cost"].double(), ref_c[i:i + 1], atol=1e-6, rtol=1e-6)
+
+
+def test_single_car_and_batch_agree_over_a_rollout():
+    # the same car driven alone (float path) and as one of a batch (tensor path)
+    batch = StraightPathNavigation(batch_size=(2,), horizon=50, seed=0)
+    alone = StraightPathNavigation(batch_size=(1,), horizon=50, seed=0)
+    td_b = start_at(batch, [[0, 0.2, 0.3, 1.0, 0.1, 0.5]] * 2)
+    td_a = start_at(alone, [[0, 0.2, 0.3, 1.0, 0.1, 0.5]])
+    g = torch.Generator().manual_seed(0)
+    for _ in range(50):
+        a = torch.randint(0, 130, (1,), generator=g)
+        td_b = batch.step(td_b.set("action", a.expand(2)))["next"]
+        td_a = alone.step(td_a.set("action", a))["next"]
+    torch.testing.assert_close(td_a["observation"][0], td_b["observation"][0], atol=1e-4, rtol=1e-4)
+    assert td_a["truncated"].item() and td_a["done"].item() and not td_a["terminated"].item()
+    assert td_a["time_step"].item() == 50
+
+
+@pytest.mark.slow
+def test_compiled_step_equals_eager():
+    states, actions = random_cases(StraightPathNavigation(seed=0), 64, seed=3)
+    out = []
+    for compiled in (False, True):
+        env = StraightPathNavigation(batch_size=(64,), road_half_width=0.5, seed=0, compile=compiled)
+        out.append(env.step(start_at(env, states).set("action", actions))["next"])
+    for key in ("observation", "reward", "cost"):
+        torch.testing.assert_close(out[1][key], out[0][key], atol=1e-5, rtol=1e-5)
+    for key in ("done", "terminated", "truncated", "time_step"):
+        assert torch.equal(out[1][key], out[0][key]), key
