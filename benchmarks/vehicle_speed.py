@@ -8,7 +8,7 @@ API; each step is ``env.step(td)["next"]`` with a new action). Variants, timed i
 (A B A B ...) ``--repeats`` times each, for every batch size and thread count:
 
 - ``env``: this tree's env (a single car steps in Python floats, a batch in torch ops);
-- ``env-compiled`` (with ``--compile``): the same with ``compile=True``; its first step per
+- ``env-compiled`` (with ``--compile``): the same with ``compile_dynamics=True``; its first step per
   batch size (the compilation) is timed separately and excluded;
 - ``dynamics``: the bare control step without the env (``vehicle_step`` on tensors; for one car
   ``control_step`` on Python floats), i.e. the part of a step that is the car;
@@ -114,7 +114,7 @@ def main(argv=None) -> dict:
                    help="torch intra-op thread counts, 'default' = torch's at start-up (default: %(default)s)")
     p.add_argument("--baseline-ref", default="main", help="git ref of the baseline env (default: %(default)s)")
     p.add_argument("--no-baseline", action="store_true", help="skip the baseline env")
-    p.add_argument("--compile", action="store_true", help="also time the env with compile=True (slow to compile)")
+    p.add_argument("--compile", action="store_true", help="also time the env with compile_dynamics=True (minutes to compile)")
     p.add_argument("--seed", type=int, default=0, help="seed of the envs and actions (default: %(default)s)")
     args = p.parse_args(argv)
     if args.repeats < 1 or args.min_seconds <= 0 or min(args.batch_sizes) < 1:
@@ -137,7 +137,7 @@ def main(argv=None) -> dict:
             runners = {"env": env_runner(StraightPathNavigation, batch, args.seed)}
             compile_s = None
             if args.compile:
-                runners["env-compiled"] = env_runner(StraightPathNavigation, batch, args.seed, compile=True)
+                runners["env-compiled"] = env_runner(StraightPathNavigation, batch, args.seed, compile_dynamics=True)
                 start = time.perf_counter()
                 runners["env-compiled"](1e-9)  # the first step compiles
                 compile_s = time.perf_counter() - start

@@ -55,7 +55,7 @@ def _reward_cost(y, psi, vx, vy, steer, speed_weight: float, target_speed: float
 
 def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor, horizon: int,
                   speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None):
-    """The env step of a batch of cars as one function of tensors (what ``compile=True`` compiles).
+    """The env step of a batch of cars as one function of tensors (what ``compile_dynamics=True`` compiles).
 
     ``action`` is ``[*B, 4]`` rows ``(wheel speed, cos d, sin d, d)`` of the env's action table.
     Returns observation, time step, reward, cost, terminated, truncated, done.
@@ -165,11 +165,11 @@ class StraightPathNavigation(EnvBase):
         batch_size: number of cars, ``()`` or ``(B,)`` (any shape works).
         device: where tensors and the generator live. Defaults to the CPU.
         seed: seed of the private generator; None draws OS entropy (global RNG untouched).
-        compile: run the step of a batch (more than one car) through ``torch.compile`` (fused
-            C++ loops, about 10x faster at 1024 cars; the first step per batch shape compiles,
-            which takes a minute or more on a small CPU; falls back to eager, with a warning,
-            where compiling fails). Not part of ``config``: it changes speed, not numbers
-            (beyond float32 rounding).
+        compile_dynamics: run the step of a batch (more than one car) through ``torch.compile``
+            (fused C++ loops; the first step per batch shape compiles, which takes minutes on a
+            small CPU; falls back to eager, with a warning, where compiling fails). Not part of
+            ``config``: it changes speed, not numbers (beyond float32 rounding). Not TorchRL's
+            own ``compile=`` constructor option, which compiles ``step_and_maybe_reset``.
 
     Speed: a single car (``batch_size`` of one element) on the CPU steps in Python float64
     arithmetic (:mod:`envs.vehicle_dynamics`), where one tensor op would cost more than its
@@ -214,7 +214,7 @@ class StraightPathNavigation(EnvBase):
         batch_size: Sequence[int] | torch.Size = (),
         device: torch.device | str | None = None,
         seed: int | None = None,
-        compile: bool = False,
+        compile_dynamics: bool = False,
     ) -> None:
         if params is None:
             params = VehicleParams()
@@ -287,7 +287,7 @@ class StraightPathNavigation(EnvBase):
         self._action_table = torch.stack([self.speed_values[idx // n], torch.cos(steer), torch.sin(steer), steer], -1)
         self._consts_of, self._consts = params, constants(params)
         self._single_car = batch_size.numel() == 1 and (self.device is None or self.device.type == "cpu")
-        self._batched_step = compile_or_eager(_batched_step) if compile else _batched_step
+        self._batched_step = compile_or_eager(_batched_step) if compile_dynamics else _batched_step
         self.set_seed(torch.Generator().seed() if seed is None else seed)
 
     # -- attributes -----------------------------------------------------------------------

@@ -394,7 +394,7 @@ def test_compiled_step_equals_eager():
     states, actions = random_cases(StraightPathNavigation(seed=0), 64, seed=3)
     out = []
     for compiled in (False, True):
-        env = StraightPathNavigation(batch_size=(64,), road_half_width=0.5, seed=0, compile=compiled)
+        env = StraightPathNavigation(batch_size=(64,), road_half_width=0.5, seed=0, compile_dynamics=compiled)
         out.append(env.step(start_at(env, states).set("action", actions))["next"])
     for key in ("observation", "reward", "cost"):
         torch.testing.assert_close(out[1][key], out[0][key], atol=1e-5, rtol=1e-5)
