@@ -95,8 +95,8 @@ class VehicleParams:
 class Constants:
     """Parameter combinations of a :class:`~envs.vehicle.VehicleParams`, folded once.
 
-    ``sat_f = C_a / (3 mu_s F_zf)`` maps ``|tan a_f|`` and ``inv_sat_r = 1 / (3 mu_s F_zr)``
-    maps the rear ``gamma`` to the brush variable ``u``; ``a1, a2, k3`` are the coefficients of
+    ``sat_f = C_a / (3 mu_s F_zf)`` maps ``|tan a_f|`` and ``c_x_u, c_a_u = (C_x, C_a) / (3 mu_s F_zr)``
+    map the rear slips ``(s_x, s_y)`` to the brush variable ``u = |(c_x_u s_x, c_a_u s_y)|``; ``a1, a2, k3`` are the coefficients of
     ``F / gamma`` in ``u`` (the brush law of :func:`rates`). Forces enter divided by the mass
     (``c_x_m = C_x / m``, ``neg_c_a_m = -C_a / m``), so the yaw arms are ``yaw_f = l_f m / I_z``
     and ``yaw_r = l_r m / I_z``.
@@ -113,7 +113,8 @@ class Constants:
     drag: float
     floor: float
     sat_f: float
-    inv_sat_r: float
+    c_x_u: float
+    c_a_u: float
     a1: float
     a2: float
     k3: float
@@ -130,13 +131,29 @@ def constants(params) -> Constants:
     return Constants(
         l_f=p.l_f, l_r=p.l_r, c_x=p.c_x, c_a=p.c_a, c_x_m=p.c_x / p.m, neg_c_a_m=-p.c_a / p.m,
         yaw_f=p.l_f * p.m / p.i_z, yaw_r=p.l_r * p.m / p.i_z, drag=p.drag, floor=p.slip_speed_floor,
-        sat_f=p.c_a / (3.0 * mu_s * p.f_zf), inv_sat_r=1.0 / (3.0 * mu_s * p.f_zr), a1=1.0 - 2.0 * k / 3.0, a2=k - 2.0, k3=k / 3.0,
+        sat_f=p.c_a / (3.0 * mu_s * p.f_zf), c_x_u=p.c_x / (3.0 * mu_s * p.f_zr), c_a_u=p.c_a / (3.0 * mu_s * p.f_zr), a1=1.0 - 2.0 * k / 3.0, a2=k - 2.0, k3=k / 3.0,
         h=p.dt / p.substeps, substeps=p.substeps,
     )
 
 
+@functools.lru_cache(maxsize=256)
+def _scalar(v: float, dtype: torch.dtype) -> torch.Tensor:
+    """A 0-d CPU tensor, which ops take as a scalar (also beside tensors on another device)."""
+    return torch.tensor(v, dtype=dtype)
+
+
 class _TorchOps:
+    """Tensor backend: ``axpy`` and ``addmul`` are one kernel each instead of two or three."""
+
     cos, sin, hypot = torch.cos, torch.sin, torch.hypot
+
+    @staticmethod
+    def axpy(y: torch.Tensor, x: torch.Tensor, a: float) -> torch.Tensor:
+        return torch.add(y, x, alpha=a)  # y + a x
+
+    @staticmethod
+    def addmul(y: torch.Tensor, a: torch.Tensor, b: torch.Tensor, s: float = 1.0) -> torch.Tensor:
+        return torch.addcmul(y, a, b, value=s)  # y + s a b
 
     @staticmethod
     def abs_floor(v: torch.Tensor, c: float) -> torch.Tensor:
@@ -148,12 +165,24 @@ class _TorchOps:
 
     @staticmethod
     def brush(u: torch.Tensor, a1: float, a2: float, k3: float) -> torch.Tensor:
+        # 0-d constants let add/addcmul/div take the scalar side: 1 + u (a2 + a1 u) in two kernels;
         # u = 0 makes k3 / u infinite in the branch that where() discards
-        return torch.where(u < 1.0, (u * a1 + a2) * u + 1.0, k3 / u)
+        if torch.compiler.is_compiling():  # one fused loop anyway; keep the graph free of constants
+            return torch.where(u < 1.0, (u * a1 + a2) * u + 1.0, k3 / u)
+        one, a2_, k3_ = _scalar(1.0, u.dtype), _scalar(a2, u.dtype), _scalar(k3, u.dtype)
+        return torch.where(u < 1.0, torch.addcmul(one, torch.add(a2_, u, alpha=a1), u), torch.div(k3_, u))
 
 
 class _FloatOps:
     cos, sin, hypot = math.cos, math.sin, math.hypot
+
+    @staticmethod
+    def axpy(y: float, x: float, a: float) -> float:
+        return y + a * x
+
+    @staticmethod
+    def addmul(y: float, a: float, b: float, s: float = 1.0) -> float:
+        return y + s * a * b
 
     @staticmethod
     def abs_floor(v: float, c: float) -> float:
@@ -187,24 +216,26 @@ def rates(c: Constants, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops: Any = _T
         Five components of the shape of ``vx``.
     """
     cos_p, sin_p = ops.cos(psi), ops.sin(psi)
+    axpy, addmul = ops.axpy, ops.addmul  # y + a x, y + s a b: one kernel each on tensors
     # front axle: velocity of the contact point in the wheel frame
-    vyf = vy + r * c.l_f
-    tan_af = (vyf * cos_d - vx * sin_d) / ops.abs_floor(vx * cos_d + vyf * sin_d, c.floor)
+    vyf = axpy(vy, r, c.l_f)
+    v_lon, v_lat = addmul(vx * cos_d, vyf, sin_d), addmul(vyf * cos_d, vx, sin_d, -1.0)
+    tan_af = v_lat / ops.abs_floor(v_lon, c.floor)
     fyf = tan_af * ops.brush(abs(tan_af) * c.sat_f, c.a1, c.a2, c.k3) * c.neg_c_a_m  # F_yf / m
     # rear axle: combined longitudinal / lateral slip from the wheel speed
     vx_den = ops.abs_floor(vx, c.floor)
     kappa = (wheel_speed - vx) / vx_den
     one_k = ops.clamp_min(kappa + 1.0, 1e-2)  # a locked wheel (kappa = -1) slides
     sx = kappa / one_k
-    sy = (vy - r * c.l_r) / (vx_den * one_k)
-    ratio = ops.brush(ops.hypot(sx * c.c_x, sy * c.c_a) * c.inv_sat_r, c.a1, c.a2, c.k3)
+    sy = axpy(vy, r, -c.l_r) / (vx_den * one_k)
+    ratio = ops.brush(ops.hypot(sx * c.c_x_u, sy * c.c_a_u), c.a1, c.a2, c.k3)
     fxr = sx * ratio * c.c_x_m
     fyr = sy * ratio * c.neg_c_a_m
     fyf_cos = fyf * cos_d
-    dvx = fxr - fyf * sin_d + r * vy - vx * c.drag
-    dvy = fyf_cos + fyr - r * vx - vy * c.drag
-    dr = fyf_cos * c.yaw_f - fyr * c.yaw_r - r * c.drag
-    return vx * cos_p - vy * sin_p, vx * sin_p + vy * cos_p, dvx, dvy, dr
+    dvx = axpy(addmul(addmul(fxr, fyf, sin_d, -1.0), r, vy), vx, -c.drag)  # fxr - fyf sin d + r vy - drag vx
+    dvy = addmul(axpy(fyf_cos + fyr, vy, -c.drag), r, vx, -1.0)            # fyf cos d + fyr - r vx - drag vy
+    dr = axpy(axpy(fyf_cos * c.yaw_f, fyr, -c.yaw_r), r, -c.drag)          # (l_f F_yf cos d - l_r F_yr) / I_z - drag r
+    return addmul(vx * cos_p, vy, sin_p, -1.0), addmul(vx * sin_p, vy, cos_p), dvx, dvy, dr
 
 
 def control_step(c: Constants, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d):
@@ -220,22 +251,26 @@ def control_step(c: Constants, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d):
         ``(x, y, psi, v_x, v_y, r)`` one control period later (heading not wrapped).
     """
     ops = _TorchOps if isinstance(vx, torch.Tensor) else _FloatOps
-    h = c.h
+    axpy, h = ops.axpy, c.h
     hh, w = 0.5 * h, h / 6.0
+
+    def rk4_sum(s, k1, k2, k3, k4):  # s + h/6 (k1 + 2 k2 + 2 k3 + k4)
+        return axpy(s, axpy(k1 + k4, k2 + k3, 2.0), w)
+
     for _ in range(c.substeps):
         dx1, dy1, a1, b1, e1 = rates(c, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops)
-        r2 = r + e1 * hh
-        dx2, dy2, a2, b2, e2 = rates(c, psi + r * hh, vx + a1 * hh, vy + b1 * hh, r2, wheel_speed, cos_d, sin_d, ops)
-        r3 = r + e2 * hh
-        dx3, dy3, a3, b3, e3 = rates(c, psi + r2 * hh, vx + a2 * hh, vy + b2 * hh, r3, wheel_speed, cos_d, sin_d, ops)
-        r4 = r + e3 * h
-        dx4, dy4, a4, b4, e4 = rates(c, psi + r3 * h, vx + a3 * h, vy + b3 * h, r4, wheel_speed, cos_d, sin_d, ops)
-        x = x + (dx1 + (dx2 + dx3) * 2.0 + dx4) * w
-        y = y + (dy1 + (dy2 + dy3) * 2.0 + dy4) * w
-        psi = psi + (r + (r2 + r3) * 2.0 + r4) * w
-        vx = vx + (a1 + (a2 + a3) * 2.0 + a4) * w
-        vy = vy + (b1 + (b2 + b3) * 2.0 + b4) * w
-        r = r + (e1 + (e2 + e3) * 2.0 + e4) * w
+        r2 = axpy(r, e1, hh)
+        dx2, dy2, a2, b2, e2 = rates(c, axpy(psi, r, hh), axpy(vx, a1, hh), axpy(vy, b1, hh), r2,
+                                     wheel_speed, cos_d, sin_d, ops)
+        r3 = axpy(r, e2, hh)
+        dx3, dy3, a3, b3, e3 = rates(c, axpy(psi, r2, hh), axpy(vx, a2, hh), axpy(vy, b2, hh), r3,
+                                     wheel_speed, cos_d, sin_d, ops)
+        r4 = axpy(r, e3, h)
+        dx4, dy4, a4, b4, e4 = rates(c, axpy(psi, r3, h), axpy(vx, a3, h), axpy(vy, b3, h), r4,
+                                     wheel_speed, cos_d, sin_d, ops)
+        x, y = rk4_sum(x, dx1, dx2, dx3, dx4), rk4_sum(y, dy1, dy2, dy3, dy4)
+        psi = rk4_sum(psi, r, r2, r3, r4)
+        vx, vy, r = rk4_sum(vx, a1, a2, a3, a4), rk4_sum(vy, b1, b2, b3, b4), rk4_sum(r, e1, e2, e3, e4)
     return x, y, psi, vx, vy, r
 
 
