@@ -16,9 +16,11 @@ API; each step is ``env.step(td)["next"]`` with a new action). Variants, timed i
   loaded from ``git show`` into a temporary module, so both run in one process under the same
   load.
 
-Each timed run steps for at least ``--min-seconds``. Printed: the median car-steps/s of each
-variant, its runs, and the speed-up of the median against ``env-<ref>``; one table per thread
-count (1 and torch's default). On a shared machine, read the medians, not a single run.
+Each timed run steps for at least ``--min-seconds``. Printed: the median car-steps/s (wall
+clock) of each variant, its runs, the speed-up of the median against ``env-<ref>``, and the
+median car-steps per CPU-second of the process (``time.process_time``: what one core would
+give without other load; with several threads it adds up their CPU time, spinning included);
+one table per thread count (1 and torch's default). On a shared machine, read the medians.
 """
 from __future__ import annotations
 
@@ -64,9 +66,9 @@ def env_runner(env_cls, batch: int, seed: int, **kwargs):
     actions = torch.randint(0, env.num_actions, (64, *shape), generator=g)
     state = {"td": env.reset(), "i": 0}
 
-    def run(seconds: float) -> float:
+    def run(seconds: float) -> tuple[float, float]:
         td, i, n = state["td"], state["i"], 0
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         while True:
             td["action"] = actions[i % 64]
             td = env.step(td)["next"]
@@ -75,7 +77,7 @@ def env_runner(env_cls, batch: int, seed: int, **kwargs):
             if elapsed >= seconds and n >= 3:
                 break
         state["td"], state["i"] = td, i
-        return n * batch / elapsed
+        return n * batch / elapsed, n * batch / max(time.process_time() - cpu, 1e-9)
 
     return run
 
@@ -89,8 +91,8 @@ def dynamics_runner(batch: int, seed: int):
     c = constants(params)
     one = (state[0].tolist(), float(speed[0]), float(torch.cos(steer[0])), float(torch.sin(steer[0])))
 
-    def run(seconds: float) -> float:
-        n, start = 0, time.perf_counter()
+    def run(seconds: float) -> tuple[float, float]:
+        n, start, cpu = 0, time.perf_counter(), time.process_time()
         while True:
             if batch == 1:
                 control_step(c, *one[0], *one[1:])
@@ -99,7 +101,7 @@ def dynamics_runner(batch: int, seed: int):
             n += 1
             elapsed = time.perf_counter() - start
             if elapsed >= seconds and n >= 3:
-                return n * batch / elapsed
+                return n * batch / elapsed, n * batch / max(time.process_time() - cpu, 1e-9)
 
     return run
 
@@ -132,7 +134,7 @@ def main(argv=None) -> dict:
     for n_threads in threads:
         torch.set_num_threads(n_threads)
         print(f"\n== torch threads: {n_threads} (default {default_threads}) ==")
-        print(f"{'B':>6} {'variant':<16} {'median car-steps/s':>19} {'x ' + base_name:>12}   runs")
+        print(f"{'B':>6} {'variant':<16} {'median car-steps/s':>19} {'x ' + base_name:>12} {'per CPU-s':>12}   runs")
         for batch in args.batch_sizes:
             runners = {"env": env_runner(StraightPathNavigation, batch, args.seed)}
             compile_s = None
@@ -150,13 +152,15 @@ def main(argv=None) -> dict:
             for _ in range(args.repeats):
                 for name, run in runners.items():
                     runs[name].append(run(args.min_seconds))
-            medians = {name: statistics.median(v) for name, v in runs.items()}
+            medians = {name: statistics.median(w for w, _ in v) for name, v in runs.items()}
+            per_cpu = {name: statistics.median(c for _, c in v) for name, v in runs.items()}
             for name, v in runs.items():
                 ratio = f"{medians[name] / medians[base_name]:.1f}" if base_name in medians else "-"
                 extra = f"  (compile {compile_s:.0f} s)" if name == "env-compiled" else ""
-                print(f"{batch:>6} {name:<16} {medians[name]:>19,.0f} {ratio:>12}   "
-                      f"{', '.join(f'{x:,.0f}' for x in v)}{extra}", flush=True)
-            results[(n_threads, batch)] = {"median": medians, "runs": runs, "compile_seconds": compile_s}
+                print(f"{batch:>6} {name:<16} {medians[name]:>19,.0f} {ratio:>12} {per_cpu[name]:>12,.0f}   "
+                      f"{', '.join(f'{w:,.0f}' for w, _ in v)}{extra}", flush=True)
+            results[(n_threads, batch)] = {"median": medians, "per_cpu_second": per_cpu, "runs": runs,
+                                           "compile_seconds": compile_s}
     return results
 
 
