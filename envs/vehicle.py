@@ -54,16 +54,21 @@ def _reward_cost(y, psi, vx, vy, steer, speed_weight: float, target_speed: float
 
 
 def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor, horizon: int,
-                  speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None):
+                  speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None,
+                  euler: VehicleParams | None = None):
     """The env step of a batch of cars as one function of tensors (what ``compile_dynamics=True`` compiles).
 
-    ``action`` is ``[*B, 4]`` rows ``(wheel speed, cos d, sin d, d)`` of the env's action table.
+    ``action`` is ``[*B, 4]`` rows ``(wheel speed, cos d, sin d, d)`` of the env's action table;
+    ``euler``: the params when they ask for the Euler integrator (RK4 runs on ``c`` otherwise).
     Returns observation, time step, reward, cost, terminated, truncated, done.
     """
     speed, cos_d, sin_d, steer = action.unbind(-1)
     x, y, psi, vx, vy, r = state.unbind(-1)
     reward, cost = _reward_cost(y, psi, vx, vy, steer, speed_weight, target_speed, use_speed)
-    x, y, psi, vx, vy, r = control_step(c, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
+    if euler is None:
+        x, y, psi, vx, vy, r = control_step(c, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
+    else:
+        x, y, psi, vx, vy, r = vehicle_step(state, speed, steer, euler).unbind(-1)
     psi = torch.remainder(psi + math.pi, 2 * math.pi) - math.pi
     obs = torch.stack([x, y, psi, vx, vy, r], dim=-1)
     t = time_step + 1
@@ -171,7 +176,7 @@ class StraightPathNavigation(EnvBase):
             ``config``: it changes speed, not numbers (beyond float32 rounding). Not TorchRL's
             own ``compile=`` constructor option, which compiles ``step_and_maybe_reset``.
 
-    Speed: a single car (``batch_size`` of one element) on the CPU steps in Python float64
+    Speed: a single car (``batch_size`` of one element) on the CPU with RK4 steps in Python float64
     arithmetic (:mod:`envs.vehicle_dynamics`), where one tensor op would cost more than its
     work; a batch runs one elementwise torch op per term. The step validates the action through
     the action-table lookup itself (an out-of-range index fails there), not by a separate check.
@@ -381,12 +386,13 @@ class StraightPathNavigation(EnvBase):
             raise
         if self._consts_of is not self.params:
             self._consts_of, self._consts = self.params, constants(self.params)
-        if self._single_car:
+        euler = None if self.params.integrator == "rk4" else self.params
+        if self._single_car and euler is None:
             return self._single_car_step(tensordict["observation"], action, tensordict["time_step"])
         half_width = self.road_half_width
         obs, t, reward, cost, terminated, truncated, done = self._batched_step(
             self._consts, tensordict["observation"], action.reshape(*B, 4), tensordict["time_step"], self.horizon,
-            self.speed_weight, self.target_speed, self.reward_speed == "speed", half_width)
+            self.speed_weight, self.target_speed, self.reward_speed == "speed", half_width, euler)
         out = {"observation": obs, "time_step": t, "reward": reward, "cost": cost,
                "done": done, "terminated": terminated, "truncated": truncated}
         return TensorDict(out, batch_size=B, device=self.device)

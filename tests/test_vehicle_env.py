@@ -373,6 +373,21 @@ def test_single_car_step_equals_reference_transcription():
         torch.testing.assert_close(out["cost"].double(), ref_c[i:i + 1], atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.parametrize("batch_size", [(), (5,)])
+def test_env_honours_the_euler_integrator(batch_size):
+    params = VehicleParams(integrator="euler", substeps=12)
+    env = StraightPathNavigation(params, batch_size=batch_size, seed=0)
+    n = max(1, math.prod(batch_size))
+    states, actions = random_cases(env, n, seed=4)
+    out = env.step(start_at(env, states).set("action", actions.reshape(batch_size)))["next"]["observation"]
+    speed, steer = env.action_values(actions)
+    expected = vehicle_step(states.double(), speed.double(), steer.double(), params)
+    expected[:, 2] = torch.remainder(expected[:, 2] + math.pi, 2 * math.pi) - math.pi
+    torch.testing.assert_close(out.reshape(n, 6).double(), expected, atol=1e-5, rtol=1e-5)
+    rk4 = vehicle_step(states.double(), speed.double(), steer.double(), VehicleParams())
+    assert (rk4[:, 3:] - expected[:, 3:]).abs().max() > 1e-3  # the integrators differ visibly
+
+
 def test_single_car_and_batch_agree_over_a_rollout():
     # the same car driven alone (float path) and as one of a batch (tensor path)
     batch = StraightPathNavigation(batch_size=(2,), horizon=50, seed=0)
