@@ -9,6 +9,7 @@ here) are pure batched functions of the state ``(x, y, psi, v_x, v_y, r)``;
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any, Mapping, Sequence
 
@@ -290,6 +291,9 @@ class StraightPathNavigation(EnvBase):
         n, idx = self.steering_values.numel(), torch.arange(self.num_actions, device=self.device)
         steer = self.steering_values[idx % n]
         self._action_table = torch.stack([self.speed_values[idx // n], torch.cos(steer), torch.sin(steer), steer], -1)
+        self._action_rows = [tuple(row) for row in self._action_table.tolist()]
+        depth = len(batch_size)
+        self._nest = lambda v: functools.reduce(lambda acc, _: [acc], range(depth), v)
         self._consts_of, self._consts = params, constants(params)
         self._single_car = batch_size.numel() == 1 and (self.device is None or self.device.type == "cpu")
         self._batched_step = compile_or_eager(_batched_step) if compile_dynamics else _batched_step
@@ -379,16 +383,19 @@ class StraightPathNavigation(EnvBase):
             a = self._check_action(a)  # floats and bools fail here; narrow ints are widened
         if a.numel() != B.numel():
             raise ValueError(f"action has shape {tuple(a.shape)}; expected {tuple(B)} indices.")
+        if self._consts_of is not self.params:
+            self._consts_of, self._consts = self.params, constants(self.params)
+        euler = None if self.params.integrator == "rk4" else self.params
+        if self._single_car and euler is None:
+            i = a.item()
+            if not 0 <= i < len(self._action_rows):
+                self._check_action(a)  # raises the message that names the valid range
+            return self._single_car_step(tensordict["observation"], self._action_rows[i], tensordict["time_step"])
         try:
             action = self._action_table.index_select(0, a.reshape(-1))
         except IndexError:
             self._check_action(a)  # raises the message that names the valid range
             raise
-        if self._consts_of is not self.params:
-            self._consts_of, self._consts = self.params, constants(self.params)
-        euler = None if self.params.integrator == "rk4" else self.params
-        if self._single_car and euler is None:
-            return self._single_car_step(tensordict["observation"], action, tensordict["time_step"])
         half_width = self.road_half_width
         obs, t, reward, cost, terminated, truncated, done = self._batched_step(
             self._consts, tensordict["observation"], action.reshape(*B, 4), tensordict["time_step"], self.horizon,
@@ -397,25 +404,26 @@ class StraightPathNavigation(EnvBase):
                "done": done, "terminated": terminated, "truncated": truncated}
         return TensorDict(out, batch_size=B, device=self.device)
 
-    def _single_car_step(self, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor) -> TensorDictBase:
+    def _single_car_step(self, state: torch.Tensor, action: tuple[float, ...], time_step: torch.Tensor) -> TensorDictBase:
         """:func:`_batched_step` for one car, in Python floats (float64), cast back to float32."""
         B = self.batch_size
         x, y, psi, vx, vy, r = state.reshape(6).tolist()
-        speed, cos_d, sin_d, steer = action.reshape(4).tolist()
+        speed, cos_d, sin_d, steer = action
         v = math.sqrt(vx * vx + vy * vy) if self.reward_speed == "speed" else vx
         reward = -abs(y) - self.speed_weight * (v - self.target_speed) ** 2
         cost = max(0.0, steer * (_sign(y) + _sign(psi)))
         x, y, psi, vx, vy, r = control_step(self._consts, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
         psi = (psi + math.pi) % (2 * math.pi) - math.pi
-        t = int(time_step.reshape(())) + 1
+        t = int(time_step.item()) + 1
         truncated = t >= self.horizon
         terminated = self.road_half_width is not None and abs(y) > self.road_half_width
-        values = torch.tensor([x, y, psi, vx, vy, r, reward, cost], dtype=torch.float32, device=self.device)
-        flags = torch.tensor([terminated, truncated, terminated or truncated], device=self.device)
-        out = {"observation": values[:6].reshape(*B, 6), "reward": values[6:7].reshape(*B, 1),
-               "cost": values[7:].reshape(*B, 1), "time_step": torch.full((*B, 1), t, device=self.device),
-               "terminated": flags[0:1].reshape(*B, 1), "truncated": flags[1:2].reshape(*B, 1),
-               "done": flags[2:].reshape(*B, 1)}
+        nest = self._nest  # lists nested to the batch shape: tensors built in their final shape
+        dev = self.device
+        signals = torch.tensor(nest([reward, cost]), dtype=torch.float32, device=dev)
+        flags = torch.tensor(nest([terminated, truncated, terminated or truncated]), device=dev)
+        out = {"observation": torch.tensor(nest([x, y, psi, vx, vy, r]), dtype=torch.float32, device=dev),
+               "reward": signals[..., :1], "cost": signals[..., 1:], "time_step": torch.tensor(nest([t]), device=dev),
+               "terminated": flags[..., :1], "truncated": flags[..., 1:2], "done": flags[..., 2:]}
         return TensorDict(out, batch_size=B, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

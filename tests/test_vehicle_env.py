@@ -371,6 +371,11 @@ def test_single_car_step_equals_reference_transcription():
         torch.testing.assert_close(out["observation"].double(), ref_s[i], atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(out["reward"].double(), ref_r[i:i + 1], atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(out["cost"].double(), ref_c[i:i + 1], atol=1e-6, rtol=1e-6)
+    td = env.reset()
+    for bad, match in [(torch.tensor(env.num_actions), "out of range"), (torch.tensor(-1), "out of range"),
+                       (torch.tensor(1.0), "integer")]:
+        with pytest.raises(ValueError, match=match):
+            env.step(td.clone().set("action", bad))
 
 
 @pytest.mark.parametrize("batch_size", [(), (5,)])
