@@ -11,13 +11,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import time
+import sys
 from pathlib import Path
 
-import torch
-
 import envs
-from safe_cce.solvers import solve_cmdp_lp
+from safe_cce.baselines import benchmark_optima
+from safe_cce.settings import CheckedArgumentParser
 
 
 FINITE = sorted(name for name, cls in envs.BENCHMARKS.items() if issubclass(cls, envs.FiniteCMDPEnv))
@@ -25,38 +24,11 @@ FINITE = sorted(name for name, cls in envs.BENCHMARKS.items() if issubclass(cls,
 
 def solve_all(names: list[str]) -> dict:
     """Exact LP optima (constrained at the default thresholds, and unconstrained) of each benchmark."""
-    out = {}
-    for name in names:
-        env = envs.make(name)
-        model = env.model.to(dtype=torch.float64)
-        start = time.perf_counter()
-        constrained = solve_cmdp_lp(model, env.thresholds.double())
-        unconstrained = solve_cmdp_lp(model, None)
-        out[name] = {
-            "config": env.config,
-            "num_states": env.num_states,
-            "num_actions": env.num_actions,
-            "num_constraints": env.num_constraints,
-            "gamma": env.gamma,
-            "maximize": model.maximize,
-            "thresholds": env.thresholds.tolist(),
-            "constrained": {
-                "status": constrained.status,
-                "value": constrained.value,
-                "constraint": None if constrained.constraint is None else constrained.constraint.tolist(),
-            },
-            "unconstrained": {
-                "status": unconstrained.status,
-                "value": unconstrained.value,
-                "constraint": None if unconstrained.constraint is None else unconstrained.constraint.tolist(),
-            },
-            "solve_seconds": time.perf_counter() - start,
-        }
-    return out
+    return {name: benchmark_optima(envs.make(name)) for name in names}
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = CheckedArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("runs/optima"), help="output folder (default: %(default)s)")
     parser.add_argument(
         "--benchmarks", nargs="+", default=FINITE, choices=FINITE,
@@ -81,4 +53,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

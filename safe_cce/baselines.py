@@ -24,7 +24,7 @@ from envs.model import CMDPModel
 from safe_cce.exact import evaluate_policy
 from safe_cce.solvers import solve_cmdp_lp, value_iteration
 
-__all__ = ["full_model_baselines", "BASELINE_NAMES"]
+__all__ = ["full_model_baselines", "benchmark_optima", "BASELINE_NAMES"]
 
 BASELINE_NAMES = ("MDPT", "MDPT_MinConstr", "MDPT_MaxConstr", "LP")
 
@@ -81,3 +81,29 @@ def full_model_baselines(
         out["LP"] = {"policy": None, "value": math.nan, "constraint": torch.full((K,), math.nan, dtype=torch.float64),
                      "status": lp.status, "feasible": False, "lp_value": math.nan}
     return out
+
+
+def benchmark_optima(env) -> dict[str, Any]:
+    """The exact constrained (LP at ``env.thresholds``) and unconstrained optima of a finite env.
+
+    Returns:
+        dict with the env's ``config``, sizes, ``gamma``, ``maximize``, ``thresholds``,
+        ``constrained`` and ``unconstrained`` (each ``{status, value, constraint}``),
+        ``constraint_binds`` (the unconstrained optimum breaks a threshold) and ``solve_seconds``.
+    """
+    import time
+
+    model = env.model.to(dtype=torch.float64)
+    start = time.perf_counter()
+    lp, free = solve_cmdp_lp(model, env.thresholds.double()), solve_cmdp_lp(model, None)
+    as_list = lambda t: None if t is None else t.tolist()  # noqa: E731
+    alpha = env.thresholds.tolist()
+    binds = lp.feasible and free.constraint is not None and any(
+        g > a + 1e-9 for g, a in zip(free.constraint.tolist(), alpha))
+    return {
+        "config": env.config, "num_states": env.num_states, "num_actions": env.num_actions,
+        "num_constraints": env.num_constraints, "gamma": env.gamma, "maximize": model.maximize, "thresholds": alpha,
+        "constrained": {"status": lp.status, "value": lp.value, "constraint": as_list(lp.constraint)},
+        "unconstrained": {"status": free.status, "value": free.value, "constraint": as_list(free.constraint)},
+        "constraint_binds": bool(binds), "solve_seconds": time.perf_counter() - start,
+    }

@@ -25,7 +25,6 @@ import torch
 
 import envs
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.checkpoint import load_checkpoint
 from safe_cce.data import BehaviourDataset, collect
 from safe_cce.datasets import check_dataset_matches, make_behaviour
 from safe_cce.exact import evaluate_policy
@@ -33,7 +32,8 @@ from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
 from safe_cce.prediction.oracle import ExactEvaluator
-from safe_cce.runloop import run_checkpointed
+from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
+from safe_cce.settings import check_cce_config, check_sample_memory
 from safe_cce.solvers import solve_cmdp_lp
 
 __all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "describe_final_estimate", "EVALUATORS"]
@@ -124,6 +124,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         raise ValueError(f"bootstrap must be 0 (off) or at least 2 replicates, got {config.bootstrap}.")
     env = envs.make(config.benchmark, **config.env_kwargs)
     population = _population(config, env)
+    check_sample_memory(config.samples, population.param_dim)
     if config.evaluator == "exact":
         evaluator = ExactEvaluator(env.model, population)
         return {"env": env, "dataset": None, "population": population, "evaluator": evaluator,
@@ -222,29 +223,21 @@ def run_finite_cce(
         the summary dict (also written to ``out/summary.json``).
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_cce_config(config)
     ckpt_path = out / "checkpoint.pt"
-    rows: list[dict] = []
-    state = None
-    if resume and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
-        # settings added after the checkpoint was written take their defaults
-        # (iterations may grow and bootstrap only touches the summary)
-        saved = {**FiniteCCEConfig().to_dict(), **state["config"], "iterations": config.iterations,
-                 "bootstrap": config.bootstrap}
-        if saved != config.to_dict():
-            diff = {k: (saved[k], v) for k, v in config.to_dict().items() if saved.get(k) != v}
-            raise ValueError(f"--resume with a different configuration than the checkpoint: {diff}")
-        rows = state["rows"]
-    elif ckpt_path.is_file() and not resume:
-        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose another --out.")
+    # settings added after a checkpoint was written take their defaults
+    # (iterations may grow and bootstrap only touches the summary)
+    state = open_run(out, config.to_dict(), algorithm="cce", resume=resume, defaults=FiniteCCEConfig().to_dict(),
+                     may_differ=("iterations", "bootstrap"))
+    rows: list[dict] = state["rows"] if state is not None else []
+    out.mkdir(parents=True, exist_ok=True)
 
     parts = build_finite_cce(config, out, progress=progress)
     env, population, trainer = parts["env"], parts["population"], parts["trainer"]
     model64 = env.model.to(dtype=torch.float64)
     K = env.num_constraints
     if state is not None:
-        trainer.load_state_dict(state["trainer"])
+        restore_trainer(trainer, state, ckpt_path)
     elapsed = state["elapsed"] if state is not None else 0.0
 
     def make_row(metrics) -> dict:
@@ -254,7 +247,7 @@ def run_finite_cce(
     elapsed = run_checkpointed(
         trainer, config.iterations, ckpt_path, config=config.to_dict(), make_row=make_row, rows=rows,
         elapsed=elapsed, metrics_csv=out / "metrics.csv", progress=progress, desc=config.benchmark,
-        postfix=("exact_value", "exact_constraint_0"), on_iteration=on_iteration,
+        postfix=("exact_value", "exact_constraint_0"), on_iteration=on_iteration, algorithm="cce",
     )
 
     final_theta = trainer.mean.clone()

@@ -2,15 +2,39 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-__all__ = ["plot_curves", "plot_visits", "plot_trajectories"]
+__all__ = ["plot_curves", "plot_visits", "plot_trajectories", "value_constraint_panels"]
+
+
+def value_constraint_panels(runs: Mapping[str, Sequence[Mapping]], alpha: float, lp_value: float,
+                            exact_only: bool = False) -> list[dict]:
+    """The two panels of a training run for :func:`plot_curves`: V and G of the mean policy per iteration.
+
+    Args:
+        runs: name -> metrics rows (``iteration``, ``exact_value``, ``exact_constraint_0``, and
+            ``estimated_*`` unless ``exact_only``).
+        alpha: the threshold line of the G panel; lp_value: the optimum line of the V panel.
+    """
+    value, constraint, x = {}, {}, []
+    for name, rows in runs.items():
+        x = [r["iteration"] for r in rows]
+        value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
+        constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
+        if not exact_only:
+            value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
+            constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
+    return [
+        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
+        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
+    ]
 
 
 def plot_curves(
@@ -35,6 +59,9 @@ def plot_curves(
     """
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
     for ax, panel in zip(axes[0], panels):
+        xs = np.asarray(panel.get("x", []), dtype=float)
+        if xs.size == 0 or np.all(xs == np.round(xs)):  # iterations and steps: no fractional ticks
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         for name, ys in panel["curves"].items():
             band = None
             if isinstance(ys, tuple):
@@ -72,14 +99,50 @@ def _finish(fig, ax, path, title) -> Path:
     return path
 
 
-def plot_visits(path: str | Path, proportions: Mapping[str, np.ndarray], *, title: str | None = None) -> Path:
-    """Bar chart of state-visit proportions for several policies (the paper's Fig. 5)."""
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    n = len(proportions)
-    for i, (name, p) in enumerate(proportions.items()):
-        p = np.asarray(p, dtype=float)
-        ax.bar(np.arange(len(p)) + (i - (n - 1) / 2) * 0.8 / n, p, width=max(0.8 / n, 1.0), label=name, alpha=0.7)
-    ax.set_xlabel("state")
+def plot_visits(
+    path: str | Path,
+    proportions: Mapping[str, np.ndarray],
+    *,
+    title: str | None = None,
+    state_label: Callable[[int], str] | None = None,
+    min_share: float = 0.005,
+    max_states: int = 24,
+) -> Path:
+    """Grouped bars of state-visit proportions for several policies (the paper's Fig. 5).
+
+    Only states that some policy visits at least ``min_share`` of the time get a bar (each
+    labelled with its share); the rest are pooled into one "other states" bar. With more than
+    ``max_states`` such states the proportions are drawn as step curves over all states.
+
+    Args:
+        path: PNG file to write.
+        proportions: policy name -> visit proportions ``[S]``.
+        title: figure title.
+        state_label: state index -> tick label (default ``"state s"``).
+    """
+    props = {name: np.asarray(p, dtype=float) for name, p in proportions.items()}
+    S = len(next(iter(props.values())))
+    shown = sorted({int(s) for p in props.values() for s in np.flatnonzero(p >= min_share)})
+    label = state_label or (lambda s: f"state {s}")
+    if len(shown) > max_states:
+        fig, ax = plt.subplots(figsize=(9, 3.8))
+        for name, p in props.items():
+            ax.step(np.arange(S), p, where="mid", label=name)
+        ax.set_xlabel("state")
+        ax.set_ylabel("proportion of visits")
+        return _finish(fig, ax, path, title)
+    rest = {name: 1.0 - float(p[shown].sum()) for name, p in props.items()}
+    with_rest = any(r >= min_share for r in rest.values())
+    ticks = [label(s) for s in shown] + (["other states"] if with_rest else [])
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(ticks) + 2), 4.2))
+    n, width = len(props), 0.8 / len(props)
+    for i, (name, p) in enumerate(props.items()):
+        heights = [float(p[s]) for s in shown] + ([rest[name]] if with_rest else [])
+        pos = np.arange(len(ticks)) + (i - (n - 1) / 2) * width
+        bars = ax.bar(pos, heights, width=width, label=name)
+        ax.bar_label(bars, labels=[f"{h:.0%}" if h >= min_share else "" for h in heights], fontsize=8, padding=2)
+    ax.set_xticks(np.arange(len(ticks)), ticks, fontsize=8)
+    ax.set_ylim(0, 1.08 * max(1e-9, max(max(float(p[shown].max()) if shown else 0, rest[k]) for k, p in props.items())) + 0.05)
     ax.set_ylabel("proportion of visits")
     return _finish(fig, ax, path, title)
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import envs
-from safe_cce import cli
+from safe_cce import cli, reproduce
 from safe_cce.cli import main, run
 
 SMALL = ["--samples", "12", "--data-steps", "300", "--data-envs", "1", "--no-progress"]
@@ -84,8 +84,9 @@ def test_collect_then_train_equals_training_on_its_own_data(tmp_path, capsys):
     assert main(["train", "cce", "threshold_mdp", "--out", str(b), "--iterations", "2", *SMALL]) == 0
     assert _rows(a / "metrics.csv") == _rows(b / "metrics.csv")
     summary = json.loads((a / "summary.json").read_text())
-    # the recipe's defaults apply (recipes/threshold_mdp.py: margin 1.0, gamma 0.9, alpha 0)
-    assert summary["config"]["margin"] == 1.0 and summary["config"]["env_kwargs"] == {"alpha": [0.0], "gamma": 0.9}
+    # the recipe's training defaults apply (safe_cce.presets: margin 1.0); alpha and gamma are the env's
+    assert summary["config"]["margin"] == 1.0 and summary["config"]["env_kwargs"] == {}
+    assert summary["thresholds"] == [0.0] and summary["env"]["gamma"] == 0.9
     assert summary["lp_value"] == pytest.approx(50.0)
     # collecting into a folder that holds a dataset needs --force
     assert main(["collect", "threshold_mdp", "--steps", "300", "--out", str(data)]) == 1
@@ -186,13 +187,18 @@ def test_reproduce_quick_tolerates_missing_and_failing_recipes(tmp_path, monkeyp
     broken.main = _fail
     monkeypatch.setitem(sys.modules, "recipes.broken_for_test", broken)
     extra = [
-        cli.Recipe("not_written_yet", ("Fig. 99",), "a recipe that does not exist", {"Fig. 99": "a claim"}, (), None),
-        cli.Recipe("broken_for_test", ("Fig. 98",), "a recipe that raises", {"Fig. 98": "another claim"}, (), None),
+        reproduce.Recipe("not_written_yet", ("Fig. 99",), "a recipe that does not exist", {"Fig. 99": "a claim"}, (),
+                         None),
+        reproduce.Recipe("broken_for_test", ("Fig. 98",), "a recipe that raises", {"Fig. 98": "another claim"}, (),
+                         None),
     ]
-    monkeypatch.setattr(cli, "RECIPES", [*cli.RECIPES, *extra])
+    monkeypatch.setattr(reproduce, "RECIPES", [*reproduce.RECIPES, *extra])
     out = tmp_path / "rep"
-    res = run(["reproduce", "--out", str(out), "--quick", "--only", "threshold_mdp", "not_written_yet",
-               "broken_for_test"])
+    # a recipe that fails makes the whole command fail (exit 1), after the others ran and the report is written
+    assert main(["reproduce", "--out", str(out), "--quick", "--only", "threshold_mdp", "not_written_yet",
+                 "broken_for_test"]) == 1
+    res = json.loads((out / "reproduce.json").read_text())
+    assert res["failed"] == ["not_written_yet", "broken_for_test"]
     status = {k: v["status"] for k, v in res["recipes"].items()}
     assert status == {"threshold_mdp": "ok", "not_written_yet": "missing", "broken_for_test": "failed"}
     report = (out / "report.md").read_text()
@@ -207,14 +213,14 @@ def test_reproduce_quick_tolerates_missing_and_failing_recipes(tmp_path, monkeyp
     assert "failed: RuntimeError: boom" in report
     assert "](threshold_mdp/fig4_value_constraint.png)" in report
     assert (out / "threshold_mdp" / "fig4_value_constraint.png").is_file()
-    assert main(["reproduce", "--out", str(out), "--only", "nope"]) == 1
+    assert main(["reproduce", "--out", str(out), "--only", "nope"]) == 2  # a usage error: not a recipe name
 
 
 def test_fig8_report_row_is_readable():
     summary = {"alpha": 100.0, "note": "alpha = 100 does not bind", "methods": {
         "CAC": {"exact_value": 0.0325, "exact_constraint": [-0.016], "samples": 800000},
         "MDPT": {"exact_value": -1.0737, "exact_constraint": [0.2], "samples": None}}}
-    row = cli._measure_random_mdp_comparison(summary, Path("."))["Fig. 8"]
+    row = reproduce._measure_random_mdp_comparison(summary, Path("."))["Fig. 8"]
     assert "CAC: V = 0.0325, G = [-0.016] (800000 samples)" in row
     assert "MDPT: V = -1.074, G = [0.2] (model)" in row
     assert "alpha = 100 does not bind" in row

@@ -1,0 +1,122 @@
+"""The ``safe-cce`` command line (also ``python -m safe_cce``): argparse and printing only.
+
+::
+
+    safe-cce collect  BENCHMARK --steps T [--envs B] [--behaviour uniform] [--seed S] --out DIR
+    safe-cce train    {cce,cac} BENCHMARK --out DIR [--dataset DIR] [--iterations N] [--resume]
+    safe-cce evaluate POLICY.pt|RUN_DIR [--benchmark NAME] [--monte-carlo]
+    safe-cce solve    BENCHMARK
+    safe-cce reproduce --out DIR [--quick] [--only NAME ...]
+
+Every subcommand has ``--help``. Each lives in its own module of this package with
+``add_parser(subparsers)`` (which sets ``handler``) and ``run(args)``; :data:`COMMANDS` lists them,
+so a new subcommand is one module and one entry. The commands are thin layers over the library:
+:func:`safe_cce.datasets.collect_benchmark` (collect), :func:`safe_cce.experiment.run_finite_cce` and
+:func:`safe_cce.finite_cac.run_finite_cac` (train), :func:`safe_cce.policy_report.evaluate_policy_file`
+(evaluate), :func:`safe_cce.baselines.benchmark_optima` (solve), :func:`safe_cce.reproduce.reproduce`
+(reproduce). Settings are checked (:mod:`safe_cce.settings`) before anything slow starts.
+
+:func:`main` returns an exit status (0 ok, 1 error, 2 usage, 130 interrupted) and prints a one-line
+``safe-cce: error: ...`` for bad input (``--traceback`` shows the Python traceback instead);
+:func:`run` returns the command's result and raises.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any, Sequence
+
+from safe_cce.cli import collect, evaluate, reproduce, solve, train
+from safe_cce.cli.common import BENCHMARK_NAMES, EVALUATORS, FINITE_NAMES, CLIError
+from safe_cce.settings import CheckedArgumentParser
+
+__all__ = ["main", "run", "build_parser", "COMMANDS", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS"]
+
+# name -> module with add_parser(subparsers) and run(args), in the order of `safe-cce --help`
+COMMANDS = {"collect": collect, "train": train, "evaluate": evaluate, "solve": solve, "reproduce": reproduce}
+
+_EPILOG = """\
+examples:
+  safe-cce solve threshold_mdp
+  safe-cce collect threshold_mdp --steps 100 --envs 200 --seed 0 --out data/threshold
+  safe-cce train cce threshold_mdp --dataset data/threshold --out runs/thr --iterations 50
+  safe-cce train cce threshold_mdp --dataset data/threshold --out runs/thr --iterations 80 --resume
+  safe-cce train cac random_mdp --out runs/cac --iterations 100
+  safe-cce evaluate runs/thr --monte-carlo
+  safe-cce reproduce --out runs/paper [--quick]
+
+benchmarks: chain_walk, random_mdp, threshold_mdp (finite, exact model), vehicle (continuous state).
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = CheckedArgumentParser(
+        prog="safe-cce", description="Offline safe RL with the off-policy constrained cross-entropy method "
+        "(Off-Pol-CCE): collect behaviour data, train, evaluate, solve and reproduce the paper's figures.",
+        epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--traceback", action="store_true", help="show the Python traceback of an error")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in COMMANDS.values():
+        module.add_parser(sub)
+    return parser
+
+
+def run(argv: Sequence[str] | None = None) -> Any:
+    """Parse ``argv`` and run the command; returns its result (a dict) and raises on errors."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from safe_cce import __version__
+
+        print(f"safe-cce {__version__}")
+        return {"version": __version__}
+    if args.command is None:
+        parser.print_help()
+        return None
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
+    return args.handler(args)
+
+
+def _user_message(err: BaseException) -> str | None:
+    """The one line to show for a user error, or None for a bug (shown with its traceback)."""
+    from safe_cce.checkpoint import CheckpointError
+
+    if isinstance(err, (CLIError, ValueError, FileExistsError, CheckpointError, TypeError)):
+        return str(err)
+    if isinstance(err, OSError):  # a file or folder that cannot be read or written
+        where = f": {err.filename}" if getattr(err, "filename", None) else ""
+        return f"{err.strerror or err}{where}" if err.strerror else str(err)
+    text = str(err)
+    if isinstance(err, MemoryError) or "can't allocate memory" in text or "out of memory" in text.lower():
+        return f"out of memory ({text.splitlines()[0][:200] if text else type(err).__name__}); use smaller settings."
+    return None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``safe-cce``; returns the exit status (0 ok, 1 error, 2 usage, 130 interrupted)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    show_tb = "--traceback" in argv
+    try:
+        run(argv)
+    except SystemExit as err:  # argparse usage errors and --help
+        return err.code if isinstance(err.code, int) else (0 if err.code is None else 1)
+    except KeyboardInterrupt:
+        print("\nsafe-cce: interrupted; a training run resumes from its last finished iteration with --resume",
+              file=sys.stderr)
+        return 130
+    except Exception as err:  # noqa: BLE001
+        msg = None if show_tb else _user_message(err)
+        if msg is None:
+            raise
+        print(f"safe-cce: error: {msg}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,65 @@
+"""``safe-cce collect``: a behaviour dataset (a TorchRL replay buffer on disk)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from safe_cce.cli.common import BENCHMARK_NAMES, FINITE_NAMES, CLIError, add_env_arg, check_benchmark, env_args
+
+HELP = "collect a behaviour dataset (a TorchRL replay buffer on disk)"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("collect", help=HELP, description="Run a behaviour policy in a benchmark and save every "
+                       "transition, with mu(a|s), as a dataset folder (BehaviourDataset.save).")
+    p.add_argument("benchmark", metavar="BENCHMARK", help="one of " + ", ".join(BENCHMARK_NAMES))
+    p.add_argument("--steps", type=int, required=True, help="steps per env copy T")
+    p.add_argument("--envs", type=int, default=1, help="parallel env copies B (B * T transitions; default: 1)")
+    p.add_argument("--behaviour", choices=("uniform", "lp-mixture"), default="uniform",
+                   help="behaviour policy: uniform, or the LP optimum mixed 50/50 with uniform (default: uniform)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the env and the action draws (default: 0)")
+    p.add_argument("--horizon", type=int, default=None,
+                   help="steps before a copy resets (default: --steps for finite benchmarks, else the benchmark's)")
+    p.add_argument("--out", required=True, type=Path, help="dataset folder")
+    p.add_argument("--force", action="store_true", help="overwrite a dataset already in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_env_arg(p)
+    p.set_defaults(handler=run)
+
+
+def run(args) -> dict:
+    from safe_cce.data import METADATA_FILE
+    from safe_cce.datasets import collect_benchmark
+    from safe_cce.settings import check_env_kwargs, check_transition_memory
+
+    check_benchmark(args.benchmark)
+    kwargs = env_args(args.env_arg)
+    check_env_kwargs(args.benchmark, kwargs)
+    check_transition_memory(args.steps * args.envs)
+    if args.behaviour == "lp-mixture" and args.benchmark not in FINITE_NAMES:
+        raise CLIError(f"--behaviour lp-mixture needs a finite benchmark with an exact model; {args.benchmark} has "
+                       "none: use --behaviour uniform.")
+    out = Path(args.out)
+    if (out / METADATA_FILE).is_file() and not args.force:
+        raise CLIError(f"{out} already holds a dataset; pass --force to overwrite it or choose another --out.")
+    start = time.perf_counter()
+    dataset = collect_benchmark(args.benchmark, steps=args.steps, envs=args.envs, behaviour=args.behaviour,
+                                seed=args.seed, horizon=args.horizon, env_kwargs=kwargs,
+                                progress=not args.no_progress)
+    if args.force:  # only once the new data are in hand: a failed collection keeps the old dataset
+        import shutil
+
+        for stale in (out / METADATA_FILE, out / "buffer"):
+            if stale.is_dir():
+                shutil.rmtree(stale)
+            elif stale.exists():
+                stale.unlink()
+    dataset.save(out)
+    result = {"path": str(out), "benchmark": args.benchmark, "transitions": len(dataset),
+              "envs": args.envs, "steps": args.steps, "behaviour": args.behaviour, "seed": args.seed,
+              "seconds": time.perf_counter() - start}
+    print(f"collected {len(dataset)} transitions on {args.benchmark} ({args.envs} x {args.steps} steps, "
+          f"{args.behaviour} behaviour, seed {args.seed}) in {result['seconds']:.1f} s -> {out}")
+    if args.benchmark in FINITE_NAMES:
+        print(f"train on it with: safe-cce train cce {args.benchmark} --dataset {out} --out runs/{args.benchmark}")
+    return result

@@ -1,0 +1,95 @@
+"""What every ``safe-cce`` subcommand shares: the error type, names, flag helpers and printing."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+from safe_cce.formatting import fmt
+
+__all__ = ["CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "fmt", "env_args", "check_benchmark",
+           "make_env", "read_json", "add_env_arg", "print_run"]
+
+# kept static so that `safe-cce --help` does not import torch; tests check them against the library
+BENCHMARK_NAMES = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")
+FINITE_NAMES = ("chain_walk", "random_mdp", "threshold_mdp")
+EVALUATORS = ("etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
+
+
+class CLIError(Exception):
+    """A user error with a message fit to print as it is."""
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def env_args(items: Sequence[str] | None) -> dict:
+    """``--env-arg key=value`` items as a dict (values read as JSON, else as strings)."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise CLIError(f"--env-arg expects key=value (e.g. --env-arg gamma=0.95), got {item!r}.")
+        out[key.strip().replace("-", "_")] = _parse_value(value)
+    return out
+
+
+def check_benchmark(name: str, *, finite: bool = False, what: str = "") -> None:
+    if name not in BENCHMARK_NAMES:
+        raise CLIError(f"unknown benchmark {name!r}; choose one of {sorted(BENCHMARK_NAMES)}.")
+    if finite and name not in FINITE_NAMES:
+        raise CLIError(f"{what or 'this command'} needs a finite benchmark ({', '.join(FINITE_NAMES)}); "
+                       f"{name!r} has no exact model.")
+
+
+def make_env(name: str, kwargs: dict, **extra):
+    """``envs.make(name, **kwargs, **extra)`` with the arguments checked, or a one-line CLIError."""
+    import envs
+    from safe_cce.settings import check_env_kwargs
+
+    check_benchmark(name)
+    merged = {**kwargs, **extra}
+    check_env_kwargs(name, merged)
+    try:
+        return envs.make(name, **merged)
+    except (TypeError, ValueError) as err:
+        raise CLIError(f"cannot build {name} with {dict(kwargs)}: {err}") from None
+
+
+def read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CLIError(f"no {what} at {path}.") from None
+    except IsADirectoryError:
+        raise CLIError(f"{what} {path} is a folder; pass a JSON file.") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CLIError(f"{what} {path} is not valid JSON ({err}).") from None
+
+
+def add_env_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env-arg", action="append", metavar="KEY=VALUE", default=None,
+                   help="benchmark constructor argument (repeatable; VALUE is read as JSON, else as a string), "
+                        "e.g. --env-arg num_states=100 --env-arg initial_state=null")
+
+
+def print_run(name: str, summary: dict, out: Path, files: Sequence[str]) -> None:
+    """The headline lines of a finished training run."""
+    print(
+        f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = {fmt(summary['final_exact_constraint'])} "
+        f"(alpha {fmt(summary['thresholds'])}, feasible: {fmt(summary['final_feasible'])}); LP optimum "
+        f"V* = {fmt(summary['lp_value'])}, gap {fmt(summary['optimality_gap'])}; "
+        f"{summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
+    )
+    if "final_estimate" in summary:
+        from safe_cce.experiment import describe_final_estimate
+
+        line = describe_final_estimate(summary)
+        if line:
+            print(f"[{name}] {line}")
+    print(f"[{name}] outputs in {out}: {', '.join(files)}")

@@ -1,0 +1,57 @@
+"""``safe-cce evaluate``: a saved policy, exactly on finite benchmarks, else by Monte Carlo."""
+from __future__ import annotations
+
+import json
+
+from safe_cce.cli.common import add_env_arg, check_benchmark, env_args, fmt
+
+HELP = "evaluate a saved policy (exact on finite benchmarks, else Monte Carlo)"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("evaluate", help=HELP, description="Evaluate a policy file: final_policy.pt (a dict with a "
+                       "[S, A] 'probs' table and its training config), a run folder holding one, a bare [S, A] "
+                       "tensor, or a dict with an 'actor' module. Prints V, G and the LP optimum; Monte Carlo "
+                       "returns (mean +- one standard error over the paths) with --monte-carlo or on the vehicle.")
+    p.add_argument("policy", metavar="POLICY", help="policy file, or a run folder (its final_policy.pt)")
+    p.add_argument("--benchmark", default=None, help="benchmark (default: the one the policy was trained on)")
+    add_env_arg(p)
+    p.add_argument("--monte-carlo", action="store_true", help="also estimate V and G by batched rollouts")
+    p.add_argument("--episodes", type=int, default=100, help="Monte Carlo paths (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=None, help="steps per path (default: the horizon, or until "
+                   "gamma^t < 1e-6 on finite benchmarks)")
+    p.add_argument("--seed", type=int, default=None, help="Monte Carlo seed (default: 0, or the vehicle recipe's seed)")
+    p.add_argument("--json", action="store_true", help="also print the result as JSON")
+    p.set_defaults(handler=run)
+
+
+def run(args) -> dict:
+    from safe_cce.policy_report import evaluate_policy_file
+
+    if args.benchmark is not None:
+        check_benchmark(args.benchmark)
+    r = evaluate_policy_file(args.policy, benchmark=args.benchmark, env_kwargs=env_args(args.env_arg),
+                             monte_carlo=args.monte_carlo, episodes=args.episodes, steps=args.steps, seed=args.seed)
+    kwargs = r.get("env_kwargs") or {}
+    label = " (recipes.vehicle)" if r.get("algorithm") == "recipes.vehicle" else ""
+    print(f"policy {r['policy']}{label} on {r['benchmark']} {kwargs if kwargs else ''}".rstrip())
+    alpha = r.get("thresholds")
+    if "value" in r:
+        sense = "max" if r["maximize"] else "min"
+        print(f"  exact:        V = {fmt(r['value'])}   G = {fmt(r['constraint'])}   (alpha {fmt(alpha)}, feasible: "
+              f"{fmt(r['feasible'])})")
+        print(f"  LP optimum:   V* = {fmt(r['lp_value'])}   G* = {fmt(r['lp_constraint'])}   ({r['lp_status']}, "
+              f"{sense}imise)   gap V - V* = {fmt(r['optimality_gap'])}")
+        print(f"  unconstrained optimum: V = {fmt(r['unconstrained_value'])}")
+    mc = r.get("monte_carlo")
+    if mc is not None:
+        start = f" from the start state {fmt(mc['start_state'], 3)}" if "start_state" in mc else ""
+        tail = f"   (alpha {fmt(alpha)})" if alpha is not None else ""
+        print(f"  Monte Carlo{start} ({mc['episodes']} paths x {mc['steps']} steps, seed {mc['seed']}): "
+              f"V = {fmt(mc['value'])} +- {fmt(mc['value_sem'], 2)}   G = {fmt(mc['constraint'])} +- "
+              f"{fmt(mc['constraint_sem'], 2)}{tail}   (+-: one standard error of the mean)")
+        if "value" not in r:
+            print("  LP optimum:   n/a (this benchmark has no finite model)")
+    if args.json:
+        print(json.dumps(r, indent=2, default=str))
+    return r

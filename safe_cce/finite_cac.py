@@ -1,0 +1,130 @@
+"""The constrained actor-critic (CAC) on a finite benchmark, end to end, checkpointed every iteration.
+
+``run_finite_cac(config, out)`` is the online sibling of
+:func:`safe_cce.experiment.run_finite_cce`: it writes the same files (``metrics.csv``,
+``summary.json``, ``final_policy.pt``, ``checkpoint.pt``) and resumes exactly.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+import envs
+from safe_cce.cac import ConstrainedActorCritic
+from safe_cce.exact import evaluate_policy
+from safe_cce.features import OneHotFeatures
+from safe_cce.policies import SoftmaxPopulation
+from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
+from safe_cce.settings import check_cac_config
+from safe_cce.solvers import solve_cmdp_lp
+
+__all__ = ["FiniteCACConfig", "run_finite_cac"]
+
+
+@dataclass
+class FiniteCACConfig:
+    """Settings of one constrained actor-critic run on a finite benchmark (JSON-serialisable).
+
+    Args:
+        benchmark, env_kwargs: the benchmark and its constructor arguments.
+        seed: seeds the trainer's action and perturbation draws.
+        iterations: trainer steps; each runs ``steps_per_iteration`` env steps of every copy.
+        replicas: independent CAC replicas R (the env runs 2R copies: nominal and perturbed).
+        actor_every, perturbation, theta_max, lambda_max: as in
+            :class:`~safe_cce.cac.ConstrainedActorCritic` (its default step-size schedules).
+
+    Examples:
+        >>> FiniteCACConfig(iterations=3).to_dict()["iterations"]
+        3
+    """
+
+    benchmark: str = "random_mdp"
+    env_kwargs: dict = field(default_factory=dict)
+    seed: int = 0
+    iterations: int = 100
+    steps_per_iteration: int = 1000
+    replicas: int = 1
+    actor_every: int = 100
+    perturbation: float = 1.5
+    theta_max: float = 3.0
+    lambda_max: float = 100.0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = False, progress: bool = False) -> dict:
+    """Run (or resume) CAC on a finite benchmark, writing the same files as ``run_finite_cce``.
+
+    ``metrics.csv`` has per iteration the env steps used, the critics' estimates, the
+    multipliers and the exact V and G of the nominal policies (mean over replicas);
+    ``final_policy.pt`` holds ``"probs"`` (replica 0's table) and ``"probs_replicas"``. The
+    checkpoint (every iteration) includes the env's state and generators, so a resumed run
+    continues exactly.
+
+    Returns:
+        the summary dict (also written to ``out/summary.json``).
+    """
+    out = Path(out)
+    check_cac_config(config)
+    state = open_run(out, config.to_dict(), algorithm="cac", resume=resume, defaults=FiniteCACConfig().to_dict())
+    rows = state["rows"] if state is not None else []
+    env = envs.make(config.benchmark, **config.env_kwargs, batch_size=[2 * config.replicas])
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    S, K = env.num_states, env.num_constraints
+    features = OneHotFeatures(S)
+    cac = ConstrainedActorCritic(
+        env, SoftmaxPopulation(features, env.num_actions), features, seed=config.seed, actor_every=config.actor_every,
+        steps_per_iteration=config.steps_per_iteration, perturbation=config.perturbation,
+        theta_max=config.theta_max, lambda_max=config.lambda_max,
+    )
+    if state is not None:
+        restore_trainer(cac, state, ckpt_path)
+    elapsed = state["elapsed"] if state is not None else 0.0
+    model64 = env.model.to(dtype=torch.float64)
+
+    def make_row(m) -> dict:
+        exact = evaluate_policy(model64, cac.policy_table(S).double())
+        row = {"iteration": int(m["iteration"]) + 1, "env_steps": int(m["env_steps"]),
+               "estimated_value": float(m["value_estimate"])}
+        row.update({f"estimated_constraint_{k}": float(m["constraint_estimate"][k]) for k in range(K)})
+        row["exact_value"] = float(exact["value"].mean())
+        row.update({f"exact_constraint_{k}": float(exact["constraint"][..., k].mean()) for k in range(K)})
+        row.update({f"multiplier_{k}": float(m["multiplier"][k]) for k in range(K)})
+        return row
+
+    elapsed = run_checkpointed(
+        cac, config.iterations, ckpt_path, config=config.to_dict(), make_row=make_row, rows=rows,
+        elapsed=elapsed, metrics_csv=out / "metrics.csv", progress=progress, desc=f"cac {config.benchmark}",
+        algorithm="cac",
+    )
+
+    tables = cac.policy_table(S).double()
+    final = evaluate_policy(model64, tables)
+    lp = solve_cmdp_lp(model64, env.thresholds.double())
+    value = float(final["value"][0])
+    constraint = [float(c) for c in final["constraint"][0]]
+    alpha = env.thresholds.tolist()
+    summary = {
+        "benchmark": config.benchmark, "algorithm": "cac", "config": config.to_dict(), "env": env.config,
+        "seed": config.seed, "iterations": cac.iteration, "env_steps": cac.env_steps, "wall_seconds": elapsed,
+        "thresholds": alpha, "maximize": model64.maximize,
+        "final_exact_value": value, "final_exact_constraint": constraint,
+        "final_feasible": all(c <= a + 1e-9 for c, a in zip(constraint, alpha)),
+        "replica_exact_values": [float(v) for v in final["value"]],
+        "replica_exact_constraints": final["constraint"].tolist(),
+        "final_multiplier": cac.multiplier[0].tolist(),
+        "lp_value": lp.value, "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
+        "optimality_gap": value - lp.value if lp.feasible else math.nan,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    torch.save({"probs": tables[0].float(), "probs_replicas": tables.float(), "theta": cac.theta.clone(),
+                "multiplier": cac.multiplier.clone(), "config": config.to_dict(), "algorithm": "cac"},
+               out / "final_policy.pt")
+    return summary

@@ -1,0 +1,25 @@
+"""Numbers as short text, for the command line's lines and the reproduction report."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+__all__ = ["fmt"]
+
+
+def fmt(v: Any, digits: int = 4) -> str:
+    """``v`` with ``digits`` significant digits; lists bracketed, bools as yes/no, None as n/a.
+
+    Examples:
+        >>> fmt([1.23456, None, True])
+        '[1.235, n/a, yes]'
+    """
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)):
+        return "nan" if isinstance(v, float) and math.isnan(v) else f"{v:.{digits}g}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(fmt(x, digits) for x in v) + "]"
+    return str(v)

@@ -1,0 +1,181 @@
+"""A saved policy file, evaluated: exact V and G beside the LP optimum, and Monte Carlo returns.
+
+``safe-cce evaluate`` is :func:`evaluate_policy_file` plus printing. A policy file is what the
+pipelines write (``final_policy.pt``: a dict with a ``[S, A]`` ``"probs"`` table and its
+training ``"config"``), a bare ``[S, A]`` tensor, a dict with an ``"actor"`` module, or a
+``recipes.vehicle`` policy (``"theta"`` and the recipe's config). A run folder stands for its
+``final_policy.pt``.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import envs
+from safe_cce.settings import check_env_kwargs
+
+__all__ = ["resolve_policy_path", "load_policy_file", "is_vehicle_recipe_policy", "evaluate_policy_file",
+           "mean_and_standard_error"]
+
+
+def resolve_policy_path(path: str | Path) -> Path:
+    """``path`` itself, or ``path/final_policy.pt`` for a run folder."""
+    path = Path(path)
+    if path.is_dir():
+        inner = path / "final_policy.pt"
+        if not inner.is_file():
+            raise FileNotFoundError(f"{path} is a folder without final_policy.pt (a run folder gets one when its "
+                                    "training finishes); pass a policy file or a finished run's folder.")
+        return inner
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy file at {path}.")
+    return path
+
+
+def is_vehicle_recipe_policy(obj: dict) -> bool:
+    """A final_policy.pt of recipes.vehicle: {"theta", "config": VehicleConfig.to_dict()}."""
+    cfg = obj.get("config")
+    return "theta" in obj and isinstance(cfg, dict) and {"start", "hidden", "factorized", "mc_runs"} <= set(cfg)
+
+
+def load_policy_file(path: str | Path) -> dict:
+    """Read a policy file (see the module doc) as a dict; a bare tensor becomes ``{"probs": tensor}``."""
+    path = resolve_policy_path(path)
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001 - unpickling fails in many ways, all meaning "unreadable"
+        raise ValueError(f"cannot read policy file {path}: {type(err).__name__}: {err} "
+                         "(truncated, or not written by torch.save?)") from None
+    if isinstance(obj, torch.Tensor):
+        obj = {"probs": obj}
+    if not isinstance(obj, dict) or not ({"probs", "actor"} & set(obj) or is_vehicle_recipe_policy(obj)):
+        keys = sorted(obj) if isinstance(obj, dict) else type(obj).__name__
+        raise ValueError(f"policy file {path} holds {keys}; expected a dict with 'probs' (a [S, A] table, as in "
+                         "final_policy.pt), 'actor' (a TorchRL actor module), or 'theta' with the vehicle recipe's "
+                         "config, or a bare [S, A] tensor.")
+    return obj
+
+
+def mean_and_standard_error(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean over dim 0 and its standard error (std / sqrt(n); NaN for one sample).
+
+    Examples:
+        >>> m, se = mean_and_standard_error(torch.tensor([1.0, 3.0]))
+        >>> float(m), float(se)
+        (2.0, 1.0)
+    """
+    n = x.shape[0]
+    se = x.std(0, unbiased=True) / math.sqrt(n) if n > 1 else torch.full_like(x[0], math.nan)
+    return x.mean(0), se
+
+
+def _vehicle_recipe_monte_carlo(policy: dict, kwargs: dict, episodes: int, steps: int | None, seed: int | None) -> dict:
+    try:
+        from safe_cce.vehicle_experiment import VehicleConfig, make_vehicle_env, monte_carlo, vehicle_policy
+
+        vc = VehicleConfig(**{**policy["config"], "env_kwargs": {**policy["config"].get("env_kwargs", {}), **kwargs}})
+        population = vehicle_policy(make_vehicle_env(vc, 1), hidden=vc.hidden, factorized=vc.factorized,
+                                    temperature=vc.temperature, seed=vc.seed)
+    except (ImportError, TypeError) as err:
+        raise ValueError(f"cannot rebuild the vehicle recipe's policy ({err}); this safe_cce does not match the "
+                         "recipe that wrote the file.") from None
+    seed = vc.seed if seed is None else seed
+    r = monte_carlo(vc, population.actor(policy["theta"]), runs=episodes, steps=steps, seed=seed)
+    return {"episodes": episodes, "steps": int(r["value_curve"].shape[-1]), "seed": seed,
+            "value": float(r["value_mean"]), "value_sem": float(r["value_se"]),
+            "constraint": r["constraint_mean"].tolist(), "constraint_sem": r["constraint_se"].tolist(),
+            "start_state": list(vc.start)}
+
+
+def evaluate_policy_file(
+    path: str | Path,
+    *,
+    benchmark: str | None = None,
+    env_kwargs: dict | None = None,
+    monte_carlo: bool = False,
+    episodes: int = 100,
+    steps: int | None = None,
+    seed: int | None = None,
+) -> dict[str, Any]:
+    """Evaluate a policy file on its benchmark (exact on finite ones; Monte Carlo otherwise or on request).
+
+    Args:
+        path: policy file or run folder.
+        benchmark: the benchmark (default: the one in the file's config; a different one is refused).
+        env_kwargs: constructor arguments on top of those the policy was trained with.
+        monte_carlo: also estimate V and G by ``episodes`` batched rollouts of ``steps`` steps
+            (default: the horizon, or until gamma^t < 1e-6).
+        seed: Monte Carlo seed (default 0, or the vehicle recipe's seed).
+
+    Returns:
+        dict with ``policy``, ``benchmark``, ``env_kwargs``, ``thresholds``; on finite benchmarks
+        ``value``, ``constraint``, ``feasible``, ``lp_value``, ``optimality_gap``, ...; with Monte
+        Carlo ``monte_carlo = {episodes, steps, seed, value, value_sem, constraint, constraint_sem}``
+        (``*_sem``: the standard error of the mean over the episodes).
+    """
+    from safe_cce.evaluation import rollout_returns, table_actor
+    from safe_cce.exact import evaluate_policy
+    from safe_cce.solvers import solve_cmdp_lp
+
+    file = resolve_policy_path(path)
+    policy = load_policy_file(file)
+    cfg = policy.get("config") if isinstance(policy.get("config"), dict) else {}
+    vehicle_recipe = is_vehicle_recipe_policy(policy) and not ({"probs", "actor"} & set(policy))
+    trained_on = "vehicle" if vehicle_recipe else cfg.get("benchmark")
+    name = benchmark or trained_on
+    if name is None:
+        raise ValueError(f"{file} does not say which benchmark it was trained on: pass --benchmark NAME.")
+    if name not in envs.BENCHMARKS:
+        raise ValueError(f"unknown benchmark {name!r}; choose one of {sorted(envs.BENCHMARKS)}.")
+    if trained_on is not None and benchmark is not None and benchmark != trained_on:
+        raise ValueError(f"{file} was trained on {trained_on!r}, not {benchmark!r} (drop --benchmark to use "
+                         f"{trained_on!r}).")
+    extra = dict(env_kwargs or {})
+    kwargs = {**(cfg.get("env_kwargs") or {} if trained_on == name else {}), **extra}
+    check_env_kwargs(name, kwargs)
+    if vehicle_recipe:
+        mc = _vehicle_recipe_monte_carlo(policy, extra, episodes, steps, seed)
+        return {"policy": str(file), "benchmark": "vehicle", "algorithm": "recipes.vehicle", "monte_carlo": mc,
+                "env_kwargs": kwargs}
+    env = envs.make(name, **kwargs)
+    finite = isinstance(env, envs.FiniteCMDPEnv)
+    result: dict[str, Any] = {"policy": str(file), "benchmark": name, "env_kwargs": kwargs,
+                              "algorithm": policy.get("algorithm", "cce" if cfg else None),
+                              "thresholds": env.thresholds.tolist(), "finite": finite,
+                              "maximize": bool(getattr(getattr(env, "model", None), "maximize", True))}
+    probs = policy.get("probs")
+    if probs is not None and not isinstance(probs, torch.Tensor):
+        raise ValueError(f"'probs' in {file} must be a tensor [S, A]; got {type(probs).__name__}.")
+    if finite:
+        if probs is None:
+            raise ValueError(f"{file} has no 'probs' table: exact evaluation on a finite benchmark needs one [S, A].")
+        if tuple(probs.shape) != (env.num_states, env.num_actions):
+            raise ValueError(f"'probs' has shape {tuple(probs.shape)}; {name} needs [{env.num_states}, {env.num_actions}].")
+        model = env.model.to(dtype=torch.float64)
+        exact = evaluate_policy(model, probs.double())
+        V, G = float(exact["value"]), [float(g) for g in exact["constraint"]]
+        lp, free = solve_cmdp_lp(model, env.thresholds.double()), solve_cmdp_lp(model, None)
+        result.update(value=V, constraint=G, feasible=all(g <= a + 1e-9 for g, a in zip(G, result["thresholds"])),
+                      lp_value=lp.value, lp_status=lp.status,
+                      lp_constraint=None if lp.constraint is None else lp.constraint.tolist(),
+                      unconstrained_value=free.value, optimality_gap=V - lp.value if lp.feasible else math.nan)
+    if not finite or monte_carlo:
+        if probs is not None and not finite:
+            raise ValueError(f"{file} holds a 'probs' table, but {name} has continuous states: save the policy "
+                             "as {'actor': <TorchRL actor module>, 'config': {'benchmark': ...}} instead.")
+        actor = table_actor(probs.float()) if probs is not None else policy["actor"]
+        if not callable(actor):
+            raise ValueError(f"'actor' in {file} is not callable (expected a TorchRL actor module).")
+        if steps is None:
+            steps = env.horizon if not finite else max(1, min(1000, math.ceil(math.log(1e-6) / math.log(env.gamma))))
+        mc_env = envs.make(name, **kwargs, batch_size=[episodes], horizon=max(steps, 1))
+        seed = 0 if seed is None else seed
+        ret = rollout_returns(mc_env, actor, steps, seed=seed)
+        v, v_se = mean_and_standard_error(ret["value"].double())
+        g, g_se = mean_and_standard_error(ret["constraint"].double())
+        result["monte_carlo"] = {"episodes": episodes, "steps": steps, "seed": seed, "value": float(v),
+                                 "value_sem": float(v_se), "constraint": g.tolist(), "constraint_sem": g_se.tolist()}
+    return result
