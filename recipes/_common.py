@@ -8,13 +8,14 @@ import sys
 from pathlib import Path
 
 from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, run_finite_cce
+from safe_cce.settings import CheckedArgumentParser
 
 
 def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentParser:
     """The common flags; ``defaults`` overrides FiniteCCEConfig's and the env's defaults."""
     base = FiniteCCEConfig()
     d = {**base.to_dict(), **defaults}
-    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CheckedArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d["seed"], help="seed of data collection and CEM (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=d["iterations"], help="CE iterations (default: %(default)s)")

@@ -57,6 +57,7 @@ from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
 from safe_cce.features import OneHotFeatures
 from safe_cce.plotting import plot_curves
 from safe_cce.policies import SoftmaxPopulation
+from safe_cce.settings import CheckedArgumentParser
 from safe_cce.prediction import METHODS as OFF_POLICY_METHODS
 
 CCE_NAME, CAC_NAME = "Off-Pol-CCE", "CAC"
@@ -64,7 +65,7 @@ METHODS = (CAC_NAME, CCE_NAME, "MDPT", "MDPT_MinConstr", "MDPT_MaxConstr")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CheckedArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
     a("--out", type=Path, default=Path("runs/random_mdp_comparison"), help="output folder (default: %(default)s)")
     a("--seed", type=int, default=0, help="seed of data, CEM, CAC and the evaluation paths; the model is "

@@ -23,27 +23,13 @@ from recipes._common import config_from_args, finite_parser, read_rows, report, 
 from safe_cce.evaluation import table_actor, visit_proportions
 from safe_cce.exact import evaluate_policy
 from safe_cce.plotting import plot_curves, plot_visits
+from safe_cce.plotting import value_constraint_panels as curves_panels  # noqa: F401 (the other recipes use it)
 from safe_cce.qlearning import q_learning
 
 # 200 uniform-behaviour paths of 100 steps from state 0 (20,000 transitions): short paths keep the
 # variance of ETD's follow-on trace down; the margin absorbs the remaining estimation error of G.
 DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=1.0,
                 data_envs=200, data_steps=100)
-
-
-def curves_panels(runs: dict, alpha: float, lp_value: float, exact_only: bool = False) -> list[dict]:
-    value, constraint = {}, {}
-    for name, rows in runs.items():
-        x = [r["iteration"] for r in rows]
-        value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
-        constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
-        if not exact_only:
-            value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
-            constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
-    return [
-        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
-        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
-    ]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -70,7 +56,9 @@ def main(argv: list[str] | None = None) -> dict:
         "Off-Pol-CCE": visit_proportions(env, table_actor(policy), args.visit_steps, seed=args.seed).numpy(),
         "Q-learning": visit_proportions(env, table_actor(ql_policy), args.visit_steps, seed=args.seed).numpy(),
     }
-    plot_visits(out / "fig5_state_visits.png", visits, title=f"Threshold MDP: state visits over {args.visit_steps} steps")
+    block = lambda s: f"state {s}\nblock {s // 100}: r {env.model.reward[s, 0]:g}, c {env.model.cost[s, 0, 0]:g}"  # noqa: E731
+    plot_visits(out / "fig5_state_visits.png", visits, state_label=block,
+                title=f"Threshold MDP: state visits over {args.visit_steps} steps from state 0")
     ql_exact = evaluate_policy(env.model.to(dtype=torch.float64), ql_policy)
     blocks = {name: [float(v[100 * b : 100 * (b + 1)].sum()) for b in range(4)] for name, v in visits.items()}
 

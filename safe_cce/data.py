@@ -12,8 +12,10 @@ trajectories of B parallel env copies follow one another, each opened by ``is_in
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +49,22 @@ REQUIRED_KEYS = (
     ("next", "cost"),
     ("next", "terminated"),
 )
+
+
+@contextlib.contextmanager
+def _quiet_storage_logs():
+    """Silence torchrl's INFO line on storage initialisation ("Initialized LazyTensorStorage ...").
+
+    It is printed (with colour codes, to stdout) every time a dataset is built or loaded and says
+    nothing a user needs; warnings and errors still show.
+    """
+    logger = logging.getLogger("torchrl")
+    level = logger.level
+    logger.setLevel(max(level, logging.WARNING))
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 class DatasetError(ValueError):
@@ -220,7 +238,8 @@ class BehaviourDataset:
         buffer = TensorDictReplayBuffer(
             storage=storage, sampler=SamplerWithoutReplacement(shuffle=False, drop_last=False), batch_size=T
         )
-        buffer.extend(td)
+        with _quiet_storage_logs():
+            buffer.extend(td)
         meta = dict(metadata or {})
         meta.setdefault("num_transitions", T)
         meta["num_constraints"] = td.get(("next", "cost")).shape[-1]
@@ -268,8 +287,9 @@ class BehaviourDataset:
             batch_size=T,
         )
         try:
-            buffer.loads(path / "buffer")
-            td = buffer[:]
+            with _quiet_storage_logs():
+                buffer.loads(path / "buffer")
+                td = buffer[:]
         except Exception as err:  # torchrl raises many kinds here; all mean the same to the user
             raise DatasetError(f"cannot read the replay buffer under {path / 'buffer'}: {err}") from err
         if len(buffer) != T:

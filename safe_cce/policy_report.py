@@ -152,8 +152,6 @@ def evaluate_policy_file(
     if finite:
         if probs is None:
             raise ValueError(f"{file} has no 'probs' table: exact evaluation on a finite benchmark needs one [S, A].")
-        if tuple(probs.shape) != (env.num_states, env.num_actions):
-            raise ValueError(f"'probs' has shape {tuple(probs.shape)}; {name} needs [{env.num_states}, {env.num_actions}].")
         model = env.model.to(dtype=torch.float64)
         exact = evaluate_policy(model, probs.double())
         V, G = float(exact["value"]), [float(g) for g in exact["constraint"]]

@@ -31,12 +31,21 @@ SMALL = ["--samples", "12", "--data-steps", "300", "--no-progress"]
 pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
-def cli_error(argv, capsys) -> str:
-    """Run the CLI, expect exit status 1, return the one-line message the user sees."""
+def cli_error(argv, capsys, status: int = 1) -> str:
+    """Run the CLI, expect exit status 1 (an error) or 2 (a usage error), return the message the user sees.
+
+    An error is one line ``safe-cce: error: ...``; a usage error is argparse's usage lines and one
+    ``safe-cce <command>: error: ...`` line; neither has a traceback.
+    """
     capsys.readouterr()
-    assert main(argv) == 1
+    assert main(argv) == status
     err = capsys.readouterr().err.strip()
-    assert err.startswith("safe-cce: error: ") and "Traceback" not in err
+    assert "Traceback" not in err
+    if status == 1:
+        assert err.startswith("safe-cce: error: ") and "\n" not in err, err
+    else:
+        assert err.startswith("usage: safe-cce") and err.splitlines()[-1].startswith("safe-cce"), err
+        err = err.splitlines()[-1]
     return err
 
 
@@ -80,8 +89,9 @@ def test_non_integer_flag_is_a_usage_error(capsys):
 
 
 def test_collect_zero_steps(tmp_path, capsys):
-    assert "steps must be an int >= 1, got 0" in cli_error(
-        ["collect", "threshold_mdp", "--steps", "0", "--out", str(tmp_path / "d")], capsys)
+    assert "argument --steps: must be an integer >= 1, got 0" in cli_error(
+        ["collect", "threshold_mdp", "--steps", "0", "--out", str(tmp_path / "d")], capsys, 2)
+    assert not (tmp_path / "d").exists()
 
 
 # ----------------------------------------------------------------------------- data
@@ -144,8 +154,9 @@ def test_corrupt_dataset_file(tmp_path, capsys):
 
 def test_missing_dataset_folder(tmp_path, capsys):
     err = cli_error(["train", "cce", "threshold_mdp", "--dataset", str(tmp_path / "nowhere"), "--out",
-                     str(tmp_path / "r"), *SMALL], capsys)
-    assert "nowhere; collect one first (safe-cce collect)" in err
+                     str(tmp_path / "r"), *SMALL], capsys, 2)
+    assert "nowhere does not exist; collect one first (safe-cce collect BENCHMARK --out" in err
+    assert not (tmp_path / "r").exists()  # refused before anything was written
 
 
 def test_dataset_of_another_benchmark(tmp_path, capsys):
@@ -176,7 +187,7 @@ def test_resume_with_a_different_config_and_rerun_without_resume(tmp_path, capsy
     assert main(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL]) == 0
     err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "2", "--resume",
                      *SMALL, "--samples", "16"], capsys)
-    assert "--resume with a different configuration than the checkpoint: {'samples': (12, 16)}" in err
+    assert "--resume with a different configuration than the checkpoint: samples: checkpoint 12 -> now 16" in err
     err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "2", *SMALL], capsys)
     assert "already holds a run; pass resume=True (--resume) or choose another --out" in err
 
