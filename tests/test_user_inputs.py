@@ -387,3 +387,12 @@ def test_python_m_safe_cce_error_has_no_traceback(tmp_path):
     res = subprocess.run([sys.executable, "-m", "safe_cce", "solve", "threshold_mdp", "--env-arg", "num_states=10.5"],
                          capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[1])
     assert res.returncode == 1 and res.stderr.strip().startswith("safe-cce: error: ") and "Traceback" not in res.stderr
+
+
+def test_out_in_a_folder_that_cannot_be_written(tmp_path, monkeypatch, capsys):
+    import os
+
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == tmp_path else real(p, mode))
+    err = user_error(["collect", "threshold_mdp", "--steps", "5", "--out", str(tmp_path / "d")], capsys, 2)
+    assert f"cannot write into {tmp_path} (permission denied); choose another --out." in err

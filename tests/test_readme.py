@@ -1,0 +1,110 @@
+"""Every code block of README.md runs here, so the README cannot drift from the code.
+
+Python blocks run as written (the tour's 50 CE iterations become 2 in the default suite; the slow
+test runs it verbatim). The `safe-cce` block runs command by command through ``main`` (train with
+2 iterations and reproduce with ``--quick --only solve_benchmarks`` in the default suite; verbatim
+in the slow test). The `make` block is checked with ``make -n`` (a dry run: the targets exist and
+run what the README says).
+"""
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import warnings
+from pathlib import Path
+
+import pytest
+
+from safe_cce.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+BLOCKS = re.findall(r"^```(\w+)\n(.*?)^```", README, flags=re.S | re.M)
+PYTHON = [code for lang, code in BLOCKS if lang == "python"]
+BASH = [code for lang, code in BLOCKS if lang == "bash"]
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
+
+
+def test_the_readme_has_the_blocks_these_tests_run():
+    assert len(PYTHON) == 2 and len(BASH) == 2 and len(BLOCKS) == 4, [lang for lang, _ in BLOCKS]
+
+
+def _exec(code: str, tmp_path, monkeypatch, capsys) -> str:
+    monkeypatch.chdir(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FutureWarning)  # e.g. torchrl's Collector/InitTracker migration warning
+        exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
+    return capsys.readouterr().out
+
+
+def _shorter_tour(code: str) -> str:
+    assert "cem.run(50)" in code
+    return code.replace("cem.run(50)", "cem.run(2)")
+
+
+def test_tour(tmp_path, monkeypatch, capsys):
+    tour = next(c for c in PYTHON if "ConstrainedCEM" in c)
+    out = _exec(_shorter_tour(tour), tmp_path, monkeypatch, capsys)
+    assert re.search(r"off-policy estimates of 3 random policies: V = \[.*\] G = \[.*\]", out), out
+    assert re.search(r"learned policy: exact V = [-\d.]+, G = [-\d.]+ \(alpha 0\); LP optimum V\* = 50.00", out), out
+
+
+@pytest.mark.slow
+def test_tour_verbatim(tmp_path, monkeypatch, capsys):
+    tour = next(c for c in PYTHON if "ConstrainedCEM" in c)
+    out = _exec(tour, tmp_path, monkeypatch, capsys)
+    v = float(re.search(r"exact V = ([-\d.]+)", out).group(1))
+    assert v > 45.0, out  # within 10 % of the LP optimum 50 (measured 47.97 at G = -0.73)
+
+
+def test_torchrl_block(tmp_path, monkeypatch, capsys):
+    block = next(c for c in PYTHON if "load_dataset" in c)
+    out = _exec(block, tmp_path, monkeypatch, capsys)
+    assert "a minibatch of costs: torch.Size([256, 1])" in out
+    assert "collected transitions in the dataset layout: torch.Size([200])" in out
+
+
+def _commands(block: str) -> list[list[str]]:
+    cmds = []
+    for line in block.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            argv = shlex.split(line)
+            assert argv[0] == "safe-cce", line
+            cmds.append(argv[1:])
+    return cmds
+
+
+def _run_cli_block(tmp_path, monkeypatch, capsys, quick: bool) -> None:
+    block = next(c for c in BASH if "safe-cce" in c)
+    monkeypatch.chdir(tmp_path)
+    for argv in _commands(block):
+        if quick and argv[0] == "train":
+            argv = [*argv, "--iterations", "2", "--samples", "12"]
+        if quick and argv[0] == "reproduce":
+            argv = [*argv, "--quick", "--only", "solve_benchmarks"]
+        assert main(argv) == 0, argv
+    out = capsys.readouterr().out
+    assert "constrained LP optimum:   V* = 50" in out and "exact:        V = " in out and "Monte Carlo (100 paths" in out
+
+
+def test_cli_block(tmp_path, monkeypatch, capsys):
+    _run_cli_block(tmp_path, monkeypatch, capsys, quick=True)
+    assert (tmp_path / "runs" / "thr" / "value_constraint.png").is_file()
+    assert (tmp_path / "runs" / "paper" / "report.md").is_file()
+
+
+@pytest.mark.slow
+def test_cli_block_verbatim(tmp_path, monkeypatch, capsys):
+    _run_cli_block(tmp_path, monkeypatch, capsys, quick=False)
+
+
+def test_make_block():
+    block = next(c for c in BASH if "make " in c)
+    targets = [line.split()[1] for line in block.splitlines() if line.startswith("make ")]
+    assert targets == ["run", "test"]
+    res = subprocess.run(["make", "-n", *targets], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "-m recipes.threshold_mdp --out runs/main" in res.stdout and "-m pytest -q" in res.stdout
