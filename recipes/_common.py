@@ -51,6 +51,21 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
     return p
 
 
+def script(main) -> None:
+    """Run a recipe's ``main`` as a script: a user error is one line on stderr and exit status 1.
+
+    Bad flags are usage errors already (the checked parser); this covers what the library refuses
+    later (e.g. ``--alpha`` of the wrong length, an env argument out of range, a used ``--out``).
+    """
+    from safe_cce.checkpoint import CheckpointError
+
+    try:
+        main(sys.argv[1:])
+    except (ValueError, TypeError, FileExistsError, FileNotFoundError, CheckpointError) as err:
+        print(f"{Path(sys.argv[0]).stem}: error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
 def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> FiniteCCEConfig:
     env_kwargs = dict(env_kwargs)
     if args.gamma is not None:

@@ -57,4 +57,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)

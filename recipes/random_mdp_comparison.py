@@ -331,4 +331,6 @@ def report(summary: dict, out: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)

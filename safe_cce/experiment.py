@@ -230,9 +230,9 @@ def run_finite_cce(
     state = open_run(out, config.to_dict(), algorithm="cce", resume=resume, defaults=FiniteCCEConfig().to_dict(),
                      may_differ=("iterations", "bootstrap"))
     rows: list[dict] = state["rows"] if state is not None else []
-    out.mkdir(parents=True, exist_ok=True)
 
-    parts = build_finite_cce(config, out, progress=progress)
+    parts = build_finite_cce(config, out, progress=progress)  # a bad setting fails here, before out is made
+    out.mkdir(parents=True, exist_ok=True)
     env, population, trainer = parts["env"], parts["population"], parts["trainer"]
     model64 = env.model.to(dtype=torch.float64)
     K = env.num_constraints

@@ -75,7 +75,6 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
     state = open_run(out, config.to_dict(), algorithm="cac", resume=resume, defaults=FiniteCACConfig().to_dict())
     rows = state["rows"] if state is not None else []
     env = envs.make(config.benchmark, **config.env_kwargs, batch_size=[2 * config.replicas])
-    out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.pt"
     S, K = env.num_states, env.num_constraints
     features = OneHotFeatures(S)
@@ -86,6 +85,7 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
     )
     if state is not None:
         restore_trainer(cac, state, ckpt_path)
+    out.mkdir(parents=True, exist_ok=True)
     elapsed = state["elapsed"] if state is not None else 0.0
     model64 = env.model.to(dtype=torch.float64)
 

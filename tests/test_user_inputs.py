@@ -396,3 +396,17 @@ def test_out_in_a_folder_that_cannot_be_written(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == tmp_path else real(p, mode))
     err = user_error(["collect", "threshold_mdp", "--steps", "5", "--out", str(tmp_path / "d")], capsys, 2)
     assert f"cannot write into {tmp_path} (permission denied); choose another --out." in err
+
+
+def test_a_recipe_script_reports_a_library_error_in_one_line(tmp_path):
+    import subprocess
+
+    out = tmp_path / "cw"
+    res = subprocess.run([sys.executable, "-m", "recipes.chain_walk", "--num-states", "5", "--out", str(out),
+                          "--no-progress"], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    assert res.stderr.strip() == ("chain_walk: error: goal_state must be a cell index in [0, 5), got 299; a chain "
+                                  "with the default goal (index 299) needs num_states >= 300, or pass "
+                                  "goal_state/penalty_state.")
+    assert not out.exists()
