@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,11 +16,11 @@ import torch
 import envs
 from safe_cce.cac import ConstrainedActorCritic
 from safe_cce.exact import evaluate_policy
+from safe_cce.experiment import optimum_reference, policy_report
 from safe_cce.features import OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.settings import check_cac_config
-from safe_cce.solvers import solve_cmdp_lp
 
 __all__ = ["FiniteCACConfig", "run_finite_cac"]
 
@@ -107,21 +106,14 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
 
     tables = cac.policy_table(S).double()
     final = evaluate_policy(model64, tables)
-    lp = solve_cmdp_lp(model64, env.thresholds.double())
-    value = float(final["value"][0])
-    constraint = [float(c) for c in final["constraint"][0]]
-    alpha = env.thresholds.tolist()
     summary = {
         "benchmark": config.benchmark, "algorithm": "cac", "config": config.to_dict(), "env": env.config,
         "seed": config.seed, "iterations": cac.iteration, "env_steps": cac.env_steps, "wall_seconds": elapsed,
-        "thresholds": alpha, "maximize": model64.maximize,
-        "final_exact_value": value, "final_exact_constraint": constraint,
-        "final_feasible": all(c <= a + 1e-9 for c, a in zip(constraint, alpha)),
+        # replica 0 is the learned policy (final_policy.pt's "probs"); every replica's V and G follow
+        **policy_report(model64, tables[0], env.thresholds, optimum_reference(model64, env.thresholds)),
         "replica_exact_values": [float(v) for v in final["value"]],
         "replica_exact_constraints": final["constraint"].tolist(),
         "final_multiplier": cac.multiplier[0].tolist(),
-        "lp_value": lp.value, "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
-        "optimality_gap": value - lp.value if lp.feasible else math.nan,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     torch.save({"probs": tables[0].float(), "probs_replicas": tables.float(), "theta": cac.theta.clone(),

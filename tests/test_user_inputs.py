@@ -374,7 +374,7 @@ def test_evaluate_a_folder_without_a_policy(tmp_path, capsys):
 
 
 def test_standard_error_closed_form():
-    from safe_cce.policy_report import mean_and_standard_error
+    from safe_cce.policy_file import mean_and_standard_error
 
     m, se = mean_and_standard_error(torch.tensor([[1.0, 0.0], [2.0, 0.0], [6.0, 0.0]]))
     assert m.tolist() == [3.0, 0.0] and se[0].item() == pytest.approx(math.sqrt(7.0 / 3.0)) and se[1] == 0

@@ -12,7 +12,7 @@ Every subcommand has ``--help``. Each lives in its own module of this package wi
 ``add_parser(subparsers)`` (which sets ``handler``) and ``run(args)``; :data:`COMMANDS` lists them,
 so a new subcommand is one module and one entry. The commands are thin layers over the library:
 :func:`safe_cce.datasets.collect_benchmark` (collect), :func:`safe_cce.experiment.run_finite_cce` and
-:func:`safe_cce.finite_cac.run_finite_cac` (train), :func:`safe_cce.policy_report.evaluate_policy_file`
+:func:`safe_cce.finite_cac.run_finite_cac` (train), :func:`safe_cce.policy_file.evaluate_policy_file`
 (evaluate), :func:`safe_cce.baselines.benchmark_optima` (solve), :func:`safe_cce.reproduce.reproduce`
 (reproduce). Settings are checked (:mod:`safe_cce.settings`) before anything slow starts.
 

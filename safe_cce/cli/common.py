@@ -14,7 +14,7 @@ __all__ = ["CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "fmt", "
 # kept static so that `safe-cce --help` does not import torch; tests check them against the library
 BENCHMARK_NAMES = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")
 FINITE_NAMES = ("chain_walk", "random_mdp", "threshold_mdp")
-EVALUATORS = ("etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
+EVALUATORS = ("tabular", "tabular-td0", "etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
 
 
 class CLIError(Exception):

@@ -14,7 +14,7 @@ HELP = "train Off-Pol-CCE (offline) or constrained actor-critic (online)"
 CCE_FLAGS = ("iterations", "samples", "elite_fraction", "seed", "evaluator", "lam", "pt", "ridge", "data_steps",
              "data_envs", "data_horizon", "behaviour", "dataset", "policy_features", "order", "temperature",
              "covariance", "init_std", "min_std", "smoothing", "std_smoothing", "weighting", "infeasible_rank",
-             "margin", "device", "bootstrap")
+             "margin", "device", "bootstrap", "confidence")
 CAC_FLAGS = ("iterations", "seed", "steps_per_iteration", "replicas", "actor_every", "perturbation", "theta_max",
              "lambda_max")
 
@@ -79,7 +79,8 @@ def add_parser(sub) -> None:
     f = lambda *a, **k: _flag(c, "cce", *a, **k)  # noqa: E731
     f("--samples", "policy samples per CE iteration n_j", type=int)
     f("--elite-fraction", "rho, in (0, 1]", type=float)
-    f("--evaluator", "off-policy evaluator; exact: the model-based oracle, for ablations", choices=EVALUATORS)
+    f("--evaluator", "off-policy evaluator (tabular: certainty equivalence from the data's counts); exact: the "
+      "model-based oracle, for ablations", choices=EVALUATORS)
     f("--lam", "ETD lambda, in [0, 1]", type=float)
     f("--pt", "PTD perturbation, in (0, 1)", type=float)
     f("--ridge", "ridge term of the closed-form solves", type=float)
@@ -98,6 +99,8 @@ def add_parser(sub) -> None:
     f("--weighting", "elite weights", choices=("uniform", "value", "rank"))
     f("--infeasible-rank", "how infeasible samples fill the elite set", choices=("objective", "violation"))
     f("--margin", "learn against alpha - margin (>= 0; to loosen the constraint raise --alpha)", type=float)
+    f("--confidence", "test feasibility on the upper bound G + z std at this one-sided level in [0.5, 1) (tabular "
+      "evaluator; None: off)", type=float)
     f("--bootstrap", "bootstrap replicates of the final estimate's sampling error (0: off)", type=int)
     f("--device", "torch device of the evaluator (cpu, cuda, cuda:N)")
     a = algos.add_parser("cac", help="constrained actor-critic with SPSA (online, the paper's baseline)",

@@ -117,7 +117,7 @@ def evaluate_policy_file(
         (``*_sem``: the standard error of the mean over the episodes).
     """
     from safe_cce.evaluation import rollout_returns, table_actor
-    from safe_cce.exact import evaluate_policy
+    from safe_cce.experiment import optimum_reference, policy_report
     from safe_cce.solvers import solve_cmdp_lp
 
     file = resolve_policy_path(path)
@@ -153,13 +153,11 @@ def evaluate_policy_file(
         if probs is None:
             raise ValueError(f"{file} has no 'probs' table: exact evaluation on a finite benchmark needs one [S, A].")
         model = env.model.to(dtype=torch.float64)
-        exact = evaluate_policy(model, probs.double())
-        V, G = float(exact["value"]), [float(g) for g in exact["constraint"]]
-        lp, free = solve_cmdp_lp(model, env.thresholds.double()), solve_cmdp_lp(model, None)
-        result.update(value=V, constraint=G, feasible=all(g <= a + 1e-9 for g, a in zip(G, result["thresholds"])),
-                      lp_value=lp.value, lp_status=lp.status,
-                      lp_constraint=None if lp.constraint is None else lp.constraint.tolist(),
-                      unconstrained_value=free.value, optimality_gap=V - lp.value if lp.feasible else math.nan)
+        reference = optimum_reference(model, env.thresholds)
+        report = policy_report(model, probs.double(), env.thresholds, reference, prefix="")
+        result.update(value=report["exact_value"], constraint=report["exact_constraint"], feasible=report["feasible"],
+                      lp_status=reference["lp"].status, unconstrained_value=solve_cmdp_lp(model, None).value,
+                      **{k: report[k] for k in ("lp_value", "lp_constraint", "optimality_gap", "fraction_of_lp_optimum")})
     if not finite or monte_carlo:
         if probs is not None and not finite:
             raise ValueError(f"{file} holds a 'probs' table, but {name} has continuous states: save the policy "
