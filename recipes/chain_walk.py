@@ -12,7 +12,6 @@ A smaller chain of the same family (the reduced test setting) is one flag set aw
 """
 from __future__ import annotations
 
-import sys
 
 from recipes._common import config_from_args, finite_parser, read_rows, report, run
 from recipes.threshold_mdp import curves_panels

@@ -10,7 +10,6 @@ The paper's alpha = 0 does not bind on our draw of the model; --alpha -0.5 makes
 """
 from __future__ import annotations
 
-import sys
 
 from recipes._common import config_from_args, finite_parser, read_rows, report, run, write_json
 from recipes.threshold_mdp import curves_panels

@@ -14,7 +14,6 @@ recipe's summary.json gathers them.
 """
 from __future__ import annotations
 
-import sys
 
 import torch
 

@@ -410,3 +410,9 @@ def test_a_recipe_script_reports_a_library_error_in_one_line(tmp_path):
                                   "with the default goal (index 299) needs num_states >= 300, or pass "
                                   "goal_state/penalty_state.")
     assert not out.exists()
+
+
+def test_a_checkpoint_that_is_not_a_training_checkpoint(run_dir, capsys):
+    save_checkpoint({"weights": torch.zeros(3)}, run_dir / "checkpoint.pt")  # valid checksum, other content
+    assert "is not a safe_cce training checkpoint (it lacks config, trainer or rows)" in user_error(
+        train(run_dir, "--resume"), capsys)
