@@ -12,10 +12,13 @@ from __future__ import annotations
 __all__ = ["CCE_PRESETS", "cce_preset"]
 
 CCE_PRESETS: dict[str, dict] = {
-    "threshold_mdp": dict(iterations=50, samples=100, elite_fraction=0.1, margin=1.0, data_envs=200, data_steps=100),
-    "chain_walk": dict(iterations=150, samples=200, elite_fraction=0.1, data_envs=4000, data_steps=10, margin=0.3,
-                       infeasible_rank="violation", weighting="rank", smoothing=1.0, std_smoothing=0.2),
-    "random_mdp": dict(iterations=100, samples=100, elite_fraction=0.1, data_envs=1000, data_steps=20),
+    "threshold_mdp": dict(iterations=50, samples=100, elite_fraction=0.1, margin=0.0, confidence=0.99, data_envs=200,
+                          data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2),
+    "chain_walk": dict(iterations=150, samples=800, elite_fraction=0.1, data_envs=100_000, data_steps=10,
+                       evaluator="tabular", confidence=0.99, margin=0.0, infeasible_rank="violation", weighting="rank",
+                       smoothing=1.0, std_smoothing=0.2),
+    "random_mdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=5000, data_steps=20, weighting="rank",
+                       smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0, infeasible_rank="violation"),
 }
 
 
@@ -23,7 +26,7 @@ def cce_preset(benchmark: str) -> dict:
     """A copy of the CCE training settings of ``benchmark`` (empty for a benchmark without a preset).
 
     Examples:
-        >>> cce_preset("threshold_mdp")["margin"]
-        1.0
+        >>> cce_preset("threshold_mdp")["confidence"]
+        0.99
     """
     return dict(CCE_PRESETS.get(benchmark, {}))

@@ -84,8 +84,8 @@ def test_collect_then_train_equals_training_on_its_own_data(tmp_path, capsys):
     assert main(["train", "cce", "threshold_mdp", "--out", str(b), "--iterations", "2", *SMALL]) == 0
     assert _rows(a / "metrics.csv") == _rows(b / "metrics.csv")
     summary = json.loads((a / "summary.json").read_text())
-    # the recipe's training defaults apply (safe_cce.presets: margin 1.0); alpha and gamma are the env's
-    assert summary["config"]["margin"] == 1.0 and summary["config"]["env_kwargs"] == {}
+    # the recipe's training defaults apply (safe_cce.presets: a 99% bound); alpha and gamma are the env's
+    assert summary["config"]["confidence"] == 0.99 and summary["config"]["env_kwargs"] == {}
     assert summary["thresholds"] == [0.0] and summary["env"]["gamma"] == 0.9
     assert summary["lp_value"] == pytest.approx(50.0)
     # collecting into a folder that holds a dataset needs --force
