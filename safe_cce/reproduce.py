@@ -76,12 +76,14 @@ def _measure_threshold(summary: dict, out: Path) -> dict[str, str]:
     parts = [f"{name}: {'/'.join(f'{x:.2f}' for x in shares)}" for name, shares in blocks.items()]
     res["Fig. 5"] = ("share of visits in states 0-99/100-199/200-299/300-399 -- " + "; ".join(parts)
                      + f"; Q-learning policy exact V = {_fmt(ql.get('exact_value'))}, G = {_fmt(ql.get('exact_constraint'))}")
-    cmp = summary.get("compare")
-    if cmp is not None:
-        res["Fig. 7"] = (f"{ev.upper()}: V = {_fmt(main_s['final_exact_value'])}, G = {_fmt(main_s['final_exact_constraint'])}; "
-                         f"{cmp['config']['evaluator'].upper()}: V = {_fmt(cmp['final_exact_value'])}, "
-                         f"G = {_fmt(cmp['final_exact_constraint'])} (alpha {_fmt(main_s['thresholds'])}, "
-                         f"LP V* = {_fmt(main_s['lp_value'])})")
+    cmp = summary.get("compare") or {}
+    if "config" in cmp:  # one comparison run (recipes before the tabular evaluator)
+        cmp = {cmp["config"]["evaluator"]: cmp}
+    if cmp:
+        runs = {ev: main_s, **cmp}
+        res["Fig. 7"] = "; ".join(f"{name.upper()}: V = {_fmt(r['final_exact_value'])}, G = "
+                                  f"{_fmt(r['final_exact_constraint'])}" for name, r in runs.items()) + (
+            f" (alpha {_fmt(main_s['thresholds'])}, LP V* = {_fmt(main_s['lp_value'])})")
     return res
 
 

@@ -200,6 +200,7 @@ def test_reproduce_quick_tolerates_missing_and_failing_recipes(tmp_path, monkeyp
     res = json.loads((out / "reproduce.json").read_text())
     assert res["failed"] == ["not_written_yet", "broken_for_test"]
     status = {k: v["status"] for k, v in res["recipes"].items()}
+    assert res["recipes"]["threshold_mdp"]["detail"] == ""  # its summary read in the expected shape
     assert status == {"threshold_mdp": "ok", "not_written_yet": "missing", "broken_for_test": "failed"}
     report = (out / "report.md").read_text()
     assert "| Figure | Paper's claim | Our measurement | Status |" in report
