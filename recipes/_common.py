@@ -125,10 +125,9 @@ def fmt_fraction(summary: dict) -> str:
 
 
 def read_rows(out: Path) -> list[dict]:
-    import csv
+    from safe_cce.runloop import read_rows_csv
 
-    with open(out / "metrics.csv") as f:
-        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    return read_rows_csv(out / "metrics.csv")
 
 
 def write_json(path: Path, obj) -> None:
