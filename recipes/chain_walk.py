@@ -12,7 +12,6 @@ A smaller chain of the same family (the reduced test setting) is one flag set aw
 """
 from __future__ import annotations
 
-import sys
 
 from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run
 from safe_cce.plotting import plot_curves
@@ -60,4 +59,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)

@@ -12,7 +12,6 @@ mean policy over CE iterations beside the LP optimum and the threshold.
 """
 from __future__ import annotations
 
-import sys
 
 from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
 from safe_cce.plotting import plot_curves
@@ -56,4 +55,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)

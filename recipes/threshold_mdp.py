@@ -15,7 +15,6 @@ recipe's summary.json gathers them.
 """
 from __future__ import annotations
 
-import sys
 
 import torch
 
@@ -75,7 +74,9 @@ def main(argv: list[str] | None = None) -> dict:
         "Off-Pol-CCE": visit_proportions(env, table_actor(policy), args.visit_steps, seed=args.seed).numpy(),
         "Q-learning": visit_proportions(env, table_actor(ql_policy), args.visit_steps, seed=args.seed).numpy(),
     }
-    plot_visits(out / "fig5_state_visits.png", visits, title=f"Threshold MDP: state visits over {args.visit_steps} steps")
+    block = lambda s: f"state {s}\nblock {s // 100}: r {env.model.reward[s, 0]:g}, c {env.model.cost[s, 0, 0]:g}"  # noqa: E731
+    plot_visits(out / "fig5_state_visits.png", visits, state_label=block,
+                title=f"Threshold MDP: state visits over {args.visit_steps} steps from state 0")
     ql_exact = evaluate_policy(env.model.to(dtype=torch.float64), ql_policy)
     blocks = {name: [float(v[100 * b : 100 * (b + 1)].sum()) for b in range(4)] for name, v in visits.items()}
 
@@ -93,4 +94,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)
