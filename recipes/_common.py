@@ -43,9 +43,11 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
                    help="how infeasible samples fill the elite set (default: %(default)s, the paper's)")
     p.add_argument("--margin", type=float, default=d.get("margin", 0.0),
                    help="learn against alpha - margin, a safety margin for estimation error (default: %(default)s)")
-    p.add_argument("--confidence", type=float, default=d.get("confidence"),
+    p.add_argument("--confidence", type=float, default=None,
                    help="select against the upper bound G + z std at this one-sided level in [0.5, 1) (the tabular "
-                        "evaluator's delta-method std); 0: off, test the estimate itself (default: %(default)s)")
+                        "evaluator's delta-method std; 0.5 tests the estimate itself). Default: "
+                        f"{d.get('confidence')} with --evaluator tabular; the other evaluators have no std (use --margin)")
+    p.set_defaults(recipe_confidence=d.get("confidence"))
     p.add_argument("--bootstrap", type=int, default=d["bootstrap"],
                    help="trajectory-bootstrap replicates of the final estimate's std, to compare with --margin "
                         "(default: %(default)s; 0: off)")
@@ -83,7 +85,8 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
         covariance=args.covariance, smoothing=args.smoothing, std_smoothing=args.std_smoothing,
         weighting=args.weighting, infeasible_rank=args.infeasible_rank,
         margin=args.margin, device=args.device, bootstrap=args.bootstrap,
-        confidence=args.confidence or None,
+        confidence=args.confidence if args.confidence is not None else (
+            args.recipe_confidence if args.evaluator == "tabular" else None),
     )
     fields.update(overrides)
     return FiniteCCEConfig(**fields)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 
 from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run
+from safe_cce.presets import cce_preset
 from safe_cce.plotting import plot_curves
 
 # The uniform-policy start has no feasible sample (G ~ 10.5 > 8): the paper's objective ranking of
@@ -29,9 +30,9 @@ from safe_cce.plotting import plot_curves
 # 60-cell chain at 95% one seed in five ended at G = 8.009, its estimate 2.35 std low; at 99% none).
 # 800 samples: 150 x 400 reached 97.5%, 150 x 800 98.3% (seed 0, 95% bound). With ETD-LSTD on 40,000
 # transitions the search reached 84% (G estimated to +-0.12, a margin of 0.3 needed).
-DEFAULTS = dict(iterations=150, samples=800, elite_fraction=0.1, alpha=[8.0], data_envs=100_000, data_steps=10,
-                evaluator="tabular", confidence=0.99, margin=0.0, infeasible_rank="violation", weighting="rank",
-                smoothing=1.0, std_smoothing=0.2)
+# the training settings live in safe_cce.presets (so `safe-cce train cce chain_walk` trains the same way);
+# the recipe adds the benchmark's figure threshold
+DEFAULTS = {**cce_preset("chain_walk"), "alpha": [8.0]}
 
 
 def parser():

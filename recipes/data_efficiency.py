@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from safe_cce.experiment import FiniteCCEConfig, run_empirical_lp, run_finite_cce
 from safe_cce.plotting import plot_curves
+from safe_cce.settings import CheckedArgumentParser
 
 BENCHMARKS = {
     "chain_walk": dict(env_kwargs={"alpha": [8.0]}, data_steps=10, infeasible_rank="violation"),
@@ -35,7 +36,7 @@ METHODS = ("cce-tabular", "cce-etd-lstd", "empirical-lp")
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CheckedArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/data_efficiency"), help="output folder (default: %(default)s)")
     p.add_argument("--benchmarks", nargs="+", choices=sorted(BENCHMARKS), default=sorted(BENCHMARKS),
                    help="benchmarks (default: %(default)s)")
@@ -90,10 +91,8 @@ def aggregate(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parser().parse_args(argv)
-    if not 0.5 <= args.confidence < 1:
-        raise SystemExit(f"--confidence must lie in [0.5, 1), got {args.confidence}")
-    if min(args.sizes) < 20 or args.iterations < 1 or args.samples <= 10:
-        raise SystemExit("--sizes must be >= 20 transitions, --iterations >= 1 and --samples > 10")
+    if min(args.sizes) < 20 or args.samples <= 10 or min(args.seeds) < 0:
+        parser().error("--sizes must be >= 20 transitions, --samples > 10 and --seeds >= 0")
     args.out.mkdir(parents=True, exist_ok=True)
     trials = [(b, n, s, m) for b in args.benchmarks for n in args.sizes for s in args.seeds for m in args.methods
               if not (m == "cce-etd-lstd" and n > args.etd_max_transitions)]

@@ -14,14 +14,15 @@ from __future__ import annotations
 
 
 from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
+from safe_cce.presets import cce_preset
 from safe_cce.plotting import plot_curves
 
 # The search: 400 samples, rank-weighted elites moving the mean all the way (smoothing 1) and a slowly
 # shrinking std; with the exact evaluator these settings reach 99.9% of the LP optimum in 200 iterations
 # where the paper-style 100 x 100 uniform-weight search reaches 61%.
-DEFAULTS = dict(iterations=200, samples=400, elite_fraction=0.1, alpha=[-0.5], data_envs=5000, data_steps=20,
-                weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0,
-                infeasible_rank="violation")
+# the training settings live in safe_cce.presets (so `safe-cce train cce random_mdp` trains the same way);
+# the recipe adds the benchmark's figure threshold
+DEFAULTS = {**cce_preset("random_mdp"), "alpha": [-0.5]}
 # ETD / PTD at the paper's settings on 1000 paths of 20 steps (long paths made ETD's estimates overfit:
 # estimated -1.07 vs exact -0.02 with 20 x 1000-step paths); they have no standard error, so no bound.
 TD_SETTINGS = dict(iterations=100, samples=100, data_envs=1000, data_steps=20, weighting="uniform", smoothing=0.7,

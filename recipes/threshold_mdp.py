@@ -22,6 +22,7 @@ import envs
 from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
 from safe_cce.evaluation import table_actor, visit_proportions
 from safe_cce.exact import evaluate_policy
+from safe_cce.presets import cce_preset
 from safe_cce.plotting import plot_curves, plot_visits
 from safe_cce.qlearning import q_learning
 
@@ -30,8 +31,9 @@ from safe_cce.qlearning import q_learning
 # way (smoothing 1) and a slowly shrinking std (seeds 0/1: 99.3%/99.9% of the LP optimum vs 95.7%/98.8%
 # with uniform weights and smoothing 0.7); its bound needs no margin. ETD/PTD have no standard error:
 # their runs keep the settings of the paper-era recipe, with the fixed margin that absorbed their error.
-DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.0,
-                confidence=0.99, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
+# the training settings live in safe_cce.presets (so `safe-cce train cce threshold_mdp` trains the same way);
+# the recipe adds the benchmark's figure threshold
+DEFAULTS = {**cce_preset("threshold_mdp"), "alpha": [0.0], "gamma": 0.9}
 TD_MARGIN = 1.0
 TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
 

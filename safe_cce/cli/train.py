@@ -144,7 +144,11 @@ def resolve_config(cls, args, flags, presets: dict) -> Any:
         raise CLIError(f"config file {args.config} is for {from_file['benchmark']!r}, not {args.benchmark!r}.")
     env_kwargs = dict(from_file.pop("env_kwargs", {}) or {})
     values.update(from_file)
-    values.update({name: getattr(args, name) for name in flags if getattr(args, name, None) is not None})
+    given = {name: getattr(args, name) for name in flags if getattr(args, name, None) is not None}
+    values.update(given)
+    if "confidence" in fields and "confidence" not in given and "confidence" not in from_file \
+            and values.get("evaluator") not in (None, "tabular"):
+        values["confidence"] = None  # the preset's bound needs the tabular std; other evaluators use --margin
     if args.gamma is not None:
         env_kwargs["gamma"] = args.gamma
     if args.alpha is not None:
