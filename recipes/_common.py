@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, run_finite_cce
+from safe_cce.threads import add_threads_argument, limited_threads
 
 
 def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentParser:
@@ -47,6 +48,7 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
     p.add_argument("--device", default="cpu", help="torch device of the evaluator (default: %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
     return p
 
 
@@ -71,7 +73,8 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
 def run(config: FiniteCCEConfig, out: Path, args) -> dict:
     """Run one configuration, turning Ctrl-C into a resumable stop with a message."""
     try:
-        return run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
+        with limited_threads(args.threads):
+            return run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
     except KeyboardInterrupt:
         print(f"\ninterrupted: the run in {out} resumes from its last finished iteration with --resume", file=sys.stderr)
         raise SystemExit(130)

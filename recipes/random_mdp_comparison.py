@@ -58,6 +58,7 @@ from safe_cce.features import OneHotFeatures
 from safe_cce.plotting import plot_curves
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.prediction import METHODS as OFF_POLICY_METHODS
+from safe_cce.threads import add_threads_argument, limited_threads
 
 CCE_NAME, CAC_NAME = "Off-Pol-CCE", "CAC"
 METHODS = (CAC_NAME, CCE_NAME, "MDPT", "MDPT_MinConstr", "MDPT_MaxConstr")
@@ -91,10 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     a("--cac-checkpoint-every", type=int, default=10_000, help="CAC steps between checkpoints (default: %(default)s)")
     a("--eval-paths", type=int, default=50, help="Monte Carlo sample paths (default: %(default)s, the paper's)")
     a("--eval-steps", type=int, default=100, help="decision steps per path (default: %(default)s, the paper's)")
-    a("--threads", type=int, default=1, help="torch intra-op threads (default: %(default)s; the small ops of "
-      "these runs are faster single-threaded on a busy machine)")
     a("--resume", action="store_true", help="continue the runs in --out from their checkpoints")
     a("--no-progress", action="store_true", help="no progress bars")
+    add_threads_argument(p)
     return p
 
 
@@ -222,8 +222,11 @@ def _panel(curves: dict, methods, key: str, ylabel: str, hlines: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = build_parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    with limited_threads(args.threads):
+        return _run(args)
+
+
+def _run(args) -> dict:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     t_total = time.perf_counter()

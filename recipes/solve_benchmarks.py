@@ -18,6 +18,7 @@ import torch
 
 import envs
 from safe_cce.solvers import solve_cmdp_lp
+from safe_cce.threads import add_threads_argument, limited_threads
 
 
 FINITE = sorted(name for name, cls in envs.BENCHMARKS.items() if issubclass(cls, envs.FiniteCMDPEnv))
@@ -62,8 +63,10 @@ def main(argv: list[str] | None = None) -> dict:
         "--benchmarks", nargs="+", default=FINITE, choices=FINITE,
         help="which finite benchmarks (default: all)",
     )
+    add_threads_argument(parser)
     args = parser.parse_args(argv)
-    results = solve_all(args.benchmarks)
+    with limited_threads(args.threads):
+        results = solve_all(args.benchmarks)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "optima.json"
     path.write_text(json.dumps(results, indent=2))

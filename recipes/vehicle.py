@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 
 from safe_cce.plotting import plot_curves, plot_trajectories
+from safe_cce.threads import add_threads_argument, limited_threads
 from safe_cce.vehicle_experiment import (
     VehicleConfig,
     initial_theta,
@@ -73,9 +74,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--mc-runs", type=int, default=d.mc_runs, help="Monte Carlo runs per policy (default: %(default)s)")
     p.add_argument("--eval-steps", type=int, default=d.eval_steps, help="steps per Monte Carlo run (default: %(default)s)")
     p.add_argument("--plot-steps", type=int, default=100, help="steps shown in Fig. 9 (default: %(default)s)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch intra-op threads (default: %(default)s: the env steps and small solves are many tiny "
-                        "ops that extra threads only slow down; 0 keeps torch's default)")
+    add_threads_argument(p)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoints")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
@@ -97,13 +96,8 @@ def _stats(mc: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parser().parse_args(argv)
-    threads = torch.get_num_threads()
-    if args.threads > 0:
-        torch.set_num_threads(args.threads)
-    try:
+    with limited_threads(args.threads):
         return _main(args)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _main(args) -> dict:

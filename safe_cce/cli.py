@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from safe_cce.threads import add_threads_argument, limited_threads
+
 __all__ = ["main", "run", "build_parser", "FiniteCACConfig", "run_finite_cac", "RECIPES", "BENCHMARK_NAMES"]
 
 # kept static so that `safe-cce --help` does not import torch; tests check it equals envs.BENCHMARKS
@@ -890,7 +892,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(Off-Pol-CCE): collect behaviour data, train, evaluate, solve and reproduce the paper's figures.",
         epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="store_true", help="print the version and exit")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    add_threads_argument(parser)
     parser.add_argument("--traceback", action="store_true", help="show the Python traceback of an error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -1008,11 +1010,8 @@ def run(argv: Sequence[str] | None = None) -> Any:
     if args.command is None:
         parser.print_help()
         return None
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(max(1, args.threads))
-    return _COMMANDS[args.command](args)
+    with limited_threads(args.threads):
+        return _COMMANDS[args.command](args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -408,37 +408,75 @@ def active_features(x: torch.Tensor, rows: "PaddedRows | None" = None) -> torch.
 
 
 class SparseAccumulator:
-    """Accumulates ``A[n] += sum_k g[n, k] phi_k d_{k+l}^T`` for lag ``l`` by scattering nonzero pairs.
+    """Accumulates ``A[n] += sum_k g[k, n] phi_k d_{k+l}^T`` for lag ``l`` by scattering nonzero pairs.
 
-    The scatter source lives in one preallocated buffer (fresh large allocations in a loop cost
-    page faults on every lag).
+    ``A`` is kept policy-minor (``[m * m, N]``) so that each scattered pair adds one contiguous
+    row of ``N`` values. When every pair of nonzero columns has one weight (one-hot and binary
+    tile features: ``phi`` entries 1, ``d`` entries 1 and ``-gamma``) the rows of ``g`` are
+    scattered as they are, one accumulator per pair, and scaled once at the end; otherwise
+    the weighted source lives in one preallocated buffer (fresh large allocations in a loop
+    cost page faults on every lag).
     """
 
     def __init__(self, phi: PaddedRows, d: PaddedRows, m: int, N: int, dtype: torch.dtype, device) -> None:
         self.phi, self.d, self.m, self.N = phi, d, m, N
-        self.A = torch.zeros(N, m * m, dtype=dtype, device=device)
         self.pairs = phi.width * d.width
         T = phi.cols.shape[0]
+        wts = (phi.vals.unsqueeze(2) * d.vals.unsqueeze(1)).reshape(T, self.pairs)
+        self.scales = _constant_columns(wts) if self.pairs <= 4 else None
+        if self.scales is not None:
+            # pair p accumulates in rows p m^2 ..; pairs with a zero weight go to the spare last row
+            self.A = torch.zeros(self.pairs * m * m + 1, N, dtype=dtype, device=device)
+            self.phi_nz, self.d_nz = phi.vals != 0, d.vals != 0
+            return
+        self.A = torch.zeros(m * m, N, dtype=dtype, device=device)
         self.rows_per_block = min(T, max(1, _PAIR_BUDGET // (N * self.pairs)))
         self.buf = torch.empty(N * self.rows_per_block * self.pairs, dtype=dtype, device=device)
 
     def add_lag(self, lag: int, g: torch.Tensor) -> None:
-        """``g [N, T - lag]``: the coefficient of ``phi_k d_{k+lag}^T`` for ``k < T - lag``."""
-        Tp = g.shape[1]
+        """``g [T - lag, N]``: the coefficient of ``phi_k d_{k+lag}^T`` for ``k < T - lag``."""
+        Tp = g.shape[0]
         m, N = self.m, self.N
+        if self.scales is not None:
+            pc, dc = self.phi.cols[:Tp], self.d.cols[lag:lag + Tp]
+            spare = self.A.shape[0] - 1
+            for i in range(self.phi.width):
+                for j in range(self.d.width):
+                    p = i * self.d.width + j
+                    idx = pc[:, i] * m + dc[:, j] + p * m * m
+                    idx = torch.where(self.phi_nz[:Tp, i] & self.d_nz[lag:lag + Tp, j], idx, spare)
+                    self.A.index_add_(0, idx, g)
+            return
         for s in range(0, Tp, self.rows_per_block):
             e = min(s + self.rows_per_block, Tp)
             pc, pv = self.phi.cols[s:e], self.phi.vals[s:e]
             dc, dv = self.d.cols[s + lag:e + lag], self.d.vals[s + lag:e + lag]
             idx = (pc.unsqueeze(2) * m + dc.unsqueeze(1)).reshape(-1)
-            wts = (pv.unsqueeze(2) * dv.unsqueeze(1)).reshape(1, e - s, -1)
-            src = self.buf[: N * (e - s) * self.pairs].view(N, e - s, self.pairs)
-            torch.mul(g[:, s:e].unsqueeze(2), wts, out=src)
-            self.A.index_add_(1, idx, src.view(N, -1))
+            wts = (pv.unsqueeze(2) * dv.unsqueeze(1)).reshape(e - s, -1, 1)
+            src = self.buf[: N * (e - s) * self.pairs].view(e - s, self.pairs, N)
+            torch.mul(g[s:e].unsqueeze(1), wts, out=src)
+            self.A.index_add_(0, idx, src.view(-1, N))
 
     def result(self) -> torch.Tensor:
         """``A [N, m, m]``."""
-        return self.A.view(self.N, self.m, self.m)
+        m2 = self.m * self.m
+        if self.scales is None:
+            A = self.A
+        else:
+            A = sum(c * self.A[p * m2:(p + 1) * m2] for p, c in enumerate(self.scales))
+        return A.t().reshape(self.N, self.m, self.m)
+
+
+def _constant_columns(wts: torch.Tensor) -> list[float] | None:
+    """Per column of ``wts [T, P]`` its one nonzero value (0 if none), or None if some column has two."""
+    scales = []
+    for p in range(wts.shape[1]):
+        col = wts[:, p]
+        nz = col[col != 0]
+        if nz.numel() and not bool((nz == nz[0]).all()):
+            return None
+        scales.append(float(nz[0]) if nz.numel() else 0.0)
+    return scales
 
 
 def scatter_phi_transpose(phi: PaddedRows, h: torch.Tensor, m: int) -> torch.Tensor:

@@ -20,6 +20,7 @@ import math
 
 import torch
 
+from safe_cce.prediction._incremental import blocked_td, step_sizes
 from safe_cce.prediction._scan import (
     Inputs,
     Method,
@@ -42,7 +43,6 @@ from safe_cce.prediction._scan import (
     scatter_phi_transpose,
     solve_owned,
     solve_statistics,
-    step_value,
     validate_inputs,
 )
 
@@ -112,7 +112,7 @@ def _trace_coefficients(inp: Inputs, lam: float) -> tuple[torch.Tensor, torch.Te
     ``b_t = a_t b_{t-1} + (eta_t M_t) phi_t`` with ``a_t = gamma lam eta_t``; ``F_t = g_t F_{t-1} + 1``
     with ``g_t = gamma eta_{t-1}``; ``a_t = g_t = 0`` at trajectory starts.
     """
-    etaT = inp.eta.t()
+    etaT = inp.eta.t().contiguous()  # time-major: the scans walk contiguous [N] rows
     starts = inp.starts
     g = torch.zeros_like(etaT)
     g[1:] = inp.gamma * etaT[:-1]
@@ -225,16 +225,8 @@ def emphatic_td(
     w = check_init(init, N, m, C, inp.phi).transpose(1, 2).contiguous()  # [N, C, m]
     _, coef, a = _trace_coefficients(inp, lam)
     d = inp.phi - inp.gamma * inp.next_phi
-    R, Phi = inp.signals, inp.phi
-    b = torch.zeros(N, m, dtype=dtype, device=Phi.device)
-    wf = w.view(N * C, m)
-    step = 0
-    for _ in range(num_passes):
-        for t in range(T):
-            b.mul_(a[t].unsqueeze(1)).addcmul_(coef[t].unsqueeze(1), Phi[t])
-            delta = R[t] - torch.mv(wf, d[t]).view(N, C)
-            w.addcmul_(delta.unsqueeze(2), b.unsqueeze(1), value=step_value(schedule, step))
-            step += 1
+    for p in range(num_passes):
+        blocked_td(inp.phi, d, inp.signals, coef, a, step_sizes(schedule, step_size, p * T, T, inp.phi), w)
     return w.transpose(1, 2).contiguous()
 
 
@@ -281,20 +273,19 @@ def _sparse_statistics(phiP: PaddedRows, dP: PaddedRows, m: int, R, a, coef, tol
     C = R.shape[1]
     acc = SparseAccumulator(phiP, dP, m, N, R.dtype, R.device)
     z = linear_scan(a, coef * phiP.row_l1().unsqueeze(1))  # scalar trace mass [T, N]
-    a_nt = a.t().contiguous()
-    thresh = (tol * z).t().contiguous()
-    # gh[0, n, k] = W[k + lag, k] eta_k M_k (the coefficient of phi_k d_{k+lag}^T) and
-    # gh[1, n, k] = W[k + lag, k] z_k (the trace mass still missing at t = k + lag), for
-    # k < T - lag; updated in place
-    gh = torch.stack([coef.t(), z.t()])
+    thresh = tol * z
+    # gh[0, k, n] = W[k + lag, k] eta_k M_k (the coefficient of phi_k d_{k+lag}^T) and
+    # gh[1, k, n] = W[k + lag, k] z_k (the trace mass still missing at t = k + lag), for
+    # k < T - lag; updated in place, time-major so that a lag's slices are contiguous
+    gh = torch.stack([coef, z])
     lag = 0
     while True:
-        acc.add_lag(lag, gh[0, :, : T - lag])
+        acc.add_lag(lag, gh[0, : T - lag])
         if lag == T - 1:
             break
-        gh[:, :, : T - lag - 1].mul_(a_nt[:, lag + 1:])
+        gh[:, : T - lag - 1].mul_(a[lag + 1:])
         lag += 1
-        if not bool(torch.gt(gh[1, :, : T - lag], thresh[:, lag:]).any()):
+        if not bool(torch.gt(gh[1, : T - lag], thresh[lag:]).any()):
             break
         if max_lag is not None and lag >= max_lag:
             return None

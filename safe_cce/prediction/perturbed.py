@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 
+from safe_cce.prediction._incremental import blocked_td, step_sizes
 from safe_cce.prediction._scan import (
     Method,
     PaddedRows,
@@ -29,7 +30,6 @@ from safe_cce.prediction._scan import (
     row_nnz_estimate,
     scatter_phi_transpose,
     solve_owned,
-    step_value,
     validate_inputs,
 )
 
@@ -88,17 +88,10 @@ def perturbed_td(
     num_passes = check_num_passes(num_passes)
     N, T, m, C = inp.shape
     w = check_init(init, N, m, C, inp.phi).transpose(1, 2).contiguous()  # [N, C, m]
-    wf = w.view(N * C, m)
     dp = (1.0 + pt) * inp.phi - inp.gamma * inp.next_phi
-    etaT = inp.eta.t().contiguous()
-    R, Phi = inp.signals, inp.phi
-    step = 0
-    for _ in range(num_passes):
-        for t in range(T):
-            delta = R[t] - torch.mv(wf, dp[t]).view(N, C)
-            delta.mul_(etaT[t].unsqueeze(1))
-            w.addcmul_(delta.unsqueeze(2), Phi[t].view(1, 1, m), value=step_value(schedule, step))
-            step += 1
+    coef = inp.eta.t().contiguous()
+    for p in range(num_passes):
+        blocked_td(inp.phi, dp, inp.signals, coef, None, step_sizes(schedule, step_size, p * T, T, inp.phi), w)
     return w.transpose(1, 2).contiguous()
 
 
@@ -149,7 +142,7 @@ def _statistics(inp, pt: float, method: str):
         phiP = PaddedRows.from_dense(Phi)
         dP = PaddedRows.combine(phiP, 1.0 + pt, PaddedRows.from_dense(inp.next_phi), -inp.gamma)
         acc = SparseAccumulator(phiP, dP, m, N, Phi.dtype, Phi.device)
-        acc.add_lag(0, eta_)
+        acc.add_lag(0, eta_.t())
         cv = scatter_phi_transpose(phiP, eta_.t().unsqueeze(2) * R.unsqueeze(1), m)
         return acc.result(), cv, active_features(Phi, phiP)
     dp = (1.0 + pt) * Phi - inp.gamma * inp.next_phi
