@@ -142,7 +142,7 @@ def _statistics(inp, pt: float, method: str):
         phiP = PaddedRows.from_dense(Phi)
         dP = PaddedRows.combine(phiP, 1.0 + pt, PaddedRows.from_dense(inp.next_phi), -inp.gamma)
         acc = SparseAccumulator(phiP, dP, m, N, Phi.dtype, Phi.device)
-        acc.add_lag(0, eta_.t())
+        acc.add_lag(0, eta_.t().contiguous())
         cv = scatter_phi_transpose(phiP, eta_.t().unsqueeze(2) * R.unsqueeze(1), m)
         return acc.result(), cv, active_features(Phi, phiP)
     dp = (1.0 + pt) * Phi - inp.gamma * inp.next_phi
