@@ -30,7 +30,10 @@ import numpy as np
 import torch
 
 import envs
-from benchmarks.numpy_etd import numpy_etd
+try:
+    from benchmarks.numpy_etd import numpy_etd
+except ImportError:  # run as a script: benchmarks/ itself is on sys.path
+    from numpy_etd import numpy_etd
 from safe_cce.data import UniformBehaviour, collect
 from safe_cce.features import OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation

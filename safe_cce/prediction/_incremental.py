@@ -9,13 +9,14 @@ In a block of ``K`` steps entered with weights ``w_s`` and trace ``c`` (the carr
 ``w_t = w_s + sum_{k<t} h_k b_k`` with ``h_k = alpha_k delta_k``, so the block's ``h`` solve one
 unit lower-triangular system ``h_t + alpha_t sum_{k<t} (b_k^T d_t) h_k = alpha_t (r_t - w_s^T d_t)``.
 Its forward substitution is the sequential recursion itself. The block's traces are
-``b_k = P_k c + sum_j G[k, j] phi_j`` (chunk transfer products of ``a``), so everything but
-``w_s^T d_t`` is known before the pass: the inverse of the system, its action on the rewards
-and the trace coefficients are precomputed for many blocks at once in large batched ops, and
-the sequential part is 4 ops per block of ``K`` steps (PTD: 3), shared by the reward and all
-costs: ``w_s^T d`` (one GEMM over the ``K`` rows), the block's ``h`` and trace coefficients (one
-batched GEMM), the update of ``w`` from the block's features (one GEMM) and from the carried trace.
-The features are swept once per block, not once per step; the result equals the step-by-step
+``b_k = P_k c + sum_j G[k, j] phi_j`` (products of ``a`` inside the block), so everything but
+``w_s`` is known before the pass: ``G``, ``P``, the system's matrix
+``V[k, t] = alpha_t b_k^T d_t`` (from the block's ``[K, K]`` feature products, shared by all
+policies) and the carried traces are computed for groups of blocks in large batched ops. The
+sequential part is then 6 ops per block of ``K`` steps (PTD: 4), shared by the reward and all
+costs: ``w_s^T d`` (one GEMM), the right-hand side, one batched triangular solve, the trace
+coefficients of the update, and the update of ``w`` (one GEMM, plus the carried trace). The
+features are swept once per block, not once per step; the result equals the step-by-step
 recursion to rounding.
 """
 from __future__ import annotations
@@ -24,9 +25,9 @@ import torch
 
 from safe_cce.prediction._scan import linear_scan
 
-# steps per block: the per-block ops shrink with K, the precomputation (~N T K^2 flops) grows
+# steps per block: the per-block ops shrink with K, the precomputation (~N T K work) grows
 BLOCK = 16
-# elements of one precomputed [blocks, N, K, K] tensor (bounds the memory of a group of blocks)
+# elements of one precomputed [blocks, N, K, K + 1] tensor (bounds the memory of a group of blocks)
 _GROUP_BUDGET = 1 << 21
 
 

@@ -187,8 +187,10 @@ def emphatic_td(
 ) -> torch.Tensor:
     """Incremental ETD(lambda) (interest 1) for ``N`` policies and ``C`` signals in one pass.
 
-    One Python step per transition, vectorised over policies and signals; ``F`` and ``M`` are
-    precomputed by a parallel scan, ``b`` and ``w`` follow the recursion step by step.
+    Vectorised over policies and signals; ``F`` and ``M`` are precomputed by a parallel scan
+    and the recursion of ``b`` and ``w`` advances a block of 16 steps per handful of tensor ops
+    (one triangular solve per block, see :mod:`safe_cce.prediction._incremental`), which
+    gives the step-by-step numbers to rounding.
 
     Args:
         phi: ``[T, m]`` features ``phi(s_t)`` of the behaviour trajectory (shared by all policies).

@@ -58,6 +58,9 @@ def perturbed_td(
 ) -> torch.Tensor:
     """Incremental perturbed TD(0) for ``N`` policies and ``C`` signals in one pass.
 
+    The step-by-step recursion, advanced a block of 16 steps at a time by one triangular solve
+    (:mod:`safe_cce.prediction._incremental`): the same numbers to rounding.
+
     Args:
         phi: ``[T, m]`` features ``phi(s_t)``.
         next_phi: ``[T, m]`` features ``phi(s_{t+1})`` (zero rows for terminal next states).
