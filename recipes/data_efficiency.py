@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 
 from safe_cce.experiment import FiniteCCEConfig, run_empirical_lp, run_finite_cce
 from safe_cce.plotting import plot_curves
+from safe_cce.threads import add_threads_argument, limited_threads
 
 BENCHMARKS = {
     "chain_walk": dict(env_kwargs={"alpha": [8.0]}, data_steps=10, infeasible_rank="violation"),
@@ -50,6 +51,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--etd-max-transitions", type=int, default=10_000,
                    help="largest dataset ETD runs on (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
     return p
 
 
@@ -90,6 +92,11 @@ def aggregate(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parser().parse_args(argv)
+    with limited_threads(args.threads):
+        return _run(args)
+
+
+def _run(args) -> dict:
     if not 0.5 <= args.confidence < 1:
         raise SystemExit(f"--confidence must lie in [0.5, 1), got {args.confidence}")
     if min(args.sizes) < 20 or args.iterations < 1 or args.samples <= 10:

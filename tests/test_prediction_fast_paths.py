@@ -24,25 +24,17 @@ from safe_cce.prediction._incremental import blocked_td, trace_transfer
 from safe_cce.prediction.emphatic import _trace_coefficients
 from safe_cce.prediction._scan import validate_inputs
 from safe_cce.threads import add_threads_argument, check_threads, limited_threads
+from test_prediction_core import _small_problem
 
 F64 = torch.float64
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _problem(T, m=6, N=3, C=3, seed=0, one_hot=False, terminal=False):
-    g = torch.Generator().manual_seed(seed)
-    if one_hot:
-        s = torch.randint(0, m, (T + 1,), generator=g)
-        eye = torch.eye(m, dtype=F64)
-        phi, nphi = eye[s[:-1]], eye[s[1:]]
-    else:
-        phi, nphi = torch.randn(T, m, generator=g, dtype=F64), torch.randn(T, m, generator=g, dtype=F64)
+    phi, nphi, sig, eta, starts = _small_problem(T=T, m=m, N=N, C=C, seed=seed, one_hot=one_hot)
     if terminal:  # terminal next states have zero features
-        nphi[torch.rand(T, generator=g) < 0.2] = 0.0
-    sig = torch.randn(T, C, generator=g, dtype=F64)
-    eta = 2 * torch.rand(N, T, generator=g, dtype=F64)
-    eta[torch.rand(N, T, generator=g) < 0.1] = 0.0
-    starts = torch.rand(T, generator=g) < 0.05
+        nphi = nphi.clone()
+        nphi[torch.rand(T, generator=torch.Generator().manual_seed(seed + 1)) < 0.2] = 0.0
     return phi, nphi, sig, eta, starts
 
 
