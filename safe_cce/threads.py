@@ -1,13 +1,16 @@
 """The project's torch thread policy: one intra-op thread unless asked for more.
 
 The library sets no thread count on import; the recipes and ``safe-cce`` apply ``--threads``
-around their work with :func:`limited_threads`. The default, 1, comes from measurements of
-every prediction kernel on the 2-vCPU development/CI machine (``benchmarks/prediction_speed.py
---threads-sweep``): the kernels are long sequences of small ops (per step or per block of
-steps, per lag, per scan level), and with 2 threads each op pays OpenMP's fork/join and, when
-another process holds the other core, waits for it, so 2 threads were 1.0-40x slower than 1
-and never faster by more than the run-to-run noise. ``--threads 0`` keeps torch's own choice
-(for large dense problems on a quiet many-core machine).
+around their work with :func:`limited_threads`. The default, 1, comes from measuring every
+prediction kernel at 1 thread and at torch's default (2, all cores, on the 2-vCPU
+development/CI machine) with ``python -m benchmarks.prediction_speed`` (64 policies x 20,000
+chain-walk transitions, 3 alternating rounds, medians): with 2 threads the batched calls took
+11x (incremental ETD), 5.5x (ETD-LSTD), 12x (incremental PTD), 2.3x (PTD-LSTD) and 1.8x (the
+batched solves) the 1-thread time, and the per-policy loops 2-5x. The kernels are long
+sequences of small ops (per block of steps, per lag, per scan level); with 2 threads each op
+pays OpenMP's fork/join and, when another process holds the other core (the usual case on a
+shared machine), waits for it. ``--threads 0`` keeps torch's own choice, for large dense
+problems on a quiet many-core machine.
 """
 from __future__ import annotations
 

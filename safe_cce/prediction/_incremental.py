@@ -45,23 +45,19 @@ def step_sizes(schedule, step_size, offset: int, T: int, like: torch.Tensor) -> 
     return vals.to(dtype=like.dtype, device=like.device)
 
 
-def trace_transfer(a: torch.Tensor, coef: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+def trace_transfer(a: torch.Tensor, coef: torch.Tensor) -> torch.Tensor:
     """Block trace coefficients ``G [..., K, K + 1]`` from decays ``a`` and inputs ``coef [..., K]``.
 
     Inside a block ``b_t = sum_{k<=t} G[t, k] phi_k + G[t, K] c`` with ``c`` the trace entering
-    it: ``G[t, k] = coef_k prod_{j=k+1..t} a_j`` and ``G[t, K] = prod_{j<=t} a_j``. Built one
-    lag (sub-diagonal) at a time by plain products: zeros (trace resets) stay exact and no logs
-    or divisions are involved. ``out`` (zero above the diagonal) is reused when given.
+    it: ``G[t, k] = coef_k prod_{j=k+1..t} a_j`` and ``G[t, K] = prod_{j<=t} a_j``. The products
+    are one cumulative product down the columns of ``a_t`` (1 on and above the diagonal): zeros
+    (trace resets) stay exact and no logs or divisions are involved.
     """
     K = a.shape[-1]
-    G = a.new_zeros(*a.shape, K + 1) if out is None else out
-    q = coef
-    for lag in range(K):  # q[..., i] = G[..., i + lag, i]
-        G[..., :K].diagonal(offset=-lag, dim1=-2, dim2=-1).copy_(q)
-        if lag < K - 1:
-            q = q[..., :-1] * a[..., lag + 1:]
-    torch.cumprod(a, -1, out=G[..., K])
-    return G
+    below = torch.ones(K, K, dtype=torch.bool, device=a.device).tril_(-1)
+    W = torch.where(below, a.unsqueeze(-1), torch.ones((), dtype=a.dtype, device=a.device)).cumprod_(-2)
+    G = W.mul_(coef.unsqueeze(-2)).tril_()
+    return torch.cat([G, a.cumprod(-1).unsqueeze(-1)], -1)
 
 
 def _pad_blocks(x: torch.Tensor, nb: int, K: int) -> torch.Tensor:
@@ -113,7 +109,6 @@ def blocked_td(
     wf = w.view(N * C, m)
     # the block's features with a zero row for the carry's column of G (one GEMM updates w)
     phiX = torch.cat([phiB, phi.new_zeros(nb, 1, m)], 1)
-    Gbuf = None if aB is None else phi.new_zeros(min(group, nb), N, K, K + 1)
     for g0 in range(0, nb, group):
         g1 = min(g0 + group, nb)
         ng = g1 - g0
@@ -123,7 +118,7 @@ def blocked_td(
             G = None
             V = coefB[g0:g1].unsqueeze(3) * E.unsqueeze(1)  # [nb, N, k, t] = alpha_t b_k^T d_t
         else:
-            G = trace_transfer(aB[g0:g1], coefB[g0:g1], Gbuf[:ng])  # [nb, N, K, K + 1]
+            G = trace_transfer(aB[g0:g1], coefB[g0:g1])  # [nb, N, K, K + 1]
             P = G[..., K]
             V = torch.bmm(G[..., :K].reshape(ng, N * K, K), E).view(ng, N, K, K)
             # the trace entering each block, c' = P_{K-1} c + sum_j G[K-1, j] phi_j: a scan over blocks
