@@ -42,6 +42,13 @@ from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
 from safe_cce.threads import DEFAULT_THREADS, check_threads, limited_threads
 
 
+def _threads(value: str) -> int:
+    try:
+        return check_threads(value)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _seconds(fn) -> float:
     start = time.perf_counter()
     fn()
@@ -94,7 +101,7 @@ def main(argv=None) -> dict:
                    help="policies timed one by one; the loop time is scaled to N (default: %(default)s)")
     p.add_argument("--reference-policies", type=int, default=4,
                    help="policies the numpy reference runs; its time is scaled to N (default: %(default)s)")
-    p.add_argument("--threads", nargs="+", default=[DEFAULT_THREADS, 0], type=check_threads,
+    p.add_argument("--threads", nargs="+", default=[DEFAULT_THREADS, 0], type=_threads,
                    help="thread settings, alternated in each round; 0 = torch's default (default: %(default)s)")
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds; medians are reported (default: %(default)s)")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)

@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, run_finite_cce
+from safe_cce.plotting import value_constraint_panels as curves_panels  # noqa: F401 (Figs. 3/4/6/7; train cce)
+from safe_cce.settings import CheckedArgumentParser
 from safe_cce.threads import add_threads_argument, limited_threads
 
 
@@ -15,7 +17,7 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
     """The common flags; ``defaults`` overrides FiniteCCEConfig's and the env's defaults."""
     base = FiniteCCEConfig()
     d = {**base.to_dict(), **defaults}
-    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CheckedArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d["seed"], help="seed of data collection and CEM (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=d["iterations"], help="CE iterations (default: %(default)s)")
@@ -53,6 +55,21 @@ def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentPar
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_threads_argument(p)
     return p
+
+
+def script(main) -> None:
+    """Run a recipe's ``main`` as a script: a user error is one line on stderr and exit status 1.
+
+    Bad flags are usage errors already (the checked parser); this covers what the library refuses
+    later (e.g. ``--alpha`` of the wrong length, an env argument out of range, a used ``--out``).
+    """
+    from safe_cce.checkpoint import CheckpointError
+
+    try:
+        main(sys.argv[1:])
+    except (ValueError, TypeError, FileExistsError, FileNotFoundError, CheckpointError) as err:
+        print(f"{Path(sys.argv[0]).stem}: error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> FiniteCCEConfig:
@@ -111,27 +128,10 @@ def fmt_fraction(summary: dict) -> str:
 
 
 def read_rows(out: Path) -> list[dict]:
-    import csv
+    from safe_cce.runloop import read_rows_csv
 
-    with open(out / "metrics.csv") as f:
-        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    return read_rows_csv(out / "metrics.csv")
 
 
 def write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=2))
-
-
-def curves_panels(runs: dict, alpha: float, lp_value: float, exact_only: bool = False) -> list[dict]:
-    """Fig. 3/4/6/7 panels: V and G of the mean policy per run (exact, and estimated unless exact_only)."""
-    value, constraint = {}, {}
-    for name, rows in runs.items():
-        x = [r["iteration"] for r in rows]
-        value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
-        constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
-        if not exact_only:
-            value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
-            constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
-    return [
-        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
-        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
-    ]

@@ -15,7 +15,6 @@ recipe's summary.json gathers them.
 """
 from __future__ import annotations
 
-import sys
 
 import torch
 
@@ -32,7 +31,7 @@ from safe_cce.qlearning import q_learning
 # with uniform weights and smoothing 0.7); its bound needs no margin. ETD/PTD have no standard error:
 # their runs keep the settings of the paper-era recipe, with the fixed margin that absorbed their error.
 DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.0,
-                confidence=0.95, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
+                confidence=0.99, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
 TD_MARGIN = 1.0
 TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
 
@@ -75,7 +74,9 @@ def main(argv: list[str] | None = None) -> dict:
         "Off-Pol-CCE": visit_proportions(env, table_actor(policy), args.visit_steps, seed=args.seed).numpy(),
         "Q-learning": visit_proportions(env, table_actor(ql_policy), args.visit_steps, seed=args.seed).numpy(),
     }
-    plot_visits(out / "fig5_state_visits.png", visits, title=f"Threshold MDP: state visits over {args.visit_steps} steps")
+    block = lambda s: f"state {s}\nblock {s // 100}: r {env.model.reward[s, 0]:g}, c {env.model.cost[s, 0, 0]:g}"  # noqa: E731
+    plot_visits(out / "fig5_state_visits.png", visits, state_label=block,
+                title=f"Threshold MDP: state visits over {args.visit_steps} steps from state 0")
     ql_exact = evaluate_policy(env.model.to(dtype=torch.float64), ql_policy)
     blocks = {name: [float(v[100 * b : 100 * (b + 1)].sum()) for b in range(4)] for name, v in visits.items()}
 
@@ -93,4 +94,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)
