@@ -4,9 +4,10 @@ The library sets no thread count on import; the recipes and ``safe-cce`` apply `
 around their work with :func:`limited_threads`. The default, 1, comes from measuring every
 prediction kernel at 1 thread and at torch's default (2, all cores, on the 2-vCPU
 development/CI machine) with ``python -m benchmarks.prediction_speed`` (64 policies x 20,000
-chain-walk transitions, 3 alternating rounds, medians): with 2 threads the batched calls took
-11x (incremental ETD), 5.5x (ETD-LSTD), 12x (incremental PTD), 2.3x (PTD-LSTD) and 1.8x (the
-batched solves) the 1-thread time, and the per-policy loops 2-5x. The kernels are long
+chain-walk transitions, two runs of 3 alternating rounds, medians): with 2 threads the batched
+calls took 6.5-11x (incremental ETD), 4.8-5.5x (ETD-LSTD), 12-16x (incremental PTD), 2.3x
+(PTD-LSTD) and 1.2-1.8x (the batched solves) the 1-thread time, and the per-policy loops
+1.7-6x; no kernel was faster with 2. The kernels are long
 sequences of small ops (per block of steps, per lag, per scan level); with 2 threads each op
 pays OpenMP's fork/join and, when another process holds the other core (the usual case on a
 shared machine), waits for it. ``--threads 0`` keeps torch's own choice, for large dense
