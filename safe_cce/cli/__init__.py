@@ -29,6 +29,7 @@ from typing import Any, Sequence
 from safe_cce.cli import collect, evaluate, reproduce, solve, train
 from safe_cce.cli.common import BENCHMARK_NAMES, EVALUATORS, FINITE_NAMES, CLIError
 from safe_cce.settings import CheckedArgumentParser
+from safe_cce.threads import add_threads_argument, limited_threads
 
 __all__ = ["main", "run", "build_parser", "COMMANDS", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS"]
 
@@ -55,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(Off-Pol-CCE): collect behaviour data, train, evaluate, solve and reproduce the paper's figures.",
         epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="store_true", help="print the version and exit")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    add_threads_argument(parser)
     parser.add_argument("--traceback", action="store_true", help="show the Python traceback of an error")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module in COMMANDS.values():
@@ -75,11 +76,8 @@ def run(argv: Sequence[str] | None = None) -> Any:
     if args.command is None:
         parser.print_help()
         return None
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(max(1, args.threads))
-    return args.handler(args)
+    with limited_threads(args.threads):
+        return args.handler(args)
 
 
 def _user_message(err: BaseException) -> str | None:
