@@ -71,3 +71,19 @@ def test_user_model_needs_thresholds_and_refuses_benchmark_arguments(tmp_path):
     with pytest.raises(ValueError, match=r"not \['num_states'\]"):
         run_finite_cce(FiniteCCEConfig(env_kwargs={"alpha": [2.0], "num_states": 3}, **CFG), tmp_path / "b",
                        model=_model())
+
+
+def test_cli_trains_on_a_model_file_and_refuses_a_bad_one(tmp_path, capsys):
+    from safe_cce.cli import main
+
+    path = save_model_file(tmp_path / "m.npz", _model(), [2.0])
+    argv = ["train", "cce", str(path), "--out", str(tmp_path / "run"), "--iterations", "20", "--samples", "60",
+            "--data-envs", "200", "--data-steps", "10", "--no-progress"]
+    assert main(argv) == 0
+    summary = __import__("json").loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["lp_value"] == pytest.approx(8.1) and summary["final_feasible"]
+    (tmp_path / "bad.npz").write_bytes(b"junk")
+    assert main(["train", "cce", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "r2")]) == 1
+    err = capsys.readouterr().err
+    assert "cannot read the model file" in err and "Traceback" not in err
+    assert not (tmp_path / "r2").exists()

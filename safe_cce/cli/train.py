@@ -50,7 +50,8 @@ def _flag(p: argparse.ArgumentParser, algorithm: str, flag: str, help: str, **kw
 
 
 def _add_common(p: argparse.ArgumentParser, algorithm: str) -> None:
-    p.add_argument("benchmark", metavar="BENCHMARK", help="chain_walk, random_mdp or threshold_mdp")
+    p.add_argument("benchmark", metavar="BENCHMARK", help="chain_walk, random_mdp or threshold_mdp, or (cce) a model "
+                   "file FILE.pt / FILE.npz of your own CMDP (transition, reward, cost, initial, gamma, thresholds)")
     p.add_argument("--out", required=True, type=Path, help="output folder of the run")
     p.add_argument("--config", default=None, metavar="JSON",
                    help="settings from a JSON file (a summary.json's config, or a dict of fields); flags override it")
@@ -171,9 +172,36 @@ def _figure(summary: dict, out: Path, name: str) -> str:
     return path.name
 
 
+def _model_file_run(args, out: Path, files: list[str]) -> dict:
+    """``train cce FILE.npz``: a user's CMDP from a model file (no preset: the dataclass defaults)."""
+    from envs.model_file import load_model_file
+    from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
+    from safe_cce.settings import check_cce_config
+
+    path = Path(args.benchmark)
+    try:
+        load_model_file(path)  # a malformed file fails here, before anything slow
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    name = args.benchmark
+    args.benchmark = path.stem
+    config = dataclasses.replace(resolve_config(FiniteCCEConfig, args, CCE_FLAGS, {}), model=str(path))
+    args.benchmark = name
+    check_cce_config(config)
+    summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
+    _figure(summary, out, "Off-Pol-CCE")
+    print_run("cce", summary, out, files + ([] if config.dataset else ["dataset/"]))
+    return summary
+
+
 def run(args) -> dict:
     from safe_cce.settings import check_cac_config, check_cce_config, check_resume_folder
 
+    if args.algorithm == "cce" and Path(args.benchmark).suffix in (".pt", ".npz"):
+        if args.resume:
+            check_resume_folder(args.out, checkpoint=True)
+        return _model_file_run(args, Path(args.out), ["metrics.csv", "summary.json", "final_policy.pt",
+                                                      "checkpoint.pt", "value_constraint.png"])
     check_benchmark(args.benchmark)
     if args.benchmark == "vehicle":
         raise CLIError(
