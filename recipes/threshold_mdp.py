@@ -15,7 +15,6 @@ recipe's summary.json gathers them.
 """
 from __future__ import annotations
 
-import sys
 
 import torch
 
@@ -23,6 +22,7 @@ import envs
 from recipes._common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
 from safe_cce.evaluation import table_actor, visit_proportions
 from safe_cce.exact import evaluate_policy
+from safe_cce.presets import cce_preset
 from safe_cce.plotting import plot_curves, plot_visits
 from safe_cce.qlearning import q_learning
 
@@ -31,8 +31,9 @@ from safe_cce.qlearning import q_learning
 # way (smoothing 1) and a slowly shrinking std (seeds 0/1: 99.3%/99.9% of the LP optimum vs 95.7%/98.8%
 # with uniform weights and smoothing 0.7); its bound needs no margin. ETD/PTD have no standard error:
 # their runs keep the settings of the paper-era recipe, with the fixed margin that absorbed their error.
-DEFAULTS = dict(iterations=50, samples=100, elite_fraction=0.1, alpha=[0.0], gamma=0.9, margin=0.0,
-                confidence=0.95, data_envs=200, data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2)
+# the training settings live in safe_cce.presets (so `safe-cce train cce threshold_mdp` trains the same way);
+# the recipe adds the benchmark's figure threshold
+DEFAULTS = {**cce_preset("threshold_mdp"), "alpha": [0.0], "gamma": 0.9}
 TD_MARGIN = 1.0
 TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
 
@@ -75,7 +76,9 @@ def main(argv: list[str] | None = None) -> dict:
         "Off-Pol-CCE": visit_proportions(env, table_actor(policy), args.visit_steps, seed=args.seed).numpy(),
         "Q-learning": visit_proportions(env, table_actor(ql_policy), args.visit_steps, seed=args.seed).numpy(),
     }
-    plot_visits(out / "fig5_state_visits.png", visits, title=f"Threshold MDP: state visits over {args.visit_steps} steps")
+    block = lambda s: f"state {s}\nblock {s // 100}: r {env.model.reward[s, 0]:g}, c {env.model.cost[s, 0, 0]:g}"  # noqa: E731
+    plot_visits(out / "fig5_state_visits.png", visits, state_label=block,
+                title=f"Threshold MDP: state visits over {args.visit_steps} steps from state 0")
     ql_exact = evaluate_policy(env.model.to(dtype=torch.float64), ql_policy)
     blocks = {name: [float(v[100 * b : 100 * (b + 1)].sum()) for b in range(4)] for name, v in visits.items()}
 
@@ -93,4 +96,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    from recipes._common import script
+
+    script(main)

@@ -19,6 +19,7 @@ from safe_cce.sweep import SweepSpec, expand, method_names, run_sweep
 from safe_cce.sweep import methods as M
 from safe_cce.sweep.cli import main as sweep_main
 from safe_cce.sweep.engine import score
+from safe_cce.sweep.spec import FINITE
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
@@ -250,7 +251,10 @@ def test_the_paper_grid_uses_each_recipes_threshold():
     trials = expand(paper_spec([0, 1], quick=True))
     assert len(trials) == (2 + 4 + 5) * 2  # chain walk: CCE, LP; threshold MDP: + ETD, PTD; random MDP: + CAC
     alphas = {t.benchmark: t.config["env_kwargs"]["alpha"] for t in trials}
-    assert alphas == {b: M.recipe_settings(b)["alpha"] for b in ("chain_walk", "threshold_mdp", "random_mdp")}
+    # each figure recipe's threshold (recipes/<benchmark>.py DEFAULTS)
+    import importlib
+
+    assert alphas == {b: importlib.import_module(f"recipes.{b}").DEFAULTS["alpha"] for b in FINITE}
     assert {t.config["iterations"] for t in trials} == {2}
 
 
@@ -264,5 +268,7 @@ def test_reproduce_seeds_adds_the_table_over_seeds(tmp_path, monkeypatch, capsys
     rows = _csv(out / "seeds" / "results.csv")
     assert {(r["benchmark"], r["seeds"]) for r in rows} == {("random_mdp", "2")} and len(rows) == 5
     report = (out / "report.md").read_text()
-    alpha = M.recipe_settings("random_mdp")["alpha"][0]
+    from recipes.random_mdp import DEFAULTS
+
+    alpha = DEFAULTS["alpha"][0]
     assert "## Over seeds 0, 1 (`seeds/`, 10 trials" in report and f"| random_mdp | cac | {alpha:g} | 2 |" in report

@@ -6,10 +6,10 @@
 - ``empirical-lp``: ``safe_cce.experiment.run_empirical_lp`` (the LP on the model estimated from
   the behaviour data) with ``FiniteCCEConfig``.
 
-Settings resolve as in the figure recipes: the config class's defaults < the benchmark recipe's
-``DEFAULTS`` (its ``alpha``/``gamma`` always, its training settings for the FiniteCCEConfig
-methods; for ETD/PTD its ``TD_SETTINGS``/``TD_MARGIN``, without a confidence bound) < the
-sweep's overrides < the trial's threshold and seed.
+Settings resolve as in ``safe-cce train`` and the figure recipes: the config class's defaults <
+the benchmark's preset (``safe_cce.presets``; for ETD/PTD the recipe's ``TD_SETTINGS`` and
+``TD_MARGIN``, without a confidence bound) < the sweep's overrides < the trial's threshold and
+seed; alpha and gamma are the benchmark's own unless set.
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ class MethodUnavailable(ValueError):
 
 def _cac_api() -> tuple[type, Callable]:
     """(FiniteCACConfig, run_finite_cac): the one place that says where CAC's pipeline lives."""
-    from safe_cce.cli import FiniteCACConfig, run_finite_cac
+    from safe_cce.finite_cac import FiniteCACConfig, run_finite_cac
 
     return FiniteCACConfig, run_finite_cac
 
@@ -105,18 +105,19 @@ def _recipe(benchmark: str):
 
 
 def recipe_settings(benchmark: str, evaluator: str | None = None) -> dict:
-    """The figure recipe's settings (recipes/<benchmark>.py) for a run with ``evaluator``.
+    """The figures' CCE settings of ``benchmark`` for a run with ``evaluator``.
 
-    Its ``DEFAULTS``; for an evaluator without a standard error, also its ``TD_SETTINGS`` and
-    ``TD_MARGIN`` (the ETD/PTD runs of the figures) and no confidence bound (the bound needs the
-    tabular evaluator's standard error).
+    The benchmark's preset (:func:`safe_cce.presets.cce_preset`, as ``safe-cce train`` uses); for
+    ETD/PTD also the recipe's ``TD_SETTINGS`` and ``TD_MARGIN`` (recipes/<benchmark>.py: the
+    figures' ETD/PTD runs); and no confidence bound for an evaluator without a standard error.
     """
     from safe_cce.experiment import TABULAR
     from safe_cce.prediction.evaluators import METHODS
+    from safe_cce.presets import cce_preset
 
-    module = _recipe(benchmark)
-    values = dict(getattr(module, "DEFAULTS", {}))
+    values = cce_preset(benchmark)
     if evaluator is not None and TABULAR.get(evaluator) != "certainty-equivalence":
+        module = _recipe(benchmark)
         if evaluator in METHODS:
             values.update(getattr(module, "TD_SETTINGS", {}))
             if hasattr(module, "TD_MARGIN"):
@@ -125,18 +126,30 @@ def recipe_settings(benchmark: str, evaluator: str | None = None) -> dict:
     return values
 
 
+def default_alpha(benchmark: str) -> list | None:
+    """The benchmark's own thresholds (its constructor's ``alpha`` default) as a list."""
+    import inspect
+
+    import envs
+
+    param = inspect.signature(envs.BENCHMARKS[benchmark].__init__).parameters.get("alpha")
+    if param is None or param.default is inspect.Parameter.empty:
+        return None
+    return [float(a) for a in (param.default if isinstance(param.default, (list, tuple)) else [param.default])]
+
+
 def build_config(method: str, benchmark: str, *, seed: int, threshold: list[float] | None = None,
                  overrides: dict | None = None, env_kwargs: dict | None = None) -> Any:
-    """The config of one trial: the class's defaults < the recipe's settings < ``overrides`` < the trial's.
+    """The config of one trial: the class's defaults < :func:`recipe_settings` < ``overrides`` < the trial's.
 
     Args:
         method: a name of :func:`method_names`.
         benchmark: a finite benchmark name.
         seed: the config's seed (data collection and the trainer).
-        threshold: the constraint thresholds alpha (None: the recipe's or the benchmark's).
+        threshold: the constraint thresholds alpha (None: the benchmark's own).
         overrides: config fields; those ``method``'s config lacks are ignored (the caller checks
             that each belongs to some method).
-        env_kwargs: benchmark constructor arguments (over the recipe's alpha/gamma).
+        env_kwargs: benchmark constructor arguments.
 
     Returns:
         the config dataclass instance.
@@ -144,16 +157,15 @@ def build_config(method: str, benchmark: str, *, seed: int, threshold: list[floa
     cls = config_class(method)
     fields = config_fields(method)
     evaluator = method[len("cce-"):] if method.startswith("cce-") else None
-    recipe = recipe_settings(benchmark, evaluator)
-    env = {k: recipe.pop(k) for k in ("alpha", "gamma") if k in recipe}
     values = cls().to_dict()
-    if cls is not _cac_api()[0]:  # the recipes' training settings are FiniteCCEConfig's
-        values.update({k: v for k, v in recipe.items() if k in fields})
+    if cls is not _cac_api()[0]:  # the presets are FiniteCCEConfig settings
+        values.update({k: v for k, v in recipe_settings(benchmark, evaluator).items() if k in fields})
     values.update({k: v for k, v in (overrides or {}).items() if k in fields})
-    env.update(values.get("env_kwargs") or {})
-    env.update(env_kwargs or {})
+    env = {**(values.get("env_kwargs") or {}), **(env_kwargs or {})}
     if threshold is not None:
         env["alpha"] = list(threshold)
+    elif "alpha" not in env and default_alpha(benchmark) is not None:
+        env["alpha"] = default_alpha(benchmark)  # explicit, so that the trial's folder and labels name it
     values.update(benchmark=benchmark, env_kwargs=env, seed=seed)
     if evaluator is not None:
         values["evaluator"] = evaluator
