@@ -19,7 +19,7 @@ import torch
 
 from safe_cce._linalg import cpu_lapack_guard
 
-__all__ = ["solve_policy_systems", "SPARSE_DENSITY"]
+__all__ = ["solve_policy_systems", "choose_solver", "solve_dense", "SPARSE_DENSITY"]
 
 # up to this many states one batched LAPACK LU is the fastest of all
 SMALL = 64
@@ -61,23 +61,36 @@ def solve_policy_systems(
         ``U [N, S, C]`` and ``d [N, S]`` (None without ``adjoint_rhs``), in ``rhs``'s dtype.
     """
     N, S = diag.shape
-    width = int((cols - rows).abs().max()) if rows.numel() else 0
-    if solver == "auto":
-        if S <= SMALL:
-            solver = "dense"
-        elif width <= BANDED_MAX_WIDTH:
-            solver = "banded"
-        else:
-            solver = "sparse" if diag.device.type == "cpu" and rows.numel() < SPARSE_DENSITY * S * S else "dense"
+    solver = choose_solver(S, rows, cols, diag.device, solver)
     if solver == "banded":
-        return _banded(diag, rows, cols, vals, gamma, rhs, adjoint_rhs, max(width, 1))
+        return _banded(diag, rows, cols, vals, gamma, rhs, adjoint_rhs, _width(rows, cols))
     if solver == "sparse":
         return _sparse(diag, rows, cols, vals, gamma, rhs, adjoint_rhs)
-    if solver != "dense":
-        raise ValueError(f"solver must be 'auto', 'dense', 'sparse' or 'banded', got {solver!r}.")
     M = torch.diag_embed(diag)
     n = torch.arange(N, device=diag.device).repeat_interleave(rows.numel())
     M.index_put_((n, rows.repeat(N), cols.repeat(N)), -gamma * vals.reshape(-1), accumulate=True)
+    return solve_dense(M, rhs, adjoint_rhs)
+
+
+def _width(rows: torch.Tensor, cols: torch.Tensor) -> int:
+    return max(1, int((cols - rows).abs().max())) if rows.numel() else 1
+
+
+def choose_solver(S: int, rows: torch.Tensor, cols: torch.Tensor, device, solver: Solver = "auto") -> str:
+    """The solver ``"auto"`` resolves to for this pattern (or ``solver`` itself, checked)."""
+    if solver not in ("auto", "dense", "sparse", "banded"):
+        raise ValueError(f"solver must be 'auto', 'dense', 'sparse' or 'banded', got {solver!r}.")
+    if solver != "auto":
+        return solver
+    if S <= SMALL:
+        return "dense"
+    if _width(rows, cols) <= BANDED_MAX_WIDTH:
+        return "banded"
+    return "sparse" if torch.device(device).type == "cpu" and rows.numel() < SPARSE_DENSITY * S * S else "dense"
+
+
+def solve_dense(M: torch.Tensor, rhs: torch.Tensor, adjoint_rhs: torch.Tensor | None = None):
+    """Batched LAPACK LU of ``M [N, S, S]``: ``U = M^-1 rhs`` and ``d = M^-T adjoint_rhs``."""
     with cpu_lapack_guard(M):
         LU, pivots = torch.linalg.lu_factor(M)
         U = torch.linalg.lu_solve(LU, pivots, rhs)

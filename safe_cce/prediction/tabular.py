@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from safe_cce.policies import PolicyPopulation
-from safe_cce.prediction._policy_solve import Solver, solve_policy_systems
+from safe_cce.prediction._policy_solve import Solver, choose_solver, solve_dense, solve_policy_systems
 from safe_cce.prediction.counts import TabularStatistics
 from safe_cce.prediction.keys import KeyedEvaluator
 
@@ -130,6 +130,7 @@ class TabularEvaluator(KeyedEvaluator):
         if initial.shape != (S,) or (initial < 0).any() or abs(float(initial.sum()) - 1) > 1e-6:
             raise ValueError(f"initial must be a probability vector [S] = [{S}]; got shape {tuple(initial.shape)}.")
         self.initial = initial
+        self._prepare()
         self._init_keys()
 
     # ------------------------------------------------------------------ helpers
@@ -148,6 +149,35 @@ class TabularEvaluator(KeyedEvaluator):
         return pi / pi.sum(-1, keepdim=True)  # exact row sums, so V is the policy's to float64 accuracy
 
     # ------------------------------------------------------------------ evaluation
+    def _prepare(self) -> None:
+        """Everything that depends on the data but not on the policies, computed once."""
+        st, S, A = self.statistics, self.statistics.num_states, self.statistics.num_actions
+        n_pair = st.pair_count().reshape(-1)
+        self._n_pair, self._visited = n_pair, n_pair > 0
+        worst = self.worst_signal() / (1 - self.gamma)
+        live = st.successor < S
+        if self.estimator == "certainty-equivalence":
+            weight = st.count / n_pair[st.pair]  # P^(s'|s,a)
+            self._r_pair = torch.where(self._visited[:, None], st.pair_sum(st.signal_sum) / n_pair.clamp_min(1)[:, None],
+                                       worst)
+        else:
+            weight = st.inv_mu
+            self._r_pair = st.pair_sum(st.signal_inv_mu)
+            self._inv_mu_pair = st.pair_sum(st.inv_mu)
+        self._worst = worst
+        self._pair_live, self._weight_live = st.pair[live], weight[live]
+        self._rows, self._cols = st.state[live], st.successor[live]
+        self._kind = choose_solver(S, self._rows, self._cols, "cpu", self.solver)
+        if self._kind == "dense":  # one [S, A, S] table: P_pi is then one einsum per call
+            self._table = torch.zeros(S * A, S, dtype=torch.float64).index_put_(
+                (self._pair_live, self._cols), self._weight_live, accumulate=True).reshape(S, A, S)
+        if self.estimator == "certainty-equivalence":  # sparse [S A, S + 1] sums over successors, for the std
+            idx = torch.stack([st.pair, st.successor])
+            size = (S * A, S + 1)
+            self._count_mat = torch.sparse_coo_tensor(idx, st.count, size, check_invariants=False).coalesce()
+            self._signal_mats = [torch.sparse_coo_tensor(idx, st.signal_sum[:, c], size, check_invariants=False).coalesce()
+                                 for c in range(st.num_signals)]
+
     def evaluate_tables(self, policy: torch.Tensor) -> TensorDict:
         """Estimate V and G of policy tables ``[N, S, A]`` (e.g. an LP's policy).
 
@@ -160,34 +190,30 @@ class TabularEvaluator(KeyedEvaluator):
         S, A = st.num_states, st.num_actions
         pi = policy.double().reshape(-1, S * A)
         N = pi.shape[0]
-        n_pair = st.pair_count().reshape(-1)
-        visited = n_pair > 0
-        worst = self.worst_signal() / (1 - g)
-        succ, live = st.successor, st.successor < S
-        pi_e = pi[:, st.pair]  # [N, E]
+        pi3 = pi.reshape(N, S, A)
         if self.estimator == "certainty-equivalence":
-            weight = st.count / n_pair[st.pair]  # P^(s'|s,a)
-            r_pair = torch.where(visited[:, None], st.pair_sum(st.signal_sum) / n_pair.clamp_min(1)[:, None], worst)
             diag = torch.ones(N, S, dtype=torch.float64)
         else:
-            self._check_td0_coverage(pi, visited)
-            weight = st.inv_mu
-            r_pair = st.pair_sum(st.signal_inv_mu)
-            diag = (pi * st.pair_sum(st.inv_mu)).reshape(N, S, A).sum(-1)
-        rhs = torch.einsum("nsa,sac->nsc", pi.reshape(N, S, A), r_pair.reshape(S, A, -1))
+            self._check_td0_coverage(pi, self._visited)
+            diag = (pi3 * self._inv_mu_pair.reshape(S, A)).sum(-1)
+        rhs = torch.einsum("nsa,sac->nsc", pi3, self._r_pair.reshape(S, A, -1))
         if self.estimator == "td0":  # states the data never leave: pessimistic, as unvisited pairs
             never = diag <= 0
             diag = torch.where(never, torch.ones_like(diag), diag)
-            rhs = torch.where(never[..., None], worst.expand_as(rhs), rhs)
-        U, d = solve_policy_systems(
-            diag, st.state[live], succ[live], (pi_e * weight)[:, live], g, rhs,
-            self.initial.expand(N, S), solver=self.solver,
-        )
+            rhs = torch.where(never[..., None], self._worst.expand_as(rhs), rhs)
+        start = self.initial.expand(N, S)
+        if self._kind == "dense":
+            M = torch.einsum("nsa,sat->nst", pi3, self._table).mul_(-g)
+            M.diagonal(dim1=-2, dim2=-1).add_(diag)  # in place: no second [N, S, S] tensor
+            U, d = solve_dense(M, rhs, start)
+        else:
+            U, d = solve_policy_systems(diag, self._rows, self._cols, pi[:, self._pair_live] * self._weight_live, g,
+                                        rhs, start, solver=self._kind)
         totals = torch.einsum("s,nsc->nc", self.initial, U)
-        rho = (d.reshape(N, S, 1) * pi.reshape(N, S, A)).reshape(N, S * A)  # discounted occupancy
-        coverage = (1 - g) * (rho * visited).sum(-1)
+        rho = (d.reshape(N, S, 1) * pi3).reshape(N, S * A)  # discounted occupancy
+        coverage = (1 - g) * (rho * self._visited).sum(-1)
         if self.estimator == "certainty-equivalence":
-            std = self._delta_std(U, rho, n_pair)
+            std = self._delta_std(U, rho, self._n_pair)
         else:
             std = torch.full_like(totals, math.nan)
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
@@ -200,13 +226,12 @@ class TabularEvaluator(KeyedEvaluator):
         """First-order standard error ``[N, C]`` of the certainty-equivalent estimates."""
         st, g = self.statistics, self.gamma
         N, S, C = U.shape
-        # triples along the leading dim throughout: one gather and one index_add over contiguous rows
-        U_t = torch.cat([U, U.new_zeros(N, 1, C)], 1).transpose(0, 1)  # [S + 1, N, C]; terminal = 0
-        U_next = U_t.index_select(0, st.successor)  # [E, N, C]
-        count = st.count[:, None, None]
-        parts = torch.cat([count * U_next, st.signal_sum[:, None] * U_next, count * U_next ** 2], -1)
-        sums = st.pair_sum(parts)  # [SA, N, 3C]
-        s_u, s_ru, s_uu = sums.split(C, -1)
+        # sums over successors as sparse [S A, S + 1] @ dense [S + 1, N C]: cheap for sparse and dense models
+        U_t = torch.cat([U, U.new_zeros(N, 1, C)], 1).transpose(0, 1).reshape(S + 1, N * C)  # terminal = 0
+        s_u = (self._count_mat @ U_t).reshape(-1, N, C)
+        s_uu = (self._count_mat @ U_t ** 2).reshape(-1, N, C)
+        U_c = U_t.reshape(S + 1, N, C)
+        s_ru = torch.stack([self._signal_mats[c] @ U_c[:, :, c].contiguous() for c in range(C)], -1)
         sum_y = st.pair_sum(st.signal_sum)[:, None] + g * s_u
         sum_y2 = st.pair_sum(st.signal_sq)[:, None] + 2 * g * s_ru + g * g * s_uu
         n = n_pair[:, None, None]
