@@ -5,16 +5,20 @@
 Collects one behaviour dataset (a feedback steering controller mixed with uniform, from the
 fixed start state of beta), runs Off-Pol-CCE on it (ETD inside constrained CEM over a small
 MLP softmax policy) and CAC online (as many env samples as the dataset holds, by default),
-then evaluates both learned policies and the behaviour policy with Monte Carlo runs from
-the start state (10 runs of 400 steps, gamma 0.9, alpha_1 = 1) and writes into --out:
+then evaluates, with the same Monte Carlo runs from the start state (10 runs of 400 steps,
+gamma 0.9, alpha_1 = 1), both learned policies beside the baselines: behaviour cloning of the
+data (the start of both methods), the behaviour policy, the behaviour's controller without its
+noise, and an online reference: the best of a search over the controller's gains that drives
+the env itself (online, not offline; its env steps are reported). Writes into --out:
 
   fig9_value_constraint.png   discounted V and G accumulated over the first --plot-steps
-                              steps (mean +- standard error over the runs)
+                              steps (mean +- standard error over the runs), every policy
   fig9_trajectories.png       y over x for a few runs of each policy
   metrics.csv                 the training history of both methods (column "method")
   curves.csv                  the Fig. 9 curves (mean and SE per step and policy)
-  summary.json                config, final Monte Carlo V and G of each policy, samples used,
-                              wall times
+  summary.json                config, final Monte Carlo V and G of each policy (mean, SE, runs),
+                              samples used, the online search ("online_upper_bound": grid,
+                              env steps, best gains), wall times
   cce/, cac/                  each method's checkpoint.pt, metrics.csv, final_policy.pt
   dataset/                    the behaviour dataset (reused by --resume)
 
@@ -33,10 +37,14 @@ from pathlib import Path
 import torch
 
 from safe_cce.plotting import plot_curves, plot_trajectories
+from safe_cce.steering_behaviour import SteeringControllerBehaviour, noiseless
+from safe_cce.vehicle_headroom import DEFAULT_GAIN_GRID, controller_gain_search, gain_grid
 from safe_cce.vehicle_experiment import (
     VehicleConfig,
     initial_theta,
+    clone_behaviour,
     make_behaviour,
+    make_policy,
     make_vehicle_env,
     monte_carlo,
     run_vehicle_cac,
@@ -47,6 +55,12 @@ from safe_cce.vehicle_experiment import (
 )
 
 TRAJECTORIES_PER_POLICY = 3
+ONLINE = "gain search (online)"
+# the learned policies stand out; the baselines are thinner, the online reference dashed
+STYLES = {"Off-Pol-CCE": {"color": "C0", "linewidth": 2.2}, "CAC": {"color": "C1", "linewidth": 1.6},
+          "behaviour cloning": {"color": "C2", "linewidth": 1.2}, "behaviour": {"color": "C4", "linewidth": 1.2},
+          "noiseless controller": {"color": "k", "linestyle": ":", "linewidth": 1.6},
+          ONLINE: {"color": "0.45", "linestyle": "--", "linewidth": 1.4}}
 
 
 def parser() -> argparse.ArgumentParser:
@@ -64,6 +78,8 @@ def parser() -> argparse.ArgumentParser:
                    help="CAC env steps (x2 simulations = samples; a multiple of --cac-steps-per-iteration) (default: %(default)s)")
     p.add_argument("--cac-steps-per-iteration", type=int, default=d.cac_steps_per_iteration,
                    help="CAC steps between checkpoints (default: %(default)s)")
+    p.add_argument("--policy", choices=["controller", "network"], default=d.policy,
+                   help="policy class of both methods: the controller family (5 parameters) or the MLP (default: %(default)s)")
     p.add_argument("--init", choices=["clone", "zeros", "network"], default=d.init,
                    help="initial policy of both methods (default: %(default)s, the cloned behaviour)")
     p.add_argument("--epsilon", type=float, default=d.epsilon, help="uniform mixing of the behaviour policy (default: %(default)s)")
@@ -72,6 +88,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--margin", type=float, default=d.margin, help="CEM learns against alpha - margin (default: %(default)s)")
     p.add_argument("--mc-runs", type=int, default=d.mc_runs, help="Monte Carlo runs per policy (default: %(default)s)")
     p.add_argument("--eval-steps", type=int, default=d.eval_steps, help="steps per Monte Carlo run (default: %(default)s)")
+    p.add_argument("--search-steps", type=int, default=100,
+                   help="path length of each candidate of the online gain search; 0 skips the search (default: %(default)s)")
     p.add_argument("--plot-steps", type=int, default=100, help="steps shown in Fig. 9 (default: %(default)s)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch intra-op threads (default: %(default)s: the env steps and small solves are many tiny "
@@ -84,7 +102,7 @@ def parser() -> argparse.ArgumentParser:
 def config_from_args(args) -> VehicleConfig:
     return VehicleConfig(seed=args.seed, iterations=args.iterations, samples=args.samples,
                          data_steps=args.data_steps, data_envs=args.data_envs, cac_steps=args.cac_steps,
-                         cac_steps_per_iteration=args.cac_steps_per_iteration, init=args.init,
+                         cac_steps_per_iteration=args.cac_steps_per_iteration, policy=args.policy, init=args.init,
                          epsilon=args.epsilon, min_ess=args.min_ess, margin=args.margin,
                          mc_runs=args.mc_runs, eval_steps=args.eval_steps)
 
@@ -109,6 +127,8 @@ def main(argv: list[str] | None = None) -> dict:
 def _main(args) -> dict:
     if args.plot_steps < 1:
         raise SystemExit("--plot-steps must be >= 1")
+    if args.search_steps < 0:
+        raise SystemExit("--search-steps must be >= 0 (0 skips the online gain search)")
     config = config_from_args(args)
     out: Path = args.out
     if not args.resume and any((out / m / "checkpoint.pt").is_file() for m in ("cce", "cac")):
@@ -122,11 +142,17 @@ def _main(args) -> dict:
         dataset = vehicle_dataset(config, out / "dataset", progress=progress)
         timings["data"] = time.perf_counter() - t
         probe = make_vehicle_env(config, 1)
-        population = vehicle_policy(probe, hidden=config.hidden, factorized=config.factorized,
-                                    temperature=config.temperature, seed=config.seed)
+        population = make_policy(config, probe)
         t = time.perf_counter()
         # the clone is deterministic; it is recomputed on resume (cheap), so both methods start alike
         theta0 = initial_theta(config, population, dataset)
+        # the behaviour-cloning baseline: the network fitted to the data (CCE's start when policy="network")
+        if config.policy == "network" and config.init == "clone":
+            bc_population, bc_theta = population, theta0
+        else:
+            bc_population = vehicle_policy(probe, hidden=config.hidden, factorized=config.factorized,
+                                           temperature=config.temperature, seed=config.seed)
+            bc_theta = clone_behaviour(bc_population, dataset, steps=config.clone_steps, seed=config.seed)
         timings["initial_policy"] = time.perf_counter() - t
         t = time.perf_counter()
         cce = run_vehicle_cce(config, out / "cce", dataset=dataset, theta0=theta0, resume=args.resume, progress=progress)
@@ -139,11 +165,19 @@ def _main(args) -> dict:
         raise SystemExit(130)
 
     t = time.perf_counter()
+    search = None
+    if args.search_steps > 0:
+        search = controller_gain_search(config, gain_grid(*DEFAULT_GAIN_GRID), steps=args.search_steps)
+    timings["online_search"] = time.perf_counter() - t
+    t = time.perf_counter()
     behaviour = make_behaviour(config, probe)
     actors = {"Off-Pol-CCE": cce["population"].actor(cce["theta"]), "CAC": cac["population"].actor(cac["theta"]),
-              "behaviour": behaviour.actor()}
+              "behaviour cloning": bc_population.actor(bc_theta), "behaviour": behaviour.actor(),
+              "noiseless controller": noiseless(behaviour).actor()}
+    if search is not None and search["best"] is not None:
+        best = SteeringControllerBehaviour.from_env(probe, gains=search["best_gains"])
+        actors[ONLINE] = noiseless(best).actor()
     mc = {name: monte_carlo(config, actor) for name, actor in actors.items()}
-    mc_initial = monte_carlo(config, population.actor(theta0))
     timings["evaluation"] = time.perf_counter() - t
 
     # ---- figures and tables
@@ -156,7 +190,8 @@ def _main(args) -> dict:
     plot_curves(out / "fig9_value_constraint.png", [
         {"ylabel": "V^beta (discounted reward so far)", "curves": value_curves, "x": steps},
         {"ylabel": "G^beta (discounted cost so far)", "curves": cost_curves, "hlines": {"alpha_1": alpha}, "x": steps},
-    ], xlabel="decision step", title=f"Straight-path vehicle: {config.mc_runs} Monte Carlo runs, gamma {probe.gamma}")
+    ], xlabel="decision step", title=f"Straight-path vehicle: {config.mc_runs} Monte Carlo runs, gamma {probe.gamma}",
+        styles=STYLES, legend="below")
     paths = {n: [(r["x"][i, : h + 1].numpy(), r["y"][i, : h + 1].numpy())
                  for i in range(min(TRAJECTORIES_PER_POLICY, r["x"].shape[0]))] for n, r in mc.items()}
     plot_trajectories(out / "fig9_trajectories.png", paths,
@@ -178,9 +213,11 @@ def _main(args) -> dict:
         "env": probe.config,
         "thresholds": probe.thresholds.tolist(),
         "gamma": probe.gamma,
-        "monte_carlo": {**{n: _stats(r) for n, r in mc.items()}, "initial policy": _stats(mc_initial)},
+        "monte_carlo": {n: _stats(r) for n, r in mc.items()},
+        "online_upper_bound": _online(search, mc.get(ONLINE)),
         "feasible": {n: bool(r["constraint_mean"][0] <= alpha) for n, r in mc.items()},
-        "samples_used": {"Off-Pol-CCE": cce["samples_used"], "CAC": cac["samples_used"]},
+        "samples_used": {"Off-Pol-CCE": cce["samples_used"], "CAC": cac["samples_used"],
+                         **({ONLINE: search["env_steps"]} if ONLINE in mc else {})},
         "iterations": {"Off-Pol-CCE": cce["iterations"], "CAC": cac["iterations"]},
         "final_estimates": {"Off-Pol-CCE": _last(cce["history"]), "CAC": _last(cac["history"])},
         "training_seconds": {"Off-Pol-CCE": cce["wall_seconds"], "CAC": cac["wall_seconds"]},
@@ -191,6 +228,18 @@ def _main(args) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     report(summary, out)
     return summary
+
+
+def _online(search: dict | None, mc: dict | None) -> dict | None:
+    """What the online gain search reached (not offline: it drove the env with every candidate)."""
+    if search is None:
+        return None
+    return {"method": "search over the controller's gains (k_y, k_psi, k_r) with the env as the oracle: "
+                      "online, not offline", "grid": [list(g) for g in DEFAULT_GAIN_GRID],
+            "candidates": int(search["value"].shape[0]), "env_steps": search["env_steps"],
+            "best_gains": search["best_gains"],
+            "value_mean": None if mc is None else float(mc["value_mean"]),
+            "constraint_mean": None if mc is None else mc["constraint_mean"].tolist()}
 
 
 def _se(t: torch.Tensor) -> torch.Tensor:
@@ -212,7 +261,9 @@ def report(summary: dict, out: Path) -> None:
     for name, s in summary["monte_carlo"].items():
         used = summary["samples_used"].get(name)
         tail = f", {used} samples" if used is not None else ""
-        print(f"  {name:14s} V = {s['value_mean']:8.4f} +- {s['value_se']:.4f}   "
+        if name == ONLINE:
+            tail = f", online: {used} env steps, gains {summary['online_upper_bound']['best_gains']}"
+        print(f"  {name:21s} V = {s['value_mean']:8.4f} +- {s['value_se']:.4f}   "
               f"G = {s['constraint_mean'][0]:.4f} +- {s['constraint_se'][0]:.4f}{tail}")
     print(f"  wall time {summary['wall_seconds']:.1f} s "
           f"({', '.join(f'{k} {v:.1f} s' for k, v in summary['stage_seconds'].items())}); outputs in {out}")

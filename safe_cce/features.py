@@ -22,6 +22,7 @@ __all__ = [
     "ChebyshevFeatures",
     "PolynomialFeatures",
     "RadialBasisFeatures",
+    "SelectedFeatures",
     "state_action_features",
     "bounds_from_spec",
 ]
@@ -248,3 +249,27 @@ def state_action_features(state_features: torch.Tensor, num_actions: int) -> tor
     """
     eye = torch.eye(num_actions, dtype=state_features.dtype, device=state_features.device)
     return (eye.unsqueeze(-1) * state_features.unsqueeze(-2).unsqueeze(-2)).flatten(-2)
+
+
+class SelectedFeatures(StateFeatures):
+    """A feature map applied to some coordinates of the observation: ``phi(s) = base(s[dims])``.
+
+    Args:
+        base: a feature map over ``len(dims)`` coordinates.
+        dims: the observation coordinates it reads.
+
+    Examples:
+        >>> f = SelectedFeatures(ChebyshevFeatures(2, low=[-1.0], high=[1.0]), dims=[1])
+        >>> f(torch.tensor([[5.0, 0.5]]))
+        tensor([[ 1.0000,  0.5000, -0.5000]])
+    """
+
+    def __init__(self, base: StateFeatures, dims: Sequence[int], **keys) -> None:
+        super().__init__(**keys)
+        self.base = base
+        self.register_buffer("dims", torch.as_tensor(list(dims), dtype=torch.long))
+        self.dim = base.dim
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.base.features(obs.index_select(-1, self.dims.to(obs.device)))
+

@@ -19,8 +19,12 @@ def plot_curves(
     *,
     xlabel: str = "CE iteration",
     title: str | None = None,
+    styles: Mapping[str, Mapping] | None = None,
+    legend: str = "inside",
 ) -> Path:
     """One row of panels, each with named curves and optional horizontal reference lines.
+
+    Shaded bands are drawn under every line, so a curve inside another's band stays visible.
 
     Args:
         path: PNG file to write.
@@ -29,11 +33,18 @@ def plot_curves(
             ``"hlines"`` (name -> y) and ``"x"`` (shared x values).
         xlabel: x-axis label.
         title: figure title.
+        styles: optional name -> matplotlib line keywords (``color``, ``linestyle``, ...) of a curve.
+        legend: ``"inside"`` (a legend in each panel, default) or ``"below"`` (one legend under
+            the panels, so that it covers no curve or reference line).
 
     Returns:
         the written path.
     """
+    if legend not in ("inside", "below"):
+        raise ValueError(f"legend must be 'inside' or 'below', got {legend!r}.")
+    styles = styles or {}
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
+    handles: dict = {}
     for ax, panel in zip(axes[0], panels):
         for name, ys in panel["curves"].items():
             band = None
@@ -41,19 +52,27 @@ def plot_curves(
                 ys, band = ys
             ys = np.asarray(ys, dtype=float)
             x = np.asarray(panel.get("x", np.arange(len(ys))), dtype=float)
-            (line,) = ax.plot(x, ys, label=name)
+            (line,) = ax.plot(x, ys, label=name, zorder=3, **styles.get(name, {}))
+            handles.setdefault(name, line)
             if band is not None:
                 band = np.asarray(band, dtype=float)
-                ax.fill_between(x, ys - band, ys + band, color=line.get_color(), alpha=0.2)
+                ax.fill_between(x, ys - band, ys + band, color=line.get_color(), alpha=0.15, linewidth=0, zorder=1)
         for i, (name, y) in enumerate(panel.get("hlines", {}).items()):
-            ax.axhline(y, linestyle="--", color=f"C{(i + 5) % 10}", label=name)
+            handles.setdefault(name, ax.axhline(y, linestyle="--", color=f"C{(i + 5) % 10}", label=name, zorder=2))
         ax.set_xlabel(xlabel)
         ax.set_ylabel(panel["ylabel"])
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if legend == "inside":
+            ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    if legend == "below":
+        fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(4, len(handles)), fontsize=8,
+                   frameon=False)
+        rows = -(-len(handles) // min(4, len(handles)))
+        fig.tight_layout(rect=(0, 0.06 * rows + 0.02, 1, 1))
+    else:
+        fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)
     plt.close(fig)

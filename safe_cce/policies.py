@@ -9,6 +9,7 @@ member out as an ordinary TorchRL ``ProbabilisticActor`` that drives ``env.rollo
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import torch
 from tensordict import TensorDict
@@ -18,7 +19,7 @@ from torchrl.modules import ProbabilisticActor
 
 from safe_cce.features import OneHotFeatures, StateFeatures
 
-__all__ = ["PolicyPopulation", "SoftmaxPopulation", "NeuralPopulation"]
+__all__ = ["PolicyPopulation", "SoftmaxPopulation", "NeuralPopulation", "FactorizedPolicyNet"]
 
 
 class PolicyPopulation(nn.Module):
@@ -243,3 +244,46 @@ class NeuralPopulation(PolicyPopulation):
                 return net(x)
 
         return torch.vmap(call, (0, None))(params, inputs) / self.temperature
+
+
+class FactorizedPolicyNet(nn.Module):
+    """Logits over a speed x steering grid from a one-hidden-layer tanh MLP.
+
+    ``h = tanh(W_1 x + b_1)`` on the inputs ``x = obs[..., dims]``; the head gives ``Ns`` speed
+    and ``Nd`` steering logits and the joint logit of action ``i * Nd + j`` is
+    ``speed_i + steer_j`` (``factorized=True``), or the head gives all ``Ns * Nd`` logits directly
+    (``factorized=False``).
+
+    Args:
+        num_speeds, num_steers: grid sizes.
+        dims: observation coordinates read (after the population's scaling).
+        hidden: hidden units.
+        factorized: product head (default) or a plain joint head.
+
+    Examples:
+        >>> net = FactorizedPolicyNet(2, 3, dims=[0, 1])
+        >>> logits = net(torch.zeros(4, 2))
+        >>> logits.shape, bool(torch.allclose(logits.reshape(4, 2, 3).softmax(-1).sum(-1), torch.ones(4, 2)))
+        (torch.Size([4, 6]), True)
+    """
+
+    def __init__(self, num_speeds: int, num_steers: int, *, dims: Sequence[int], hidden: int = 8,
+                 factorized: bool = True) -> None:
+        super().__init__()
+        if hidden < 1:
+            raise ValueError(f"hidden must be >= 1, got {hidden}.")
+        self.num_speeds, self.num_steers, self.factorized = int(num_speeds), int(num_steers), bool(factorized)
+        # a plain list, not a buffer: NeuralPopulation flattens every parameter *and buffer*
+        self.dims = [int(d) for d in dims]
+        self.hidden = nn.Linear(len(dims), hidden)
+        out = num_speeds + num_steers if factorized else num_speeds * num_steers
+        self.head = nn.Linear(hidden, out)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        h = torch.tanh(self.hidden(obs[..., self.dims]))
+        z = self.head(h)
+        if not self.factorized:
+            return z
+        speed, steer = z[..., : self.num_speeds], z[..., self.num_speeds :]
+        return (speed.unsqueeze(-1) + steer.unsqueeze(-2)).flatten(-2)
+

@@ -9,13 +9,18 @@ import pytest
 import torch
 
 from safe_cce.checkpoint import load_checkpoint
+from safe_cce.steering_behaviour import noiseless
+from safe_cce.vehicle_headroom import controller_gain_search
+from safe_cce.vehicle_representations import SteeringControllerPopulation
 from safe_cce.vehicle_experiment import (
     VEHICLE_START,
     FactorizedPolicyNet,
     ReliableEvaluator,
     SteeringControllerBehaviour,
     VehicleConfig,
+    initial_theta,
     make_behaviour,
+    make_policy,
     make_vehicle_env,
     monte_carlo,
     run_vehicle_cac,
@@ -70,7 +75,7 @@ def test_features_and_policy_shapes():
     # factorized head: pi(speed, steer) is a product of its marginals
     p = lp[0, 0].exp().reshape(10, 13)
     assert torch.allclose(p, p.sum(1, keepdim=True) * p.sum(0, keepdim=True), atol=1e-6)
-    joint = FactorizedPolicyNet(10, 13, factorized=False)
+    joint = FactorizedPolicyNet(10, 13, dims=[1, 2, 3, 4, 5], factorized=False)
     assert joint(torch.zeros(3, 6)).shape == (3, 130)
 
 
@@ -93,6 +98,61 @@ def test_reliable_evaluator_rejects_out_of_range_and_low_ess():
     assert out["value"][0] == -1.0 and (out["value"][1:] <= -100).all()
     assert out["value"][4] > out["value"][3]  # nearer the trust region ranks first
     assert (out["constraint"][1:] == 8.0).all() and out["raw_value"][1] == 0.5
+
+
+def test_controller_population_is_the_behaviour_without_its_mixing():
+    env = make_vehicle_env(VehicleConfig(), 1)
+    pop = SteeringControllerPopulation.from_env(env)
+    obs = torch.tensor([VEHICLE_START, [0.0, -0.1, 0.05, 0.9, 0.1, 0.3], [0.0, 0.0, 0.0, 1.0, 0.0, 0.0]])
+    for gains, sw, vw in (((2.0, 1.0, 0.0), 0.4 / 6, 0.5), ((5.0, 0.5, 0.3), 0.03, 0.2)):
+        # the behaviour's mixture (1 - eps) p_v p_d + eps / A with eps -> 0 is the population's softmax
+        mu = SteeringControllerBehaviour.from_env(env, gains=gains, steer_width=sw, speed_width=vw, epsilon=1e-9)
+        theta = pop.behaviour_theta(gains=gains, steer_width=sw, speed_width=vw)
+        assert torch.allclose(pop.log_probs(theta, obs)[0].exp(), mu(obs), atol=1e-6)
+    # the config's clone of the behaviour (policy "controller") is exactly those parameters
+    cfg = VehicleConfig()
+    theta0 = initial_theta(cfg, make_policy(cfg, env), None)
+    assert torch.allclose(theta0, pop.behaviour_theta(gains=cfg.gains, steer_width=cfg.steer_width,
+                                                       speed_width=cfg.speed_width))
+    assert make_policy(VehicleConfig(policy="network"), env).param_dim == 255
+    with pytest.raises(ValueError, match="policy must be"):
+        make_policy(VehicleConfig(policy="mlp"), env)
+    with pytest.raises(ValueError, match="log space"):
+        pop.behaviour_theta(gains=(0.0, 1.0, 0.0), steer_width=0.1, speed_width=0.1)
+
+
+def test_noiseless_controller_plays_the_nearest_grid_action():
+    env = make_vehicle_env(VehicleConfig(), 1)
+    mu = SteeringControllerBehaviour.from_env(env)
+    quiet = noiseless(mu)
+    obs = torch.tensor([VEHICLE_START, [0.0, 0.05, -0.02, 1.0, 0.0, 0.0]])
+    p = quiet(obs)
+    # -2 y - psi: -0.7 (clamped to -0.4, grid index 0) and -0.08 (nearest grid value -0.0667, index 5);
+    # speed 1 is speed index 0, so the actions are 0 and 5
+    assert p.argmax(-1).tolist() == [0, 5] and (p.max(-1).values > 0.999).all()
+    assert quiet.gains == mu.gains and quiet.target_speed == mu.target_speed
+
+
+def test_gain_search_first_step_by_hand_and_paths_match_monte_carlo():
+    cfg = VehicleConfig()
+    # one step from the start (y 0.2, psi 0.3, v_x 0.5): reward -|y| - 0.25 (v - 1)^2 = -0.2625 whatever
+    # the steering; cost max(0, d (sgn y + sgn psi)) = 2 d: 0 for (2, 1, 0) (it steers -0.4, toward the
+    # line) and 0.4 for (-1, 0, 0) (it steers +0.2, the grid value 0.4 * 3 / 6, away from it)
+    one = controller_gain_search(cfg, torch.tensor([[2.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), steps=1)
+    assert torch.allclose(one["value"], torch.full((2,), -0.2625, dtype=torch.float64), atol=1e-6)
+    assert torch.allclose(one["constraint"][:, 0], torch.tensor([0.0, 0.4], dtype=torch.float64), atol=1e-6)
+    assert one["env_steps"] == 2 and one["best"] == 0
+    # over 60 steps the search's sums equal the recipe's Monte Carlo of the same noiseless controllers
+    gains = torch.tensor([[2.0, 1.0, 0.0], [6.0, 1.5, 0.2]])
+    search = controller_gain_search(cfg, gains, steps=60)
+    env = make_vehicle_env(cfg, 1)
+    for i, g in enumerate(gains.tolist()):
+        mc = monte_carlo(cfg, noiseless(SteeringControllerBehaviour.from_env(env, gains=g)).actor(), runs=2, steps=60)
+        assert float(mc["value_mean"]) == pytest.approx(float(search["value"][i]), abs=1e-5)
+        assert float(mc["constraint_mean"][0]) == pytest.approx(float(search["constraint"][i, 0]), abs=1e-5)
+    assert search["best"] == int(search["value"].argmax())
+    with pytest.raises(ValueError, match="gains must be"):
+        controller_gain_search(cfg, torch.zeros(3))
 
 
 # ----------------------------------------------------------------------------- CCE vs behaviour
@@ -157,19 +217,24 @@ def test_recipe_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["--out", str(out), "--data-envs", "8", "--data-steps", "40", "--iterations", "2", "--samples", "12",
             "--cac-steps", "64", "--cac-steps-per-iteration", "32", "--mc-runs", "3", "--eval-steps", "30",
-            "--plot-steps", "20", "--no-progress"]
+            "--plot-steps", "20", "--search-steps", "20", "--no-progress"]
     summary = main(args)
     for name in ("metrics.csv", "curves.csv", "summary.json", "fig9_value_constraint.png", "fig9_trajectories.png",
                  "cce/final_policy.pt", "cac/final_policy.pt", "dataset/safe_cce_dataset.json"):
         assert (out / name).is_file(), name
     saved = json.loads((out / "summary.json").read_text())
-    assert saved["samples_used"] == {"Off-Pol-CCE": 320, "CAC": 128}
+    assert saved["samples_used"] == {"Off-Pol-CCE": 320, "CAC": 128, "gain search (online)": 128 * 20}
     assert saved["thresholds"] == [1.0] and saved["gamma"] == 0.9
-    for name in ("Off-Pol-CCE", "CAC", "behaviour", "initial policy"):
+    baselines = ("behaviour cloning", "behaviour", "noiseless controller", "gain search (online)")
+    assert set(saved["monte_carlo"]) == {"Off-Pol-CCE", "CAC", *baselines}
+    for name in saved["monte_carlo"]:
         s = saved["monte_carlo"][name]
         assert s["runs"] == 3 and s["steps"] == 30
         assert s["value_mean"] <= 0 and s["constraint_mean"][0] >= 0  # rewards <= 0, costs >= 0
-    assert set(saved["feasible"]) == {"Off-Pol-CCE", "CAC", "behaviour"}
+    assert set(saved["feasible"]) == set(saved["monte_carlo"])
+    online = saved["online_upper_bound"]
+    assert online["env_steps"] == online["candidates"] * 20 and "online, not offline" in online["method"]
+    assert saved["samples_used"]["gain search (online)"] == online["env_steps"]
     assert saved["wall_seconds"] > 0 and saved["iterations"] == {"Off-Pol-CCE": 2, "CAC": 2}
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert [r["method"] for r in rows] == ["Off-Pol-CCE"] * 2 + ["CAC"] * 2

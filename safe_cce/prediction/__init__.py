@@ -12,6 +12,8 @@ policies and signals at once.
   value features that runs one of them for a whole population (``theta [N, d]``).
 * :class:`ExactEvaluator`: the same contract, evaluated exactly on a known finite CMDP (an
   oracle for ablations: it separates CEM's search error from the estimation error).
+* :class:`ReliableEvaluator`: a trust region around the behaviour for any of them (estimates
+  with a low importance-weight ESS or outside the attainable range are replaced by bounds).
 """
 from __future__ import annotations
 
@@ -27,10 +29,12 @@ from safe_cce.prediction.emphatic import (
 from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_statistics, perturbed_td
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator  # noqa: E402  (uses the core above)
 from safe_cce.prediction.oracle import ExactEvaluator  # noqa: E402
+from safe_cce.prediction.reliable import ReliableEvaluator  # noqa: E402
 
 __all__ = [
     "OffPolicyEvaluator",
     "ExactEvaluator",
+    "ReliableEvaluator",
     "METHODS",
     "emphatic_td",
     "emphatic_lstd",
