@@ -187,8 +187,13 @@ def _main(args) -> dict:
     value_curves = {n: (r["value_curve"][:, :h].mean(0).numpy(), _se(r["value_curve"][:, :h]).numpy()) for n, r in mc.items()}
     cost_curves = {n: (r["constraint_curve"][:, :h, 0].mean(0).numpy(), _se(r["constraint_curve"][:, :h, 0]).numpy())
                    for n, r in mc.items()}
+    # the learned policies, the noiseless controller and the online reference end within ~0.1 of
+    # each other: a zoomed copy of the V panel makes their order readable
+    near = [float(r["value_mean"]) for n, r in mc.items() if n in ("Off-Pol-CCE", "CAC", "noiseless controller", ONLINE)]
+    zoom = (min(near) - 0.05, max(near) + 0.03)
     plot_curves(out / "fig9_value_constraint.png", [
         {"ylabel": "V^beta (discounted reward so far)", "curves": value_curves, "x": steps},
+        {"ylabel": "V^beta, zoomed on the best policies", "curves": value_curves, "x": steps, "ylim": zoom},
         {"ylabel": "G^beta (discounted cost so far)", "curves": cost_curves, "hlines": {"alpha_1": alpha}, "x": steps},
     ], xlabel="decision step", title=f"Straight-path vehicle: {config.mc_runs} Monte Carlo runs, gamma {probe.gamma}",
         styles=STYLES, legend="below")

@@ -31,7 +31,7 @@ def plot_curves(
         panels: each a mapping with ``"ylabel"``, ``"curves"`` (name -> y values, or
             name -> (y, band) with band the half-width of a shaded region) and optionally
             ``"hlines"`` (name -> y), ``"x"`` (shared x values), ``"xs"`` (name -> x values
-            of that curve) and ``"logx"`` (a log-scaled x axis).
+            of that curve), ``"logx"`` (a log-scaled x axis) and ``"ylim"`` (``(low, high)``).
         xlabel: x-axis label.
         title: figure title.
         styles: optional name -> matplotlib line keywords (``color``, ``linestyle``, ...) of a curve.
@@ -63,6 +63,8 @@ def plot_curves(
             handles.setdefault(name, ax.axhline(y, linestyle="--", color=f"C{(i + 5) % 10}", label=name, zorder=2))
         if panel.get("logx"):
             ax.set_xscale("log")
+        if panel.get("ylim") is not None:
+            ax.set_ylim(*panel["ylim"])
         ax.set_xlabel(xlabel)
         ax.set_ylabel(panel["ylabel"])
         ax.grid(alpha=0.3)

@@ -247,3 +247,22 @@ def test_recipe_end_to_end(tmp_path, capsys):
         main(args)
     again = main(args[:7] + ["3"] + args[8:] + ["--resume"])
     assert again["iterations"]["Off-Pol-CCE"] == 3
+
+
+@pytest.mark.slow
+def test_cce_beats_the_noiseless_controller_at_the_defaults(tmp_path):
+    """Issue 16's claim at the recipe defaults, seed 0 (about 4 min on 2 cores).
+
+    Off-Pol-CCE learns only from the behaviour data; the controller that generated them,
+    without its noise, has V = -1.113 and G = 0 from the start state. Measured: CCE
+    V = -1.095 +- 0.004, G = 0.001 (10 runs x 400 steps); a one-sided 3-sigma margin is
+    required, and G with 3 SE must stay under alpha = 1.
+    """
+    cfg = VehicleConfig(seed=0)
+    result = run_vehicle_cce(cfg, tmp_path / "cce")
+    env = make_vehicle_env(cfg, 1)
+    cce = monte_carlo(cfg, result["population"].actor(result["theta"]))
+    quiet = monte_carlo(cfg, noiseless(make_behaviour(cfg, env)).actor())
+    assert float(quiet["value_mean"]) == pytest.approx(-1.1132, abs=1e-3) and float(quiet["value_se"]) < 1e-6
+    assert float(cce["value_mean"] - quiet["value_mean"]) > 3 * float(cce["value_se"])
+    assert float(cce["constraint_mean"][0] + 3 * cce["constraint_se"][0]) <= float(env.thresholds[0])
