@@ -26,6 +26,8 @@ from tqdm.auto import tqdm
 
 from safe_cce.experiment import FiniteCCEConfig, run_empirical_lp, run_finite_cce
 from safe_cce.plotting import plot_curves
+from safe_cce.settings import CheckedArgumentParser
+from safe_cce.threads import add_threads_argument, limited_threads
 
 BENCHMARKS = {
     "chain_walk": dict(env_kwargs={"alpha": [8.0]}, data_steps=10, infeasible_rank="violation"),
@@ -35,7 +37,7 @@ METHODS = ("cce-tabular", "cce-etd-lstd", "empirical-lp")
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CheckedArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/data_efficiency"), help="output folder (default: %(default)s)")
     p.add_argument("--benchmarks", nargs="+", choices=sorted(BENCHMARKS), default=sorted(BENCHMARKS),
                    help="benchmarks (default: %(default)s)")
@@ -50,6 +52,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--etd-max-transitions", type=int, default=10_000,
                    help="largest dataset ETD runs on (default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_threads_argument(p)
     return p
 
 
@@ -90,10 +93,13 @@ def aggregate(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parser().parse_args(argv)
-    if not 0.5 <= args.confidence < 1:
-        raise SystemExit(f"--confidence must lie in [0.5, 1), got {args.confidence}")
-    if min(args.sizes) < 20 or args.iterations < 1 or args.samples <= 10:
-        raise SystemExit("--sizes must be >= 20 transitions, --iterations >= 1 and --samples > 10")
+    if min(args.sizes) < 20 or args.samples <= 10 or min(args.seeds) < 0:
+        parser().error("--sizes must be >= 20 transitions, --samples > 10 and --seeds >= 0")
+    with limited_threads(args.threads):
+        return _run(args)
+
+
+def _run(args) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     trials = [(b, n, s, m) for b in args.benchmarks for n in args.sizes for s in args.seeds for m in args.methods
               if not (m == "cce-etd-lstd" and n > args.etd_max_transitions)]
