@@ -74,11 +74,12 @@ def mean_and_standard_error(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
 
 def _vehicle_recipe_monte_carlo(policy: dict, kwargs: dict, episodes: int, steps: int | None, seed: int | None) -> dict:
     try:
-        from safe_cce.vehicle_experiment import VehicleConfig, make_vehicle_env, monte_carlo, vehicle_policy
+        from safe_cce.vehicle_experiment import VehicleConfig, make_policy, make_vehicle_env, monte_carlo
 
-        vc = VehicleConfig(**{**policy["config"], "env_kwargs": {**policy["config"].get("env_kwargs", {}), **kwargs}})
-        population = vehicle_policy(make_vehicle_env(vc, 1), hidden=vc.hidden, factorized=vc.factorized,
-                                    temperature=vc.temperature, seed=vc.seed)
+        # files written before the controller-family default have no "policy": they hold the network
+        config = {"policy": "network", **policy["config"]}
+        vc = VehicleConfig(**{**config, "env_kwargs": {**config.get("env_kwargs", {}), **kwargs}})
+        population = make_policy(vc, make_vehicle_env(vc, 1))
     except (ImportError, TypeError) as err:
         raise ValueError(f"cannot rebuild the vehicle recipe's policy ({err}); this safe_cce does not match the "
                          "recipe that wrote the file.") from None

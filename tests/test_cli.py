@@ -229,14 +229,17 @@ def test_fig8_report_row_is_readable():
 
 def test_evaluate_a_vehicle_recipe_policy(tmp_path):
     ve = pytest.importorskip("safe_cce.vehicle_experiment")
-    config = ve.VehicleConfig(mc_runs=2, eval_steps=5)
-    population = ve.vehicle_policy(ve.make_vehicle_env(config, 1), hidden=config.hidden, factorized=config.factorized,
-                                   temperature=config.temperature, seed=config.seed)
-    theta = population.initial_theta()
-    path = tmp_path / "final_policy.pt"
-    torch.save({"theta": theta, "config": config.to_dict()}, path)  # what recipes.vehicle writes
-    res = run(["evaluate", str(path), "--episodes", "2", "--steps", "5"])
-    direct = ve.monte_carlo(config, population.actor(theta), runs=2, steps=5)
-    assert res["benchmark"] == "vehicle"
-    assert res["monte_carlo"]["value"] == pytest.approx(float(direct["value_mean"]))
-    assert res["monte_carlo"]["constraint"] == pytest.approx(direct["constraint_mean"].tolist())
+    for policy in ("controller", "network", None):  # None: a file from before the "policy" setting (the network)
+        config = ve.VehicleConfig(mc_runs=2, eval_steps=5, policy=policy or "network")
+        population = ve.make_policy(config, ve.make_vehicle_env(config, 1))
+        theta = ve.initial_theta(config, population, None) if policy == "controller" else population.initial_theta()
+        saved = config.to_dict()
+        if policy is None:
+            del saved["policy"]
+        path = tmp_path / f"final_policy_{policy}.pt"
+        torch.save({"theta": theta, "config": saved}, path)  # what recipes.vehicle writes
+        res = run(["evaluate", str(path), "--episodes", "2", "--steps", "5"])
+        direct = ve.monte_carlo(config, population.actor(theta), runs=2, steps=5)
+        assert res["benchmark"] == "vehicle"
+        assert res["monte_carlo"]["value"] == pytest.approx(float(direct["value_mean"]))
+        assert res["monte_carlo"]["constraint"] == pytest.approx(direct["constraint_mean"].tolist())

@@ -15,6 +15,8 @@ policies and signals at once.
   importance-weighted TD(0); its cost does not grow with the number of transitions.
 * :class:`ExactEvaluator`: the same contract, evaluated exactly on a known finite CMDP (an
   oracle for ablations: it separates CEM's search error from the estimation error).
+* :class:`ReliableEvaluator`: a trust region around the behaviour for any of them (estimates
+  with a low importance-weight ESS or outside the attainable range are replaced by bounds).
 """
 from __future__ import annotations
 
@@ -30,12 +32,14 @@ from safe_cce.prediction.emphatic import (
 from safe_cce.prediction.perturbed import perturbed_lstd, perturbed_statistics, perturbed_td
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator  # noqa: E402  (uses the core above)
 from safe_cce.prediction.oracle import ExactEvaluator  # noqa: E402
+from safe_cce.prediction.reliable import ReliableEvaluator  # noqa: E402
 from safe_cce.prediction.counts import TabularStatistics  # noqa: E402
 from safe_cce.prediction.tabular import TabularEvaluator  # noqa: E402
 
 __all__ = [
     "OffPolicyEvaluator",
     "ExactEvaluator",
+    "ReliableEvaluator",
     "TabularEvaluator",
     "TabularStatistics",
     "METHODS",
