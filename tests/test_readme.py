@@ -28,7 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def test_the_readme_has_the_blocks_these_tests_run():
-    assert len(PYTHON) == 2 and len(BASH) == 2 and len(BLOCKS) == 4, [lang for lang, _ in BLOCKS]
+    assert len(PYTHON) == 3 and len(BASH) == 2 and len(BLOCKS) == 5, [lang for lang, _ in BLOCKS]
 
 
 def _exec(code: str, tmp_path, monkeypatch, capsys) -> str:
@@ -64,6 +64,15 @@ def test_torchrl_block(tmp_path, monkeypatch, capsys):
     out = _exec(block, tmp_path, monkeypatch, capsys)
     assert "a minibatch of costs: torch.Size([256, 1])" in out
     assert "collected transitions in the dataset layout: torch.Size([200])" in out
+
+
+def test_own_cmdp_block(tmp_path, monkeypatch, capsys):
+    block = next(c for c in PYTHON if "run_finite_cce" in c)
+    out = _exec(block, tmp_path, monkeypatch, capsys)
+    # hand-computed LP optimum: two moves right (cost 1 + 0.9 = 1.9 <= 2), then stay: V = 0.81 / 0.1
+    m = re.search(r"exact V = ([\d.]+) \(LP 8.100\), G = \[([\d.]+)\]", out)
+    assert m and float(m.group(1)) > 0.95 * 8.1 and float(m.group(2)) <= 2.0, out
+    assert (tmp_path / "runs" / "my_cmdp" / "summary.json").is_file()
 
 
 def _commands(block: str) -> list[list[str]]:
