@@ -7,7 +7,8 @@ evaluated from state 0, as in the paper. The main run uses the tabular evaluator
 equivalence on 100,000 uniform transitions, feasibility on its 95% upper confidence bound) at the
 env's binding threshold alpha = -0.5 (the paper's alpha = 0 does not bind on our draw); then CCE
 runs with the paper's closed-form ETD and PTD at the paper's settings (100 samples x 100
-iterations, 20,000 transitions of their own). fig6_etd_vs_ptd.png shows the exact V and G of each
+iterations, 20,000 transitions of their own; fewer when --iterations, --samples or --data-envs
+ask for fewer). fig6_etd_vs_ptd.png shows the exact V and G of each
 mean policy over CE iterations beside the LP optimum and the threshold.
 """
 from __future__ import annotations
@@ -42,8 +43,10 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.no_compare:
         for i, method in enumerate(m for m in ("etd-lstd", "ptd-lstd") if m != first.evaluator):
             shared = {} if i == 0 else {"dataset": str(args.out / "etd-lstd" / "dataset")}
+            # the paper's budget, or less when the flags ask for less (e.g. reproduce --quick)
+            budget = {k: min(TD_SETTINGS[k], getattr(args, k)) for k in ("iterations", "samples", "data_envs")}
             cfg = config_from_args(args, "random_mdp", env_kwargs, evaluator=method, margin=args.td_margin,
-                                   **{**TD_SETTINGS, **shared})
+                                   **{**TD_SETTINGS, **budget, **shared})
             summaries[method] = run(cfg, args.out / method, args)
             report(method, summaries[method], args.out / method)
     runs = {f"{m.upper()}-OffPol-CCE": read_rows(args.out / m) for m in summaries}
