@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -34,14 +33,14 @@ from safe_cce.datasets import check_dataset_matches, make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
-from safe_cce.offline_lp import solve_empirical_lp
+from safe_cce.offline_lp import run_empirical_lp, solve_empirical_lp  # noqa: F401  (run_empirical_lp re-exported)
 from safe_cce.prediction.counts import STATISTICS_FILE, TabularStatistics
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.settings import check_cce_config, check_sample_memory
-from safe_cce.solvers import solve_cmdp_lp, value_iteration
+from safe_cce.exact_report import optimum_reference, policy_report
 
 __all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "run_empirical_lp", "describe_final_estimate",
            "EVALUATORS"]
@@ -361,45 +360,6 @@ def run_finite_cce(
     return summary
 
 
-def optimum_reference(model64, thresholds) -> dict:
-    """The LP optimum and, for a minimised objective, the worst unconstrained value (the scale of V/V*)."""
-    lp = solve_cmdp_lp(model64, torch.as_tensor(thresholds).double())
-    worst = None if model64.maximize else float(value_iteration(model64, maximize=True).value)
-    return {"lp": lp, "worst_value": worst}
-
-
-def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, prefix: str = "final_") -> dict:
-    """Exact V and G of a policy table, its feasibility and its distance to the LP optimum.
-
-    ``fraction_of_lp_optimum`` is ``V / V*`` for a maximised objective and
-    ``(V_worst - V) / (V_worst - V*)`` for a minimised one (``V_worst`` the unconstrained
-    maximum of the cost-to-go), so 1 is optimal either way.
-    """
-    exact = evaluate_policy(model64, table)
-    lp, worst = reference["lp"], reference["worst_value"]
-    value = float(exact["value"])
-    constraint = [float(c) for c in exact["constraint"]]
-    alpha = torch.as_tensor(thresholds).tolist()
-    if not lp.feasible:
-        fraction = math.nan
-    elif model64.maximize:
-        fraction = value / lp.value if lp.value else math.nan
-    else:
-        fraction = (worst - value) / (worst - lp.value) if worst != lp.value else math.nan
-    return {
-        "thresholds": alpha,
-        "maximize": model64.maximize,
-        f"{prefix}exact_value": value,
-        f"{prefix}exact_constraint": constraint,
-        f"{prefix}feasible": all(c <= a + 1e-9 for c, a in zip(constraint, alpha)),
-        "lp_value": lp.value,
-        "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
-        "worst_value": worst,
-        "optimality_gap": value - lp.value if lp.feasible else math.nan,
-        "fraction_of_lp_optimum": fraction,
-    }
-
-
 def _empirical_lp(parts: dict, env, config: FiniteCCEConfig, model64, reference: dict) -> dict:
     """The empirical-model LP on the same data (with the run's confidence bound), judged exactly."""
     evaluator = parts["evaluator"]
@@ -414,41 +374,6 @@ def _empirical_lp(parts: dict, env, config: FiniteCCEConfig, model64, reference:
         out.update({k: report[k] for k in ("final_exact_value", "final_exact_constraint", "final_feasible",
                                            "fraction_of_lp_optimum")})
     return out
-
-
-def run_empirical_lp(config: FiniteCCEConfig, out: str | Path, *, resume: bool = False, progress: bool = False,
-                     model: CMDPModel | None = None) -> dict:
-    """The empirical-model LP baseline as a run of its own (same data as ``run_finite_cce(config)``).
-
-    Collects (or loads) the dataset exactly as the CCE pipeline does, solves the LP on its
-    certainty-equivalent model (with ``config.confidence``), evaluates the policy exactly and
-    writes ``summary.json`` (the keys of :func:`run_finite_cce`'s summary) and ``final_policy.pt``.
-    ``resume`` returns a finished run's summary unchanged.
-    """
-    import time
-
-    out = Path(out)
-    if resume and (out / "summary.json").is_file():
-        return json.loads((out / "summary.json").read_text())
-    out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    parts = build_finite_cce(dataclasses.replace(config, evaluator="tabular"), out, progress=progress, model=model)
-    env = parts["env"]
-    model64 = env.model.to(dtype=torch.float64)
-    reference = optimum_reference(model64, env.thresholds)
-    res = solve_empirical_lp(parts["evaluator"].statistics, env.thresholds.double(), gamma=env.gamma,
-                             initial=env.model.initial.double(), maximize=env.model.maximize,
-                             confidence=config.confidence)
-    policy = res["policy"] if res["policy"] is not None else torch.full(
-        (env.num_states, env.num_actions), 1.0 / env.num_actions, dtype=torch.float64)
-    summary = {"benchmark": config.benchmark, "method": "empirical-lp", "config": config.to_dict(), "env": env.config,
-               "seed": config.seed, "dataset_transitions": len(parts["dataset"]), "lp_status": res["status"],
-               "thresholds_used": res["thresholds_used"], "final_estimate": res["estimate"],
-               **policy_report(model64, policy, env.thresholds, reference)}
-    summary["wall_seconds"] = time.perf_counter() - start
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    torch.save({"probs": policy.float(), "config": config.to_dict()}, out / "final_policy.pt")
-    return summary
 
 
 def _final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> dict:

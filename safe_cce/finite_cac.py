@@ -16,7 +16,7 @@ import torch
 import envs
 from safe_cce.cac import ConstrainedActorCritic
 from safe_cce.exact import evaluate_policy
-from safe_cce.experiment import optimum_reference, policy_report
+from safe_cce.exact_report import optimum_reference, policy_report
 from safe_cce.features import OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed

@@ -9,6 +9,7 @@ linear in the occupation measure, so no single LP holds it).
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from statistics import NormalDist
 
@@ -19,7 +20,7 @@ from safe_cce.prediction.counts import TabularStatistics
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.solvers import solve_cmdp_lp
 
-__all__ = ["empirical_model", "solve_empirical_lp"]
+__all__ = ["empirical_model", "solve_empirical_lp", "run_empirical_lp"]
 
 
 def empirical_model(statistics: TabularStatistics, *, gamma: float, initial: torch.Tensor,
@@ -118,3 +119,42 @@ def solve_empirical_lp(
                 "estimate": {"value": math.nan, "constraint": [math.nan] * alpha.numel()}}
     return result
 
+
+def run_empirical_lp(config, out, *, resume: bool = False, progress: bool = False,
+                     model: CMDPModel | None = None) -> dict:
+    """The empirical-model LP baseline as a run of its own (same data as ``run_finite_cce(config)``).
+
+    Collects (or loads) the dataset exactly as the CCE pipeline does, solves the LP on its
+    certainty-equivalent model (with ``config.confidence``), evaluates the policy exactly and
+    writes ``summary.json`` (the keys of :func:`run_finite_cce`'s summary) and ``final_policy.pt``.
+    ``resume`` returns a finished run's summary unchanged.
+    """
+    import json
+    import time
+    from pathlib import Path
+
+    from safe_cce.exact_report import optimum_reference, policy_report
+    from safe_cce.experiment import build_finite_cce  # the pipeline's own data and model: no copy of either
+
+    out = Path(out)
+    if resume and (out / "summary.json").is_file():
+        return json.loads((out / "summary.json").read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    parts = build_finite_cce(dataclasses.replace(config, evaluator="tabular"), out, progress=progress, model=model)
+    env = parts["env"]
+    model64 = env.model.to(dtype=torch.float64)
+    reference = optimum_reference(model64, env.thresholds)
+    res = solve_empirical_lp(parts["evaluator"].statistics, env.thresholds.double(), gamma=env.gamma,
+                             initial=env.model.initial.double(), maximize=env.model.maximize,
+                             confidence=config.confidence)
+    policy = res["policy"] if res["policy"] is not None else torch.full(
+        (env.num_states, env.num_actions), 1.0 / env.num_actions, dtype=torch.float64)
+    summary = {"benchmark": config.benchmark, "method": "empirical-lp", "config": config.to_dict(), "env": env.config,
+               "seed": config.seed, "dataset_transitions": len(parts["dataset"]), "lp_status": res["status"],
+               "thresholds_used": res["thresholds_used"], "final_estimate": res["estimate"],
+               **policy_report(model64, policy, env.thresholds, reference)}
+    summary["wall_seconds"] = time.perf_counter() - start
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    torch.save({"probs": policy.float(), "config": config.to_dict()}, out / "final_policy.pt")
+    return summary

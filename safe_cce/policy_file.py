@@ -118,7 +118,7 @@ def evaluate_policy_file(
         (``*_sem``: the standard error of the mean over the episodes).
     """
     from safe_cce.evaluation import rollout_returns, table_actor
-    from safe_cce.experiment import optimum_reference, policy_report
+    from safe_cce.exact_report import optimum_reference, policy_report
     from safe_cce.solvers import solve_cmdp_lp
 
     file = resolve_policy_path(path)

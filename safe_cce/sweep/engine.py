@@ -41,7 +41,7 @@ def _report(summary: dict, folder: Path) -> dict:
     import torch
 
     import envs
-    from safe_cce.experiment import optimum_reference, policy_report
+    from safe_cce.exact_report import optimum_reference, policy_report
 
     model = envs.make(summary["env"]).model.to(dtype=torch.float64)
     probs = torch.load(folder / "final_policy.pt", map_location="cpu", weights_only=False)["probs"].double()
