@@ -7,7 +7,7 @@ import math
 import sys
 from pathlib import Path
 
-from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, run_finite_cce
+from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, has_standard_error, run_finite_cce
 from safe_cce.plotting import value_constraint_panels as curves_panels  # noqa: F401 (Figs. 3/4/6/7; train cce)
 from safe_cce.settings import CheckedArgumentParser
 from safe_cce.threads import add_threads_argument, limited_threads
@@ -88,7 +88,7 @@ def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> Fin
         weighting=args.weighting, infeasible_rank=args.infeasible_rank,
         margin=args.margin, device=args.device, bootstrap=args.bootstrap,
         confidence=args.confidence if args.confidence is not None else (
-            args.recipe_confidence if args.evaluator == "tabular" else None),
+            args.recipe_confidence if has_standard_error(args.evaluator) else None),
     )
     fields.update(overrides)
     return FiniteCCEConfig(**fields)

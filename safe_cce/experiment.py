@@ -28,13 +28,13 @@ from envs.finite import FiniteCMDPEnv
 from envs.model import CMDPModel
 from envs.model_file import load_model_file, model_digest
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.data import BehaviourDataset, collect
+from safe_cce.data import METADATA_FILE, BehaviourDataset, collect
 from safe_cce.datasets import check_dataset_matches, make_behaviour
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.offline_lp import run_empirical_lp, solve_empirical_lp  # noqa: F401  (run_empirical_lp re-exported)
-from safe_cce.prediction.counts import STATISTICS_FILE, TabularStatistics
+from safe_cce.prediction.counts import TabularStatistics
 from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
@@ -49,6 +49,11 @@ __all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "run_empiric
 TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
 # the off-policy methods, plus the model-based oracle for ablations (search error vs estimation error)
 EVALUATORS = (*TABULAR, *METHODS, "exact")
+
+
+def has_standard_error(evaluator: str) -> bool:
+    """Whether ``evaluator`` returns the standard error a confidence bound needs (certainty equivalence)."""
+    return TABULAR.get(evaluator) == "certainty-equivalence"
 
 
 @dataclass
@@ -171,7 +176,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     if config.confidence is not None:
         if not 0.5 <= config.confidence < 1:
             raise ValueError(f"confidence must lie in [0.5, 1) (a one-sided level), got {config.confidence}.")
-        if TABULAR.get(config.evaluator) != "certainty-equivalence":
+        if not has_standard_error(config.evaluator):
             raise ValueError(f"confidence needs the standard error of the 'tabular' evaluator; {config.evaluator!r} "
                              "has none: drop confidence and set a margin instead.")
     env = make_finite_env(config, model)
@@ -182,7 +187,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         return {"env": env, "dataset": None, "population": population, "evaluator": evaluator,
                 "trainer": _trainer(config, env, population, evaluator)}
     data_path = Path(config.dataset) if config.dataset else (out / "dataset" if out is not None else None)
-    if data_path is not None and (data_path / "safe_cce_dataset.json").is_file():
+    if data_path is not None and (data_path / METADATA_FILE).is_file():
         dataset = BehaviourDataset.load(data_path)
         check_dataset_matches(dataset.metadata, env, data_path)
         if dataset.num_constraints != env.num_constraints:
@@ -217,14 +222,19 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
 
 
 def _statistics(dataset: BehaviourDataset, env, data_path: Path | None) -> TabularStatistics:
-    """The dataset's sufficient statistics, read from beside it when saved, else built (and saved)."""
-    if data_path is not None and (data_path / STATISTICS_FILE).is_file():
-        stats = TabularStatistics.load(data_path)
-        if stats.num_transitions == len(dataset):
-            return stats
+    """The dataset's sufficient statistics, read from beside it when saved, else built (and saved).
+
+    The cached file is named after the dataset's content hash, so a dataset rewritten in the same
+    folder (``collect --force``) never reuses the statistics of the one it replaced.
+    """
+    meta = None if data_path is None else data_path / METADATA_FILE
+    digest = json.loads(meta.read_text()).get("digest") if meta is not None and meta.is_file() else None
+    cache = data_path / f"tabular_statistics-{digest[:16]}.pt" if digest else None
+    if cache is not None and cache.is_file():
+        return TabularStatistics.load(cache)
     stats = TabularStatistics.from_dataset(dataset, env.num_states, env.num_actions)
-    if data_path is not None and (data_path / "safe_cce_dataset.json").is_file():
-        stats.save(data_path)
+    if cache is not None:
+        stats.save(cache)
     return stats
 
 

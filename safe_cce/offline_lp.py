@@ -42,9 +42,7 @@ def empirical_model(statistics: TabularStatistics, *, gamma: float, initial: tor
     """
     st = statistics
     S, A, C = st.num_states, st.num_actions, st.num_signals
-    worst = st.signal_max.clone()
-    if maximize:
-        worst[0] = st.signal_min[0]
+    worst = st.worst_signal(maximize)
     n = st.pair_count().reshape(-1)
     P = torch.zeros(S * A, S + 2, dtype=torch.float64).index_put_((st.pair, st.successor), st.count, accumulate=True)
     signal = st.pair_sum(st.signal_sum) / n.clamp_min(1)[:, None]

@@ -199,3 +199,20 @@ def test_chain_walk_solvers_agree():
     for s in ("auto", "sparse"):
         for key in ("value", "constraint", "value_std", "constraint_std"):
             torch.testing.assert_close(outs[s][key], outs["dense"][key], rtol=0, atol=1e-9)
+
+
+def test_pipeline_statistics_follow_the_dataset_they_were_built_from(tmp_path):
+    """A dataset rewritten in the same folder with as many transitions gets its own statistics."""
+    from safe_cce.experiment import FiniteCCEConfig, build_finite_cce
+
+    env = envs.ThresholdMDP(batch_size=[20], horizon=10)
+    data = tmp_path / "data"
+    collect(env, UniformBehaviour(4), 10, seed=0).save(data)
+    first = build_finite_cce(FiniteCCEConfig(dataset=str(data)))["evaluator"].statistics
+    collect(env, UniformBehaviour(4), 10, seed=1).save(data)  # same size, other content
+    second = build_finite_cce(FiniteCCEConfig(dataset=str(data)))["evaluator"].statistics
+    fresh = TabularStatistics.from_dataset(collect(env, UniformBehaviour(4), 10, seed=1), 400, 4)
+    assert first.num_transitions == second.num_transitions == 200
+    torch.testing.assert_close(second.count, fresh.count)
+    torch.testing.assert_close(second.signal_sum, fresh.signal_sum)
+    assert len(list(data.glob("tabular_statistics-*.pt"))) == 2

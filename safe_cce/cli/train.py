@@ -147,8 +147,10 @@ def resolve_config(cls, args, flags, presets: dict) -> Any:
     values.update(from_file)
     given = {name: getattr(args, name) for name in flags if getattr(args, name, None) is not None}
     values.update(given)
+    from safe_cce.experiment import has_standard_error
+
     if "confidence" in fields and "confidence" not in given and "confidence" not in from_file \
-            and values.get("evaluator") not in (None, "tabular"):
+            and not has_standard_error(values.get("evaluator", "")):
         values["confidence"] = None  # the preset's bound needs the tabular std; other evaluators use --margin
     if args.gamma is not None:
         env_kwargs["gamma"] = args.gamma

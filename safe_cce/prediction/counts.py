@@ -169,6 +169,14 @@ class TabularStatistics:
         """``[E]`` next state; ``S`` for a terminated transition."""
         return self.index % (self.num_states + 1)
 
+    def worst_signal(self, maximize: bool = True) -> torch.Tensor:
+        """``[C]`` the pessimistic one-step signal: the worst observed objective (the smallest
+        reward, or the largest cost-to-go when minimised), then the largest observed costs."""
+        worst = self.signal_max.clone()
+        if maximize:
+            worst[0] = self.signal_min[0]
+        return worst
+
     def pair_count(self) -> torch.Tensor:
         """``[S, A]`` visits N(s, a)."""
         S, A = self.num_states, self.num_actions

@@ -136,11 +136,7 @@ class TabularEvaluator(KeyedEvaluator):
     # ------------------------------------------------------------------ helpers
     def worst_signal(self) -> torch.Tensor:
         """``[C]`` the pessimistic one-step signal: the worst observed reward, then the largest costs."""
-        st = self.statistics
-        worst = st.signal_max.clone()
-        if self.maximize:
-            worst[0] = st.signal_min[0]
-        return worst
+        return self.statistics.worst_signal(self.maximize)
 
     def policy_tables(self, theta: torch.Tensor) -> torch.Tensor:
         """``[N, S, A]`` float64 probabilities of each policy on the state indices."""
@@ -171,7 +167,8 @@ class TabularEvaluator(KeyedEvaluator):
         if self._kind == "dense":  # one [S, A, S] table: P_pi is then one einsum per call
             self._table = torch.zeros(S * A, S, dtype=torch.float64).index_put_(
                 (self._pair_live, self._cols), self._weight_live, accumulate=True).reshape(S, A, S)
-        if self.estimator == "certainty-equivalence":  # sparse [S A, S + 1] sums over successors, for the std
+        if self.estimator == "certainty-equivalence":  # the std's data-only sums, and sparse [S A, S + 1] sums
+            self._signal_pair, self._signal_sq_pair = st.pair_sum(st.signal_sum), st.pair_sum(st.signal_sq)
             idx = torch.stack([st.pair, st.successor])
             size = (S * A, S + 1)
             self._count_mat = torch.sparse_coo_tensor(idx, st.count, size, check_invariants=False).coalesce()
@@ -232,8 +229,8 @@ class TabularEvaluator(KeyedEvaluator):
         s_uu = (self._count_mat @ U_t ** 2).reshape(-1, N, C)
         U_c = U_t.reshape(S + 1, N, C)
         s_ru = torch.stack([self._signal_mats[c] @ U_c[:, :, c].contiguous() for c in range(C)], -1)
-        sum_y = st.pair_sum(st.signal_sum)[:, None] + g * s_u
-        sum_y2 = st.pair_sum(st.signal_sq)[:, None] + 2 * g * s_ru + g * g * s_uu
+        sum_y = self._signal_pair[:, None] + g * s_u
+        sum_y2 = self._signal_sq_pair[:, None] + 2 * g * s_ru + g * g * s_uu
         n = n_pair[:, None, None]
         var = ((sum_y2 - sum_y ** 2 / n.clamp_min(1)) / (n - 1).clamp_min(1)).clamp_min(0)
         # one visit: no sample variance; Popoviciu's bound (range^2 / 4) keeps the error honest

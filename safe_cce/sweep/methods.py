@@ -111,12 +111,12 @@ def recipe_settings(benchmark: str, evaluator: str | None = None) -> dict:
     ETD/PTD also the recipe's ``TD_SETTINGS`` and ``TD_MARGIN`` (recipes/<benchmark>.py: the
     figures' ETD/PTD runs); and no confidence bound for an evaluator without a standard error.
     """
-    from safe_cce.experiment import TABULAR
+    from safe_cce.experiment import has_standard_error
     from safe_cce.prediction.evaluators import METHODS
     from safe_cce.presets import cce_preset
 
     values = cce_preset(benchmark)
-    if evaluator is not None and TABULAR.get(evaluator) != "certainty-equivalence":
+    if evaluator is not None and not has_standard_error(evaluator):
         module = _recipe(benchmark)
         if evaluator in METHODS:
             values.update(getattr(module, "TD_SETTINGS", {}))
