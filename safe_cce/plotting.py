@@ -23,17 +23,22 @@ def value_constraint_panels(runs: Mapping[str, Sequence[Mapping]], alpha: float,
             ``estimated_*`` unless ``exact_only``).
         alpha: the threshold line of the G panel; lp_value: the optimum line of the V panel.
     """
-    value, constraint, x = {}, {}, []
+    value, constraint, x, xs = {}, {}, [], {}
     for name, rows in runs.items():
-        x = [r["iteration"] for r in rows]
+        run_x = [r["iteration"] for r in rows]
+        x = run_x if len(run_x) > len(x) else x
+        kinds = ("exact",) if exact_only else ("exact", "estimated")
+        for kind in kinds:
+            xs[f"{name} ({kind})"] = run_x  # runs of different lengths (e.g. Fig. 6's 200 vs 100 iterations)
         value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
         constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
         if not exact_only:
             value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
             constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
     return [
-        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x},
-        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x},
+        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x, "xs": xs},
+        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x,
+         "xs": xs},
     ]
 
 
@@ -80,7 +85,8 @@ def plot_curves(
                 ys, band = ys
             ys = np.asarray(ys, dtype=float)
             x = np.asarray(panel.get("xs", {}).get(name, panel.get("x", np.arange(len(ys)))), dtype=float)
-            (line,) = ax.plot(x, ys, label=name, marker="o" if "xs" in panel else None, zorder=3,
+            (line,) = ax.plot(x, ys, label=name, marker="o" if len(ys) <= 30 and "xs" in panel else None,
+                              zorder=3,
                               **styles.get(name, {}))
             handles.setdefault(name, line)
             if band is not None:

@@ -338,6 +338,19 @@ def test_iteration_ticks_are_integers(tmp_path, monkeypatch):
         assert ticks and all(t == round(t) for t in ticks), ticks
 
 
+def test_runs_of_different_lengths_share_one_figure(tmp_path, monkeypatch):
+    """Fig. 6 puts the 200-iteration tabular run beside 100-iteration ETD/PTD runs (reproduce once
+    failed on it): each curve is drawn over its own iterations."""
+    from safe_cce.plotting import plot_curves, value_constraint_panels
+
+    figs = _capture_figures(monkeypatch)
+    rows = lambda n: [{"iteration": i + 1, "exact_value": float(i), "exact_constraint_0": 0.0} for i in range(n)]  # noqa: E731
+    plot_curves(tmp_path / "c.png", value_constraint_panels({"long": rows(20), "short": rows(10)}, 0.0, 1.0,
+                                                            exact_only=True))
+    lines = {line.get_label(): line for line in figs[0].axes[0].get_lines()}
+    assert len(lines["long (exact)"].get_xdata()) == 20 and len(lines["short (exact)"].get_xdata()) == 10
+
+
 def test_visit_bars_show_the_visited_states(tmp_path, monkeypatch):
     from safe_cce.plotting import plot_visits
 
