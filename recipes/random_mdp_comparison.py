@@ -50,13 +50,13 @@ import torch
 import envs
 from safe_cce.baselines import full_model_baselines
 from safe_cce.cac import ConstrainedActorCritic, PowerSchedule
-from safe_cce.checkpoint import load_checkpoint, save_checkpoint
 from safe_cce.evaluation import rollout_returns, table_actor
 from safe_cce.exact import evaluate_policy
 from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
 from safe_cce.features import OneHotFeatures
 from safe_cce.plotting import plot_curves
 from safe_cce.policies import SoftmaxPopulation
+from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.settings import CheckedArgumentParser
 from safe_cce.prediction import METHODS as OFF_POLICY_METHODS
 from safe_cce.threads import add_threads_argument, limited_threads
@@ -121,68 +121,51 @@ def cac_config(args) -> dict:
 
 
 def run_cac(args, out: Path) -> dict:
-    """Train CAC for ``--cac-steps`` steps per env copy, checkpointing into ``out``; resumable."""
-    from tqdm.auto import tqdm
+    """Train CAC for ``--cac-steps`` steps per env copy, checkpointing into ``out``; resumable.
 
+    One trainer step is ``--cac-checkpoint-every`` env steps (the last one shorter, so
+    ``--cac-steps`` is honoured exactly), driven by the library's run loop and resume check
+    (:mod:`safe_cce.runloop`) like every other pipeline.
+    """
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
     config = cac_config(args)
+    state = open_run(out, config, algorithm="cac", resume=args.resume, may_differ=("steps",))
     R = args.cac_replicas
     env = envs.make("random_mdp", **config["env_kwargs"], batch_size=[2 * R], horizon=args.cac_horizon,
                     env_seed=args.seed)
     S, A = env.num_states, env.num_actions
     feats = OneHotFeatures(S)
-    chunk = max(1, min(1000, args.cac_checkpoint_every))
+    chunk = max(1, args.cac_checkpoint_every)
     cac = ConstrainedActorCritic(
         env, SoftmaxPopulation(feats, A), feats, seed=args.seed, steps_per_iteration=chunk,
         actor_step=PowerSchedule(args.cac_actor_scale, 0.7, 1e4), actor_every=args.cac_actor_every,
     )
     model = env.model.to(dtype=torch.float64)
-    elapsed, rows = 0.0, []
-    if ckpt.is_file():
-        if not args.resume:
-            raise FileExistsError(f"{out} already holds a CAC run; pass --resume or choose another --out.")
-        state = load_checkpoint(ckpt)
-        saved = dict(state["config"], steps=config["steps"])
-        if saved != config:
-            diff = {k: (saved.get(k), v) for k, v in config.items() if saved.get(k) != v}
-            raise ValueError(f"--resume with a different CAC configuration than the checkpoint: {diff}")
-        cac.load_state_dict(state["cac"])
-        elapsed, rows = state["elapsed"], state["rows"]
+    if state is not None:
+        restore_trainer(cac, state, ckpt)
+    rows = state["rows"] if state is not None else []
 
-    def save() -> None:
-        save_checkpoint({"config": config, "cac": cac.state_dict(), "elapsed": elapsed, "rows": rows}, ckpt)
+    def next_chunk(_row=None) -> None:
+        cac.steps_per_iteration = max(1, min(chunk, args.cac_steps - cac.num_updates))
 
-    bar = tqdm(total=args.cac_steps, initial=min(cac.num_updates, args.cac_steps), disable=args.no_progress,
-               desc="CAC", unit="step")
-    last_ckpt = cac.num_updates
-    try:
-        while cac.num_updates < args.cac_steps:
-            start = time.perf_counter()
-            n = min(chunk, args.cac_steps - cac.num_updates)
-            cac.steps_per_iteration = n  # a shorter last chunk, so --cac-steps is honoured exactly
-            cac.step()
-            elapsed += time.perf_counter() - start
-            bar.update(n)
-            if cac.num_updates - last_ckpt >= args.cac_checkpoint_every or cac.num_updates >= args.cac_steps:
-                ev = evaluate_policy(model, cac.policy_table(S).double())
-                est = cac.replica_estimates()
-                rows.append({"steps": cac.num_updates, "env_steps": cac.env_steps,
-                             "exact_value_mean": float(ev["value"].mean()),
-                             "exact_constraint_mean": float(ev["constraint"][:, 0].mean()),
-                             "estimated_value_mean": float(est["value_estimate"].mean()),
-                             "estimated_constraint_mean": float(est["constraint_estimate"][:, 0].mean()),
-                             "multiplier_mean": float(est["multiplier"][:, 0].mean()), "wall_seconds": elapsed})
-                bar.set_postfix(V=f"{rows[-1]['exact_value_mean']:.3f}", G=f"{rows[-1]['exact_constraint_mean']:.3f}")
-                save()
-                last_ckpt = cac.num_updates
-    except KeyboardInterrupt:
-        save()
-        raise
-    finally:
-        bar.close()
-    if rows:
-        _write_csv(rows, out / "metrics.csv")
+    def make_row(m) -> dict:
+        ev = evaluate_policy(model, cac.policy_table(S).double())
+        est = cac.replica_estimates()
+        return {"steps": cac.num_updates, "env_steps": cac.env_steps,
+                "exact_value_mean": float(ev["value"].mean()),
+                "exact_constraint_mean": float(ev["constraint"][:, 0].mean()),
+                "estimated_value_mean": float(est["value_estimate"].mean()),
+                "estimated_constraint_mean": float(est["constraint_estimate"][:, 0].mean()),
+                "multiplier_mean": float(est["multiplier"][:, 0].mean())}
+
+    next_chunk()
+    elapsed = run_checkpointed(
+        cac, math.ceil(args.cac_steps / chunk), ckpt, config=config, make_row=make_row, rows=rows,
+        elapsed=state["elapsed"] if state is not None else 0.0, metrics_csv=out / "metrics.csv",
+        progress=not args.no_progress, desc="CAC", postfix=("exact_value_mean", "exact_constraint_mean"),
+        on_iteration=next_chunk, algorithm="cac",
+    )
     tables = cac.policy_table(S).double()  # [R, S, A]
     est = cac.replica_estimates()
     per_replica = evaluate_policy(model, tables)
