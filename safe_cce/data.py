@@ -17,13 +17,13 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.datasets import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from tqdm.auto import trange
 
@@ -213,44 +213,83 @@ def _digest(td: TensorDictBase) -> str:
 
 
 # --------------------------------------------------------------------------- dataset
-@dataclass
-class BehaviourDataset:
-    """A behaviour dataset: a ``TensorDictReplayBuffer`` of transitions plus what it is.
+class BehaviourDataset(BaseDatasetExperienceReplay):
+    """A behaviour dataset: a TorchRL offline dataset (a replay buffer) of transitions plus what it is.
+
+    The one dataset type of the library: :func:`collect` returns it, :meth:`load` reads it,
+    ``torchrl.data.datasets.load_dataset("safe_cce:...")`` builds its subclass
+    :class:`~safe_cce.datasets.SafeCCEOfflineDataset`, and every evaluator takes it (or any
+    TensorDict replay buffer of the same layout) as is. The default sampler walks the data in
+    insertion (time) order, one batch of everything unless ``batch_size`` says otherwise.
 
     Args:
-        buffer: the replay buffer holding the transitions in trajectory order.
+        storage: the TorchRL storage holding the transitions in trajectory order.
         metadata: env name and arguments, behaviour policy, seed, sizes, library version.
 
+    Keyword Args:
+        data_path: the folder the data were loaded from (None for data in memory).
+        sampler, writer, batch_size, transform, prefetch, pin_memory, collate_fn: as for any
+            TorchRL replay buffer.
+
     Examples:
-        >>> # ds = collect(env, UniformBehaviour(env.num_actions), num_steps=1000, seed=0)
-        >>> # ds.save("data/threshold"); BehaviourDataset.load("data/threshold")
+        >>> import envs
+        >>> env = envs.make("threshold_mdp", batch_size=[4], horizon=10)
+        >>> ds = collect(env, UniformBehaviour(env.num_actions), num_steps=10, seed=0)
+        >>> isinstance(ds, TensorDictReplayBuffer), len(ds), ds.sample()["next", "cost"].shape
+        (True, 40, torch.Size([40, 1]))
     """
 
-    buffer: TensorDictReplayBuffer
-    metadata: dict = field(default_factory=dict)
+    def __init__(self, storage, metadata: dict | None = None, *, data_path: str | Path | None = None, sampler=None,
+                 writer=None, batch_size: int | None = None, transform=None, prefetch: int | None = None,
+                 pin_memory: bool = False, collate_fn=None) -> None:
+        if isinstance(storage, TensorDictReplayBuffer):  # a buffer handed over: share its storage
+            storage = storage.storage
+        if sampler is None:
+            sampler = SamplerWithoutReplacement(shuffle=False, drop_last=False)
+        super().__init__(storage=storage, sampler=sampler, writer=writer, batch_size=batch_size, transform=transform,
+                         prefetch=prefetch, pin_memory=pin_memory, collate_fn=collate_fn)
+        self.metadata = dict(metadata or {})
+        self._data_path = None if data_path is None else Path(data_path)
+        self.root = None if data_path is None else self._data_path.parent
 
     @classmethod
     def from_transitions(cls, td: TensorDictBase, metadata: dict | None = None, *, memmap: bool = False):
-        """Wrap a transitions TensorDict ``[T]`` (validated) in an in-order replay buffer."""
+        """Store a transitions TensorDict ``[T]`` (validated) in a dataset read in time order."""
         validate_transitions(td)
         T = td.batch_size[0]
-        storage = LazyMemmapStorage(T) if memmap else LazyTensorStorage(T)
-        buffer = TensorDictReplayBuffer(
-            storage=storage, sampler=SamplerWithoutReplacement(shuffle=False, drop_last=False), batch_size=T
-        )
-        with _quiet_storage_logs():
-            buffer.extend(td)
         meta = dict(metadata or {})
         meta.setdefault("num_transitions", T)
         meta["num_constraints"] = td.get(("next", "cost")).shape[-1]
-        return cls(buffer, meta)
+        ds = BehaviourDataset(LazyMemmapStorage(T) if memmap else LazyTensorStorage(T), meta, batch_size=T)
+        with _quiet_storage_logs():
+            ds.extend(td)
+        return ds
 
-    def __len__(self) -> int:
-        return len(self.buffer)
+    @property
+    def data_path(self) -> Path | None:
+        """The folder the data were loaded from (None for data built in memory)."""
+        return self._data_path
+
+    @property
+    def data_path_root(self) -> Path | None:
+        return None if self._data_path is None else self._data_path.parent
+
+    def _is_downloaded(self) -> bool:
+        return self._data_path is not None and (self._data_path / METADATA_FILE).is_file()
+
+    @property
+    def buffer(self) -> "BehaviourDataset":
+        """The replay buffer: the dataset itself (for code written when it wrapped one)."""
+        return self
+
+    @property
+    def behaviour_dataset(self) -> "BehaviourDataset":
+        """The dataset itself (for code written when the TorchRL class wrapped this one)."""
+        return self
 
     def transitions(self) -> TensorDict:
-        """All transitions ``[T]`` in stored (time) order."""
-        return self.buffer[:]
+        """All transitions ``[T]`` in stored (time) order, whatever the sampler."""
+        return self.storage[:]
 
     @property
     def num_constraints(self) -> int:
@@ -260,7 +299,7 @@ class BehaviourDataset:
         """Write the buffer with its own ``dumps`` (memmap) and a metadata record beside it."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        self.buffer.dumps(path / "buffer")
+        self.dumps(path / "buffer")
         meta = dict(self.metadata, format_version=FORMAT_VERSION, digest=_digest(self.transitions()))
         (path / METADATA_FILE).write_text(json.dumps(meta, indent=1))
         return path
@@ -282,22 +321,19 @@ class BehaviourDataset:
             T = int(meta["num_transitions"])
         except (json.JSONDecodeError, KeyError, ValueError, TypeError) as err:
             raise DatasetError(f"{meta_file} is corrupt ({err}); re-collect or restore the dataset.") from err
-        buffer = TensorDictReplayBuffer(
-            storage=LazyMemmapStorage(T), sampler=SamplerWithoutReplacement(shuffle=False, drop_last=False),
-            batch_size=T,
-        )
+        ds = BehaviourDataset(LazyMemmapStorage(T), meta, data_path=path, batch_size=T)
         try:
             with _quiet_storage_logs():
-                buffer.loads(path / "buffer")
-                td = buffer[:]
+                ds.loads(path / "buffer")
+                td = ds.transitions()
         except Exception as err:  # torchrl raises many kinds here; all mean the same to the user
             raise DatasetError(f"cannot read the replay buffer under {path / 'buffer'}: {err}") from err
-        if len(buffer) != T:
-            raise DatasetError(f"{path} holds {len(buffer)} transitions but its metadata says {T}: truncated file?")
+        if len(ds) != T:
+            raise DatasetError(f"{path} holds {len(ds)} transitions but its metadata says {T}: truncated file?")
         validate_transitions(td)
         if meta.get("digest") != _digest(td):
             raise DatasetError(f"the content of {path} does not match its recorded hash: the dataset is corrupt or was modified.")
-        return cls(buffer, meta)
+        return ds
 
 
 # --------------------------------------------------------------------------- collection

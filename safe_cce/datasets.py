@@ -32,8 +32,7 @@ from typing import Any, Callable
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data.datasets import BaseDatasetExperienceReplay, register_dataset
-from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.data.datasets import register_dataset
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 
 from safe_cce.data import METADATA_FILE, BehaviourDataset, DatasetError, TabularBehaviour, UniformBehaviour, collect
@@ -232,8 +231,8 @@ def _spec_name(benchmark: str, behaviour: str, steps: int, envs: int, horizon: i
     return name
 
 
-class SafeCCEOfflineDataset(BaseDatasetExperienceReplay):
-    """A behaviour dataset of a benchmark as a TorchRL offline dataset (replay buffer).
+class SafeCCEOfflineDataset(BehaviourDataset):
+    """A behaviour dataset of a benchmark, built from an id and a ``root`` as TorchRL's offline datasets are.
 
     Built like torchrl's offline datasets: from a dataset id and a ``root``. The id is a
     benchmark name (the data are then collected on first use into
@@ -264,7 +263,7 @@ class SafeCCEOfflineDataset(BaseDatasetExperienceReplay):
     Examples:
         >>> # data = SafeCCEOfflineDataset("threshold_mdp", batch_size=32, steps=2000, root="data")
         >>> # data.sample()["next", "cost"].shape  -> torch.Size([32, 1])
-        >>> # OffPolicyEvaluator(data.behaviour_dataset, population, features, gamma=0.9)
+        >>> # OffPolicyEvaluator(data, population, features, gamma=0.9)  # it is a BehaviourDataset
     """
 
     available_datasets = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")
@@ -310,37 +309,12 @@ class SafeCCEOfflineDataset(BaseDatasetExperienceReplay):
                 collect_benchmark(self.dataset_id, steps=steps, envs=envs, behaviour=behaviour, seed=seed,
                                   horizon=horizon, env_kwargs=env_kwargs).save(self._data_path)
         loaded = BehaviourDataset.load(self._data_path)
-        self.metadata = loaded.metadata
-        if sampler is None:
-            sampler = SamplerWithoutReplacement(shuffle=False, drop_last=False)
         super().__init__(
-            storage=loaded.buffer.storage, sampler=sampler, writer=ImmutableDatasetWriter(), batch_size=batch_size,
-            transform=transform, prefetch=prefetch, pin_memory=pin_memory, collate_fn=collate_fn,
+            loaded.storage, loaded.metadata, data_path=self._data_path, sampler=sampler,
+            writer=ImmutableDatasetWriter(), batch_size=batch_size, transform=transform, prefetch=prefetch,
+            pin_memory=pin_memory, collate_fn=collate_fn,
         )
-
-    @property
-    def data_path(self) -> Path:
-        return self._data_path
-
-    @property
-    def data_path_root(self) -> Path:
-        return self._data_path.parent
-
-    def _is_downloaded(self) -> bool:
-        return (self._data_path / METADATA_FILE).is_file()
-
-    @property
-    def num_constraints(self) -> int:
-        return int(self.metadata["num_constraints"])
-
-    def transitions(self) -> TensorDictBase:
-        """All transitions ``[T]`` in stored (time) order, whatever the sampler."""
-        return self.storage[:]
-
-    @property
-    def behaviour_dataset(self) -> BehaviourDataset:
-        """The same data as a :class:`~safe_cce.data.BehaviourDataset` (for the evaluators)."""
-        return BehaviourDataset(self, dict(self.metadata))
+        self.root = root if root is not None else default_root()
 
 
 try:
