@@ -11,7 +11,7 @@ from torchrl.envs import EnvBase
 
 from envs.chain_walk import ChainWalk
 from envs.finite import FiniteCMDPEnv
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from envs.random_mdp import RandomMDP
 from envs.threshold import ThresholdMDP
 from envs.vehicle import StraightPathNavigation, VehicleParams

@@ -20,7 +20,7 @@ from typing import Any, Sequence
 
 import torch
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.exact import evaluate_policy
 from safe_cce.solvers import solve_cmdp_lp, value_iteration
 

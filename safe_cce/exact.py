@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce._linalg import cpu_lapack_guard
 
 __all__ = ["evaluate_policy", "occupation_measure", "validate_policy", "resolve_initial"]

@@ -25,7 +25,8 @@ import torch
 
 import envs
 from envs.finite import FiniteCMDPEnv
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
+from safe_cce.trainer import estimate_row
 from envs.model_file import load_model_file, model_digest
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.data import METADATA_FILE, BehaviourDataset, collect
@@ -263,13 +264,10 @@ def _trainer(config: FiniteCCEConfig, env, population, evaluator) -> Constrained
 
 
 def _row(metrics, exact, K: int) -> dict[str, float]:
-    row = {"iteration": int(metrics["iteration"]) + 1}
-    row["estimated_value"] = float(metrics["mean_value"])
-    for k in range(K):
-        row[f"estimated_constraint_{k}"] = float(metrics["mean_constraint"][k])
-    if "mean_constraint_bound" in metrics.keys():
+    row = estimate_row(metrics)
+    if "constraint_bound" in metrics.keys():
         for k in range(K):
-            row[f"constraint_bound_{k}"] = float(metrics["mean_constraint_bound"][k])
+            row[f"constraint_bound_{k}"] = float(metrics["constraint_bound"][k])
     row["exact_value"] = float(exact["value"])
     for k in range(K):
         row[f"exact_constraint_{k}"] = float(exact["constraint"][k])

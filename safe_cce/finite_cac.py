@@ -21,6 +21,7 @@ from safe_cce.features import OneHotFeatures
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.settings import check_cac_config
+from safe_cce.trainer import estimate_row
 
 __all__ = ["FiniteCACConfig", "run_finite_cac"]
 
@@ -90,9 +91,7 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
 
     def make_row(m) -> dict:
         exact = evaluate_policy(model64, cac.policy_table(S).double())
-        row = {"iteration": int(m["iteration"]) + 1, "env_steps": int(m["env_steps"]),
-               "estimated_value": float(m["value_estimate"])}
-        row.update({f"estimated_constraint_{k}": float(m["constraint_estimate"][k]) for k in range(K)})
+        row = {**estimate_row(m), "env_steps": int(m["env_steps"])}
         row["exact_value"] = float(exact["value"].mean())
         row.update({f"exact_constraint_{k}": float(exact["constraint"][..., k].mean()) for k in range(K)})
         row.update({f"multiplier_{k}": float(m["multiplier"][k]) for k in range(K)})

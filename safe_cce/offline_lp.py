@@ -15,7 +15,7 @@ from statistics import NormalDist
 
 import torch
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.prediction.counts import TabularStatistics
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.solvers import solve_cmdp_lp
@@ -38,7 +38,7 @@ def empirical_model(statistics: TabularStatistics, *, gamma: float, initial: tor
         maximize: objective direction (which reward is the worst).
 
     Returns:
-        a float64 :class:`~envs.model.CMDPModel` over ``S + 2`` states.
+        a float64 :class:`~safe_cce.model.CMDPModel` over ``S + 2`` states.
     """
     st = statistics
     S, A, C = st.num_states, st.num_actions, st.num_signals

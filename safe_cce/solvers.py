@@ -16,7 +16,7 @@ import torch
 from scipy import sparse
 from scipy.optimize import linprog
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.exact import resolve_initial
 
 __all__ = [

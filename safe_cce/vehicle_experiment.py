@@ -69,7 +69,9 @@ from typing import Any, Callable
 
 import torch
 
-from safe_cce.cac import ConstrainedActorCritic, PowerSchedule
+from safe_cce.cac import ConstrainedActorCritic
+from safe_cce.schedules import PowerSchedule
+from safe_cce.trainer import estimate_row
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.checkpoint import load_checkpoint
 from safe_cce.cloning import clone_behaviour
@@ -332,10 +334,7 @@ def run_vehicle_cac(
     total = config.cac_steps // config.cac_steps_per_iteration
     K = cac.num_constraints
     def make_row(m) -> dict:
-        row = {"iteration": int(m["iteration"]) + 1, "samples_used": int(m["env_steps"]),
-               "estimated_value": float(m["value_estimate"])}
-        for k in range(K):
-            row[f"estimated_constraint_{k}"] = float(m["constraint_estimate"][k])
+        row = {**estimate_row(m), "samples_used": int(m["env_steps"])}
         for k in range(K):
             row[f"multiplier_{k}"] = float(m["multiplier"][k])
         row.update(lagrangian=float(m["lagrangian"]), theta_norm=float(m["theta_norm"]),

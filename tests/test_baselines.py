@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from envs.random_mdp import random_mdp_model
 from safe_cce.baselines import BASELINE_NAMES, full_model_baselines
 from safe_cce.exact import evaluate_policy

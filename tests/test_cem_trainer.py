@@ -54,7 +54,7 @@ def test_minimise_reports_user_sign():
     hist = cem.run(100)
     assert torch.allclose(cem.mean, OPT, atol=0.05)
     opt_cost = float(((OPT - C) ** 2).sum())
-    assert (hist["mean_value"] >= opt_cost - 0.05).all()  # positive cost-to-go, not negated
+    assert (hist["value_estimate"] >= opt_cost - 0.05).all()  # positive cost-to-go, not negated
     assert hist["value_best"][-1] <= hist["value_q10"][-1] + 1e-12  # "best" is the minimum
     assert float(cem.best_feasible["value"]) == pytest.approx(opt_cost, abs=0.02)
 
@@ -72,7 +72,7 @@ def test_two_constraints_vertex():
     cem = ConstrainedCEM(evaluator, dist, [1.0, 0.5], num_samples=100, elite_fraction=0.1, seed=1)
     hist = cem.run(100)
     assert torch.allclose(cem.mean, torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64), atol=0.05)
-    assert hist["mean_constraint"].shape == (100, 2) and hist["elite_constraint_mean"].shape == (100, 2)
+    assert hist["constraint_estimate"].shape == (100, 2) and hist["elite_constraint_mean"].shape == (100, 2)
 
 
 def test_identity_covariance_paper_setting_moves_to_feasible_region():
@@ -93,7 +93,7 @@ def test_metrics_content():
     assert hist["num_samples"].tolist() == [20, 30, 40, 40]
     assert hist["num_elites"].tolist() == [5, 7, 10, 10]
     for key in (
-        "mean_value", "mean_constraint", "mean_feasible", "elite_value_mean", "elite_constraint_mean",
+        "value_estimate", "constraint_estimate", "mean_feasible", "elite_value_mean", "elite_constraint_mean",
         "num_feasible", "feasible_fraction", "value_q10", "value_q50", "value_q90", "value_mean",
         "value_best", "constraint_mean", "std_mean", "ess_mean", "max_ratio_mean", "mean_ess",
     ):
@@ -103,7 +103,7 @@ def test_metrics_content():
     assert (hist["elite_value_mean"] >= hist["value_q50"]).all()
     assert torch.allclose(hist["std_mean"][-1], cem.distribution.std.mean())
     # The logged mean-policy value is the evaluation of the returned (updated) mean.
-    assert torch.allclose(hist["mean_value"][-1], quadratic(cem.mean[None])["value"][0])
+    assert torch.allclose(hist["value_estimate"][-1], quadratic(cem.mean[None])["value"][0])
 
 
 def test_evaluate_mean_off_and_callback_stop():
@@ -111,7 +111,7 @@ def test_evaluate_mean_off_and_callback_stop():
     seen = []
     hist = cem.run(10, callback=lambda m: seen.append(int(m["iteration"])) or len(seen) == 3)
     assert seen == [0, 1, 2] and hist.batch_size == (3,) and cem.iteration == 3
-    assert "mean_value" not in hist.keys() and cem.best_feasible is None
+    assert "value_estimate" not in hist.keys() and cem.best_feasible is None
 
 
 def test_tensordict_module_evaluator():
@@ -123,7 +123,7 @@ def test_tensordict_module_evaluator():
     module = TensorDictModule(Quad(), in_keys=["theta"], out_keys=["value", "constraint"])
     a, b = make(evaluator=module), make()
     ha, hb = a.run(5), b.run(5)
-    assert torch.equal(a.mean, b.mean) and torch.equal(ha["mean_value"], hb["mean_value"])
+    assert torch.equal(a.mean, b.mean) and torch.equal(ha["value_estimate"], hb["value_estimate"])
 
 
 def _assert_same(h1: TensorDict, h2: TensorDict) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.exact import evaluate_policy, occupation_measure
 
 

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.exact import evaluate_policy
 from safe_cce.solvers import LPResult, policy_from_occupation, solve_cmdp_lp, value_iteration
 

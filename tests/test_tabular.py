@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict
 
 import envs
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.data import DatasetError, UniformBehaviour, collect
 from safe_cce.exact import evaluate_policy
 from safe_cce.features import OneHotFeatures

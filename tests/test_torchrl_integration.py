@@ -204,4 +204,4 @@ def test_set_keys_on_the_off_policy_evaluator_and_on_cem():
         cem.step()
     cem.set_keys(theta="params", value="reward_return", constraint="cost_return")
     metrics = cem.step()
-    assert metrics["num_samples"] == 20 and torch.isfinite(metrics["mean_value"])
+    assert metrics["num_samples"] == 20 and torch.isfinite(metrics["value_estimate"])

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from envs.model_file import load_model_file, save_model_file
 from safe_cce.experiment import FiniteCCEConfig, run_empirical_lp, run_finite_cce
 

@@ -7,13 +7,14 @@ from typing import Any, Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictSequential
 
 from .distribution import GaussianSearchDistribution
-from .schedules import ScheduleLike, as_schedule, check_elite_fraction, check_num_samples
-from .selection import InfeasibleRank, WeightScheme, elite_count, elite_weights, select_elites
-from safe_cce._loop import run_steps
-from envs.seeding import make_generator
+from safe_cce.schedules import ScheduleLike, as_schedule, check_elite_fraction, check_num_samples
+from .modules import ConfidenceBound, EliteSelector, EvaluatorCall, ParameterSampler, elite_indices, elites
+from .selection import InfeasibleRank, WeightScheme, elite_count
+from safe_cce.trainer import run_trainer
+from safe_cce.seeding import make_generator
 
 __all__ = ["ConstrainedCEM"]
 
@@ -77,7 +78,7 @@ class ConstrainedCEM:
         >>> dist = GaussianSearchDistribution(torch.zeros(2), covariance="diagonal", min_std=1e-3)
         >>> cem = ConstrainedCEM(evaluator, dist, 1.0, num_samples=100, elite_fraction=0.1)
         >>> history = cem.run(60)
-        >>> history["mean_value"].shape, torch.allclose(cem.mean, torch.tensor([0.5, 0.5]), atol=0.1)
+        >>> history["value_estimate"].shape, torch.allclose(cem.mean, torch.tensor([0.5, 0.5]), atol=0.1)
         (torch.Size([60]), True)
     """
 
@@ -176,50 +177,45 @@ class ConstrainedCEM:
             setattr(self, names[name], key)
         return self
 
-    # ------------------------------------------------------------------ evaluation
-    def _evaluate(self, theta: torch.Tensor) -> TensorDictBase:
-        n = theta.shape[0]
-        if isinstance(self.evaluator, TensorDictModuleBase):
-            out = self.evaluator(TensorDict({self.theta_key: theta}, batch_size=[n]))
-        else:
-            out = self.evaluator(theta)
-        if isinstance(out, Mapping) and not isinstance(out, TensorDictBase):
-            out = TensorDict(dict(out), batch_size=[n])
-        if not isinstance(out, TensorDictBase):
-            raise TypeError(f"evaluator must return a TensorDict; got {type(out).__name__}.")
-        for key in (self.value_key, self.constraint_key):
-            if key not in out.keys():
-                raise KeyError(f"evaluator output lacks {key!r}; it has {sorted(map(str, out.keys()))}.")
-        value, constraint = out.get(self.value_key), out.get(self.constraint_key)
-        if value.shape != (n,):
-            raise ValueError(f"evaluator {self.value_key!r} must have shape [{n}]; got {tuple(value.shape)}.")
-        if constraint.dim() == 1 and self.num_constraints == 1:
-            constraint = constraint[:, None]
-        if constraint.shape != (n, self.num_constraints):
-            raise ValueError(
-                f"evaluator {self.constraint_key!r} must have shape [{n}, {self.num_constraints}] "
-                f"(K from thresholds); got {tuple(constraint.shape)}."
-            )
-        out.set(self.constraint_key, constraint)
-        if self.confidence is not None:
-            if self.constraint_std_key not in out.keys():
-                raise KeyError(
-                    f"confidence={self.confidence} needs the evaluator's standard error {self.constraint_std_key!r} "
-                    f"[N, K]; it returns {sorted(map(str, out.keys()))}. Use an evaluator that estimates it "
-                    "(TabularEvaluator) or pass confidence=None (and a margin)."
-                )
-            std = out.get(self.constraint_std_key).reshape(n, -1)
-            out.set("constraint_bound", constraint + self.z * std.to(constraint))
-        return out
+    # ------------------------------------------------------------------ the composed iteration
+    @property
+    def policy_parameters(self) -> torch.Tensor:
+        """The learned policy's parameters ``[d]``: the search mean (the trainer contract)."""
+        return self.distribution.mean
 
-    def _feasibility_signal(self, out: TensorDictBase) -> torch.Tensor:
+    def scorer(self) -> TensorDictSequential:
+        """Evaluator (checked) then, with ``confidence``, the upper bound: ``theta`` -> scores."""
+        modules = [EvaluatorCall(self.evaluator, self.num_constraints, theta_key=self.theta_key,
+                                 value_key=self.value_key, constraint_key=self.constraint_key)]
+        if self.confidence is not None:
+            modules.append(ConfidenceBound(self.z, constraint_key=self.constraint_key,
+                                           std_key=self.constraint_std_key))
+        return TensorDictSequential(*modules)
+
+    def iteration_module(self) -> TensorDictSequential:
+        """One CE iteration as TensorDict modules: sample ``theta`` -> evaluate -> (bound) -> select.
+
+        Called on ``TensorDict(batch_size=[n])`` with the non-tensor ``"num_elites"``; the caller
+        then refits with ``distribution.update(*elites(td))`` (:mod:`safe_cce.cem.modules`).
+        """
+        select = EliteSelector(
+            self.thresholds, maximize=self.maximize, infeasible_rank=self.infeasible_rank,
+            weighting=self.weighting, strict=self.strict, violation_scale=self.violation_scale,
+            value_key=self.value_key, feasibility_key=self._feasibility_key,
+        )
+        sample = ParameterSampler(self.distribution, self.generator, theta_key=self.theta_key)
+        return TensorDictSequential(sample, *self.scorer().module, select)
+
+    @property
+    def _feasibility_key(self) -> str:
         """What feasibility is tested on: the estimate, or its upper confidence bound."""
-        return out.get("constraint_bound" if self.confidence is not None else self.constraint_key)
+        return "constraint_bound" if self.confidence is not None else self.constraint_key
 
     def _diagnostics(self, out: TensorDictBase, n: int) -> dict[str, torch.Tensor]:
+        skip = {self.value_key, self.constraint_key, self.theta_key, "constraint_bound", "elite_weight"}
         diag = {}
         for key in out.keys():
-            if key in (self.value_key, self.constraint_key, self.theta_key, "constraint_bound"):
+            if key in skip:
                 continue
             t = out.get(key)
             if isinstance(t, torch.Tensor) and t.is_floating_point() and t.shape == (n,):
@@ -239,30 +235,22 @@ class ConstrainedCEM:
             elite statistics ``"elite_value_mean"``, ``"elite_constraint_mean"`` [K],
             ``"std_mean"`` of the updated distribution, ``"<diag>_mean"`` for each evaluator
             diagnostic and, with ``evaluate_mean``, the updated mean policy's
-            ``"mean_value"``, ``"mean_constraint"`` [K], ``"mean_feasible"`` and
-            ``"mean_<diag>"``.
+            ``"value_estimate"``, ``"constraint_estimate"`` [K] (the names the trainers share,
+            :data:`~safe_cce.trainer.TRAINER_METRICS`), ``"mean_feasible"``, ``"mean_<diag>"``
+            and, with ``confidence``, ``"constraint_bound"`` [K].
         """
         j = self.iteration
         n = check_num_samples(self.num_samples(j), j)
         rho = check_elite_fraction(self.elite_fraction(j), j)
         num_elites = elite_count(n, rho)
 
-        theta = self.distribution.sample(n, self.generator)
-        out = self._evaluate(theta)
+        td = TensorDict(batch_size=[n])
+        td.set_non_tensor("num_elites", num_elites)
+        out = self.iteration_module()(td)
         value, constraint = out.get(self.value_key), out.get(self.constraint_key)
-        sel = select_elites(
-            value,
-            self._feasibility_signal(out),
-            self.thresholds.to(constraint),
-            num_elites,
-            maximize=self.maximize,
-            infeasible_rank=self.infeasible_rank,
-            strict=self.strict,
-            violation_scale=None if self.violation_scale is None else self.violation_scale.to(constraint),
-        )
-        elite_value = value[sel.indices]
-        weights = elite_weights(elite_value, self.weighting, maximize=self.maximize)
-        self.distribution.update(theta[sel.indices.to(theta.device)], weights)
+        feasible, indices = out.get("feasible"), elite_indices(out)
+        elite_value = value[indices]
+        self.distribution.update(*elites(out, self.theta_key))
 
         fvalue = value.to(torch.promote_types(value.dtype, torch.float32))
         q = torch.quantile(fvalue, torch.tensor([0.1, 0.5, 0.9], dtype=fvalue.dtype, device=fvalue.device))
@@ -270,8 +258,8 @@ class ConstrainedCEM:
             "iteration": torch.tensor(j),
             "num_samples": torch.tensor(n),
             "num_elites": torch.tensor(num_elites),
-            "num_feasible": sel.num_feasible,
-            "feasible_fraction": sel.feasible.to(fvalue.dtype).mean(),
+            "num_feasible": feasible.sum(),
+            "feasible_fraction": feasible.to(fvalue.dtype).mean(),
             "value_mean": fvalue.mean(),
             "value_best": fvalue.max() if self.maximize else fvalue.min(),
             "value_q10": q[0],
@@ -279,7 +267,7 @@ class ConstrainedCEM:
             "value_q90": q[2],
             "constraint_mean": constraint.mean(0),
             "elite_value_mean": elite_value.to(fvalue.dtype).mean(),
-            "elite_constraint_mean": constraint[sel.indices].mean(0),
+            "elite_constraint_mean": constraint[indices].mean(0),
             "std_mean": self.distribution.std.mean(),
         }
         for key, t in self._diagnostics(out, n).items():
@@ -287,16 +275,16 @@ class ConstrainedCEM:
 
         if self.evaluate_mean:
             mean_theta = self.distribution.mean.clone()
-            mout = self._evaluate(mean_theta[None])
+            mout = self.scorer()(TensorDict({self.theta_key: mean_theta[None]}, batch_size=[1]))
             m_value = mout.get(self.value_key)[0]
             m_constraint = mout.get(self.constraint_key)[0]
-            m_bound = self._feasibility_signal(mout)[0]
+            m_bound = mout.get(self._feasibility_key)[0]
             alpha = self.thresholds.to(m_constraint)
             m_feasible = (m_bound < alpha).all() if self.strict else (m_bound <= alpha).all()
             if self.confidence is not None:
-                metrics["mean_constraint_bound"] = m_bound
-            metrics["mean_value"] = m_value
-            metrics["mean_constraint"] = m_constraint
+                metrics["constraint_bound"] = m_bound
+            metrics["value_estimate"] = m_value
+            metrics["constraint_estimate"] = m_constraint
             metrics["mean_feasible"] = m_feasible
             for key, t in self._diagnostics(mout, 1).items():
                 metrics[f"mean_{key}"] = t[0]
@@ -325,7 +313,7 @@ class ConstrainedCEM:
             callback: called with each step's metrics (e.g. to update a progress bar);
                 returning True stops early.
         """
-        return run_steps(self.step, iterations, callback)
+        return run_trainer(self, iterations, callback)
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:

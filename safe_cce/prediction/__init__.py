@@ -9,7 +9,9 @@ policies and signals at once.
   closed-form fixed point (batched, no loop over ``t``).
 * :func:`perturbed_td` / :func:`perturbed_lstd`: perturbed TD and its fixed point.
 * :class:`OffPolicyEvaluator`: the TensorDict module over a dataset, a policy population and
-  value features that runs one of them for a whole population (``theta [N, d]``).
+  value features that runs one of them for a whole population (``theta [N, d]``);
+  :class:`EmphaticTD`, :class:`EmphaticLSTD`, :class:`PerturbedTD`, :class:`PerturbedLSTD`: the
+  same as one object per method, each taking only its own settings (:func:`make_estimator`).
 * :class:`TabularEvaluator`: the same contract from the data's sufficient statistics
   (:class:`TabularStatistics`): certainty equivalence with a delta-method standard error, or
   importance-weighted TD(0); its cost does not grow with the number of transitions.
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 from safe_cce.prediction._scan import solve_statistics
 from safe_cce.prediction.emphatic import (
-    DecayingStepSize,
     decaying_step_size,
     emphatic_lstd,
     emphatic_statistics,
@@ -35,9 +36,18 @@ from safe_cce.prediction.oracle import ExactEvaluator  # noqa: E402
 from safe_cce.prediction.reliable import ReliableEvaluator  # noqa: E402
 from safe_cce.prediction.counts import TabularStatistics  # noqa: E402
 from safe_cce.prediction.tabular import TabularEvaluator  # noqa: E402
+from safe_cce.prediction.estimators import (  # noqa: E402
+    ESTIMATORS, EmphaticLSTD, EmphaticTD, PerturbedLSTD, PerturbedTD, make_estimator,
+)
 
 __all__ = [
     "OffPolicyEvaluator",
+    "EmphaticTD",
+    "EmphaticLSTD",
+    "PerturbedTD",
+    "PerturbedLSTD",
+    "ESTIMATORS",
+    "make_estimator",
     "ExactEvaluator",
     "ReliableEvaluator",
     "TabularEvaluator",
@@ -52,5 +62,4 @@ __all__ = [
     "perturbed_statistics",
     "solve_statistics",
     "decaying_step_size",
-    "DecayingStepSize",
 ]

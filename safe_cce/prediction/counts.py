@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import ReplayBuffer
 
+from safe_cce.dataset_keys import DatasetKeys
 from safe_cce.data import DatasetError, validate_transitions
 
 __all__ = ["TabularStatistics", "as_transitions", "STATISTICS_FILE"]
@@ -26,19 +27,21 @@ _TENSORS = ("index", "count", "inv_mu", "signal_sum", "signal_sq", "signal_inv_m
             "signal_min", "signal_max")
 
 
-def as_transitions(dataset) -> TensorDictBase:
-    """The transitions ``[T]`` of any dataset form this library reads.
+def as_transitions(dataset, keys: DatasetKeys | None = None) -> TensorDictBase:
+    """The transitions ``[T]`` of any dataset form this library reads, under the library's key names.
 
     Accepts a :class:`~safe_cce.data.BehaviourDataset`, the TorchRL dataset class
     (:class:`~safe_cce.datasets.SafeCCEOfflineDataset`), any TorchRL replay buffer holding the
-    transitions in time order, or a transitions TensorDict itself.
+    transitions in time order, or a transitions TensorDict itself; ``keys`` (a
+    :class:`~safe_cce.dataset_keys.DatasetKeys`) says where a dataset with other names keeps each entry.
     """
     if isinstance(dataset, TensorDictBase):
-        return dataset
+        return dataset if keys is None else keys.rename(dataset)
     if hasattr(dataset, "transitions"):
-        return dataset.transitions()
+        td = dataset.transitions()
+        return td if keys is None else keys.rename(td)
     if isinstance(dataset, ReplayBuffer):
-        return dataset[:]
+        return dataset[:] if keys is None else keys.rename(dataset[:])
     raise TypeError(
         f"expected a BehaviourDataset, a TorchRL replay buffer or a transitions TensorDict; got {type(dataset).__name__}."
     )
@@ -82,13 +85,15 @@ class TabularStatistics:
 
     # ------------------------------------------------------------------ building
     @classmethod
-    def from_dataset(cls, dataset, num_states: int, num_actions: int) -> "TabularStatistics":
+    def from_dataset(cls, dataset, num_states: int, num_actions: int,
+                     keys: DatasetKeys | None = None) -> "TabularStatistics":
         """Accumulate the statistics of a dataset (any form :func:`as_transitions` takes).
 
         Args:
             dataset: the behaviour data; observations must be state indices in ``[0, S)``.
             num_states: S.
             num_actions: A.
+            keys: where a dataset with other key names keeps each entry (default: the library's names).
 
         Returns:
             the statistics (float64).
@@ -96,7 +101,7 @@ class TabularStatistics:
         Raises:
             DatasetError: a malformed dataset, or a state index outside ``[0, S)``.
         """
-        td = as_transitions(dataset)
+        td = as_transitions(dataset, keys)
         validate_transitions(td, num_actions=num_actions)
         S, A = int(num_states), int(num_actions)
         obs, nxt = td.get("observation"), td.get(("next", "observation"))

@@ -21,6 +21,7 @@ import math
 import torch
 
 from safe_cce.prediction._incremental import blocked_td, step_sizes
+from safe_cce.schedules import decaying_step_size  # re-exported: the incremental methods' step size
 from safe_cce.prediction._scan import (
     Inputs,
     Method,
@@ -53,53 +54,9 @@ __all__ = [
     "emphatic_traces",
     "solve_statistics",
     "decaying_step_size",
-    "DecayingStepSize",
 ]
 
 _DENSE_CHUNK = 64
-
-
-class DecayingStepSize:
-    """Step-size schedule ``alpha_t = a0 * (offset / (offset + t)) ** power``.
-
-    ``power`` in ``(0.5, 1]`` satisfies the Robbins-Monro conditions; ``power = 0`` is constant.
-    """
-
-    def __init__(self, a0: float, power: float = 0.75, offset: float = 100.0) -> None:
-        a0, power, offset = float(a0), float(power), float(offset)
-        if not (math.isfinite(a0) and a0 > 0):
-            raise ValueError(f"a0 must be a finite float > 0; got {a0}.")
-        if not (math.isfinite(power) and power >= 0):
-            raise ValueError(f"power must be a finite float >= 0; got {power}.")
-        if not (math.isfinite(offset) and offset > 0):
-            raise ValueError(f"offset must be a finite float > 0; got {offset}.")
-        self.a0, self.power, self.offset = a0, power, offset
-
-    def __call__(self, t: int) -> float:
-        return self.a0 * (self.offset / (self.offset + t)) ** self.power
-
-    def __repr__(self) -> str:
-        return f"DecayingStepSize(a0={self.a0}, power={self.power}, offset={self.offset})"
-
-
-def decaying_step_size(a0: float, power: float = 0.75, offset: float = 100.0) -> DecayingStepSize:
-    """A decaying step-size schedule ``t -> a0 * (offset / (offset + t)) ** power``.
-
-    Args:
-        a0: the first step size (``t = 0``).
-        power: decay exponent (``(0.5, 1]`` for Robbins-Monro convergence; 0 = constant).
-        offset: the number of steps over which the step size roughly halves the first time
-            (for ``power = 1``).
-
-    Returns:
-        A callable ``t -> float`` usable as ``step_size=`` of the incremental methods.
-
-    Examples:
-        >>> sched = decaying_step_size(0.1, power=1.0, offset=10.0)
-        >>> sched(0), sched(10)
-        (0.1, 0.05)
-    """
-    return DecayingStepSize(a0, power, offset)
 
 
 # ----------------------------------------------------------------------------------------------

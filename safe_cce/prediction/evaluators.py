@@ -15,7 +15,8 @@ from tensordict import TensorDict, TensorDictBase
 import dataclasses
 
 from safe_cce.data import BehaviourDataset, validate_transitions
-from envs.seeding import make_generator
+from safe_cce.dataset_keys import DatasetKeys
+from safe_cce.seeding import make_generator
 from safe_cce.features import StateFeatures
 from safe_cce.policies import PolicyPopulation
 from safe_cce.prediction.emphatic import emphatic_lstd, emphatic_td
@@ -54,6 +55,8 @@ class OffPolicyEvaluator(KeyedEvaluator):
         dtype: computation dtype (float64 default: the linear solves are ill-conditioned).
         coverage_tol: the largest target probability allowed on an action the behaviour
             policy never takes in a visited state.
+        dataset_keys: where a dataset with other key names keeps each entry
+            (:class:`~safe_cce.dataset_keys.DatasetKeys`; default: the library's names).
 
     Examples:
         >>> # ev = OffPolicyEvaluator(ds, pop, OneHotFeatures(S), gamma=0.9, initial_features=beta @ eye)
@@ -85,11 +88,12 @@ class OffPolicyEvaluator(KeyedEvaluator):
         chunk_size: int | None = None,
         dtype: torch.dtype = torch.float64,
         coverage_tol: float = 1e-6,
+        dataset_keys: DatasetKeys | None = None,
     ) -> None:
         super().__init__()
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
-        td = as_transitions(dataset)
+        td = as_transitions(dataset, dataset_keys)
         validate_transitions(td, num_actions=population.num_actions)
         self.population, self.method, self.gamma = population, method, float(gamma)
         self.lam, self.pt, self.step_size, self.ridge, self.chunk_size = lam, pt, step_size, ridge, chunk_size

@@ -13,7 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from safe_cce.prediction.keys import KeyedEvaluator
 
-from envs.model import CMDPModel
+from safe_cce.model import CMDPModel
 from safe_cce.exact import evaluate_policy
 from safe_cce.policies import SoftmaxPopulation
 

@@ -33,6 +33,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from safe_cce.dataset_keys import DatasetKeys
 from safe_cce.policies import PolicyPopulation
 from safe_cce.prediction._policy_solve import Solver, choose_solver, solve_dense, solve_policy_systems
 from safe_cce.prediction.counts import TabularStatistics
@@ -62,6 +63,8 @@ class TabularEvaluator(KeyedEvaluator):
         solver: ``"auto"``, ``"dense"`` or ``"sparse"`` (see ``solve_policy_systems``).
         coverage_tol: ``"td0"`` only: the largest target probability allowed on an action never
             taken in a visited state.
+        dataset_keys: where a dataset with other key names keeps each entry
+            (:class:`~safe_cce.dataset_keys.DatasetKeys`; default: the library's names).
 
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N] and ``constraint_std`` [N, K] (certainty equivalence; NaN for td0), and
@@ -102,6 +105,7 @@ class TabularEvaluator(KeyedEvaluator):
         maximize: bool = True,
         solver: Solver = "auto",
         coverage_tol: float = 1e-6,
+        dataset_keys: DatasetKeys | None = None,
     ) -> None:
         super().__init__()
         if estimator not in ESTIMATORS:
@@ -111,7 +115,7 @@ class TabularEvaluator(KeyedEvaluator):
         if not isinstance(data, TabularStatistics):
             if num_states is None or population is None:
                 raise ValueError("num_states and a population are needed to build tabular statistics from a dataset.")
-            data = TabularStatistics.from_dataset(data, num_states, population.num_actions)
+            data = TabularStatistics.from_dataset(data, num_states, population.num_actions, dataset_keys)
         if num_states is not None and int(num_states) != data.num_states:
             raise ValueError(f"num_states={num_states} but the statistics have {data.num_states} states.")
         if population is not None and data.num_actions != population.num_actions:
