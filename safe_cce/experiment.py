@@ -10,15 +10,15 @@ trainer, and runs it, writing into ``out``::
     checkpoint.pt     trainer state + history (resume with ``resume=True``)
     dataset/          the behaviour dataset (reused on resume)
 
-Recipes and the command line are thin layers over this function.
+Recipes and the command line are thin layers over this function. Its settings
+(:class:`~safe_cce.finite_config.FiniteCCEConfig`, :data:`EVALUATORS`) live in
+:mod:`safe_cce.finite_config`, its metrics rows and summary parts in :mod:`safe_cce.finite_summary`;
+both are re-exported here.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
-from dataclasses import dataclass, field
 from pathlib import Path
-from statistics import NormalDist
 from typing import Any, Callable
 
 import torch
@@ -31,106 +31,23 @@ from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.data import METADATA_FILE, BehaviourDataset, collect
 from safe_cce.datasets import check_dataset_matches, make_behaviour
 from safe_cce.exact import evaluate_policy
+from safe_cce.exact_report import optimum_reference, policy_report
 from safe_cce.features import ChebyshevFeatures, OneHotFeatures
+# the settings and the summary live in their own modules; re-exported so the pipeline is one import
+from safe_cce.finite_config import EVALUATORS, TABULAR, FiniteCCEConfig, has_standard_error
+from safe_cce.finite_summary import describe_final_estimate  # noqa: F401  (re-exported)
+from safe_cce.finite_summary import empirical_lp_summary, final_estimate, infeasible_after_first, metrics_row
+from safe_cce.offline_lp import run_empirical_lp  # noqa: F401  (re-exported)
 from safe_cce.policies import SoftmaxPopulation
-from safe_cce.offline_lp import run_empirical_lp, solve_empirical_lp  # noqa: F401  (run_empirical_lp re-exported)
 from safe_cce.prediction.counts import TabularStatistics
-from safe_cce.prediction.evaluators import METHODS, OffPolicyEvaluator
+from safe_cce.prediction.evaluators import OffPolicyEvaluator
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.settings import check_cce_config, check_sample_memory
-from safe_cce.exact_report import optimum_reference, policy_report
 
 __all__ = ["FiniteCCEConfig", "build_finite_cce", "run_finite_cce", "run_empirical_lp", "describe_final_estimate",
            "EVALUATORS"]
-
-# the tabular sufficient-statistics estimators (TabularEvaluator)
-TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
-# the off-policy methods, plus the model-based oracle for ablations (search error vs estimation error)
-EVALUATORS = (*TABULAR, *METHODS, "exact")
-
-
-def has_standard_error(evaluator: str) -> bool:
-    """Whether ``evaluator`` returns the standard error a confidence bound needs (certainty equivalence)."""
-    return TABULAR.get(evaluator) == "certainty-equivalence"
-
-
-@dataclass
-class FiniteCCEConfig:
-    """Settings of one Off-Pol-CCE run on a finite benchmark (all JSON-serialisable).
-
-    Args:
-        benchmark: ``"threshold_mdp"``, ``"chain_walk"`` or ``"random_mdp"``; with ``model`` (or
-            a ``model=`` CMDPModel passed to :func:`run_finite_cce`), any name for the user's CMDP.
-        env_kwargs: benchmark constructor arguments (gamma, alpha, seed, initial_state, ...).
-        model: path of a user's CMDP model file (``.pt`` / ``.npz``, see
-            :func:`envs.model_file.load_model_file`) to train on instead of a named benchmark.
-        seed: seeds data collection and the CEM sampler.
-        iterations: CE iterations M.
-        samples: n_j, parameter samples per iteration (> 10).
-        elite_fraction: rho_j.
-        evaluator: ``"tabular"`` (default: certainty equivalence from the data's sufficient
-            statistics, :class:`~safe_cce.prediction.TabularEvaluator`), ``"tabular-td0"`` (its
-            importance-weighted TD(0) form), ``"etd-lstd"`` (closed-form ETD), ``"etd"``,
-            ``"ptd"``, ``"ptd-lstd"``, or ``"exact"``: the model-based
-            :class:`~safe_cce.prediction.ExactEvaluator`, which uses no data (an oracle for
-            ablations, not an offline method).
-        lam, pt, ridge, step_size: evaluator settings (see OffPolicyEvaluator).
-        data_steps, data_envs: behaviour data size: ``data_envs`` trajectories of ``data_steps``.
-        data_horizon: behaviour trajectory length before a reset (default: ``data_steps``).
-        behaviour: ``"uniform"`` or ``"lp-mixture"`` (the LP optimum mixed with uniform, 50/50).
-        dataset: path of a saved dataset to use instead of collecting one.
-        policy_features: ``"onehot"`` (tabular softmax) or ``"chebyshev"``.
-        order: Chebyshev order.
-        temperature: softmax temperature tau.
-        covariance, init_std, min_std, smoothing, std_smoothing: search distribution.
-        weighting, infeasible_rank, strict: elite selection / mean update.
-        margin: CEM selects against ``alpha - margin``, a safety margin that absorbs the
-            off-policy estimation error; the exact check uses alpha itself.
-        confidence: CEM tests feasibility against the upper confidence bound ``G + z std``
-            (``"tabular"`` only: its delta-method standard error), a level in ``[0.5, 1)``;
-            None tests the estimate itself. The empirical-model LP baseline uses the same bound.
-        device: torch device of the evaluator.
-        bootstrap: trajectory-bootstrap replicates of the final policy's estimate (its sampling
-            error, reported in the summary beside the margin); 0 skips it.
-    """
-
-    benchmark: str = "threshold_mdp"
-    env_kwargs: dict = field(default_factory=dict)
-    model: str | None = None
-    seed: int = 0
-    iterations: int = 50
-    samples: int = 100
-    elite_fraction: float = 0.1
-    evaluator: str = "tabular"
-    lam: float = 0.1
-    pt: float = 0.1
-    ridge: float = 1e-6
-    step_size: float = 0.01
-    data_steps: int = 20_000
-    data_envs: int = 1
-    data_horizon: int | None = None
-    behaviour: str = "uniform"
-    dataset: str | None = None
-    policy_features: str = "onehot"
-    order: int = 4
-    temperature: float = 1.0
-    covariance: str = "diagonal"
-    init_std: float = 1.0
-    min_std: float = 0.05
-    smoothing: float = 0.7
-    std_smoothing: float = 0.5
-    weighting: str = "uniform"
-    infeasible_rank: str = "objective"
-    strict: bool = True
-    margin: float = 0.0
-    confidence: float | None = None
-    device: str = "cpu"
-    bootstrap: int = 20
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 def make_finite_env(config: FiniteCCEConfig, model: CMDPModel | None = None, **overrides) -> FiniteCMDPEnv:
@@ -262,24 +179,6 @@ def _trainer(config: FiniteCCEConfig, env, population, evaluator) -> Constrained
     )
 
 
-def _row(metrics, exact, K: int) -> dict[str, float]:
-    row = {"iteration": int(metrics["iteration"]) + 1}
-    row["estimated_value"] = float(metrics["mean_value"])
-    for k in range(K):
-        row[f"estimated_constraint_{k}"] = float(metrics["mean_constraint"][k])
-    if "mean_constraint_bound" in metrics.keys():
-        for k in range(K):
-            row[f"constraint_bound_{k}"] = float(metrics["mean_constraint_bound"][k])
-    row["exact_value"] = float(exact["value"])
-    for k in range(K):
-        row[f"exact_constraint_{k}"] = float(exact["constraint"][k])
-    for key in ("num_feasible", "elite_value_mean", "value_q10", "value_q50", "value_q90", "std_mean",
-                "ess_mean", "max_ratio_mean", "mean_coverage"):
-        if key in metrics.keys():
-            row[key] = float(metrics[key])
-    return row
-
-
 def run_finite_cce(
     config: FiniteCCEConfig,
     out: str | Path,
@@ -340,7 +239,7 @@ def run_finite_cce(
 
     def make_row(metrics) -> dict:
         table = population.probs_table(trainer.mean, env.num_states)[0].double()
-        return _row(metrics, evaluate_policy(model64, table), K)
+        return metrics_row(metrics, evaluate_policy(model64, table), K)
 
     elapsed = run_checkpointed(
         trainer, config.iterations, ckpt_path, config=config.to_dict(), make_row=make_row, rows=rows,
@@ -360,81 +259,11 @@ def run_finite_cce(
         "wall_seconds": elapsed,
         "dataset_transitions": 0 if parts["dataset"] is None else len(parts["dataset"]),
         **policy_report(model64, table, env.thresholds, reference),
-        "iterations_infeasible_after_first_feasible": _infeasible_after_first(rows, env.thresholds.tolist()),
-        "final_estimate": _final_estimate(parts["evaluator"], final_theta, config),
+        "iterations_infeasible_after_first_feasible": infeasible_after_first(rows, env.thresholds.tolist()),
+        "final_estimate": final_estimate(parts["evaluator"], final_theta, config),
     }
     if parts["dataset"] is not None:
-        summary["empirical_lp"] = _empirical_lp(parts, env, config, model64, reference)
+        summary["empirical_lp"] = empirical_lp_summary(parts, env, config, model64, reference)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     torch.save({"probs": table.float(), "theta": final_theta, "config": config.to_dict()}, out / "final_policy.pt")
     return summary
-
-
-def _empirical_lp(parts: dict, env, config: FiniteCCEConfig, model64, reference: dict) -> dict:
-    """The empirical-model LP on the same data (with the run's confidence bound), judged exactly."""
-    evaluator = parts["evaluator"]
-    stats = (evaluator.statistics if isinstance(evaluator, TabularEvaluator)
-             else TabularStatistics.from_dataset(parts["dataset"], env.num_states, env.num_actions))
-    res = solve_empirical_lp(stats, env.thresholds.double(), gamma=env.gamma, initial=env.model.initial.double(),
-                             maximize=env.model.maximize, confidence=config.confidence)
-    out = {"status": res["status"], "confidence": config.confidence, "thresholds_used": res["thresholds_used"],
-           "estimate": res["estimate"]}
-    if res["policy"] is not None:
-        report = policy_report(model64, res["policy"], env.thresholds, reference)
-        out.update({k: report[k] for k in ("final_exact_value", "final_exact_constraint", "final_feasible",
-                                           "fraction_of_lp_optimum")})
-    return out
-
-
-def _final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> dict:
-    """The final policy's estimate and its sampling error: the delta-method std of the tabular
-    evaluator (with the confidence bound used), or a trajectory bootstrap of an off-policy one."""
-    out = evaluator(theta[None])
-    est = {"value": float(out["value"][0]), "constraint": [float(c) for c in out["constraint"][0]]}
-    if isinstance(evaluator, TabularEvaluator) and evaluator.estimator == "certainty-equivalence":
-        est.update(sd_method="delta", value_sd=float(out["value_std"][0]),
-                   constraint_sd=[float(c) for c in out["constraint_std"][0]], margin=config.margin,
-                   confidence=config.confidence, coverage=float(out["coverage"][0]))
-        if config.confidence is not None:
-            z = NormalDist().inv_cdf(config.confidence)
-            est["constraint_bound"] = [g + z * sd for g, sd in zip(est["constraint"], est["constraint_sd"])]
-        return est
-    if config.bootstrap and isinstance(evaluator, OffPolicyEvaluator):
-        if evaluator.num_trajectories < 2:
-            est["bootstrap_skipped"] = "the dataset is a single trajectory (the bootstrap redraws trajectories)"
-            return est
-        boot = evaluator.bootstrap(theta[None], replicates=config.bootstrap, seed=config.seed)
-        est.update(bootstrap_replicates=config.bootstrap, value_sd=float(boot["value"][:, 0].std()),
-                   constraint_sd=[float(c) for c in boot["constraint"][:, 0].std(0)], margin=config.margin,
-                   sd_method="bootstrap")
-    return est
-
-
-def describe_final_estimate(summary: dict) -> str | None:
-    """One line on the final policy's estimate and its bootstrap std (None without a bootstrap).
-
-    Examples:
-        >>> describe_final_estimate({"final_estimate": {"value": 1.0, "constraint": [0.5], "value_sd": 0.1,
-        ...     "constraint_sd": [0.2], "bootstrap_replicates": 20, "margin": 0.3}})
-        'its off-policy estimate: V = 1 +- 0.1, G = [0.5] +- [0.2] (bootstrap std, 20 replicates; margin 0.3)'
-    """
-    est = summary.get("final_estimate") or {}
-    if "constraint_sd" not in est:
-        return None
-    r = lambda xs: [float(f"{x:.4g}") for x in xs]  # noqa: E731
-    head = (f"its off-policy estimate: V = {est['value']:.4g} +- {est['value_sd']:.4g}, G = {r(est['constraint'])} "
-            f"+- {r(est['constraint_sd'])} ")
-    if est.get("sd_method") == "delta":
-        bound = f"; bound G + z std = {r(est['constraint_bound'])} at confidence {est['confidence']:g}" if (
-            est.get("confidence") is not None) else ""
-        return head + f"(delta-method std{bound}; margin {est['margin']:g})"
-    return head + f"(bootstrap std, {est['bootstrap_replicates']} replicates; margin {est['margin']:g})"
-
-
-def _infeasible_after_first(rows: list[dict], thresholds: list[float]) -> int:
-    """Iterations whose mean policy is infeasible (exactly) after the first feasible one."""
-    feas = [all(r[f"exact_constraint_{k}"] <= a + 1e-9 for k, a in enumerate(thresholds)) for r in rows]
-    if True not in feas:
-        return 0
-    first = feas.index(True)
-    return sum(not f for f in feas[first:])
