@@ -4,7 +4,9 @@ The car is the dynamic bicycle model with brush (Fiala) tyres of E. Ahn, *Toward
 Reinforcement Learning in the Real World* (CMU-RI-TR-19-56, 2019), which the paper adapts.
 :func:`vehicle_derivatives` and :func:`vehicle_step` (in :mod:`envs.vehicle_dynamics`, re-exported
 here) are pure batched functions of the state ``(x, y, psi, v_x, v_y, r)``;
-:class:`StraightPathNavigation` wraps them as a TorchRL env with a constraint cost.
+:class:`StraightPathNavigation` wraps them as a TorchRL env with a constraint cost. The task's
+constants, action grids, reward/cost, setting checks and specs are in :mod:`envs.vehicle_task`
+(its public names re-exported here).
 """
 from __future__ import annotations
 
@@ -15,12 +17,16 @@ from typing import Any, Mapping, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs.seeding import make_generator
 from envs.vehicle_dynamics import (VehicleParams, compile_or_eager, constants, control_step, vehicle_derivatives,
                                    vehicle_step)
+# the task's constants, grids, reward/cost and setting checks (public names re-exported here)
+from envs.vehicle_task import STATE_NAMES  # noqa: F401  (re-exported)
+from envs.vehicle_task import (INITIAL_HIGH, INITIAL_LOW, OBSERVATION_HIGH, OBSERVATION_LOW, check_settings,
+                               make_specs, paper_steering_values, reward_and_cost, state_vector,
+                               symmetric_steering_values)
 
 __all__ = [
     "StraightPathNavigation",
@@ -35,24 +41,6 @@ __all__ = [
     "OBSERVATION_HIGH",
 ]
 
-STATE_NAMES = ("x", "y", "psi", "v_x", "v_y", "r")
-# Initial-state box of the paper notes: x = 0, y ~ U(-.25, .25), psi ~ U(-pi/3, pi/3),
-# v_x ~ U(0, 1.3), v_y ~ U(-.6, .6), r ~ U(-2, 2).
-INITIAL_LOW = (0.0, -0.25, -math.pi / 3, 0.0, -0.6, -2.0)
-INITIAL_HIGH = (0.0, 0.25, math.pi / 3, 1.3, 0.6, 2.0)
-# Feature-scaling ranges (not limits): 400 steps of 0.1 s at about v_f = 1 m/s cover x in
-# [0, 40] m; a controlled car stays within 2 m of the line, turns slower than 5 rad/s and
-# slips sideways slower than 2 m/s. Feature maps clamp values outside.
-OBSERVATION_LOW = (-5.0, -2.0, -math.pi, -1.0, -2.0, -5.0)
-OBSERVATION_HIGH = (50.0, 2.0, math.pi, 5.0, 2.0, 5.0)
-
-
-def _reward_cost(y, psi, vx, vy, steer, speed_weight: float, target_speed: float, use_speed: bool):
-    """``-|y| - lambda_1 (v - v_f)^2`` and ``max(0, d (sgn y + sgn psi))`` on tensors."""
-    v = torch.sqrt(vx * vx + vy * vy) if use_speed else vx
-    reward = -y.abs() - speed_weight * (v - target_speed) ** 2
-    return reward, (steer * (torch.sign(y) + torch.sign(psi))).clamp_min(0.0)
-
 
 def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor, horizon: int,
                   speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None,
@@ -65,7 +53,7 @@ def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch
     """
     speed, cos_d, sin_d, steer = action.unbind(-1)
     x, y, psi, vx, vy, r = state.unbind(-1)
-    reward, cost = _reward_cost(y, psi, vx, vy, steer, speed_weight, target_speed, use_speed)
+    reward, cost = reward_and_cost(y, psi, vx, vy, steer, speed_weight, target_speed, use_speed)
     if euler is None:
         x, y, psi, vx, vy, r = control_step(c, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
     else:
@@ -80,30 +68,6 @@ def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch
 
 def _sign(z: float) -> float:
     return float((z > 0) - (z < 0))
-
-
-def paper_steering_values() -> list[float]:
-    """The paper's literal steering grid ``-5pi/6, -4pi/6, ..., pi`` (12 values) [rad]."""
-    return [k * math.pi / 6 for k in range(-5, 7)]
-
-
-def symmetric_steering_values(max_steer: float = 0.4, num: int = 13) -> list[float]:
-    """``num`` evenly spaced steering angles in ``[-max_steer, max_steer]`` [rad].
-
-    With the default odd ``num = 13`` the grid contains 0 and has the paper's resolution of a
-    sixth of the range on each side (the paper: ``pi/6`` steps up to ``pi``).
-    """
-    if num < 2:
-        return [0.0]
-    # integer numerators make the grid exactly mirror-symmetric (and its middle exactly 0)
-    return [max_steer * ((2 * i - (num - 1)) / (num - 1)) for i in range(num)]
-
-
-def _grid(values: Sequence[float] | torch.Tensor, what: str) -> list[float]:
-    out = [float(v) for v in torch.as_tensor(values, dtype=torch.float64).reshape(-1).tolist()]
-    if not out or not all(math.isfinite(v) for v in out):
-        raise ValueError(f"{what} must be a non-empty sequence of finite numbers, got {values!r}.")
-    return out
 
 
 class StraightPathNavigation(EnvBase):
@@ -222,36 +186,10 @@ class StraightPathNavigation(EnvBase):
         seed: int | None = None,
         compile_dynamics: bool = False,
     ) -> None:
-        if params is None:
-            params = VehicleParams()
-        elif isinstance(params, Mapping):
-            params = VehicleParams(**params)
-        elif not isinstance(params, VehicleParams):
-            raise TypeError(f"params must be a VehicleParams or a mapping, got {type(params).__name__}.")
-        if friction is not None:
-            params = dataclasses.replace(params, friction=float(friction))
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be a positive int, got {horizon!r}.")
-        if not 0.0 < gamma < 1.0:
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}.")
-        if reward_speed not in ("speed", "v_x"):
-            raise ValueError(f"reward_speed must be 'speed' or 'v_x', got {reward_speed!r}.")
-        if road_half_width is not None and not road_half_width > 0:
-            raise ValueError(f"road_half_width must be positive or None, got {road_half_width!r}.")
-        speeds = _grid(range(1, 11) if speed_values is None else speed_values, "speed_values")
-        if min(speeds) < 0:
-            raise ValueError(f"speed_values must be >= 0 (the model has no reverse gear), got {speeds}.")
-        if steering_values is not None:
-            steers = _grid(steering_values, "steering_values")
-        elif steering_grid == "paper":
-            steers = paper_steering_values()
-        elif steering_grid == "symmetric":
-            if not 0 < max_steer <= math.pi:
-                raise ValueError(f"max_steer must lie in (0, pi], got {max_steer!r}.")
-            steers = symmetric_steering_values(max_steer, 13)
-        else:
-            raise ValueError(f"steering_grid must be 'symmetric' or 'paper', got {steering_grid!r}.")
-
+        params, speeds, steers = check_settings(
+            params, friction=friction, horizon=horizon, gamma=gamma, reward_speed=reward_speed,
+            road_half_width=road_half_width, speed_values=speed_values, steering_grid=steering_grid,
+            steering_values=steering_values, max_steer=max_steer)
         batch_size = torch.Size(batch_size)
         super().__init__(device=device, batch_size=batch_size)
         self.params = params
@@ -267,11 +205,11 @@ class StraightPathNavigation(EnvBase):
         if t.numel() != 1 or not torch.isfinite(t).all():
             raise ValueError(f"thresholds must be one finite value (K = 1), got {thresholds!r}.")
         self.thresholds = t
-        self.initial_low = self._vec6(initial_low, "initial_low")
-        self.initial_high = self._vec6(initial_high, "initial_high")
+        self.initial_low = state_vector(initial_low, "initial_low", self.device)
+        self.initial_high = state_vector(initial_high, "initial_high", self.device)
         if (self.initial_high < self.initial_low).any():
             raise ValueError("initial_high must be >= initial_low in every dimension.")
-        self.initial_state = None if initial_state is None else self._vec6(initial_state, "initial_state")
+        self.initial_state = None if initial_state is None else state_vector(initial_state, "initial_state", self.device)
         self.observation_bounds = (
             torch.tensor(OBSERVATION_LOW, dtype=torch.float32, device=self.device),
             torch.tensor(OBSERVATION_HIGH, dtype=torch.float32, device=self.device),
@@ -312,12 +250,6 @@ class StraightPathNavigation(EnvBase):
     def num_constraints(self) -> int:
         return 1
 
-    def _vec6(self, v, what: str) -> torch.Tensor:
-        t = torch.as_tensor(v, dtype=torch.float32).reshape(-1).to(self.device)
-        if t.numel() != 6 or not torch.isfinite(t).all():
-            raise ValueError(f"{what} must be 6 finite values {STATE_NAMES}, got {v!r}.")
-        return t
-
     def action_values(self, index: torch.Tensor | int) -> tuple[torch.Tensor, torch.Tensor]:
         """Decode action indices into ``(wheel speed [m/s], steering [rad])``.
 
@@ -332,22 +264,8 @@ class StraightPathNavigation(EnvBase):
         return self.speed_values[idx // n], self.steering_values[idx % n]
 
     def _make_specs(self) -> None:
-        B, dev = self.batch_size, self.device
-        obs = {
-            "observation": Unbounded(shape=(*B, 6), dtype=torch.float32, device=dev),
-            "time_step": Bounded(low=0, high=self.horizon, shape=(*B, 1), dtype=torch.int64, device=dev),
-        }
-        self.observation_spec = Composite(obs, shape=B, device=dev)
-        # _step reads the car state from its input, so it is env input (state) too
-        self.state_spec = Composite({k: v.clone() for k, v in obs.items()}, shape=B, device=dev)
-        self.action_spec = Categorical(n=self.num_actions, shape=B, dtype=torch.int64, device=dev)
-        self.reward_spec = Composite(
-            reward=Unbounded(shape=(*B, 1), dtype=torch.float32, device=dev),
-            cost=Unbounded(shape=(*B, 1), dtype=torch.float32, device=dev),
-            shape=B, device=dev,
-        )
-        flag = lambda: Categorical(n=2, shape=(*B, 1), dtype=torch.bool, device=dev)  # noqa: E731
-        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev)
+        for name, spec in make_specs(self.batch_size, self.device, self.horizon, self.num_actions).items():
+            setattr(self, name, spec)  # in make_specs' order: observation, state, action, reward, done
 
     # -- dynamics -------------------------------------------------------------------------
     def _check_action(self, a: torch.Tensor) -> torch.Tensor:
@@ -372,7 +290,7 @@ class StraightPathNavigation(EnvBase):
             ``(reward, cost)``, each ``[..., 1]``.
         """
         y, psi, vx, vy = state[..., 1], state[..., 2], state[..., 3], state[..., 4]
-        reward, cost = _reward_cost(y, psi, vx, vy, steer, self.speed_weight, self.target_speed,
+        reward, cost = reward_and_cost(y, psi, vx, vy, steer, self.speed_weight, self.target_speed,
                                     self.reward_speed == "speed")
         return reward.unsqueeze(-1), cost.unsqueeze(-1)
 
