@@ -262,9 +262,12 @@ class SafeCCEOfflineDataset(BaseDatasetExperienceReplay):
         data_path: the dataset folder.
 
     Examples:
-        >>> # data = SafeCCEOfflineDataset("threshold_mdp", batch_size=32, steps=2000, root="data")
-        >>> # data.sample()["next", "cost"].shape  -> torch.Size([32, 1])
-        >>> # OffPolicyEvaluator(data.behaviour_dataset, population, features, gamma=0.9)
+        >>> import tempfile
+        >>> data = SafeCCEOfflineDataset("threshold_mdp", batch_size=32, steps=200, root=tempfile.mkdtemp())
+        >>> data.sample()["next", "cost"].shape, len(data)
+        (torch.Size([32, 1]), 200)
+        >>> type(data.behaviour_dataset).__name__  # what OffPolicyEvaluator takes
+        'BehaviourDataset'
     """
 
     available_datasets = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")

@@ -23,6 +23,18 @@ __all__ = ["metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_
 
 
 def metrics_row(metrics, exact, K: int) -> dict[str, float]:
+    """One ``metrics.csv`` row: the trainer's metrics of an iteration beside the exact V and G.
+
+    Args:
+        metrics: the trainer's metrics of the iteration (``iteration`` 0-based, ``mean_value``,
+            ``mean_constraint [K]``, optionally ``mean_constraint_bound`` and diagnostics).
+        exact: the exact evaluation of the mean policy (``value``, ``constraint [K]``).
+        K: number of constraints.
+
+    Returns:
+        The row: 1-based ``iteration``, ``estimated_*``, ``constraint_bound_*``, ``exact_*`` and
+        the diagnostics present in ``metrics``, as floats.
+    """
     row = {"iteration": int(metrics["iteration"]) + 1}
     row["estimated_value"] = float(metrics["mean_value"])
     for k in range(K):
@@ -102,7 +114,13 @@ def describe_final_estimate(summary: dict) -> str | None:
 
 
 def infeasible_after_first(rows: list[dict], thresholds: list[float]) -> int:
-    """Iterations whose mean policy is infeasible (exactly) after the first feasible one."""
+    """Iterations whose mean policy is infeasible (exactly) after the first feasible one.
+
+    Examples:
+        >>> rows = [{"exact_constraint_0": g} for g in (2.0, 0.5, 1.5, 0.9)]
+        >>> infeasible_after_first(rows, [1.0])  # feasible from the 2nd row on, except the 3rd
+        1
+    """
     feas = [all(r[f"exact_constraint_{k}"] <= a + 1e-9 for k, a in enumerate(thresholds)) for r in rows]
     if True not in feas:
         return 0

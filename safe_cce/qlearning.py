@@ -42,8 +42,10 @@ def q_learning(
         [S, A] (one-hot rows) and ``"visits"`` [S, A].
 
     Examples:
-        >>> # out = q_learning(envs.ThresholdMDP(batch_size=[8]), 4000, seed=0); out["policy"].shape
-        >>> # torch.Size([8, 400, 4])
+        >>> import envs
+        >>> out = q_learning(envs.ThresholdMDP(batch_size=[8]), 300, seed=0)
+        >>> out["policy"].shape, out["visits"].sum((-2, -1)).unique().tolist()  # 300 visits per copy
+        (torch.Size([8, 400, 4]), [300.0])
     """
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}.")

@@ -56,8 +56,18 @@ class OffPolicyEvaluator(KeyedEvaluator):
             policy never takes in a visited state.
 
     Examples:
-        >>> # ev = OffPolicyEvaluator(ds, pop, OneHotFeatures(S), gamma=0.9, initial_features=beta @ eye)
-        >>> # out = ev(torch.randn(64, pop.param_dim))  # TensorDict [64]: value, constraint, ess, ...
+        >>> import envs
+        >>> from safe_cce.data import collect
+        >>> from safe_cce.datasets import make_behaviour
+        >>> from safe_cce.features import OneHotFeatures
+        >>> from safe_cce.policies import SoftmaxPopulation
+        >>> env = envs.make("chain_walk")
+        >>> ds = collect(envs.make("chain_walk", batch_size=[4]), make_behaviour("uniform", env), 100, seed=0)
+        >>> pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+        >>> ev = OffPolicyEvaluator(ds, pop, OneHotFeatures(env.num_states), gamma=env.gamma)
+        >>> out = ev(torch.zeros(64, pop.param_dim))  # 64 (here equal) policies at once
+        >>> out.batch_size, out["value"].shape, out["constraint"].shape
+        (torch.Size([64]), torch.Size([64]), torch.Size([64, 1]))
     """
 
     @dataclasses.dataclass
@@ -194,7 +204,18 @@ class OffPolicyEvaluator(KeyedEvaluator):
             TensorDict ``[B, N]`` with ``"value"`` and ``"constraint"`` ``[B, N, K]``.
 
         Examples:
-            >>> # boot = ev.bootstrap(theta, replicates=20); boot["constraint"].std(0)  # [N, K]
+            >>> import envs
+            >>> from safe_cce.data import collect
+            >>> from safe_cce.datasets import make_behaviour
+            >>> from safe_cce.features import OneHotFeatures
+            >>> from safe_cce.policies import SoftmaxPopulation
+            >>> env = envs.make("chain_walk")
+            >>> ds = collect(envs.make("chain_walk", batch_size=[4]), make_behaviour("uniform", env), 100, seed=0)
+            >>> pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+            >>> ev = OffPolicyEvaluator(ds, pop, OneHotFeatures(env.num_states), gamma=env.gamma)
+            >>> boot = ev.bootstrap(torch.zeros(3, pop.param_dim), replicates=20)
+            >>> boot["constraint"].shape, boot["constraint"].std(0).shape  # [B, N, K]; the std [N, K]
+            (torch.Size([20, 3, 1]), torch.Size([3, 1]))
         """
         if int(replicates) < 2:
             raise ValueError(f"replicates must be at least 2 (a spread needs two draws), got {replicates}.")
