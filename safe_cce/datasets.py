@@ -261,9 +261,12 @@ class SafeCCEOfflineDataset(BehaviourDataset):
         data_path: the dataset folder.
 
     Examples:
-        >>> # data = SafeCCEOfflineDataset("threshold_mdp", batch_size=32, steps=2000, root="data")
-        >>> # data.sample()["next", "cost"].shape  -> torch.Size([32, 1])
-        >>> # OffPolicyEvaluator(data, population, features, gamma=0.9)  # it is a BehaviourDataset
+        >>> import tempfile
+        >>> data = SafeCCEOfflineDataset("threshold_mdp", batch_size=32, steps=200, root=tempfile.mkdtemp())
+        >>> data.sample()["next", "cost"].shape, len(data)
+        (torch.Size([32, 1]), 200)
+        >>> isinstance(data, BehaviourDataset)  # what every evaluator takes
+        True
     """
 
     available_datasets = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")

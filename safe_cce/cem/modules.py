@@ -28,7 +28,7 @@ Examples:
     >>> score = TensorDictModule(lambda t: (-(t - 1).pow(2).sum(-1), t[:, :1]), ["theta"], ["value", "constraint"])
     >>> iteration = TensorDictSequential(ParameterSampler(dist, torch.Generator().manual_seed(0)), score,
     ...                                  EliteSelector(thresholds=[0.5]))
-    >>> td = TensorDict(batch_size=[50]); td.set_non_tensor("num_elites", 5)
+    >>> td = TensorDict(batch_size=[50]).set_non_tensor("num_elites", 5)
     >>> td = iteration(td)
     >>> int((td["elite_rank"] >= 0).sum()), bool(td["feasible"][td["elite_rank"] >= 0].all())
     (5, True)
