@@ -2,57 +2,53 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 from pathlib import Path
 
-from safe_cce.experiment import EVALUATORS, FiniteCCEConfig, describe_final_estimate, has_standard_error, run_finite_cce
+from safe_cce.cli.common import CCE_CHOICES, CCE_HELP
+from safe_cce.config_flags import add_config_flags, config_kwargs
+from safe_cce.experiment import FiniteCCEConfig, describe_final_estimate, has_standard_error, run_finite_cce
 from safe_cce.plotting import value_constraint_panels as curves_panels  # noqa: F401 (Figs. 3/4/6/7; train cce)
 from safe_cce.settings import CheckedArgumentParser
 from safe_cce.threads import add_threads_argument, limited_threads
 
 
+# the FiniteCCEConfig fields every finite recipe takes as flags (safe_cce.config_flags), in --help order
+# around the hand-written --gamma / --alpha and --confidence
+FLAGS_BEFORE_ENV = ("seed", "iterations", "samples", "elite_fraction")
+FLAGS_BEFORE_CONFIDENCE = ("evaluator", "data_steps", "data_envs", "dataset", "covariance", "smoothing",
+                           "std_smoothing", "weighting", "infeasible_rank", "margin")
+FLAGS_AFTER_CONFIDENCE = ("bootstrap", "device")
+CONFIG_FLAGS = FLAGS_BEFORE_ENV + FLAGS_BEFORE_CONFIDENCE + FLAGS_AFTER_CONFIDENCE
+
+
 def finite_parser(doc: str, *, out: str, defaults: dict) -> argparse.ArgumentParser:
-    """The common flags; ``defaults`` overrides FiniteCCEConfig's and the env's defaults."""
-    base = FiniteCCEConfig()
-    d = {**base.to_dict(), **defaults}
+    """The common flags; ``defaults`` overrides FiniteCCEConfig's and the env's (``gamma``, ``alpha``) defaults.
+
+    The :data:`CONFIG_FLAGS` are generated from FiniteCCEConfig (its docstring's help);
+    ``--gamma`` and ``--alpha`` go into ``env_kwargs``, and ``--confidence``'s default depends on
+    ``--evaluator`` (see :func:`config_from_args`), so those three are written here.
+    """
+    fields = {f.name for f in dataclasses.fields(FiniteCCEConfig)}
+    config_defaults = {k: v for k, v in defaults.items() if k in fields}
+    flags = dict(defaults=config_defaults, choices=CCE_CHOICES, help_overrides=CCE_HELP)
     p = CheckedArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path(out), help="output folder (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=d["seed"], help="seed of data collection and CEM (default: %(default)s)")
-    p.add_argument("--iterations", type=int, default=d["iterations"], help="CE iterations (default: %(default)s)")
-    p.add_argument("--samples", type=int, default=d["samples"], help="policy samples per iteration n_j (default: %(default)s)")
-    p.add_argument("--elite-fraction", type=float, default=d["elite_fraction"], help="rho (default: %(default)s)")
-    p.add_argument("--gamma", type=float, default=d.get("gamma"), help="discount (default: the benchmark's)")
-    p.add_argument("--alpha", type=float, nargs="+", default=d.get("alpha"),
+    add_config_flags(p, FiniteCCEConfig, FLAGS_BEFORE_ENV, **flags)
+    p.add_argument("--gamma", type=float, default=defaults.get("gamma"), help="discount (default: the benchmark's)")
+    p.add_argument("--alpha", type=float, nargs="+", default=defaults.get("alpha"),
                    help="constraint thresholds, one per constraint (default: %(default)s)")
-    p.add_argument("--evaluator", choices=EVALUATORS, default=d["evaluator"],
-                   help="off-policy evaluator inside CCE; 'exact' is the model-based oracle for ablations "
-                        "(default: %(default)s)")
-    p.add_argument("--data-steps", type=int, default=d["data_steps"], help="behaviour transitions per trajectory (default: %(default)s)")
-    p.add_argument("--data-envs", type=int, default=d["data_envs"], help="behaviour trajectories (default: %(default)s)")
-    p.add_argument("--dataset", type=str, default=None, help="reuse a saved behaviour dataset (a folder)")
-    p.add_argument("--covariance", choices=["identity", "diagonal"], default=d["covariance"],
-                   help="search covariance: the paper's identity or a refit diagonal (default: %(default)s)")
-    p.add_argument("--smoothing", type=float, default=d["smoothing"],
-                   help="smoothing of the mean update in (0, 1]; 1 moves to the elite mean (default: %(default)s)")
-    p.add_argument("--std-smoothing", type=float, default=d["std_smoothing"],
-                   help="smoothing of the diagonal std refit; lower shrinks slower (default: %(default)s)")
-    p.add_argument("--weighting", choices=["uniform", "value", "rank"], default=d["weighting"],
-                   help="elite weights of the mean update (default: %(default)s)")
-    p.add_argument("--infeasible-rank", choices=["objective", "violation"], default=d["infeasible_rank"],
-                   help="how infeasible samples fill the elite set (default: %(default)s, the paper's)")
-    p.add_argument("--margin", type=float, default=d.get("margin", 0.0),
-                   help="learn against alpha - margin, a safety margin for estimation error (default: %(default)s)")
+    add_config_flags(p, FiniteCCEConfig, FLAGS_BEFORE_CONFIDENCE, **flags)
+    confidence = defaults.get("confidence", FiniteCCEConfig().confidence)
     p.add_argument("--confidence", type=float, default=None,
                    help="select against the upper bound G + z std at this one-sided level in [0.5, 1) (the tabular "
                         "evaluator's delta-method std; 0.5 tests the estimate itself). Default: "
-                        f"{d.get('confidence')} with --evaluator tabular; the other evaluators have no std (use --margin)")
-    p.set_defaults(recipe_confidence=d.get("confidence"))
-    p.add_argument("--bootstrap", type=int, default=d["bootstrap"],
-                   help="trajectory-bootstrap replicates of the final estimate's std, to compare with --margin "
-                        "(default: %(default)s; 0: off)")
-    p.add_argument("--device", default="cpu", help="torch device of the evaluator (default: %(default)s)")
+                        f"{confidence} with --evaluator tabular; the other evaluators have no std (use --margin)")
+    p.set_defaults(recipe_confidence=confidence)
+    add_config_flags(p, FiniteCCEConfig, FLAGS_AFTER_CONFIDENCE, **flags)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_threads_argument(p)
@@ -75,18 +71,14 @@ def script(main) -> None:
 
 
 def config_from_args(args, benchmark: str, env_kwargs: dict, **overrides) -> FiniteCCEConfig:
+    """The run's config: the flags' fields, ``--gamma`` / ``--alpha`` into ``env_kwargs``, then ``overrides``."""
     env_kwargs = dict(env_kwargs)
     if args.gamma is not None:
         env_kwargs["gamma"] = args.gamma
     if args.alpha is not None:
         env_kwargs["alpha"] = args.alpha
     fields = dict(
-        benchmark=benchmark, env_kwargs=env_kwargs, seed=args.seed, iterations=args.iterations,
-        samples=args.samples, elite_fraction=args.elite_fraction, evaluator=args.evaluator,
-        data_steps=args.data_steps, data_envs=args.data_envs, dataset=args.dataset,
-        covariance=args.covariance, smoothing=args.smoothing, std_smoothing=args.std_smoothing,
-        weighting=args.weighting, infeasible_rank=args.infeasible_rank,
-        margin=args.margin, device=args.device, bootstrap=args.bootstrap,
+        benchmark=benchmark, env_kwargs=env_kwargs, **config_kwargs(args, FiniteCCEConfig, CONFIG_FLAGS),
         confidence=args.confidence if args.confidence is not None else (
             args.recipe_confidence if has_standard_error(args.evaluator) else None),
     )

@@ -51,6 +51,7 @@ import envs
 from safe_cce.baselines import full_model_baselines
 from safe_cce.cac import ConstrainedActorCritic, PowerSchedule
 from safe_cce.checkpoint import load_checkpoint, save_checkpoint
+from safe_cce.config_flags import add_config_flags, config_kwargs
 from safe_cce.evaluation import rollout_returns, table_actor
 from safe_cce.exact import evaluate_policy
 from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
@@ -65,6 +66,15 @@ CCE_NAME, CAC_NAME = "Off-Pol-CCE", "CAC"
 METHODS = (CAC_NAME, CCE_NAME, "MDPT", "MDPT_MinConstr", "MDPT_MaxConstr")
 
 
+# the FiniteCCEConfig fields taken as flags (safe_cce.config_flags; --cce-iterations is its iterations)
+CCE_FLAGS = ("samples", "elite_fraction", "evaluator", "data_steps", "data_envs", "data_horizon")
+CCE_DEFAULTS = dict(samples=100, elite_fraction=0.1, evaluator="etd-lstd", data_steps=1000, data_envs=20,
+                    data_horizon=20)
+FLAG_HELP = {"samples": "CE policy samples per iteration n_j", "elite_fraction": "rho",
+             "evaluator": "off-policy evaluator inside CCE", "data_steps": "behaviour transitions per env copy",
+             "data_envs": "behaviour env copies", "data_horizon": "behaviour trajectory length before a restart from beta"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = CheckedArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     a = p.add_argument
@@ -75,14 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
       "never binds here)")
     a("--gamma", type=float, default=0.9, help="discount (default: %(default)s)")
     a("--cce-iterations", type=int, default=30, help="CE iterations (default: %(default)s)")
-    a("--samples", type=int, default=100, help="CE policy samples per iteration n_j (default: %(default)s)")
-    a("--elite-fraction", type=float, default=0.1, help="rho (default: %(default)s)")
-    a("--evaluator", default="etd-lstd", choices=OFF_POLICY_METHODS,
-      help="off-policy evaluator inside CCE (default: %(default)s)")
-    a("--data-steps", type=int, default=1000, help="behaviour transitions per env copy (default: %(default)s)")
-    a("--data-envs", type=int, default=20, help="behaviour env copies (default: %(default)s)")
-    a("--data-horizon", type=int, default=20, help="behaviour trajectory length before a restart from beta "
-      "(default: %(default)s)")
+    add_config_flags(p, FiniteCCEConfig, CCE_FLAGS, defaults=CCE_DEFAULTS, choices={"evaluator": OFF_POLICY_METHODS},
+                     help_overrides=FLAG_HELP)
     a("--cac-steps", type=int, default=100_000, help="CAC steps of every env copy (default: %(default)s)")
     a("--cac-replicas", type=int, default=4, help="CAC replicas R (env batch 2R) (default: %(default)s)")
     a("--cac-horizon", type=int, default=20, help="CAC restarts each copy from beta after this many steps "
@@ -107,8 +111,7 @@ def env_kwargs(args) -> dict:
 def cce_config(args) -> FiniteCCEConfig:
     return FiniteCCEConfig(
         benchmark="random_mdp", env_kwargs=env_kwargs(args), seed=args.seed, iterations=args.cce_iterations,
-        samples=args.samples, elite_fraction=args.elite_fraction, evaluator=args.evaluator,
-        data_steps=args.data_steps, data_envs=args.data_envs, data_horizon=args.data_horizon,
+        **config_kwargs(args, FiniteCCEConfig, CCE_FLAGS),
     )
 
 

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import torch
 
+from safe_cce.config_flags import add_config_flags, config_kwargs
 from safe_cce.plotting import plot_curves, plot_trajectories
 from safe_cce.steering_behaviour import SteeringControllerBehaviour, noiseless
 from safe_cce.threads import add_threads_argument, limited_threads
@@ -64,31 +65,34 @@ STYLES = {"Off-Pol-CCE": {"color": "C0", "linewidth": 2.2}, "CAC": {"color": "C1
           ONLINE: {"color": "0.45", "linestyle": "--", "linewidth": 1.4}}
 
 
+# the VehicleConfig fields taken as flags (safe_cce.config_flags), with help for the command line
+# (VehicleConfig's docstring documents most of them in groups, e.g. "iterations, samples, elite_fraction: M, n_j, rho")
+CONFIG_FLAGS = ("seed", "iterations", "samples", "data_steps", "data_envs", "cac_steps", "cac_steps_per_iteration",
+                "policy", "init", "epsilon", "min_ess", "margin", "mc_runs", "eval_steps")
+FLAG_HELP = {
+    "seed": "seed of data, CEM, CAC and evaluation",
+    "iterations": "CE iterations",
+    "samples": "policy samples per CE iteration n_j",
+    "data_steps": "behaviour steps per data env; the dataset holds data-envs x data-steps transitions",
+    "data_envs": "parallel behaviour cars",
+    "cac_steps": "CAC env steps (x2 simulations = samples; a multiple of --cac-steps-per-iteration)",
+    "cac_steps_per_iteration": "CAC steps between checkpoints",
+    "policy": "policy class of both methods: the controller family (5 parameters) or the MLP",
+    "init": "initial policy of both methods (default: %(default)s, the cloned behaviour)",
+    "epsilon": "uniform mixing of the behaviour policy",
+    "min_ess": "CEM rejects samples whose importance-weight ESS fraction is lower (default: %(default)s; 0 = off)",
+    "margin": "CEM learns against alpha - margin",
+    "mc_runs": "Monte Carlo runs per policy",
+    "eval_steps": "steps per Monte Carlo run",
+}
+FLAG_CHOICES = {"policy": ("controller", "network"), "init": ("clone", "zeros", "network")}
+
+
 def parser() -> argparse.ArgumentParser:
-    d = VehicleConfig()
     p = argparse.ArgumentParser(prog="python -m recipes.vehicle", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("runs/vehicle"), help="output folder (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed, help="seed of data, CEM, CAC and evaluation (default: %(default)s)")
-    p.add_argument("--iterations", type=int, default=d.iterations, help="CE iterations (default: %(default)s)")
-    p.add_argument("--samples", type=int, default=d.samples, help="policy samples per CE iteration n_j (default: %(default)s)")
-    p.add_argument("--data-steps", type=int, default=d.data_steps,
-                   help="behaviour steps per data env; the dataset holds data-envs x data-steps transitions (default: %(default)s)")
-    p.add_argument("--data-envs", type=int, default=d.data_envs, help="parallel behaviour cars (default: %(default)s)")
-    p.add_argument("--cac-steps", type=int, default=d.cac_steps,
-                   help="CAC env steps (x2 simulations = samples; a multiple of --cac-steps-per-iteration) (default: %(default)s)")
-    p.add_argument("--cac-steps-per-iteration", type=int, default=d.cac_steps_per_iteration,
-                   help="CAC steps between checkpoints (default: %(default)s)")
-    p.add_argument("--policy", choices=["controller", "network"], default=d.policy,
-                   help="policy class of both methods: the controller family (5 parameters) or the MLP (default: %(default)s)")
-    p.add_argument("--init", choices=["clone", "zeros", "network"], default=d.init,
-                   help="initial policy of both methods (default: %(default)s, the cloned behaviour)")
-    p.add_argument("--epsilon", type=float, default=d.epsilon, help="uniform mixing of the behaviour policy (default: %(default)s)")
-    p.add_argument("--min-ess", type=float, default=d.min_ess,
-                   help="CEM rejects samples whose importance-weight ESS fraction is lower (default: %(default)s; 0 = off)")
-    p.add_argument("--margin", type=float, default=d.margin, help="CEM learns against alpha - margin (default: %(default)s)")
-    p.add_argument("--mc-runs", type=int, default=d.mc_runs, help="Monte Carlo runs per policy (default: %(default)s)")
-    p.add_argument("--eval-steps", type=int, default=d.eval_steps, help="steps per Monte Carlo run (default: %(default)s)")
+    add_config_flags(p, VehicleConfig, CONFIG_FLAGS, choices=FLAG_CHOICES, help_overrides=FLAG_HELP)
     p.add_argument("--search-steps", type=int, default=100,
                    help="path length of each candidate of the online gain search; 0 skips the search (default: %(default)s)")
     p.add_argument("--plot-steps", type=int, default=100, help="steps shown in Fig. 9 (default: %(default)s)")
@@ -99,11 +103,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args) -> VehicleConfig:
-    return VehicleConfig(seed=args.seed, iterations=args.iterations, samples=args.samples,
-                         data_steps=args.data_steps, data_envs=args.data_envs, cac_steps=args.cac_steps,
-                         cac_steps_per_iteration=args.cac_steps_per_iteration, policy=args.policy, init=args.init,
-                         epsilon=args.epsilon, min_ess=args.min_ess, margin=args.margin,
-                         mc_runs=args.mc_runs, eval_steps=args.eval_steps)
+    return VehicleConfig(**config_kwargs(args, VehicleConfig, CONFIG_FLAGS))
 
 
 def _stats(mc: dict) -> dict:

@@ -33,9 +33,14 @@ class FiniteCACConfig:
         benchmark, env_kwargs: the benchmark and its constructor arguments.
         seed: seeds the trainer's action and perturbation draws.
         iterations: trainer steps; each runs ``steps_per_iteration`` env steps of every copy.
+        steps_per_iteration: env steps per iteration.
         replicas: independent CAC replicas R (the env runs 2R copies: nominal and perturbed).
-        actor_every, perturbation, theta_max, lambda_max: as in
-            :class:`~safe_cce.cac.ConstrainedActorCritic` (its default step-size schedules).
+        actor_every: env steps between actor moves.
+        perturbation: SPSA perturbation delta.
+        theta_max: theta box half-width.
+        lambda_max: multiplier cap.
+
+    The trainer is :class:`~safe_cce.cac.ConstrainedActorCritic` with its default step-size schedules.
 
     Examples:
         >>> FiniteCACConfig(iterations=3).to_dict()["iterations"]

@@ -8,13 +8,40 @@ from typing import Any, Sequence
 
 from safe_cce.formatting import fmt
 
-__all__ = ["CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "fmt", "env_args", "check_benchmark",
+__all__ = ["CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "CCE_CHOICES", "CCE_HELP", "fmt", "env_args", "check_benchmark",
            "make_env", "read_json", "add_env_arg", "print_run"]
 
 # kept static so that `safe-cce --help` does not import torch; tests check them against the library
 BENCHMARK_NAMES = ("chain_walk", "random_mdp", "threshold_mdp", "vehicle")
 FINITE_NAMES = ("chain_walk", "random_mdp", "threshold_mdp")
 EVALUATORS = ("tabular", "tabular-td0", "etd", "etd-lstd", "ptd", "ptd-lstd", "exact")
+
+# FiniteCCEConfig's flags (safe_cce.config_flags), shared by `safe-cce train cce` and the recipes:
+# the allowed values of its string fields, and a command-line help text for the fields whose
+# docstring entry is shared with others (e.g. "covariance, init_std, ...: search distribution")
+CCE_CHOICES = {"evaluator": EVALUATORS, "behaviour": ("uniform", "lp-mixture"),
+               "policy_features": ("onehot", "chebyshev"), "covariance": ("identity", "diagonal"),
+               "weighting": ("uniform", "value", "rank"), "infeasible_rank": ("objective", "violation")}
+CCE_HELP = {
+    "samples": "policy samples per CE iteration n_j",
+    "elite_fraction": "rho, the elite fraction, in (0, 1]",
+    "evaluator": "off-policy evaluator inside CCE (tabular: certainty equivalence from the data's counts; exact: "
+                 "the model-based oracle, for ablations)",
+    "lam": "ETD lambda, in [0, 1]",
+    "pt": "PTD perturbation, in (0, 1)",
+    "ridge": "ridge term of the closed-form solves",
+    "data_steps": "behaviour transitions per trajectory (when collecting)",
+    "data_envs": "behaviour trajectories (when collecting)",
+    "data_horizon": "behaviour trajectory length before a reset (None: --data-steps)",
+    "covariance": "search covariance: the paper's identity or a refit diagonal",
+    "init_std": "initial search std",
+    "min_std": "search std floor",
+    "smoothing": "smoothing of the mean update in (0, 1]; 1 moves to the elite mean",
+    "std_smoothing": "smoothing of the diagonal std refit in (0, 1]; lower shrinks slower",
+    "weighting": "elite weights of the mean update",
+    "infeasible_rank": "how infeasible samples fill the elite set (objective: the paper's)",
+    "device": "torch device of the evaluator (cpu, cuda, cuda:N)",
+}
 
 
 class CLIError(Exception):

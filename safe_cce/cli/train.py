@@ -4,117 +4,115 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
-from safe_cce.cli.common import EVALUATORS, CLIError, add_env_arg, check_benchmark, make_env, print_run, read_json
+from safe_cce.cli.common import (CCE_CHOICES, CCE_HELP, FINITE_NAMES, CLIError, add_env_arg, check_benchmark, make_env,
+                                 print_run, read_json)
+from safe_cce.config_flags import add_config_flags, config_kwargs
+from safe_cce.settings import CheckedArgumentParser
 
 HELP = "train Off-Pol-CCE (offline) or constrained actor-critic (online)"
 
-# flag dest -> config field, per algorithm (None on the command line: not given)
-CCE_FLAGS = ("iterations", "samples", "elite_fraction", "seed", "evaluator", "lam", "pt", "ridge", "data_steps",
-             "data_envs", "data_horizon", "behaviour", "dataset", "policy_features", "order", "temperature",
-             "covariance", "init_std", "min_std", "smoothing", "std_smoothing", "weighting", "infeasible_rank",
-             "margin", "device", "bootstrap", "confidence")
+# the config fields each algorithm takes as flags (safe_cce.config_flags); absent flags parse as None
+CCE_FLAGS = ("iterations", "seed", "samples", "elite_fraction", "evaluator", "lam", "pt", "ridge", "data_steps",
+             "data_envs", "data_horizon", "behaviour", "policy_features", "order", "temperature", "covariance",
+             "init_std", "min_std", "smoothing", "std_smoothing", "weighting", "infeasible_rank", "margin", "confidence",
+             "bootstrap", "device")
+CCE_ARGS = (*CCE_FLAGS, "dataset")  # every FiniteCCEConfig field set from the command line (--dataset by hand)
 CAC_FLAGS = ("iterations", "seed", "steps_per_iteration", "replicas", "actor_every", "perturbation", "theta_max",
              "lambda_max")
+_TRAIN_HELP = {"iterations": "training iterations (may grow on --resume)"}
 
 
-class _Default:
-    """A flag's default, worked out only when ``--help`` is printed (it needs torch to import the configs)."""
+class _DeferredFlagsParser(CheckedArgumentParser):
+    """A parser whose ``add_flags(parser)`` runs on its first use: a parse, its help or its usage.
 
-    def __init__(self, algorithm: str, name: str) -> None:
-        self.algorithm, self.name = algorithm, name
+    The config flags are read from the config dataclasses, whose modules import torch; deferring
+    them keeps ``safe-cce --help`` and the other subcommands from importing it.
+    """
 
-    def __str__(self) -> str:
-        if self.name in ("gamma", "alpha"):
-            from safe_cce.settings import env_parameters
+    add_flags: Callable[[argparse.ArgumentParser], None] | None = None
 
-            key = "gamma" if self.name == "gamma" else "alpha"
-            per = {b: env_parameters(b)[key][1] for b in ("chain_walk", "random_mdp", "threshold_mdp")}
-            return "the benchmark's: " + ", ".join(f"{b} {v}" for b, v in per.items())
-        if self.algorithm == "cac":
-            from safe_cce.finite_cac import FiniteCACConfig
+    def _add_deferred_flags(self) -> None:
+        add, self.add_flags = self.add_flags, None
+        if add is not None:
+            add(self)
 
-            return str(getattr(FiniteCACConfig(), self.name))
-        from safe_cce.experiment import FiniteCCEConfig
-        from safe_cce.presets import CCE_PRESETS
+    def parse_known_args(self, args=None, namespace=None):
+        self._add_deferred_flags()
+        return super().parse_known_args(args, namespace)
 
-        base = getattr(FiniteCCEConfig(), self.name)
-        per = [f"{b} {p[self.name]}" for b, p in sorted(CCE_PRESETS.items()) if self.name in p and p[self.name] != base]
-        return f"{base}" + (f"; {', '.join(per)}" if per else "")
+    def format_usage(self) -> str:
+        self._add_deferred_flags()
+        return super().format_usage()
 
-
-def _flag(p: argparse.ArgumentParser, algorithm: str, flag: str, help: str, **kw) -> None:
-    action = p.add_argument(flag, default=None, help=f"{help} (default: %(preset)s)", **kw)
-    action.preset = _Default(algorithm, action.dest)
+    def format_help(self) -> str:
+        self._add_deferred_flags()
+        return super().format_help()
 
 
-def _add_common(p: argparse.ArgumentParser, algorithm: str) -> None:
+def _env_flags(p: argparse.ArgumentParser) -> None:
+    """``--gamma`` and ``--alpha``: the benchmark's unless given (they go into ``env_kwargs``)."""
+    from safe_cce.settings import env_parameters
+
+    for flag, key, help, kw in (("--gamma", "gamma", "discount", {}),
+                                ("--alpha", "alpha", "constraint thresholds, one per constraint", {"nargs": "+"})):
+        per = ", ".join(f"{b} {env_parameters(b)[key][1]}" for b in FINITE_NAMES)
+        p.add_argument(flag, type=float, default=None, help=f"{help} (default: the benchmark's: {per})", **kw)
+
+
+def _cce_flags(p: argparse.ArgumentParser) -> None:
+    from safe_cce.experiment import FiniteCCEConfig
+    from safe_cce.presets import CCE_PRESETS
+
+    base = FiniteCCEConfig()
+
+    def shown(name: str) -> str:  # the dataclass default, and the presets that differ from it
+        per = [f"{b} {preset[name]}" for b, preset in sorted(CCE_PRESETS.items())
+               if name in preset and preset[name] != getattr(base, name)]
+        return f"{getattr(base, name)}" + (f"; {', '.join(per)}" if per else "")
+
+    _env_flags(p)
+    add_config_flags(p, FiniteCCEConfig, CCE_FLAGS, defaults={name: shown(name) for name in CCE_FLAGS},
+                     choices=CCE_CHOICES, help_overrides={**CCE_HELP, **_TRAIN_HELP}, preset_defaults=True)
+
+
+def _cac_flags(p: argparse.ArgumentParser) -> None:
+    from safe_cce.finite_cac import FiniteCACConfig
+
+    _env_flags(p)
+    add_config_flags(p, FiniteCACConfig, CAC_FLAGS, help_overrides=_TRAIN_HELP, preset_defaults=True)
+
+
+def _add_common(p: argparse.ArgumentParser, add_flags: Callable[[argparse.ArgumentParser], None]) -> None:
     p.add_argument("benchmark", metavar="BENCHMARK", help="chain_walk, random_mdp or threshold_mdp, or (cce) a model "
                    "file FILE.pt / FILE.npz of your own CMDP (transition, reward, cost, initial, gamma, thresholds)")
     p.add_argument("--out", required=True, type=Path, help="output folder of the run")
     p.add_argument("--config", default=None, metavar="JSON",
                    help="settings from a JSON file (a summary.json's config, or a dict of fields); flags override it")
-    _flag(p, algorithm, "--iterations", "training iterations (may grow on --resume)", type=int)
-    _flag(p, algorithm, "--seed", "seed of data collection and of the trainer", type=int)
-    _flag(p, algorithm, "--gamma", "discount", type=float)
-    _flag(p, algorithm, "--alpha", "constraint thresholds, one per constraint", type=float, nargs="+")
     add_env_arg(p)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=run)
+    p.add_flags = add_flags
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("train", help=HELP, description="Train on a finite benchmark; checkpointed every iteration "
                        "(--resume continues exactly). CCE's defaults are those of the benchmark's figure recipe "
                        "(safe_cce.presets); alpha and gamma are the benchmark's own.")
-    algos = p.add_subparsers(dest="algorithm", metavar="ALGORITHM", required=True)
+    algos = p.add_subparsers(dest="algorithm", metavar="ALGORITHM", required=True, parser_class=_DeferredFlagsParser)
     c = algos.add_parser("cce", help="Off-Pol-CCE from a behaviour dataset (run_finite_cce)",
                          description="Off-Pol-CCE: constrained CEM over softmax policies, every sample evaluated "
                          "off-policy (ETD/PTD) from one behaviour dataset. Writes metrics.csv, summary.json, "
                          "final_policy.pt, checkpoint.pt, value_constraint.png and dataset/ into --out.")
-    _add_common(c, "cce")
+    _add_common(c, _cce_flags)
     c.add_argument("--dataset", default=None, help="a dataset folder (safe-cce collect); default: collect one into "
                    "OUT/dataset")
-    f = lambda *a, **k: _flag(c, "cce", *a, **k)  # noqa: E731
-    f("--samples", "policy samples per CE iteration n_j", type=int)
-    f("--elite-fraction", "rho, in (0, 1]", type=float)
-    f("--evaluator", "off-policy evaluator (tabular: certainty equivalence from the data's counts); exact: the "
-      "model-based oracle, for ablations", choices=EVALUATORS)
-    f("--lam", "ETD lambda, in [0, 1]", type=float)
-    f("--pt", "PTD perturbation, in (0, 1)", type=float)
-    f("--ridge", "ridge term of the closed-form solves", type=float)
-    f("--data-steps", "behaviour steps per env copy (when collecting)", type=int)
-    f("--data-envs", "behaviour env copies (when collecting)", type=int)
-    f("--data-horizon", "behaviour trajectory length (None: --data-steps)", type=int)
-    f("--behaviour", "behaviour policy (when collecting)", choices=("uniform", "lp-mixture"))
-    f("--policy-features", "policy features", choices=("onehot", "chebyshev"))
-    f("--order", "Chebyshev order", type=int)
-    f("--temperature", "softmax temperature tau", type=float)
-    f("--covariance", "search covariance", choices=("identity", "diagonal"))
-    f("--init-std", "initial search std", type=float)
-    f("--min-std", "search std floor", type=float)
-    f("--smoothing", "mean smoothing in (0, 1]; 1: move to the elite mean", type=float)
-    f("--std-smoothing", "smoothing of the diagonal std refit in (0, 1]", type=float)
-    f("--weighting", "elite weights", choices=("uniform", "value", "rank"))
-    f("--infeasible-rank", "how infeasible samples fill the elite set", choices=("objective", "violation"))
-    f("--margin", "learn against alpha - margin (>= 0; to loosen the constraint raise --alpha)", type=float)
-    f("--confidence", "test feasibility on the upper bound G + z std at this one-sided level in [0.5, 1) (tabular "
-      "evaluator; None: off)", type=float)
-    f("--bootstrap", "bootstrap replicates of the final estimate's sampling error (0: off)", type=int)
-    f("--device", "torch device of the evaluator (cpu, cuda, cuda:N)")
     a = algos.add_parser("cac", help="constrained actor-critic with SPSA (online, the paper's baseline)",
                          description="Constrained actor-critic (Bhatnagar 2010 reconstruction) on the simulator; "
                          "writes the same files as `train cce`.")
-    _add_common(a, "cac")
-    g = lambda *a_, **k: _flag(a, "cac", *a_, **k)  # noqa: E731
-    g("--steps-per-iteration", "env steps per iteration", type=int)
-    g("--replicas", "independent replicas R", type=int)
-    g("--actor-every", "env steps between actor moves", type=int)
-    g("--perturbation", "SPSA perturbation delta", type=float)
-    g("--theta-max", "theta box half-width", type=float)
-    g("--lambda-max", "multiplier cap", type=float)
+    _add_common(a, _cac_flags)
     a.set_defaults(dataset=None)
 
 
@@ -145,7 +143,7 @@ def resolve_config(cls, args, flags, presets: dict) -> Any:
         raise CLIError(f"config file {args.config} is for {from_file['benchmark']!r}, not {args.benchmark!r}.")
     env_kwargs = dict(from_file.pop("env_kwargs", {}) or {})
     values.update(from_file)
-    given = {name: getattr(args, name) for name in flags if getattr(args, name, None) is not None}
+    given = config_kwargs(args, cls, flags, omit_none=True)
     values.update(given)
     from safe_cce.experiment import has_standard_error
 
@@ -187,7 +185,7 @@ def _model_file_run(args, out: Path, files: list[str]) -> dict:
         raise CLIError(str(err)) from None
     name = args.benchmark
     args.benchmark = path.stem
-    config = dataclasses.replace(resolve_config(FiniteCCEConfig, args, CCE_FLAGS, {}), model=str(path))
+    config = dataclasses.replace(resolve_config(FiniteCCEConfig, args, CCE_ARGS, {}), model=str(path))
     args.benchmark = name
     check_cce_config(config)
     summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
@@ -218,7 +216,7 @@ def run(args) -> dict:
         from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
         from safe_cce.presets import cce_preset
 
-        config = resolve_config(FiniteCCEConfig, args, CCE_FLAGS, cce_preset(args.benchmark))
+        config = resolve_config(FiniteCCEConfig, args, CCE_ARGS, cce_preset(args.benchmark))
         check_cce_config(config)
         make_env(config.benchmark, config.env_kwargs)  # bad env arguments fail here, with context
         summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
