@@ -9,7 +9,7 @@ names, so :class:`~safe_cce.settings.CheckedArgumentParser` range-checks them li
 
 Examples:
     >>> import argparse
-    >>> from dataclasses import dataclass
+    >>> from dataclasses import dataclass, field
     >>> @dataclass
     ... class Demo:
     ...     '''A demo.
@@ -19,7 +19,7 @@ Examples:
     ...         rates: step sizes, one per critic.
     ...     '''
     ...     steps: int = 10
-    ...     rates: list[float] = None
+    ...     rates: list[float] = field(default_factory=lambda: [0.1])
     >>> p = argparse.ArgumentParser()
     >>> names = add_config_flags(p, Demo)
     >>> Demo(**config_kwargs(p.parse_args(["--steps", "3", "--rates", "0.1", "0.2"]), Demo, names))
@@ -28,6 +28,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import collections.abc
 import dataclasses
 import inspect
 import re
@@ -107,7 +108,7 @@ def _flag_type(hint: Any, name: str, default: Any) -> dict:
         return {"action": argparse.BooleanOptionalAction}
     if hint in (int, float, str):
         return {"type": hint}
-    if hint in (list, tuple) or origin in (list, tuple, Sequence):
+    if hint in (list, tuple) or origin in (list, tuple, collections.abc.Sequence):
         items = [a for a in args if a is not Ellipsis]
         if len(set(items)) > 1:
             raise TypeError(f"config field {name!r}: a flag takes one element type, not {hint}")
