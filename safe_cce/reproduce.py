@@ -235,8 +235,52 @@ def recipe_names() -> list[str]:
     return [r.name for r in RECIPES]
 
 
+def _run_recipe_in_worker(name: str, sub: str, quick: bool) -> tuple[str, Any, str, float]:
+    """:func:`run_recipe` in a worker process: one torch thread, the recipe's output in ``sub/recipe.log``."""
+    import contextlib
+
+    import torch
+
+    torch.set_num_threads(1)
+    recipe = next(r for r in RECIPES if r.name == name)
+    Path(sub).mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with open(Path(sub) / "recipe.log", "w") as f, contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+        status, summary, detail = run_recipe(recipe, Path(sub), quick)
+    return status, summary, detail, time.perf_counter() - start
+
+
+# the longest recipes first, so that parallel workers finish together
+_LONGEST_FIRST = ("random_mdp", "vehicle", "random_mdp_comparison", "threshold_mdp", "chain_walk")
+
+
+def _parallel_runs(todo: list[Recipe], out: Path, quick: bool, jobs: int, log: Callable[[str], None]):
+    """Yield ``(recipe, status, summary, detail, seconds)`` as the recipes finish in ``jobs`` processes."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    order = sorted(todo, key=lambda r: _LONGEST_FIRST.index(r.name) if r.name in _LONGEST_FIRST else len(_LONGEST_FIRST))
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {}
+        for recipe in order:
+            log(f"[reproduce] {recipe.name} ({', '.join(recipe.figures)}) -> {out / recipe.name} "
+                f"(log: {out / recipe.name / 'recipe.log'})")
+            futures[pool.submit(_run_recipe_in_worker, recipe.name, str(out / recipe.name), quick)] = recipe
+        try:
+            for future in as_completed(futures):
+                recipe = futures[future]
+                try:
+                    status, summary, detail, seconds = future.result()
+                except Exception as err:  # noqa: BLE001 - a worker that died must not stop the others
+                    status, summary, detail, seconds = "failed", None, f"worker error: {type(err).__name__}: {err}", 0.0
+                yield recipe, status, summary, detail, seconds
+        except KeyboardInterrupt:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
 def reproduce(out: str | Path, *, quick: bool = False, only: Sequence[str] | None = None,
-              log: Callable[[str], None] | None = None) -> dict:
+              log: Callable[[str], None] | None = None, jobs: int = 1) -> dict:
     """Run the recipes (all, or ``only``) into ``out/<recipe>/`` and write ``report.md``.
 
     Args:
@@ -244,6 +288,9 @@ def reproduce(out: str | Path, *, quick: bool = False, only: Sequence[str] | Non
         quick: each recipe's smoke-test arguments instead of its defaults.
         only: recipe names to run (default: all of :data:`RECIPES`).
         log: called with one progress line per event (the CLI prints them).
+        jobs: recipes run at once, each in its own process with one torch thread and its output
+            in ``out/<recipe>/recipe.log`` (1: one after another in this process). The numbers
+            do not depend on it: every recipe is seeded and single-threaded either way.
 
     Returns:
         ``{"report": path, "recipes": {name: {"status", "detail", "seconds", "measured"}},
@@ -261,17 +308,23 @@ def reproduce(out: str | Path, *, quick: bool = False, only: Sequence[str] | Non
     if unknown:
         raise ValueError(f"--only: unknown recipe(s) {unknown}; choose from {names}.")
     out.mkdir(parents=True, exist_ok=True)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive int; got {jobs!r}.")
+    todo = [r for r in RECIPES if r.name in only]
     results = []
     start_all = time.perf_counter()
-    try:
-        for recipe in RECIPES:
-            if recipe.name not in only:
-                continue
-            sub = out / recipe.name
-            log(f"[reproduce] {recipe.name} ({', '.join(recipe.figures)}) -> {sub}")
+
+    def serial():
+        for recipe in todo:
+            log(f"[reproduce] {recipe.name} ({', '.join(recipe.figures)}) -> {out / recipe.name}")
             start = time.perf_counter()
-            status, summary, detail = run_recipe(recipe, sub, quick)
-            seconds = time.perf_counter() - start
+            status, summary, detail = run_recipe(recipe, out / recipe.name, quick)
+            yield recipe, status, summary, detail, time.perf_counter() - start
+
+    runs = serial() if jobs == 1 or len(todo) < 2 else _parallel_runs(todo, out, quick, min(jobs, len(todo)), log)
+    try:
+        for recipe, status, summary, detail, seconds in runs:
+            sub = out / recipe.name
             measured: dict[str, str] = {}
             if status == "ok":
                 try:
@@ -284,6 +337,7 @@ def reproduce(out: str | Path, *, quick: bool = False, only: Sequence[str] | Non
                     detail = f"summary not in the expected shape ({type(err).__name__}: {err})"
             results.append({"recipe": recipe, "status": status, "detail": detail, "seconds": seconds,
                             "measured": measured})
+            results.sort(key=lambda r: RECIPES.index(r["recipe"]))  # the report keeps the registry's order
             log(f"[reproduce] {recipe.name}: {status}{' - ' + detail if detail else ''} ({seconds:.1f} s)")
             write_report(out, results, quick=quick, seconds=time.perf_counter() - start_all)  # so far
     finally:

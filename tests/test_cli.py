@@ -217,6 +217,21 @@ def test_reproduce_quick_tolerates_missing_and_failing_recipes(tmp_path, monkeyp
     assert main(["reproduce", "--out", str(out), "--only", "nope"]) == 2  # a usage error: not a recipe name
 
 
+def test_reproduce_in_parallel_workers_gives_the_serial_numbers(tmp_path):
+    """--jobs 2 runs recipes in two spawned processes: the same measurements as one after another,
+    the report in the registry's order, each recipe's output in its recipe.log."""
+    names = ["solve_benchmarks", "threshold_mdp"]
+    serial = reproduce.reproduce(tmp_path / "serial", quick=True, only=names)
+    parallel = reproduce.reproduce(tmp_path / "parallel", quick=True, only=names, jobs=2)
+    assert not serial["failed"] and not parallel["failed"]
+    for name in names:
+        assert parallel["recipes"][name]["measured"] == serial["recipes"][name]["measured"]
+    assert list(parallel["recipes"]) == names
+    assert "figures and summary in" in (tmp_path / "parallel" / "threshold_mdp" / "recipe.log").read_text()
+    with pytest.raises(ValueError, match="jobs must be a positive int"):
+        reproduce.reproduce(tmp_path / "bad", quick=True, only=names, jobs=0)
+
+
 def test_fig8_report_row_is_readable():
     summary = {"alpha": 100.0, "note": "alpha = 100 does not bind", "methods": {
         "CAC": {"exact_value": 0.0325, "exact_constraint": [-0.016], "samples": 800000},

@@ -19,6 +19,9 @@ def add_parser(sub) -> None:
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke test, minutes -> seconds)")
     p.add_argument("--only", nargs="+", default=None, metavar="RECIPE", choices=recipe_names(),
                    help="run only these recipes: " + ", ".join(recipe_names()))
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="recipes run at once, each in its own process with one torch thread and its output in "
+                        "OUT/<recipe>/recipe.log; the numbers do not depend on it (default: %(default)s)")
     from safe_cce.sweep.cli import add_reproduce_arguments  # --seeds: the finite figures over seeds, a sweep
 
     add_reproduce_arguments(p)
@@ -28,7 +31,10 @@ def add_parser(sub) -> None:
 def run(args) -> dict:
     from safe_cce.reproduce import reproduce
 
-    result = reproduce(args.out, quick=args.quick, only=args.only, log=lambda line: print(line, flush=True))
+    if args.jobs < 1:
+        raise CLIError(f"--jobs must be >= 1, got {args.jobs}.")
+    result = reproduce(args.out, quick=args.quick, only=args.only, jobs=args.jobs,
+                       log=lambda line: print(line, flush=True))
     if args.seeds:
         from safe_cce.sweep.cli import reproduce_seeds
 
