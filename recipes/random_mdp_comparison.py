@@ -55,6 +55,7 @@ from safe_cce.evaluation import rollout_returns, table_actor
 from safe_cce.exact import evaluate_policy
 from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
 from safe_cce.features import OneHotFeatures
+from safe_cce.policy_file import save_policy_file
 from safe_cce.plotting import plot_curves
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
@@ -173,7 +174,8 @@ def run_cac(args, out: Path) -> dict:
     est = cac.replica_estimates()
     per_replica = evaluate_policy(model, tables)
     probs = tables.mean(0)
-    torch.save({"probs": probs.float(), "replica_probs": tables.float(), "config": config}, out / "final_policy.pt")
+    save_policy_file(out, kind="table", benchmark="random_mdp", algorithm="cac", config=config, probs=probs,
+                     replica_probs=tables.float())
     return {"probs": probs, "env_steps": cac.env_steps, "steps_per_copy": cac.num_updates, "wall_seconds": elapsed,
             "replica_exact_value": per_replica["value"].tolist(),
             "replica_exact_constraint": per_replica["constraint"].tolist(),

@@ -37,6 +37,7 @@ from safe_cce.finite_config import EVALUATORS, TABULAR, FiniteCCEConfig, has_sta
 from safe_cce.finite_summary import describe_final_estimate  # noqa: F401  (re-exported)
 from safe_cce.finite_summary import empirical_lp_summary, final_estimate, infeasible_after_first, metrics_row
 from safe_cce.offline_lp import run_empirical_lp  # noqa: F401  (re-exported)
+from safe_cce.policy_file import save_policy_file
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.prediction.counts import TabularStatistics
 from safe_cce.prediction.evaluators import OffPolicyEvaluator
@@ -265,5 +266,6 @@ def run_finite_cce(
     if parts["dataset"] is not None:
         summary["empirical_lp"] = empirical_lp_summary(parts, env, config, model64, reference)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    torch.save({"probs": table.float(), "theta": final_theta, "config": config.to_dict()}, out / "final_policy.pt")
+    save_policy_file(out, kind="table", benchmark=config.benchmark, algorithm="cce", config=config.to_dict(),
+                     probs=table, theta=final_theta)
     return summary

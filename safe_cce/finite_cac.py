@@ -18,6 +18,7 @@ from safe_cce.cac import ConstrainedActorCritic
 from safe_cce.exact import evaluate_policy
 from safe_cce.exact_report import optimum_reference, policy_report
 from safe_cce.features import OneHotFeatures
+from safe_cce.policy_file import save_policy_file
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.settings import check_cac_config
@@ -120,7 +121,7 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
         "final_multiplier": cac.multiplier[0].tolist(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    torch.save({"probs": tables[0].float(), "probs_replicas": tables.float(), "theta": cac.theta.clone(),
-                "multiplier": cac.multiplier.clone(), "config": config.to_dict(), "algorithm": "cac"},
-               out / "final_policy.pt")
+    save_policy_file(out, kind="table", benchmark=config.benchmark, algorithm="cac", config=config.to_dict(),
+                     probs=tables[0], probs_replicas=tables.float(), theta=cac.theta.clone(),
+                     multiplier=cac.multiplier.clone())
     return summary

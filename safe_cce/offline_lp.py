@@ -16,6 +16,7 @@ from statistics import NormalDist
 import torch
 
 from safe_cce.model import CMDPModel
+from safe_cce.policy_file import save_policy_file
 from safe_cce.prediction.counts import TabularStatistics
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.solvers import solve_cmdp_lp
@@ -154,5 +155,6 @@ def run_empirical_lp(config, out, *, resume: bool = False, progress: bool = Fals
                **policy_report(model64, policy, env.thresholds, reference)}
     summary["wall_seconds"] = time.perf_counter() - start
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    torch.save({"probs": policy.float(), "config": config.to_dict()}, out / "final_policy.pt")
+    save_policy_file(out, kind="table", benchmark=config.benchmark, algorithm="empirical-lp", config=config.to_dict(),
+                     probs=policy)
     return summary

@@ -1,10 +1,14 @@
-"""A saved policy file, evaluated: exact V and G beside the LP optimum, and Monte Carlo returns.
+"""The one policy-file schema (``final_policy.pt``), and a policy file evaluated: exact V and G
+beside the LP optimum, and Monte Carlo returns.
 
-``safe-cce evaluate`` is :func:`evaluate_policy_file` plus printing. A policy file is what the
-pipelines write (``final_policy.pt``: a dict with a ``[S, A]`` ``"probs"`` table and its
-training ``"config"``), a bare ``[S, A]`` tensor, a dict with an ``"actor"`` module, or a
-``recipes.vehicle`` policy (``"theta"`` and the recipe's config). A run folder stands for its
-``final_policy.pt``.
+Every pipeline writes its final policy with :func:`save_policy_file`: a dict with
+``"format_version"``, ``"kind"`` (``"table"``: a ``[S, A]`` ``"probs"`` table of a finite
+benchmark; ``"vehicle"``: the vehicle recipe's policy parameters ``"theta"``), ``"benchmark"``,
+``"algorithm"``, the training ``"config"`` and extras (``"theta"`` of a table policy, CAC's
+replicas). ``safe-cce evaluate`` is :func:`evaluate_policy_file` plus printing: it reads the
+``kind`` and ``benchmark`` fields; files written before the schema (no ``format_version``), a
+bare ``[S, A]`` tensor and a dict with an ``"actor"`` module are still read. A run folder stands
+for its ``final_policy.pt``.
 """
 from __future__ import annotations
 
@@ -14,11 +18,60 @@ from typing import Any
 
 import torch
 
-import envs
-from safe_cce.settings import check_env_kwargs
+__all__ = ["resolve_policy_path", "load_policy_file", "save_policy_file", "policy_kind", "is_vehicle_recipe_policy",
+           "evaluate_policy_file", "mean_and_standard_error", "POLICY_FORMAT"]
 
-__all__ = ["resolve_policy_path", "load_policy_file", "is_vehicle_recipe_policy", "evaluate_policy_file",
-           "mean_and_standard_error"]
+POLICY_FORMAT = 1
+_KINDS = ("table", "vehicle")
+
+
+def save_policy_file(out: str | Path, *, kind: str, benchmark: str, algorithm: str, config: dict,
+                     probs: torch.Tensor | None = None, theta: torch.Tensor | None = None, **extra: Any) -> Path:
+    """Write ``out/final_policy.pt`` in the one schema (see the module doc); returns its path.
+
+    Args:
+        out: the run folder.
+        kind: ``"table"`` (needs ``probs`` ``[S, A]``) or ``"vehicle"`` (needs ``theta``).
+        benchmark: the benchmark it was trained on.
+        algorithm: ``"cce"``, ``"cac"``, ``"empirical-lp"``, ...
+        config: the training config (JSON-like).
+        probs, theta: the policy.
+        **extra: further tensors or JSON-like entries (e.g. CAC's ``probs_replicas``).
+
+    Examples:
+        >>> import tempfile
+        >>> path = save_policy_file(tempfile.mkdtemp(), kind="table", benchmark="threshold_mdp", algorithm="cce",
+        ...                         config={}, probs=torch.full((400, 4), 0.25))
+        >>> policy_kind(load_policy_file(path)), load_policy_file(path)["benchmark"]
+        ('table', 'threshold_mdp')
+    """
+    if kind not in _KINDS:
+        raise ValueError(f"kind must be one of {_KINDS}; got {kind!r}.")
+    if kind == "table" and (not isinstance(probs, torch.Tensor) or probs.dim() != 2):
+        raise ValueError("a 'table' policy needs probs, a [S, A] tensor.")
+    if kind == "vehicle" and not isinstance(theta, torch.Tensor):
+        raise ValueError("a 'vehicle' policy needs theta, a tensor of the recipe's policy parameters.")
+    record: dict[str, Any] = {"format_version": POLICY_FORMAT, "kind": kind, "benchmark": benchmark,
+                              "algorithm": algorithm, "config": config}
+    if probs is not None:
+        record["probs"] = probs.float()
+    if theta is not None:
+        record["theta"] = theta
+    record.update(extra)
+    path = Path(out) / "final_policy.pt"
+    torch.save(record, path)
+    return path
+
+
+def policy_kind(obj: dict) -> str:
+    """``"table"``, ``"vehicle"`` or ``"actor"``: the schema's ``kind``, or for older files what they hold."""
+    if obj.get("format_version") is not None and obj.get("kind") in _KINDS:
+        return obj["kind"]
+    if "probs" in obj:
+        return "table"
+    if "actor" in obj:
+        return "actor"
+    return "vehicle" if is_vehicle_recipe_policy(obj) else "unknown"
 
 
 def resolve_policy_path(path: str | Path) -> Path:
@@ -36,7 +89,7 @@ def resolve_policy_path(path: str | Path) -> Path:
 
 
 def is_vehicle_recipe_policy(obj: dict) -> bool:
-    """A final_policy.pt of recipes.vehicle: {"theta", "config": VehicleConfig.to_dict()}."""
+    """A vehicle recipe's final_policy.pt written before the schema: {"theta", "config": VehicleConfig.to_dict()}."""
     cfg = obj.get("config")
     return "theta" in obj and isinstance(cfg, dict) and {"start", "hidden", "factorized", "mc_runs"} <= set(cfg)
 
@@ -51,7 +104,7 @@ def load_policy_file(path: str | Path) -> dict:
                          "(truncated, or not written by torch.save?)") from None
     if isinstance(obj, torch.Tensor):
         obj = {"probs": obj}
-    if not isinstance(obj, dict) or not ({"probs", "actor"} & set(obj) or is_vehicle_recipe_policy(obj)):
+    if not isinstance(obj, dict) or policy_kind(obj) == "unknown":
         keys = sorted(obj) if isinstance(obj, dict) else type(obj).__name__
         raise ValueError(f"policy file {path} holds {keys}; expected a dict with 'probs' (a [S, A] table, as in "
                          "final_policy.pt), 'actor' (a TorchRL actor module), or 'theta' with the vehicle recipe's "
@@ -117,15 +170,17 @@ def evaluate_policy_file(
         Carlo ``monte_carlo = {episodes, steps, seed, value, value_sem, constraint, constraint_sem}``
         (``*_sem``: the standard error of the mean over the episodes).
     """
+    import envs  # the benchmarks, only to evaluate (the schema itself is core: the pipelines write it)
     from safe_cce.evaluation import rollout_returns, table_actor
     from safe_cce.exact_report import optimum_reference, policy_report
+    from safe_cce.settings import check_env_kwargs
     from safe_cce.solvers import solve_cmdp_lp
 
     file = resolve_policy_path(path)
     policy = load_policy_file(file)
     cfg = policy.get("config") if isinstance(policy.get("config"), dict) else {}
-    vehicle_recipe = is_vehicle_recipe_policy(policy) and not ({"probs", "actor"} & set(policy))
-    trained_on = "vehicle" if vehicle_recipe else cfg.get("benchmark")
+    vehicle_recipe = policy_kind(policy) == "vehicle"
+    trained_on = policy.get("benchmark") or ("vehicle" if vehicle_recipe else cfg.get("benchmark"))
     name = benchmark or trained_on
     if name is None:
         raise ValueError(f"{file} does not say which benchmark it was trained on: pass --benchmark NAME.")

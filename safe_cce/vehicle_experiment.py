@@ -70,6 +70,7 @@ from typing import Any, Callable
 import torch
 
 from safe_cce.cac import ConstrainedActorCritic
+from safe_cce.policy_file import save_policy_file
 from safe_cce.schedules import PowerSchedule
 from safe_cce.trainer import estimate_row
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
@@ -252,7 +253,7 @@ def run_vehicle_cce(
         on_iteration=on_iteration,
     )
     theta = trainer.mean.clone()
-    torch.save({"theta": theta, "config": config.to_dict()}, out / "final_policy.pt")
+    save_policy_file(out, kind="vehicle", benchmark="vehicle", algorithm="cce", config=config.to_dict(), theta=theta)
     best = trainer.best_feasible
     best = None if best is None else {k: v.clone() for k, v in best.items()}
     return {"theta": theta, "history": rows, "population": population, "samples_used": samples,
@@ -347,7 +348,8 @@ def run_vehicle_cac(
         postfix=("estimated_value", "estimated_constraint_0"), on_iteration=on_iteration,
     )
     thetas = cac.theta.clone()
-    torch.save({"theta": thetas[0], "thetas": thetas, "config": config.to_dict()}, out / "final_policy.pt")
+    save_policy_file(out, kind="vehicle", benchmark="vehicle", algorithm="cac", config=config.to_dict(),
+                     theta=thetas[0], thetas=thetas)
     return {"theta": thetas[0], "thetas": thetas, "history": rows, "population": population,
             "samples_used": cac.env_steps, "wall_seconds": elapsed, "iterations": cac.iteration}
 

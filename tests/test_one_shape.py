@@ -210,3 +210,24 @@ def test_one_dataset_type(threshold, tmp_path):
     assert torch.equal(back.transitions()["next", "cost"], data.transitions()["next", "cost"])
     served = load_dataset(f"safe_cce:{tmp_path / 'd'}", batch_size=8)
     assert isinstance(served, BehaviourDataset) and served.sample().batch_size == (8,)
+
+
+def test_every_pipeline_writes_the_one_policy_file_schema(tmp_path):
+    """final_policy.pt of CCE, CAC and the empirical LP: one schema, read by `safe-cce evaluate`
+    through its fields; the exact V it reports is the pipeline's own."""
+    from safe_cce.experiment import FiniteCCEConfig, run_finite_cce
+    from safe_cce.finite_cac import FiniteCACConfig, run_finite_cac
+    from safe_cce.offline_lp import run_empirical_lp
+    from safe_cce.policy_file import POLICY_FORMAT, evaluate_policy_file, load_policy_file, policy_kind
+
+    cce = FiniteCCEConfig(iterations=1, samples=12, data_steps=20, data_envs=5)
+    runs = {"cce": run_finite_cce(cce, tmp_path / "cce"), "empirical-lp": run_empirical_lp(cce, tmp_path / "lp"),
+            "cac": run_finite_cac(FiniteCACConfig(benchmark="threshold_mdp", iterations=2, steps_per_iteration=10,
+                                                  replicas=1), tmp_path / "cac")}
+    folders = {"cce": "cce", "empirical-lp": "lp", "cac": "cac"}
+    for algorithm, summary in runs.items():
+        policy = load_policy_file(tmp_path / folders[algorithm])
+        assert policy["format_version"] == POLICY_FORMAT and policy_kind(policy) == "table"
+        assert (policy["benchmark"], policy["algorithm"]) == ("threshold_mdp", algorithm)
+        report = evaluate_policy_file(tmp_path / folders[algorithm])
+        assert report["value"] == pytest.approx(summary["final_exact_value"], abs=1e-5), algorithm
