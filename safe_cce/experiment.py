@@ -40,7 +40,7 @@ from safe_cce.offline_lp import run_empirical_lp  # noqa: F401  (re-exported)
 from safe_cce.policy_file import save_policy_file
 from safe_cce.policies import SoftmaxPopulation
 from safe_cce.prediction.counts import TabularStatistics
-from safe_cce.prediction.evaluators import OffPolicyEvaluator
+from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.runloop import open_run, restore_trainer, run_checkpointed
@@ -131,9 +131,9 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
                 "trainer": _trainer(config, env, population, evaluator)}
     vfeat = OneHotFeatures(S)
     initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()
-    evaluator = OffPolicyEvaluator(
-        dataset, population, vfeat, gamma=env.gamma, initial_features=initial, method=config.evaluator,
-        lam=config.lam, pt=config.pt, ridge=config.ridge, step_size=config.step_size,
+    evaluator = make_estimator(
+        config.evaluator, dataset, population, vfeat, gamma=env.gamma, initial_features=initial,
+        **own_settings(config.evaluator, config.to_dict()),
     ).to(config.device)
     return {"env": env, "dataset": dataset, "population": population, "evaluator": evaluator,
             "trainer": _trainer(config, env, population, evaluator)}

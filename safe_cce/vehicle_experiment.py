@@ -79,7 +79,7 @@ from safe_cce.cloning import clone_behaviour
 from safe_cce.data import BehaviourDataset
 from safe_cce.features import SelectedFeatures
 from safe_cce.policies import FactorizedPolicyNet
-from safe_cce.prediction.evaluators import OffPolicyEvaluator
+from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.reliable import ReliableEvaluator
 from safe_cce.runloop import run_checkpointed, write_rows_csv
 from safe_cce.steering_behaviour import SteeringControllerBehaviour
@@ -166,9 +166,9 @@ def build_vehicle_cce(config: VehicleConfig, dataset: BehaviourDataset, theta0: 
     probe = make_vehicle_env(config, 1)
     population = make_policy(config, probe)
     features = make_value_features(config)
-    ope = OffPolicyEvaluator(dataset, population, features, gamma=probe.gamma,
-                             initial_features=start_features(features, config), method=config.evaluator,
-                             lam=config.lam, ridge=config.ridge)
+    ope = make_estimator(config.evaluator, dataset, population, features, gamma=probe.gamma,
+                         initial_features=start_features(features, config),
+                         **own_settings(config.evaluator, {"lam": config.lam, "ridge": config.ridge}))
     K = probe.num_constraints
     evaluator = ReliableEvaluator(ope, min_ess=config.min_ess, value_floor=config.value_floor,
                                   constraint_ceiling=[config.constraint_ceiling] * K, chunk=config.chunk)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from safe_cce.prediction.evaluators import OffPolicyEvaluator
 
-__all__ = ["EmphaticTD", "EmphaticLSTD", "PerturbedTD", "PerturbedLSTD", "ESTIMATORS", "make_estimator"]
+__all__ = ["EmphaticTD", "EmphaticLSTD", "PerturbedTD", "PerturbedLSTD", "ESTIMATORS", "make_estimator", "own_settings"]
 
 
 class EmphaticTD(OffPolicyEvaluator):
@@ -105,3 +105,15 @@ def make_estimator(method: str, dataset, population, features, *, gamma: float, 
         raise ValueError(f"{method} takes {sorted(_OWN[method])} (and {sorted(_COMMON)}), not {foreign}.")
     return ESTIMATORS[method](dataset, population, features, gamma=gamma, **settings)
 
+
+
+def own_settings(method: str, values) -> dict:
+    """The entries of ``values`` (a mapping, e.g. a config's dict) that ``method`` takes.
+
+    Examples:
+        >>> own_settings("ptd-lstd", {"lam": 0.1, "pt": 0.2, "ridge": 1e-6, "seed": 0})
+        {'pt': 0.2, 'ridge': 1e-06}
+    """
+    if method not in ESTIMATORS:
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(ESTIMATORS)}.")
+    return {k: values[k] for k in sorted(_OWN[method]) if k in values}
