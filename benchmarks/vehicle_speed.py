@@ -7,14 +7,17 @@ from its random box and stepped with uniformly random actions through ``env.step
 API; each step is ``env.step(td)["next"]`` with a new action). Variants, timed in alternation
 (A B A B ...) ``--repeats`` times each, for every batch size and thread count:
 
-- ``env``: this tree's env (a single car steps in Python floats, a batch in torch ops);
+- ``env``: this tree's env (``fast_step=True``: the C kernel of ``envs/vehicle_kernel.py``, built
+  before timing; the torch path where no C compiler is found);
+- ``env-torch``: the same env with ``fast_step=False`` (a single car in Python floats, a batch in
+  torch ops);
 - ``env-compiled`` (with ``--compile``): the same with ``compile_dynamics=True``; its first step per
   batch size (the compilation) is timed separately and excluded;
 - ``dynamics``: the bare control step without the env (``vehicle_step`` on tensors; for one car
   ``control_step`` on Python floats), i.e. the part of a step that is the car;
-- ``env-<ref>``: the env of ``envs/vehicle.py`` at git ref ``--baseline-ref`` (default main),
-  loaded from ``git show`` into a temporary module, so both run in one process under the same
-  load.
+- ``env-<ref>``: the env of ``envs/vehicle.py`` at git ref ``--baseline-ref`` (default main), with
+  that ref's ``vehicle_dynamics.py`` and ``vehicle_task.py`` where it has them, loaded from
+  ``git show`` into temporary modules, so both run in one process under the same load.
 
 Each timed run steps for at least ``--min-seconds``. Printed: the median car-steps/s (wall
 clock) of each variant, its runs, the speed-up of the median against ``env-<ref>``, and the
@@ -43,18 +46,32 @@ from envs.vehicle_dynamics import constants, control_step, vehicle_step  # noqa:
 
 
 def load_baseline(ref: str):
-    """``StraightPathNavigation`` of ``envs/vehicle.py`` at git ``ref`` (None if git cannot show it)."""
-    try:
-        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{ref}:envs/vehicle.py"], check=True,
-                             capture_output=True, text=True).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    path = Path(tempfile.mkdtemp()) / "vehicle_baseline.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("vehicle_baseline", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
+    """``StraightPathNavigation`` of ``envs/vehicle*.py`` at git ``ref`` (None if git cannot show it)."""
+    folder = Path(tempfile.mkdtemp())
+
+    def show(name: str) -> str | None:
+        try:
+            return subprocess.run(["git", "-C", str(ROOT), "show", f"{ref}:envs/{name}.py"], check=True,
+                                  capture_output=True, text=True).stdout
+        except (OSError, subprocess.CalledProcessError):
+            return None
+
+    module = None
+    for name in ("vehicle_dynamics", "vehicle_task", "vehicle"):  # in import order
+        src = show(name)
+        if src is None:
+            if name == "vehicle":
+                return None
+            continue  # an older ref without this module: this tree's is imported instead
+        for dep in ("vehicle_dynamics", "vehicle_task"):  # the ref's own modules, where it has them
+            if f"{dep}_baseline" in sys.modules and sys.modules[f"{dep}_baseline"].__file__.startswith(str(folder)):
+                src = src.replace(f"from envs.{dep} import", f"from {dep}_baseline import")
+        path = folder / f"{name}_baseline.py"
+        path.write_text(src)
+        spec = importlib.util.spec_from_file_location(f"{name}_baseline", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses look their module up
+        spec.loader.exec_module(module)
     return module.StraightPathNavigation
 
 
@@ -136,7 +153,8 @@ def main(argv=None) -> dict:
         print(f"\n== torch threads: {n_threads} (default {default_threads}) ==")
         print(f"{'B':>6} {'variant':<16} {'median car-steps/s':>19} {'x ' + base_name:>12} {'per CPU-s':>12}   runs")
         for batch in args.batch_sizes:
-            runners = {"env": env_runner(StraightPathNavigation, batch, args.seed)}
+            runners = {"env": env_runner(StraightPathNavigation, batch, args.seed),
+                       "env-torch": env_runner(StraightPathNavigation, batch, args.seed, fast_step=False)}
             compile_s = None
             if args.compile:
                 runners["env-compiled"] = env_runner(StraightPathNavigation, batch, args.seed, compile_dynamics=True)

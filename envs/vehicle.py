@@ -22,6 +22,7 @@ from torchrl.envs import EnvBase
 from safe_cce.seeding import make_generator
 from envs.vehicle_dynamics import (VehicleParams, compile_or_eager, constants, control_step, vehicle_derivatives,
                                    vehicle_step)
+from envs.vehicle_kernel import constant_values, load_kernel
 # the task's constants, grids, reward/cost and setting checks (public names re-exported here)
 from envs.vehicle_task import STATE_NAMES  # noqa: F401  (re-exported)
 from envs.vehicle_task import (INITIAL_HIGH, INITIAL_LOW, OBSERVATION_HIGH, OBSERVATION_LOW, check_settings,
@@ -140,11 +141,18 @@ class StraightPathNavigation(EnvBase):
             small CPU; falls back to eager, with a warning, where compiling fails). Not part of
             ``config``: it changes speed, not numbers (beyond float32 rounding). Not TorchRL's
             own ``compile=`` constructor option, which compiles ``step_and_maybe_reset``.
+        fast_step: step RK4 cars on the CPU in the C kernel of :mod:`envs.vehicle_kernel` (built
+            once per machine with the system C compiler in about a second; without one, a warning
+            and the torch / Python-float step). False: always the torch / Python-float step. Not part
+            of ``config``: same numbers (float32 rounding of one ulp here and there), 20-50x faster.
 
-    Speed: a single car (``batch_size`` of one element) on the CPU with RK4 steps in Python float64
-    arithmetic (:mod:`envs.vehicle_dynamics`), where one tensor op would cost more than its
-    work; a batch runs one elementwise torch op per term. The step validates the action through
-    the action-table lookup itself (an out-of-range index fails there), not by a separate check.
+    Speed: with ``fast_step`` (default) an RK4 step on the CPU is one call of a C loop generated
+    from the equations of :mod:`envs.vehicle_dynamics` (float64 for a single car, as the
+    Python-float path; float32 for a batch, rounding as the torch ops), which also computes
+    reward, cost and flags; ``_step`` then only allocates the outputs, and the env skips TorchRL's
+    per-step completion of missing done keys (it writes all of them). Otherwise a single car
+    (``batch_size`` of one element) steps in Python float64 arithmetic and a batch in one
+    elementwise torch op per term. Either way the action index is checked in the lookup itself.
 
     Attributes:
         params, speed_values, steering_values (float32 tensors), num_actions, num_constraints
@@ -185,6 +193,7 @@ class StraightPathNavigation(EnvBase):
         device: torch.device | str | None = None,
         seed: int | None = None,
         compile_dynamics: bool = False,
+        fast_step: bool = True,
     ) -> None:
         params, speeds, steers = check_settings(
             params, friction=friction, horizon=horizon, gamma=gamma, reward_speed=reward_speed,
@@ -235,9 +244,20 @@ class StraightPathNavigation(EnvBase):
         self._consts_of, self._consts = params, constants(params)
         self._single_car = batch_size.numel() == 1 and (self.device is None or self.device.type == "cpu")
         self._batched_step = compile_or_eager(_batched_step) if compile_dynamics else _batched_step
+        on_cpu = self.device is None or self.device.type == "cpu"
+        # torch.compile, when asked for, runs the batch; the kernel then serves only the single car
+        use_kernel = fast_step and on_cpu and (self._single_car or not compile_dynamics)
+        # a flag, not the ctypes library, so that the env stays picklable / deep-copyable
+        self._use_kernel = use_kernel and load_kernel() is not None  # False: no compiler (warned once)
+        self._kernel_consts = torch.tensor(constant_values(self._consts), dtype=torch.float64)
         self.set_seed(torch.Generator().seed() if seed is None else seed)
 
     # -- attributes -----------------------------------------------------------------------
+    @property
+    def _kernel(self):
+        """The C kernel library the step calls, or None (``fast_step=False``, no compiler, not on the CPU)."""
+        return load_kernel() if self._use_kernel else None
+
     @property
     def gamma(self) -> float:
         return self._gamma
@@ -303,7 +323,10 @@ class StraightPathNavigation(EnvBase):
             raise ValueError(f"action has shape {tuple(a.shape)}; expected {tuple(B)} indices.")
         if self._consts_of is not self.params:
             self._consts_of, self._consts = self.params, constants(self.params)
+            self._kernel_consts = torch.tensor(constant_values(self._consts), dtype=torch.float64)
         euler = None if self.params.integrator == "rk4" else self.params
+        if self._use_kernel and euler is None:
+            return self._kernel_step(tensordict, a)
         if self._single_car and euler is None:
             i = a.item()
             if not 0 <= i < len(self._action_rows):
@@ -321,6 +344,43 @@ class StraightPathNavigation(EnvBase):
         out = {"observation": obs, "time_step": t, "reward": reward, "cost": cost,
                "done": done, "terminated": terminated, "truncated": truncated}
         return TensorDict(out, batch_size=B, device=self.device)
+
+    def _kernel_step(self, tensordict: TensorDictBase, a: torch.Tensor) -> TensorDictBase:
+        """:func:`_batched_step` (or :meth:`_single_car_step`) as one call of the C kernel."""
+        B = self.batch_size
+        n = B.numel()
+        state, clock = tensordict["observation"], tensordict["time_step"]
+        if state.numel() != 6 * n or clock.numel() != n:  # the kernel reads exactly these many values
+            raise ValueError(f"observation {tuple(state.shape)} and time_step {tuple(clock.shape)} must be "
+                             f"{(*B, 6)} and {(*B, 1)}.")
+        if state.dtype is not torch.float32 or not state.is_contiguous():
+            state = state.to(torch.float32).contiguous()
+        if clock.dtype is not torch.int64 or not clock.is_contiguous():
+            clock = clock.to(torch.int64).contiguous()
+        if a.dtype is not torch.int64 or not a.is_contiguous():
+            a = a.to(torch.int64).contiguous()
+        # fresh outputs every step (a rollout keeps each step's), written by the kernel in place
+        one, empty = (*B, 1), torch.empty
+        obs, reward, cost = empty((*B, 6)), empty(one), empty(one)
+        t, terminated, truncated, done = (empty(one, dtype=torch.int64), empty(one, dtype=torch.bool),
+                                          empty(one, dtype=torch.bool), empty(one, dtype=torch.bool))
+        fn = self._kernel.vstep_f64 if self._single_car else self._kernel.vstep_f32
+        half_width = self.road_half_width
+        bad = fn(n, state.data_ptr(), a.data_ptr(), clock.data_ptr(), self._action_table.data_ptr(),
+                 len(self._action_rows), self._kernel_consts.data_ptr(), self._consts.substeps, self.speed_weight,
+                 self.target_speed, self.reward_speed == "speed", self.horizon, half_width is not None,
+                 0.0 if half_width is None else half_width, obs.data_ptr(), reward.data_ptr(), cost.data_ptr(),
+                 t.data_ptr(), terminated.data_ptr(), truncated.data_ptr(), done.data_ptr())
+        if bad >= 0:
+            self._check_action(a)  # raises the message that names the valid range
+        out = {"observation": obs, "time_step": t, "reward": reward, "cost": cost,
+               "done": done, "terminated": terminated, "truncated": truncated}
+        return TensorDict(out, batch_size=B, device=self.device)
+
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        # every path of _step writes reward, cost and all three done flags at their specs' shapes,
+        # so TorchRL's per-step reshaping and completion of missing done keys has nothing to do
+        return next_tensordict_out
 
     def _single_car_step(self, state: torch.Tensor, action: tuple[float, ...], time_step: torch.Tensor) -> TensorDictBase:
         """:func:`_batched_step` for one car, in Python floats (float64), cast back to float32."""

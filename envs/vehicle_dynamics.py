@@ -7,6 +7,7 @@ control period of RK4 on the state's components with every parameter combination
 feed nothing back. On tensors it is a flat sequence of elementwise ops that ``torch.compile``
 fuses into a few C++ loops (:func:`compile_or_eager`); on floats it is the fast path for a
 single car on the CPU, where per-op dispatch, not arithmetic, is the cost of a tensor op.
+The env's default fast path, :mod:`envs.vehicle_kernel`, traces :func:`rk4_substep` into C.
 
 Examples:
     >>> c = constants(VehicleParams())
@@ -25,7 +26,7 @@ from typing import Any, Callable
 
 import torch
 
-__all__ = ["VehicleParams", "Constants", "constants", "rates", "control_step", "vehicle_derivatives", "vehicle_step",
+__all__ = ["VehicleParams", "Constants", "constants", "rates", "rk4_substep", "control_step", "vehicle_derivatives", "vehicle_step",
            "compile_or_eager"]
 
 
@@ -238,8 +239,43 @@ def rates(c: Constants, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops: Any = _T
     return addmul(vx * cos_p, vy, sin_p, -1.0), addmul(vx * sin_p, vy, cos_p), dvx, dvy, dr
 
 
+def rk4_substep(c: Constants, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops: Any = _TorchOps):
+    """One classic RK4 step of length ``c.h`` with the action held (the body of :func:`control_step`).
+
+    Also traced into C by :mod:`envs.vehicle_kernel` (with ``ops`` that write C), so that the
+    kernel runs these very operations in this order.
+
+    Args:
+        c: the folded parameters; x .. r: state components; wheel_speed, cos_d, sin_d: action;
+        ops: the backend (``_TorchOps`` or ``_FloatOps``).
+
+    Returns:
+        ``(x, y, psi, v_x, v_y, r)`` one substep later.
+    """
+    axpy, h = ops.axpy, c.h
+    hh, w = 0.5 * h, h / 6.0
+
+    def rk4_sum(s, k1, k2, k3, k4):  # s + h/6 (k1 + 2 k2 + 2 k3 + k4)
+        return axpy(s, axpy(k1 + k4, k2 + k3, 2.0), w)
+
+    dx1, dy1, a1, b1, e1 = rates(c, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops)
+    r2 = axpy(r, e1, hh)
+    dx2, dy2, a2, b2, e2 = rates(c, axpy(psi, r, hh), axpy(vx, a1, hh), axpy(vy, b1, hh), r2,
+                                 wheel_speed, cos_d, sin_d, ops)
+    r3 = axpy(r, e2, hh)
+    dx3, dy3, a3, b3, e3 = rates(c, axpy(psi, r2, hh), axpy(vx, a2, hh), axpy(vy, b2, hh), r3,
+                                 wheel_speed, cos_d, sin_d, ops)
+    r4 = axpy(r, e3, h)
+    dx4, dy4, a4, b4, e4 = rates(c, axpy(psi, r3, h), axpy(vx, a3, h), axpy(vy, b3, h), r4,
+                                 wheel_speed, cos_d, sin_d, ops)
+    x, y = rk4_sum(x, dx1, dx2, dx3, dx4), rk4_sum(y, dy1, dy2, dy3, dy4)
+    psi = rk4_sum(psi, r, r2, r3, r4)
+    vx, vy, r = rk4_sum(vx, a1, a2, a3, a4), rk4_sum(vy, b1, b2, b3, b4), rk4_sum(r, e1, e2, e3, e4)
+    return x, y, psi, vx, vy, r
+
+
 def control_step(c: Constants, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d):
-    """One control period: ``c.substeps`` classic RK4 steps with the action held.
+    """One control period: ``c.substeps`` classic RK4 steps (:func:`rk4_substep`) with the action held.
 
     Works on tensors (one elementwise op at a time, any batch shape, any float dtype) and on
     Python floats (one car, float64 arithmetic). Stages carry only ``(psi, v_x, v_y, r)``.
@@ -251,26 +287,8 @@ def control_step(c: Constants, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d):
         ``(x, y, psi, v_x, v_y, r)`` one control period later (heading not wrapped).
     """
     ops = _TorchOps if isinstance(vx, torch.Tensor) else _FloatOps
-    axpy, h = ops.axpy, c.h
-    hh, w = 0.5 * h, h / 6.0
-
-    def rk4_sum(s, k1, k2, k3, k4):  # s + h/6 (k1 + 2 k2 + 2 k3 + k4)
-        return axpy(s, axpy(k1 + k4, k2 + k3, 2.0), w)
-
     for _ in range(c.substeps):
-        dx1, dy1, a1, b1, e1 = rates(c, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops)
-        r2 = axpy(r, e1, hh)
-        dx2, dy2, a2, b2, e2 = rates(c, axpy(psi, r, hh), axpy(vx, a1, hh), axpy(vy, b1, hh), r2,
-                                     wheel_speed, cos_d, sin_d, ops)
-        r3 = axpy(r, e2, hh)
-        dx3, dy3, a3, b3, e3 = rates(c, axpy(psi, r2, hh), axpy(vx, a2, hh), axpy(vy, b2, hh), r3,
-                                     wheel_speed, cos_d, sin_d, ops)
-        r4 = axpy(r, e3, h)
-        dx4, dy4, a4, b4, e4 = rates(c, axpy(psi, r3, h), axpy(vx, a3, h), axpy(vy, b3, h), r4,
-                                     wheel_speed, cos_d, sin_d, ops)
-        x, y = rk4_sum(x, dx1, dx2, dx3, dx4), rk4_sum(y, dy1, dy2, dy3, dy4)
-        psi = rk4_sum(psi, r, r2, r3, r4)
-        vx, vy, r = rk4_sum(vx, a1, a2, a3, a4), rk4_sum(vy, b1, b2, b3, b4), rk4_sum(r, e1, e2, e3, e4)
+        x, y, psi, vx, vy, r = rk4_substep(c, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops)
     return x, y, psi, vx, vy, r
 
 

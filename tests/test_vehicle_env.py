@@ -420,3 +420,90 @@ def test_compiled_step_equals_eager():
         torch.testing.assert_close(out[1][key], out[0][key], atol=1e-5, rtol=1e-5)
     for key in ("done", "terminated", "truncated", "time_step"):
         assert torch.equal(out[1][key], out[0][key]), key
+
+
+# -- the C kernel (fast_step) against the torch / Python-float step ----------------------------
+def _paired_rollout(batch_size, steps=50, forced=True):
+    """Step a ``fast_step`` env and a ``fast_step=False`` env, same seed and actions, with resets.
+
+    ``forced``: both step from the reference's state every step (per-step agreement, no chaotic
+    growth of rounding differences); otherwise each runs on its own state. Returns both
+    lists of step outputs.
+    """
+    kw = dict(batch_size=batch_size, seed=3, horizon=6, road_half_width=0.4)  # truncations and terminations
+    fast, ref = StraightPathNavigation(fast_step=True, **kw), StraightPathNavigation(fast_step=False, **kw)
+    assert fast._kernel is not None and ref._kernel is None
+    td_f, td_r = fast.reset(), ref.reset()
+    g = torch.Generator().manual_seed(0)
+    outs = ([], [])
+    for _ in range(steps):
+        a = torch.randint(0, ref.num_actions, batch_size, generator=g)
+        if forced:
+            td_f = td_r.clone()
+        out_f, td_f = fast.step_and_maybe_reset(td_f.set("action", a))
+        out_r, td_r = ref.step_and_maybe_reset(td_r.set("action", a))
+        outs[0].append(out_f["next"].clone())
+        outs[1].append(out_r["next"].clone())
+    return outs
+
+
+@pytest.mark.skipif(__import__("envs.vehicle_kernel").vehicle_kernel.load_kernel() is None,
+                    reason="no C compiler: the kernel is not built")
+@pytest.mark.parametrize("batch_size", [(), (64,)])
+@pytest.mark.parametrize("forced", [True, False])
+def test_fast_step_equals_torch_step_over_rollouts(batch_size, forced):
+    fast, ref = _paired_rollout(batch_size, forced=forced)
+    fast, ref = torch.stack(fast), torch.stack(ref)
+    assert ref["terminated"].any() and ref["truncated"].any()  # both kinds of reset happened
+    for key in ("done", "terminated", "truncated", "time_step"):
+        assert torch.equal(fast[key], ref[key]), key
+    for key in ("observation", "reward", "cost"):
+        assert fast[key].dtype == torch.float32 and fast[key].shape == ref[key].shape
+        if batch_size == ():
+            # one car: float64 arithmetic in the same order as the Python-float step, then one cast
+            assert torch.equal(fast[key], ref[key]), key
+        else:
+            # float32, rounding as the torch ops but sin/cos/sqrt (MKL in torch, correctly rounded
+            # here): 99% of values bit-equal, the others 1 ulp apart per step (measured: 50 free
+            # steps with these resets stay within 1e-6)
+            torch.testing.assert_close(fast[key], ref[key], atol=1e-6, rtol=1e-6)
+
+
+@pytest.mark.skipif(__import__("envs.vehicle_kernel").vehicle_kernel.load_kernel() is None,
+                    reason="no C compiler: the kernel is not built")
+def test_fast_step_matches_the_reference_transcription_and_checks_inputs():
+    n = 256
+    env = StraightPathNavigation(speed_values=range(0, 11), steering_grid="paper", batch_size=(n,), seed=0)
+    assert env._kernel is not None
+    states, actions = random_cases(env, n, seed=5)
+    out = env.step(start_at(env, states).set("action", actions))["next"]
+    ref_s, ref_r, ref_c = reference_batch(env, states, actions)
+    torch.testing.assert_close(out["observation"].double(), ref_s, atol=2e-6, rtol=2e-6)
+    torch.testing.assert_close(out["reward"].squeeze(-1).double(), ref_r, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(out["cost"].squeeze(-1).double(), ref_c, atol=1e-6, rtol=1e-6)
+    td = env.reset()
+    for bad in (torch.full((n,), env.num_actions), torch.full((n,), -1)):
+        with pytest.raises(ValueError, match="out of range"):
+            env.step(td.clone().set("action", bad))
+    with pytest.raises(ValueError, match="must be"):  # the kernel would read past a short state
+        env._step(_short_state(td, actions))
+
+
+def _short_state(td, actions):
+    bad = td.clone().set("action", actions)
+    bad._tensordict["observation"] = torch.zeros(5)  # bypass the batch-size check of set()
+    return bad
+
+
+def test_without_a_compiler_the_env_warns_and_steps_in_torch(monkeypatch):
+    import envs.vehicle_kernel as vk
+    monkeypatch.setattr(vk, "_compiler", lambda: None)
+    vk.load_kernel.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="no C compiler"):
+            env = StraightPathNavigation(batch_size=(3,), seed=0)
+        assert env._kernel is None
+        td = env.rollout(5)
+        assert td["next", "observation"].shape == (3, 5, 6) and torch.isfinite(td["next", "observation"]).all()
+    finally:
+        vk.load_kernel.cache_clear()  # the next env builds (or loads) the real kernel again
