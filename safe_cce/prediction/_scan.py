@@ -305,8 +305,34 @@ def linear_scan(a: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 def reverse_linear_scan(a: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Solve ``z_t = u_t + a_{t+1} z_{t+1}`` with ``z_T = 0`` (the backward, forward-view recursion)."""
-    ar = torch.cat([a.new_zeros((1, *a.shape[1:])), a[1:].flip(0)])
-    return linear_scan(ar, u.flip(0)).flip(0)
+    return _aligned_reverse_scan(torch.cat([a[1:], a.new_zeros((1, *a.shape[1:]))]), u)
+
+
+def _aligned_reverse_scan(c: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Solve ``z_t = c_t z_{t+1} + u_t`` with ``z_T = 0``: :func:`linear_scan` mirrored in time.
+
+    The same operations as ``linear_scan(c.flip(0), u.flip(0)).flip(0)`` on the mirrored
+    positions (blocks end-aligned, the padding in front), so the same numbers bit for bit,
+    without the three flipped copies.
+    """
+    if c.dim() != u.dim() or c.shape[0] != u.shape[0] or torch.broadcast_shapes(c.shape, u.shape) != u.shape:
+        raise ValueError(f"a {tuple(c.shape)} must broadcast to u {tuple(u.shape)} along the trailing dims.")
+    T = c.shape[0]
+    Bs = min(_SCAN_BLOCK, T)
+    nb = -(-T // Bs)
+    pad = nb * Bs - T
+    if pad:
+        c = torch.cat([c.new_zeros((pad, *c.shape[1:])), c])
+        u = torch.cat([u.new_zeros((pad, *u.shape[1:])), u])
+    A = c.reshape(nb, Bs, *c.shape[1:]).clone()
+    B = u.reshape(nb, Bs, *u.shape[1:]).clone()
+    for j in range(Bs - 2, -1, -1):  # A[:, j] = prod of c from j to the block's end, B[:, j] = in-block state
+        B[:, j].addcmul_(A[:, j], B[:, j + 1])
+        A[:, j].mul_(A[:, j + 1])
+    if nb > 1:
+        heads = _aligned_reverse_scan(A[:, 0].contiguous(), B[:, 0].contiguous())  # state at each block's start
+        B[:-1].addcmul_(A[:-1], heads[1:].unsqueeze(1))
+    return B.reshape(nb * Bs, *u.shape[1:])[pad:]
 
 
 def chunk_transfer(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

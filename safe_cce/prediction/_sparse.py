@@ -96,31 +96,34 @@ class SparseAccumulator:
         self.scales = _constant_columns(wts) if self.pairs <= 4 else None
         if self.scales is not None:
             # pair p accumulates in rows p m^2 ..; pairs with a zero weight go to the spare last row
-            self.A = torch.zeros(self.pairs * m * m + 1, N, dtype=dtype, device=device)
-            self.phi_nz, self.d_nz = phi.vals != 0, d.vals != 0
+            spare = self.pairs * m * m
+            self.A = torch.zeros(spare + 1, N, dtype=dtype, device=device)
+            # pair p = i * d.width + j goes to row (p m + phi col) m + d col; a zero weight on
+            # either side is marked by `spare` itself, so the clamped sum sends it to the spare row
+            self.row_base = [torch.where(phi.vals[:, i] != 0, phi.cols[:, i] * m + i * d.width * m * m, spare)
+                             for i in range(phi.width)]
+            self.col_base = [torch.where(d.vals[:, j] != 0, d.cols[:, j] + j * m * m, spare)
+                             for j in range(d.width)]
             return
         self.A = torch.zeros(m * m, N, dtype=dtype, device=device)
         self.rows_per_block = min(T, max(1, _PAIR_BUDGET // (N * self.pairs)))
         self.buf = torch.empty(N * self.rows_per_block * self.pairs, dtype=dtype, device=device)
 
-    def add_lag(self, lag: int, g: torch.Tensor) -> None:
-        """``g [T - lag, N]``: the coefficient of ``phi_k d_{k+lag}^T`` for ``k < T - lag``."""
+    def add_lag(self, lag: int, g: torch.Tensor, start: int = 0) -> None:
+        """``g [n, N]``: the coefficient of ``phi_k d_{k+lag}^T`` for ``start <= k < start + n``."""
         Tp = g.shape[0]
         m, N = self.m, self.N
         if self.scales is not None:
-            pc, dc = self.phi.cols[:Tp], self.d.cols[lag:lag + Tp]
             spare = self.A.shape[0] - 1
-            for i in range(self.phi.width):
-                for j in range(self.d.width):
-                    p = i * self.d.width + j
-                    idx = pc[:, i] * m + dc[:, j] + p * m * m
-                    idx = torch.where(self.phi_nz[:Tp, i] & self.d_nz[lag:lag + Tp, j], idx, spare)
+            for rb in self.row_base:
+                for cb in self.col_base:
+                    idx = torch.add(rb[start:start + Tp], cb[start + lag:start + lag + Tp]).clamp_(max=spare)
                     self.A.index_add_(0, idx, g)
             return
         for s in range(0, Tp, self.rows_per_block):
             e = min(s + self.rows_per_block, Tp)
-            pc, pv = self.phi.cols[s:e], self.phi.vals[s:e]
-            dc, dv = self.d.cols[s + lag:e + lag], self.d.vals[s + lag:e + lag]
+            pc, pv = self.phi.cols[start + s:start + e], self.phi.vals[start + s:start + e]
+            dc, dv = self.d.cols[start + s + lag:start + e + lag], self.d.vals[start + s + lag:start + e + lag]
             idx = (pc.unsqueeze(2) * m + dc.unsqueeze(1)).reshape(-1)
             wts = (pv.unsqueeze(2) * dv.unsqueeze(1)).reshape(e - s, -1, 1)
             src = self.buf[: N * (e - s) * self.pairs].view(e - s, self.pairs, N)

@@ -74,13 +74,13 @@ def _trace_coefficients(inp: Inputs, lam: float) -> tuple[torch.Tensor, torch.Te
     g = torch.zeros_like(etaT)
     g[1:] = inp.gamma * etaT[:-1]
     g[starts] = 0.0
-    F = linear_scan(g, torch.ones_like(g))
-    if not bool(torch.isfinite(F).all()):
+    F = linear_scan(g, g.new_ones(()).expand_as(g))
+    if not bool(torch.isfinite(F.sum())) and not bool(torch.isfinite(F).all()):
         raise ValueError(
             "the follow-on trace F overflowed: the importance ratios are too large for ETD on this data "
             "(products of gamma * eta exceed the floating-point range)."
         )
-    coef = etaT * (lam + (1.0 - lam) * F)
+    coef = F.mul(1.0 - lam).add_(lam).mul_(etaT)  # eta (lam + (1 - lam) F), the same roundings
     a = (inp.gamma * lam) * etaT
     a[starts] = 0.0
     return F, coef.contiguous(), a.contiguous()
@@ -221,11 +221,20 @@ def _dense_statistics(Phi, D, R, a, coef, L):
     return A, cv
 
 
+# rows k x policies of one chunk of the sparse lag expansion: its coefficients stay in cache
+# across the lags (measured on the chain walk, 64 policies: 2-3x faster than one pass over T per lag)
+_LAG_CHUNK = 1 << 15
+# every _SAMPLE-th step of a chunk is tested first for trace mass still missing
+_SAMPLE = 32
+
+
 def _sparse_statistics(phiP: PaddedRows, dP: PaddedRows, m: int, R, a, coef, tol, max_lag):
     """Lag expansion ``b_t = sum_l W[t, t-l] eta M phi_{t-l}``, scattering nonzero feature pairs.
 
-    Stops at the first lag where the trace mass not yet accounted for is below ``tol`` times
-    the trace mass, at every step and for every policy (exact when it runs to ``T`` lags).
+    The steps ``k`` are taken in chunks; for each chunk the lags run until the trace mass not
+    yet accounted for is below ``tol`` times the trace mass, at every step ``k + lag`` and for
+    every policy (exact when it runs to ``T`` lags; as that mass only shrinks with the lag,
+    this is the same truncation bound per step as one stopping lag for all steps).
     Returns None when ``max_lag`` is reached first.
     """
     T, N = a.shape
@@ -233,21 +242,32 @@ def _sparse_statistics(phiP: PaddedRows, dP: PaddedRows, m: int, R, a, coef, tol
     acc = SparseAccumulator(phiP, dP, m, N, R.dtype, R.device)
     z = linear_scan(a, coef * phiP.row_l1().unsqueeze(1))  # scalar trace mass [T, N]
     thresh = tol * z
+    rows = min(T, max(1, _LAG_CHUNK // N))
     # gh[0, k, n] = W[k + lag, k] eta_k M_k (the coefficient of phi_k d_{k+lag}^T) and
-    # gh[1, k, n] = W[k + lag, k] z_k (the trace mass still missing at t = k + lag), for
-    # k < T - lag; updated in place, time-major so that a lag's slices are contiguous
-    gh = torch.stack([coef, z])
-    lag = 0
-    while True:
-        acc.add_lag(lag, gh[0, : T - lag])
-        if lag == T - 1:
-            break
-        gh[:, : T - lag - 1].mul_(a[lag + 1:])
-        lag += 1
-        if not bool(torch.gt(gh[1, : T - lag], thresh[lag:]).any()):
-            break
-        if max_lag is not None and lag >= max_lag:
-            return None
+    # gh[1, k, n] = W[k + lag, k] z_k (the trace mass still missing at t = k + lag) for the
+    # chunk's k, updated in place lag after lag
+    buf = a.new_empty(2, rows, N)
+    for k0 in range(0, T, rows):
+        n = min(rows, T - k0)
+        gh = buf[:, :n]
+        gh[0].copy_(coef[k0:k0 + n])
+        gh[1].copy_(z[k0:k0 + n])
+        lag = 0
+        while True:
+            acc.add_lag(lag, gh[0, : min(n, T - k0 - lag)], start=k0)
+            nv = min(n, T - k0 - lag - 1)  # the k with k + lag + 1 < T
+            if nv <= 0:
+                break
+            gh[:, :nv].mul_(a[k0 + lag + 1:k0 + lag + 1 + nv])
+            lag += 1
+            # alive if some sampled step is (cheap, and usually so until the last lags); the
+            # full test only when none is, so the decision is the full test's
+            if not bool(torch.gt(gh[1, :nv:_SAMPLE], thresh[k0 + lag:k0 + lag + nv:_SAMPLE]).any()) and not bool(
+                torch.gt(gh[1, :nv], thresh[k0 + lag:k0 + lag + nv]).any()
+            ):
+                break
+            if max_lag is not None and lag >= max_lag:
+                return None
     # c from the forward view, exactly: c = sum_k eta_k M_k phi_k rho_k^T with
     # rho_k = sum_{t >= k} W[t, k] r_t = r_k + a_{k+1} rho_{k+1}
     rho = reverse_linear_scan(a.unsqueeze(2), R.unsqueeze(1).expand(T, N, C))
