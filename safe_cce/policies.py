@@ -73,6 +73,11 @@ class PolicyPopulation(nn.Module):
         """As :meth:`log_probs`, from inputs already passed through :meth:`preprocess`."""
         return torch.log_softmax(self.logits_from(self.check_theta(theta), inputs), dim=-1)
 
+    def log_probs_of_actions(self, theta: torch.Tensor, inputs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log pi_theta_n(a_t | x_t) ``[N, T]`` of integer ``actions [T]`` at preprocessed ``inputs [T, ...]``."""
+        lp = self.log_probs_from(theta, inputs)
+        return lp.gather(-1, actions.long().expand(lp.shape[0], -1).unsqueeze(-1)).squeeze(-1)
+
     def log_prob(self, theta: torch.Tensor, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi_theta_n(action | obs) ``[N, *obs_batch]`` for integer actions ``[*obs_batch]``."""
         lp = self.log_probs(theta, obs)
@@ -159,6 +164,15 @@ class SoftmaxPopulation(PolicyPopulation):
         flat = inputs.reshape(-1, self.feature_dim)
         logits = torch.einsum("naf,tf->nta", w, flat) / self.temperature
         return logits.reshape(theta.shape[0], *batch, self.num_actions)
+
+    def log_probs_of_actions(self, theta: torch.Tensor, inputs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        if not isinstance(self.features, OneHotFeatures):
+            return super().log_probs_of_actions(theta, inputs, actions)
+        # tabular: normalise the [N, S, A] table once (S << T), then pick (s_t, a_t), instead of
+        # normalising an [N, T, A] gather of it
+        theta = self.check_theta(theta)
+        w = theta.reshape(theta.shape[0], self.num_actions, self.feature_dim).transpose(1, 2) / self.temperature
+        return torch.log_softmax(w, dim=-1)[:, inputs, actions.long()]
 
     def probs_table(self, theta: torch.Tensor, num_states: int) -> torch.Tensor:
         """Policy tables ``[N, S, A]`` over the state indices ``0..S-1`` of a finite env."""

@@ -146,3 +146,21 @@ def test_accumulator_with_an_offset_adds_the_pairs_of_those_steps(tiles):
     for i, k in enumerate(range(start, start + n)):
         ref += g[i].view(3, 1, 1) * torch.outer(phi[k], d[k + lag])
     torch.testing.assert_close(acc.result(), ref, rtol=1e-12, atol=1e-12)
+
+
+def test_tabular_importance_ratios_from_the_normalised_table():
+    """The tabular softmax's pi(a_t|s_t) picked from its [N, S, A] table equals the generic
+    gather of the [N, T, A] log-probabilities bit for bit, and pi/mu by hand."""
+    from safe_cce.features import OneHotFeatures
+    from safe_cce.policies import PolicyPopulation, SoftmaxPopulation
+
+    g = torch.Generator().manual_seed(0)
+    for S, A, tau in ((50, 2, 1.0), (40, 4, 0.7)):
+        pop = SoftmaxPopulation(OneHotFeatures(S), A, temperature=tau)
+        theta = 3 * torch.randn(8, pop.param_dim, generator=g)
+        obs, act = torch.randint(0, S, (500,), generator=g), torch.randint(0, A, (500,), generator=g)
+        fast = pop.log_probs_of_actions(theta, obs, act)
+        assert torch.equal(fast, PolicyPopulation.log_probs_of_actions(pop, theta, obs, act))
+        w = theta.reshape(8, A, S) / tau
+        by_hand = w[:, act, obs] - torch.logsumexp(w[:, :, obs], dim=1)
+        torch.testing.assert_close(fast, by_hand, rtol=0, atol=1e-5)

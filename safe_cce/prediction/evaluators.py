@@ -159,6 +159,9 @@ class OffPolicyEvaluator(KeyedEvaluator):
 
     def importance_ratios(self, theta: torch.Tensor) -> torch.Tensor:
         """eta ``[N, T]`` = pi_theta_n(a_t|s_t) / mu(a_t|s_t); checks behaviour coverage."""
+        if self.uncovered is None:  # every action covered: only the taken ones' probabilities are needed
+            log_pi_a = self.population.log_probs_of_actions(theta, self.policy_inputs, self.actions)
+            return (log_pi_a.to(self.dtype) - self.log_mu).exp()
         log_pi = self.population.log_probs_from(theta, self.policy_inputs)  # [N, T, A], population dtype
         if self.uncovered is not None:
             mass = (log_pi.exp() * self.uncovered).amax(dim=(0, 2))
