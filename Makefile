@@ -26,7 +26,7 @@ test-slow: setup
 	$(BIN)/python -m pytest -q -m slow
 
 reproduce: setup
-	$(BIN)/safe-cce reproduce --out runs/paper
+	$(BIN)/safe-cce reproduce --out runs/paper --jobs 2
 
 clean:
 	rm -rf $(VENV) runs
