@@ -25,7 +25,8 @@ from envs.vehicle_dynamics import (VehicleParams, compile_or_eager, constants, c
 from envs.vehicle_kernel import constant_values, load_kernel
 # the task's constants, grids, reward/cost and setting checks (public names re-exported here)
 from envs.vehicle_task import STATE_NAMES  # noqa: F401  (re-exported)
-from envs.vehicle_task import (INITIAL_HIGH, INITIAL_LOW, OBSERVATION_HIGH, OBSERVATION_LOW, check_settings,
+from envs.vehicle_task import (INITIAL_HIGH, INITIAL_LOW, OBSERVATION_HIGH, OBSERVATION_LOW, batched_env_step,
+                               check_settings,
                                make_specs, paper_steering_values, reward_and_cost, state_vector,
                                symmetric_steering_values)
 
@@ -41,30 +42,6 @@ __all__ = [
     "OBSERVATION_LOW",
     "OBSERVATION_HIGH",
 ]
-
-
-def _batched_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor, horizon: int,
-                  speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None,
-                  euler: VehicleParams | None = None):
-    """The env step of a batch of cars as one function of tensors (what ``compile_dynamics=True`` compiles).
-
-    ``action`` is ``[*B, 4]`` rows ``(wheel speed, cos d, sin d, d)`` of the env's action table;
-    ``euler``: the params when they ask for the Euler integrator (RK4 runs on ``c`` otherwise).
-    Returns observation, time step, reward, cost, terminated, truncated, done.
-    """
-    speed, cos_d, sin_d, steer = action.unbind(-1)
-    x, y, psi, vx, vy, r = state.unbind(-1)
-    reward, cost = reward_and_cost(y, psi, vx, vy, steer, speed_weight, target_speed, use_speed)
-    if euler is None:
-        x, y, psi, vx, vy, r = control_step(c, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
-    else:
-        x, y, psi, vx, vy, r = vehicle_step(state, speed, steer, euler).unbind(-1)
-    psi = torch.remainder(psi + math.pi, 2 * math.pi) - math.pi
-    obs = torch.stack([x, y, psi, vx, vy, r], dim=-1)
-    t = time_step + 1
-    truncated = t >= horizon
-    terminated = torch.zeros_like(truncated) if half_width is None else y.unsqueeze(-1).abs() > half_width
-    return obs, t, reward.unsqueeze(-1), cost.unsqueeze(-1), terminated, truncated, terminated | truncated
 
 
 def _sign(z: float) -> float:
@@ -243,7 +220,7 @@ class StraightPathNavigation(EnvBase):
         self._nest = lambda v: functools.reduce(lambda acc, _: [acc], range(depth), v)
         self._consts_of, self._consts = params, constants(params)
         self._single_car = batch_size.numel() == 1 and (self.device is None or self.device.type == "cpu")
-        self._batched_step = compile_or_eager(_batched_step) if compile_dynamics else _batched_step
+        self._batched_step = compile_or_eager(batched_env_step) if compile_dynamics else batched_env_step
         on_cpu = self.device is None or self.device.type == "cpu"
         # torch.compile, when asked for, runs the batch; the kernel then serves only the single car
         use_kernel = fast_step and on_cpu and (self._single_car or not compile_dynamics)
@@ -346,7 +323,7 @@ class StraightPathNavigation(EnvBase):
         return TensorDict(out, batch_size=B, device=self.device)
 
     def _kernel_step(self, tensordict: TensorDictBase, a: torch.Tensor) -> TensorDictBase:
-        """:func:`_batched_step` (or :meth:`_single_car_step`) as one call of the C kernel."""
+        """:func:`~envs.vehicle_task.batched_env_step` (or :meth:`_single_car_step`) as one call of the C kernel."""
         B = self.batch_size
         n = B.numel()
         state, clock = tensordict["observation"], tensordict["time_step"]
@@ -383,7 +360,7 @@ class StraightPathNavigation(EnvBase):
         return next_tensordict_out
 
     def _single_car_step(self, state: torch.Tensor, action: tuple[float, ...], time_step: torch.Tensor) -> TensorDictBase:
-        """:func:`_batched_step` for one car, in Python floats (float64), cast back to float32."""
+        """:func:`~envs.vehicle_task.batched_env_step` for one car, in Python floats (float64), cast back to float32."""
         B = self.batch_size
         x, y, psi, vx, vy, r = state.reshape(6).tolist()
         speed, cos_d, sin_d, steer = action

@@ -22,7 +22,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs.vehicle_dynamics import VehicleParams
+from envs.vehicle_dynamics import VehicleParams, control_step, vehicle_step
 
 __all__ = [
     "STATE_NAMES",
@@ -31,6 +31,7 @@ __all__ = [
     "OBSERVATION_LOW",
     "OBSERVATION_HIGH",
     "reward_and_cost",
+    "batched_env_step",
     "paper_steering_values",
     "symmetric_steering_values",
     "check_settings",
@@ -187,3 +188,27 @@ def make_specs(batch_size: torch.Size, device: torch.device | None, horizon: int
         ),
         "done_spec": Composite(done=flag(), terminated=flag(), truncated=flag(), shape=B, device=dev),
     }
+
+
+def batched_env_step(c, state: torch.Tensor, action: torch.Tensor, time_step: torch.Tensor, horizon: int,
+                  speed_weight: float, target_speed: float, use_speed: bool, half_width: float | None,
+                  euler: VehicleParams | None = None):
+    """The env step of a batch of cars as one function of tensors (what ``compile_dynamics=True`` compiles).
+
+    ``action`` is ``[*B, 4]`` rows ``(wheel speed, cos d, sin d, d)`` of the env's action table;
+    ``euler``: the params when they ask for the Euler integrator (RK4 runs on ``c`` otherwise).
+    Returns observation, time step, reward, cost, terminated, truncated, done.
+    """
+    speed, cos_d, sin_d, steer = action.unbind(-1)
+    x, y, psi, vx, vy, r = state.unbind(-1)
+    reward, cost = reward_and_cost(y, psi, vx, vy, steer, speed_weight, target_speed, use_speed)
+    if euler is None:
+        x, y, psi, vx, vy, r = control_step(c, x, y, psi, vx, vy, r, speed, cos_d, sin_d)
+    else:
+        x, y, psi, vx, vy, r = vehicle_step(state, speed, steer, euler).unbind(-1)
+    psi = torch.remainder(psi + math.pi, 2 * math.pi) - math.pi
+    obs = torch.stack([x, y, psi, vx, vy, r], dim=-1)
+    t = time_step + 1
+    truncated = t >= horizon
+    terminated = torch.zeros_like(truncated) if half_width is None else y.unsqueeze(-1).abs() > half_width
+    return obs, t, reward.unsqueeze(-1), cost.unsqueeze(-1), terminated, truncated, terminated | truncated
