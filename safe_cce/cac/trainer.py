@@ -19,7 +19,6 @@ from safe_cce.trainer import run_trainer
 
 __all__ = ["ConstrainedActorCritic"]
 
-StepSizeLike = ScheduleLike
 NestedKey = Union[str, tuple]
 
 
@@ -92,9 +91,9 @@ class ConstrainedActorCritic(nn.Module):
         maximize: bool | None = None,
         gamma: float | None = None,
         initial_features: torch.Tensor | None = None,
-        critic_step: StepSizeLike = PowerSchedule(0.2, 0.55, 1e4),
-        actor_step: StepSizeLike = PowerSchedule(15.0, 0.7, 1e4),
-        multiplier_step: StepSizeLike = PowerSchedule(0.02, 0.9, 1e4),
+        critic_step: ScheduleLike = PowerSchedule(0.2, 0.55, 1e4),
+        actor_step: ScheduleLike = PowerSchedule(15.0, 0.7, 1e4),
+        multiplier_step: ScheduleLike = PowerSchedule(0.02, 0.9, 1e4),
         perturbation: float = 1.5,
         actor_every: int = 100,
         steps_per_iteration: int = 1,

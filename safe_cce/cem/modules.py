@@ -200,8 +200,9 @@ def elite_indices(td: TensorDictBase) -> torch.Tensor:
     return chosen[torch.argsort(rank[chosen])]
 
 
-def elites(td: TensorDictBase, theta_key: str = "theta") -> tuple[torch.Tensor, torch.Tensor]:
+def elites(td: TensorDictBase, theta_key: str = "theta",
+           indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """``(theta [E, d], weights [E])`` of the elites, best first: the arguments of the refit
-    ``distribution.update``."""
-    idx = elite_indices(td)
+    ``distribution.update`` (``indices``: :func:`elite_indices` of ``td`` when already known)."""
+    idx = elite_indices(td) if indices is None else indices
     return td.get(theta_key)[idx.to(td.get(theta_key).device)], td.get("elite_weight")[idx]

@@ -192,11 +192,12 @@ class ConstrainedCEM:
                                            std_key=self.constraint_std_key))
         return TensorDictSequential(*modules)
 
-    def iteration_module(self) -> TensorDictSequential:
+    def iteration_module(self, scorer: TensorDictSequential | None = None) -> TensorDictSequential:
         """One CE iteration as TensorDict modules: sample ``theta`` -> evaluate -> (bound) -> select.
 
         Called on ``TensorDict(batch_size=[n])`` with the non-tensor ``"num_elites"``; the caller
         then refits with ``distribution.update(*elites(td))`` (:mod:`safe_cce.cem.modules`).
+        ``scorer``: the :meth:`scorer` to put in the middle (default: a new one).
         """
         select = EliteSelector(
             self.thresholds, maximize=self.maximize, infeasible_rank=self.infeasible_rank,
@@ -204,7 +205,7 @@ class ConstrainedCEM:
             value_key=self.value_key, feasibility_key=self._feasibility_key,
         )
         sample = ParameterSampler(self.distribution, self.generator, theta_key=self.theta_key)
-        return TensorDictSequential(sample, *self.scorer().module, select)
+        return TensorDictSequential(sample, *(scorer or self.scorer()).module, select)
 
     @property
     def _feasibility_key(self) -> str:
@@ -246,11 +247,12 @@ class ConstrainedCEM:
 
         td = TensorDict(batch_size=[n])
         td.set_non_tensor("num_elites", num_elites)
-        out = self.iteration_module()(td)
+        scorer = self.scorer()  # built once per step (keys may change between steps): samples and mean
+        out = self.iteration_module(scorer)(td)
         value, constraint = out.get(self.value_key), out.get(self.constraint_key)
         feasible, indices = out.get("feasible"), elite_indices(out)
         elite_value = value[indices]
-        self.distribution.update(*elites(out, self.theta_key))
+        self.distribution.update(*elites(out, self.theta_key, indices))
 
         fvalue = value.to(torch.promote_types(value.dtype, torch.float32))
         q = torch.quantile(fvalue, torch.tensor([0.1, 0.5, 0.9], dtype=fvalue.dtype, device=fvalue.device))
@@ -275,7 +277,7 @@ class ConstrainedCEM:
 
         if self.evaluate_mean:
             mean_theta = self.distribution.mean.clone()
-            mout = self.scorer()(TensorDict({self.theta_key: mean_theta[None]}, batch_size=[1]))
+            mout = scorer(TensorDict({self.theta_key: mean_theta[None]}, batch_size=[1]))
             m_value = mout.get(self.value_key)[0]
             m_constraint = mout.get(self.constraint_key)[0]
             m_bound = mout.get(self._feasibility_key)[0]

@@ -163,16 +163,15 @@ class OffPolicyEvaluator(KeyedEvaluator):
             log_pi_a = self.population.log_probs_of_actions(theta, self.policy_inputs, self.actions)
             return (log_pi_a.to(self.dtype) - self.log_mu).exp()
         log_pi = self.population.log_probs_from(theta, self.policy_inputs)  # [N, T, A], population dtype
-        if self.uncovered is not None:
-            mass = (log_pi.exp() * self.uncovered).amax(dim=(0, 2))
-            if (mass > self.coverage_tol).any():
-                t = int((mass > self.coverage_tol).nonzero()[0])
-                a = int(self.uncovered[t].nonzero()[0])
-                raise ValueError(
-                    f"a target policy puts probability {mass[t].item():.3g} on action {a} at transition {t}, "
-                    "where the behaviour policy never takes it (mu = 0): its value cannot be estimated from "
-                    "this data. Collect with a behaviour policy that covers every action."
-                )
+        mass = (log_pi.exp() * self.uncovered).amax(dim=(0, 2))
+        if (mass > self.coverage_tol).any():
+            t = int((mass > self.coverage_tol).nonzero()[0])
+            a = int(self.uncovered[t].nonzero()[0])
+            raise ValueError(
+                f"a target policy puts probability {mass[t].item():.3g} on action {a} at transition {t}, "
+                "where the behaviour policy never takes it (mu = 0): its value cannot be estimated from "
+                "this data. Collect with a behaviour policy that covers every action."
+            )
         # gather before casting: the full [N, T, A] table in float64 can be hundreds of MB
         log_pi_a = log_pi.gather(-1, self.actions.expand(log_pi.shape[0], -1).unsqueeze(-1)).squeeze(-1)
         return (log_pi_a.to(self.dtype) - self.log_mu).exp()
