@@ -7,6 +7,13 @@ Tachet des Combes, ICML 2019, their Pi_b-SPIBB): in each state, the actions take
 ``min_count`` times keep exactly the behaviour's probability, and only the well-visited ones
 share the rest by a softmax of the parameters. With little data the family is (nearly) the
 behaviour policy alone; with plenty it is the whole softmax family.
+
+``rare="drop"`` takes the corner of their Pi_<=b-SPIBB family (a rare pair's probability at most
+the behaviour's) where every rare pair gets 0 in a state with a well-visited action. A pair the
+evaluating data never visit is valued at the worst signal forever, so the behaviour's own small
+probabilities on rare actions cost a certificate more than anything else does: on the data-scarce
+benchmark at 1000 trajectories they put the behaviour's held-out estimate of G 0.15-0.31 above its
+truth, and dropping them brings the estimate to within 0.04 of it (the bound still covers).
 """
 from __future__ import annotations
 
@@ -16,7 +23,10 @@ import torch
 
 from safe_cce.modules.policies import PolicyPopulation
 
-__all__ = ["behaviour_table", "BehaviourAnchoredPopulation", "default_anchor_count"]
+__all__ = ["behaviour_table", "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS"]
+
+# what the anchored family does with a rare pair: the behaviour's probability, or 0
+RARE_PAIRS = ("keep", "drop", "at_most")
 
 
 def default_anchor_count(num_pairs: int, num_signals: int, confidence: float) -> int:
@@ -65,13 +75,16 @@ class BehaviourAnchoredPopulation(PolicyPopulation):
 
     ``pi(a|s) = mu(a|s)`` for the anchored pairs (fewer than ``min_count`` visits), and
     ``pi(a|s) = (1 - sum_anchored mu(.|s)) softmax_free(theta)(a|s)`` over the free ones; a
-    state without a free action follows the behaviour.
+    state without a free action follows the behaviour. With ``rare="drop"`` the anchored pairs
+    of a state with a free action get 0 and the free ones share all the mass.
 
     Args:
         base: the family whose softmax the free actions use (its ``param_dim`` is this one's).
         behaviour: ``[S, A]`` the behaviour table (:func:`behaviour_table`).
         counts: ``[S, A]`` visits of each pair in the data the search uses.
         min_count: the visits a pair needs to be free (SPIBB's ``N_wedge``).
+        rare: ``"keep"`` the behaviour's probability on anchored pairs (Pi_b-SPIBB) or ``"drop"``
+            them where the state has a free action (the pessimistic corner of Pi_<=b-SPIBB).
 
     Examples:
         >>> from safe_cce.modules.features import OneHotFeatures
@@ -82,10 +95,14 @@ class BehaviourAnchoredPopulation(PolicyPopulation):
         >>> pop.log_probs(torch.zeros(1, 4), torch.arange(2)).exp()[0]
         tensor([[0.9000, 0.1000],
                 [0.5000, 0.5000]], dtype=torch.float64)
+        >>> drop = BehaviourAnchoredPopulation(base, mu, torch.tensor([[30., 1.], [30., 30.]]), 10, rare="drop")
+        >>> drop.probs_table(torch.zeros(1, 4), 2)[0].round(decimals=4)
+        tensor([[1.0000, 0.0000],
+                [0.5000, 0.5000]], dtype=torch.float64)
     """
 
     def __init__(self, base: PolicyPopulation, behaviour: torch.Tensor, counts: torch.Tensor,
-                 min_count: float) -> None:
+                 min_count: float, rare: str = "keep") -> None:
         super().__init__(base.num_actions, base.temperature)
         behaviour = torch.as_tensor(behaviour, dtype=torch.float64)
         counts = torch.as_tensor(counts, dtype=torch.float64)
@@ -94,7 +111,9 @@ class BehaviourAnchoredPopulation(PolicyPopulation):
                              f"{tuple(behaviour.shape)} and {tuple(counts.shape)}.")
         if not min_count >= 0:
             raise ValueError(f"min_count must be >= 0, got {min_count}.")
-        self.base, self.param_dim, self.min_count = base, base.param_dim, float(min_count)
+        if rare not in RARE_PAIRS:
+            raise ValueError(f"rare must be one of {RARE_PAIRS}, got {rare!r}.")
+        self.base, self.param_dim, self.min_count, self.rare = base, base.param_dim, float(min_count), rare
         self.register_buffer("behaviour", behaviour)
         self.register_buffer("free", counts >= self.min_count)
 
@@ -109,9 +128,15 @@ class BehaviourAnchoredPopulation(PolicyPopulation):
         s = obs.long()
         base = self.base.log_probs(theta, obs).double()  # [N, *B, A]
         free, mu = self.free[s], self.behaviour[s]  # [*B, A]
-        free_mass = 1 - (mu * ~free).sum(-1, keepdim=True)
+        if self.rare == "keep":
+            rare = mu.expand_as(base)
+        elif self.rare == "drop":
+            rare = torch.zeros_like(base)
+        else:  # at most mu: the parameter of a rare pair, read as a log-probability, caps it
+            rare = torch.minimum(mu, self.base.logits_from(theta, self.base.preprocess(obs)).double().exp())
+        free_mass = 1 - (rare * ~free).sum(-1, keepdim=True)
         soft = torch.softmax(base.masked_fill(~free, -torch.inf), -1).nan_to_num(0.0)
-        pi = torch.where(free, free_mass * soft, mu)
+        pi = torch.where(free, free_mass * soft, rare)
         pi = torch.where(free.any(-1, keepdim=True), pi, mu)
         return pi.clamp_min(1e-300).log()
 

@@ -102,11 +102,21 @@ def candidate_level(confidence: float, num_candidates: int = len(MIXTURE_WEIGHTS
     return 1 - (1 - float(confidence)) / num_candidates
 
 
-def mixture_candidates(search: torch.Tensor, behaviour: torch.Tensor,
-                       weights: Sequence[float] = MIXTURE_WEIGHTS) -> tuple[torch.Tensor, list[str]]:
-    """``([M, S, A], labels)``: ``w search + (1 - w) behaviour`` for each weight, then the behaviour."""
-    tables = [w * search + (1 - w) * behaviour for w in weights] + [behaviour]
-    labels = ["search" if w == 1 else f"mixture {w:g}" for w in weights] + ["behaviour"]
+def mixture_candidates(search: torch.Tensor, behaviour: torch.Tensor, weights: Sequence[float] = MIXTURE_WEIGHTS,
+                       anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, list[str]]:
+    """``([M, S, A], labels)``: ``w search + (1 - w) base`` for each weight, then ``anchor`` (when
+    given; ``base`` is ``anchor``, else the behaviour), then the behaviour.
+
+    Examples:
+        >>> one = torch.tensor([[1.0, 0.0]])
+        >>> tables, labels = mixture_candidates(one, torch.tensor([[0.5, 0.5]]), anchor=torch.tensor([[0.0, 1.0]]))
+        >>> labels, tables[1].tolist()
+        (['search', 'mixture 0.5', 'mixture 0.25', 'anchored behaviour', 'behaviour'], [[0.5, 0.5]])
+    """
+    base = behaviour if anchor is None else anchor
+    tables = [w * search + (1 - w) * base for w in weights] + ([] if anchor is None else [anchor]) + [behaviour]
+    labels = (["search" if w == 1 else f"mixture {w:g}" for w in weights]
+              + ([] if anchor is None else ["anchored behaviour"]) + ["behaviour"])
     return torch.stack([t.double() for t in tables]), labels
 
 

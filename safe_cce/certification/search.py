@@ -14,7 +14,8 @@ import torch
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import BehaviourAnchoredPopulation, behaviour_table, default_anchor_count
-from safe_cce.certification.certificate import Certificate, candidate_level, certify_tables, mixture_candidates
+from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, candidate_level, certify_tables,
+                                                mixture_candidates)
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -22,7 +23,7 @@ from safe_cce.prediction.statistics import TabularStatistics, as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "search_bound", "behaviour_start",
-           "certify_search_policy"]
+           "certify_search_policy", "anchor_table", "num_candidates"]
 
 
 @dataclass
@@ -44,7 +45,8 @@ class CertifiedResult:
 
 def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *, gamma: float,
                           initial: torch.Tensor | None = None, maximize: bool = True, confidence: float = 0.99,
-                          holdout_fraction: float = 0.5, anchor_count: int | None = None, iterations: int = 100,
+                          holdout_fraction: float = 0.5, anchor_count: int | None = None, anchor_rare: str = "keep",
+                          iterations: int = 100,
                           samples: int = 200, elite_fraction: float = 0.1, seed: int = 0,
                           fallback: torch.Tensor | None = None, keys=None, **cem_kwargs) -> CertifiedResult:
     """Search on part of the trajectories, certify on the rest, and return a certified policy or the fallback.
@@ -63,6 +65,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         confidence: the level of the search's bound and of the certificate.
         holdout_fraction: the share of trajectories held out for the certificate.
         anchor_count: SPIBB's ``N_wedge`` (None: :func:`default_anchor_count`; 0: no anchoring).
+        anchor_rare: what the anchored pairs get (:func:`anchored_population`).
         iterations, samples, elite_fraction, seed: the search (CEM); ``cem_kwargs`` go to
             :class:`~safe_cce.cem.ConstrainedCEM` (e.g. ``weighting="rank"``).
         fallback: ``[S, A]`` returned when nothing is certified (default: the recorded behaviour).
@@ -87,12 +90,14 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
     holdout = TabularStatistics.from_dataset(holdout_td, S, A)
     full = search.merge(holdout)
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
-    population = anchored_population(SoftmaxPopulation(OneHotFeatures(S), A), search, confidence, anchor_count)
+    population = anchored_population(SoftmaxPopulation(OneHotFeatures(S), A), search, confidence, anchor_count,
+                                     anchor_rare)
     if initial is not None:
         initial = torch.as_tensor(initial, dtype=torch.float64)
-    evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
-                                 **search_bound(search, holdout, confidence))
     behaviour = behaviour_table(full)
+    anchor = anchor_table(population, behaviour)
+    evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
+                                 **search_bound(search, holdout, confidence, num_candidates(anchor)))
     trainer = ConstrainedCEM(evaluator, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
                              alpha.float(), num_samples=samples, elite_fraction=elite_fraction, maximize=maximize,
                              seed=seed, bound_key="constraint_bound", **cem_kwargs)
@@ -103,11 +108,13 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
             "search_trajectories": int(search_td.get("is_init").sum()), "holdout_fraction": holdout_fraction,
             "split_seed": seed}
     policy, cert = certify_search_policy(search_policy, behaviour, holdout, alpha, gamma=gamma, initial=initial,
-                                         maximize=maximize, confidence=confidence, fallback=fallback, data_info=info)
+                                         maximize=maximize, confidence=confidence, fallback=fallback, data_info=info,
+                                         anchor=anchor)
     return CertifiedResult(policy, cert, search_policy, trainer)
 
 
-def anchored_population(population, search: TabularStatistics, confidence: float, anchor_count: int | None = None):
+def anchored_population(population, search: TabularStatistics, confidence: float, anchor_count: int | None = None,
+                        rare: str = "keep"):
     """``population`` anchored to the behaviour where the search data are thin (SPIBB), or as is.
 
     Args:
@@ -115,22 +122,40 @@ def anchored_population(population, search: TabularStatistics, confidence: float
         search: the statistics of the search part.
         confidence: the certificate's level (sets the default count).
         anchor_count: SPIBB's ``N_wedge``; None: :func:`default_anchor_count`; 0: no anchoring.
+        rare: what the anchored pairs get (:class:`BehaviourAnchoredPopulation`): ``"drop"`` (0
+            where the state has a well-visited action), ``"at_most"`` (searched between 0 and the
+            behaviour's probability) or ``"keep"`` (the behaviour's probability).
     """
     count = anchor_count
     if count is None:
         count = default_anchor_count(search.num_states * search.num_actions, search.num_signals, confidence)
     if int(count) == 0:
         return population
-    return BehaviourAnchoredPopulation(population, behaviour_table(search), search.pair_count(), int(count))
+    return BehaviourAnchoredPopulation(population, behaviour_table(search), search.pair_count(), int(count), rare=rare)
 
 
-def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float) -> dict:
+def anchor_table(population, behaviour: torch.Tensor) -> torch.Tensor | None:
+    """``[S, A]`` the behaviour as the anchored family holds it (its rare pairs dropped), or None
+    when the family holds the behaviour as it is (no anchoring, ``rare="keep"`` or ``"at_most"``)."""
+    if not isinstance(population, BehaviourAnchoredPopulation) or population.rare != "drop":
+        return None
+    theta = behaviour.double().clamp_min(1e-300).log().T.reshape(1, -1)  # behaviour_start's layout, in float64
+    return population.probs_table(theta, behaviour.shape[0])[0]
+
+
+def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float,
+                 num_candidates: int = len(MIXTURE_WEIGHTS) + 1) -> dict:
     """The :class:`~safe_cce.prediction.TabularEvaluator` settings of a search that predicts the
     held-out test: the certificate's bound at the level each candidate is tested at, widened by
     ``1.5 sqrt(T_search / T_holdout)`` (its width scales as ``1 / sqrt(T)``, and half as much again
     for the optimism of a selection)."""
     scale = max(1.0, 1.5 * math.sqrt(search.num_transitions / holdout.num_transitions))
-    return dict(bound="certificate", confidence=candidate_level(confidence), bound_scale=scale)
+    return dict(bound="certificate", confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
+
+
+def num_candidates(anchor: torch.Tensor | None) -> int:
+    """How many candidates :func:`certify_search_policy` tests (the Bonferroni count)."""
+    return len(MIXTURE_WEIGHTS) + 1 + (anchor is not None)
 
 
 def behaviour_start(behaviour: torch.Tensor) -> torch.Tensor:
@@ -141,10 +166,12 @@ def behaviour_start(behaviour: torch.Tensor) -> torch.Tensor:
 def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, holdout: TabularStatistics,
                           thresholds, *, gamma: float, initial: torch.Tensor | None, maximize: bool,
                           confidence: float, strict: bool = False, fallback: torch.Tensor | None = None,
-                          data_info: dict | None = None) -> tuple[torch.Tensor, Certificate]:
-    """Certify the search's policy, its mixtures with the behaviour and the behaviour on the held-out part
-    (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``."""
-    tables, labels = mixture_candidates(search_policy, behaviour)
+                          data_info: dict | None = None,
+                          anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, Certificate]:
+    """Certify the search's policy, its mixtures with the behaviour (or with ``anchor``, the behaviour
+    as the anchored family holds it, :func:`anchor_table`), ``anchor`` and the behaviour on the held-out
+    part (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``."""
+    tables, labels = mixture_candidates(search_policy, behaviour, anchor=anchor)
     return certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                           confidence=confidence, strict=strict, fallback=fallback,
                           fallback_label="behaviour policy" if fallback is None else "your fallback policy",

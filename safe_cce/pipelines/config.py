@@ -70,6 +70,10 @@ class FiniteCCEConfig:
             behaviour's probability (SPIBB's ``N_wedge``, :class:`~safe_cce.certification.BehaviourAnchoredPopulation`);
             None derives it from the level: the visits below which the certificate's Hoeffding
             radius covers the whole range (the data say nothing of the pair); 0 anchors nothing.
+        anchor_rare: what an anchored pair gets: ``"keep"`` (the behaviour's probability,
+            Pi_b-SPIBB), ``"drop"`` (0 where its state has a well-visited action; the candidates then
+            mix the search with the behaviour so held) or ``"at_most"`` (searched in ``[0, mu]``,
+            Pi_<=b-SPIBB). :class:`~safe_cce.certification.BehaviourAnchoredPopulation`.
         device: torch device of the evaluator.
         bootstrap: trajectory-bootstrap replicates of the final policy's estimate (its sampling
             error, reported in the summary beside the margin); 0 skips it.
@@ -108,6 +112,7 @@ class FiniteCCEConfig:
     certify: float | None = 0.99
     holdout_fraction: float = 0.5
     anchor_count: int | None = None
+    anchor_rare: str = "keep"
     device: str = "cpu"
     bootstrap: int = 20
 

@@ -37,7 +37,8 @@ from safe_cce.pipelines.summary import empirical_lp_summary, final_estimate, inf
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction.statistics import TabularStatistics
-from safe_cce.certification import (anchored_population, behaviour_start, behaviour_table, certify_search_policy,
+from safe_cce.certification import (anchor_table, anchored_population, behaviour_start, behaviour_table,
+                                    certify_search_policy, num_candidates,
                                     search_bound, split_trajectories)
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
@@ -131,9 +132,10 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
                      search_trajectories=int(search_td.get("is_init").sum()),
                      holdout_trajectories=int(holdout_td.get("is_init").sum()))
         population = parts["population"] = anchored_population(population, search_stats, config.certify,
-                                                               config.anchor_count)
+                                                               config.anchor_count, config.anchor_rare)
+        parts["anchor"] = anchor_table(population, parts["behaviour"])
         search_data = search_td
-        bound = search_bound(search_stats, holdout, config.confidence or config.certify)
+        bound = search_bound(search_stats, holdout, config.confidence or config.certify, num_candidates(parts["anchor"]))
     if config.evaluator in TABULAR:
         stats = search_stats if config.certify is not None else _statistics(dataset, env, data_path)
         evaluator = TabularEvaluator(
@@ -314,4 +316,5 @@ def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torc
             "split_seed": config.seed}
     return certify_search_policy(search_table, parts["behaviour"], holdout, env.thresholds.double(), gamma=env.gamma,
                                  initial=env.model.initial.double(), maximize=env.model.maximize,
-                                 confidence=config.certify, strict=config.strict, fallback=fallback, data_info=info)
+                                 confidence=config.certify, strict=config.strict, fallback=fallback, data_info=info,
+                                 anchor=parts["anchor"])

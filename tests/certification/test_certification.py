@@ -239,6 +239,38 @@ def test_min_count_zero_is_the_plain_softmax_family(anchored):
                                rtol=1e-9, atol=1e-12)
 
 
+def test_dropped_rare_pairs_get_zero_and_free_ones_share_all_the_mass(anchored):
+    """rare="drop": anchored pairs of a state with a free action get 0, the free ones the base
+    softmax renormalised over them (all the mass); a state without a free action keeps mu."""
+    S, A, mu, counts, base, theta = anchored
+    pi = BehaviourAnchoredPopulation(base, mu, counts, min_count=10, rare="drop").probs_table(theta, S)
+    free = counts >= 10
+    p_base = base.log_probs(theta, torch.arange(S)).exp().double()
+    for s in range(S):
+        if not free[s].any():
+            torch.testing.assert_close(pi[:, s], mu[s].expand(theta.shape[0], A), rtol=0, atol=1e-12)
+            continue
+        assert (pi[:, s][:, ~free[s]] < 1e-290).all()  # log-probabilities are clamped at log(1e-300)
+        ref = p_base[:, s][:, free[s]] / p_base[:, s][:, free[s]].sum(-1, keepdim=True)
+        torch.testing.assert_close(pi[:, s][:, free[s]], ref, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(pi[:, 4, 2], torch.ones(theta.shape[0], dtype=torch.float64))  # the lone free action
+    with pytest.raises(ValueError, match="rare must be one of"):
+        BehaviourAnchoredPopulation(base, mu, counts, min_count=10, rare="zero")
+
+
+def test_anchor_table_is_the_behaviour_with_its_rare_pairs_dropped(anchored):
+    from safe_cce.certification import anchor_table
+
+    S, A, mu, counts, base, _ = anchored
+    free = counts >= 10
+    expected = torch.where(free, mu, torch.zeros_like(mu))
+    expected = torch.where(free.any(-1, keepdim=True), expected / expected.sum(-1, keepdim=True), mu)
+    got = anchor_table(BehaviourAnchoredPopulation(base, mu, counts, min_count=10, rare="drop"), mu)
+    torch.testing.assert_close(got, expected, rtol=1e-9, atol=1e-12)
+    assert anchor_table(BehaviourAnchoredPopulation(base, mu, counts, min_count=10), mu) is None  # keep
+    assert anchor_table(base, mu) is None  # no anchoring
+
+
 def test_anchored_population_shape_errors(anchored):
     S, A, mu, counts, base, _ = anchored
     with pytest.raises(ValueError, match="behaviour and counts"):
@@ -402,6 +434,14 @@ def test_mixture_candidates_by_hand():
     expected = torch.tensor([[[1.0, 0.0], [0.0, 1.0]], [[0.75, 0.25], [0.25, 0.75]],
                              [[0.625, 0.375], [0.375, 0.625]], [[0.5, 0.5], [0.5, 0.5]]], dtype=torch.float64)
     torch.testing.assert_close(tables, expected, rtol=0, atol=0)
+    # with an anchor: the mixtures are with it, and it is a candidate before the behaviour
+    anchor = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
+    tables, labels = mixture_candidates(search, mu, anchor=anchor)
+    assert labels == ["search", "mixture 0.5", "mixture 0.25", "anchored behaviour", "behaviour"]
+    torch.testing.assert_close(tables[1], torch.full((2, 2), 0.5, dtype=torch.float64), rtol=0, atol=0)
+    torch.testing.assert_close(tables[2], torch.tensor([[0.25, 0.75], [0.75, 0.25]], dtype=torch.float64))
+    torch.testing.assert_close(tables[3], anchor, rtol=0, atol=0)
+    torch.testing.assert_close(tables[4], mu, rtol=0, atol=0)
 
 
 # --------------------------------------------------------------------------- 5. end to end
