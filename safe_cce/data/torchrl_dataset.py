@@ -49,7 +49,7 @@ __all__ = [
 BEHAVIOURS = ("uniform", "lp-mixture", "benchmark")
 
 # env settings that change how data is sampled or judged, not the model the data comes from
-_MODEL_FREE_KEYS = {"batch_size", "horizon", "alpha", "gamma", "one_hot", "env_seed", "thresholds", "name"}
+_MODEL_FREE_KEYS = {"batch_size", "horizon", "alpha", "gamma", "one_hot", "env_seed", "thresholds", "name", "model_file"}
 
 
 def check_dataset_matches(metadata: dict, env, source: str | Path = "the dataset") -> None:
@@ -78,7 +78,7 @@ def check_dataset_matches(metadata: dict, env, source: str | Path = "the dataset
     name = metadata.get("benchmark") or env_cfg.get("name")
     if name is not None and benchmark is not None and name != benchmark:
         raise ValueError(f"dataset {source} was collected on {name!r}, not {benchmark!r}; "
-                         f"collect one on {benchmark} (safe-cce collect {benchmark} --out DIR).")
+                         f"collect one on {benchmark} (safe-cce collect {ref.get('model_file', benchmark)} --out DIR).")
     # the threshold MDP has no random part: its seed only seeds sampling
     skip = _MODEL_FREE_KEYS | ({"seed"} if benchmark == "threshold_mdp" else set())
     diff = {k: (env_cfg[k], ref[k]) for k in ref if k not in skip and k in env_cfg and env_cfg[k] != ref[k]}

@@ -13,14 +13,13 @@ from pathlib import Path
 
 import torch
 
-import envs
 from safe_cce.cac import ConstrainedActorCritic
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.report import optimum_reference, policy_report
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.modules.policies import SoftmaxPopulation
-from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
+from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed, run_lock
 from safe_cce.pipelines.checks import check_cac_config
 from safe_cce.trainers.contract import estimate_row
 
@@ -41,6 +40,8 @@ class FiniteCACConfig:
         perturbation: SPSA perturbation delta.
         theta_max: theta box half-width.
         lambda_max: multiplier cap.
+        model: a model file of your own CMDP (``.pt`` / ``.npz``, see :mod:`envs.model_file`) in place
+            of the named benchmark (``benchmark`` then only names it).
 
     The trainer is :class:`~safe_cce.cac.ConstrainedActorCritic` with its default step-size schedules.
 
@@ -59,6 +60,7 @@ class FiniteCACConfig:
     perturbation: float = 1.5
     theta_max: float = 3.0
     lambda_max: float = 100.0
+    model: str | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -78,9 +80,16 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
     """
     out = Path(out)
     check_cac_config(config)
+    with run_lock(out):  # one run at a time in a folder
+        return _run_finite_cac(config, out, resume=resume, progress=progress)
+
+
+def _run_finite_cac(config: FiniteCACConfig, out: Path, *, resume: bool, progress: bool) -> dict:
+    from safe_cce.pipelines.finite_cce import make_finite_env, model_record
+
     state = open_run(out, config.to_dict(), algorithm="cac", resume=resume, defaults=FiniteCACConfig().to_dict())
     rows = state["rows"] if state is not None else []
-    env = envs.make(config.benchmark, **config.env_kwargs, batch_size=[2 * config.replicas])
+    env = make_finite_env(config, batch_size=[2 * config.replicas])
     ckpt_path = out / "checkpoint.pt"
     S, K = env.num_states, env.num_constraints
     features = OneHotFeatures(S)
@@ -123,5 +132,5 @@ def run_finite_cac(config: FiniteCACConfig, out: str | Path, *, resume: bool = F
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     save_policy_file(out, kind="table", benchmark=config.benchmark, algorithm="cac", config=config.to_dict(),
                      probs=tables[0], probs_replicas=tables.float(), theta=cac.theta.clone(),
-                     multiplier=cac.multiplier.clone())
+                     multiplier=cac.multiplier.clone(), **model_record(env))
     return summary

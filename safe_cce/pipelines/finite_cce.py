@@ -42,18 +42,20 @@ from safe_cce.certification import (anchored_population, behaviour_start, behavi
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
-from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
+from safe_cce.trainers.runloop import check_resume_data, open_run, restore_trainer, run_checkpointed, run_lock
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
 
-__all__ = ["build_finite_cce", "run_finite_cce", "make_finite_env"]
+__all__ = ["build_finite_cce", "run_finite_cce", "make_finite_env", "dataset_record", "model_record"]
 
 
 def make_finite_env(config: FiniteCCEConfig, model: CMDPModel | None = None, **overrides) -> FiniteCMDPEnv:
     """The env of ``config``: a named benchmark, or a user's CMDP (``model``, or ``config.model`` a file).
 
+    ``config`` is any config with ``benchmark``, ``env_kwargs`` and ``model`` (CCE's or CAC's).
     A user's model takes its thresholds from ``env_kwargs["alpha"]``, else from its file; its
-    ``env.config`` carries a content hash, so a dataset of another model is refused.
+    ``env.config`` carries a content hash (and the file's path), so a dataset of another model is
+    refused and a run's policy can be evaluated on the model it was trained on.
     """
     kwargs = {**config.env_kwargs, **overrides}
     if model is None and config.model is None:
@@ -69,8 +71,14 @@ def make_finite_env(config: FiniteCCEConfig, model: CMDPModel | None = None, **o
     if unknown:
         raise ValueError(f"a user's CMDP takes env_kwargs alpha, horizon, batch_size, seed; not {sorted(unknown)}.")
     env = FiniteCMDPEnv(model, thresholds=thresholds, **kwargs)
-    env.config.update(name=config.benchmark, model_digest=model_digest(model))
+    env.config.update(name=config.benchmark, model_digest=model_digest(model),
+                      **({"model_file": str(config.model)} if config.model is not None else {}))
     return env
+
+
+def model_record(env) -> dict:
+    """The policy-file entries that name a user's model (its file and content hash); empty for a benchmark."""
+    return {k: env.config[k] for k in ("model_file", "model_digest") if k in env.config}
 
 
 def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progress: bool = False,
@@ -243,6 +251,25 @@ def run_finite_cce(
     """
     out = Path(out)
     check_cce_config(config)
+    with run_lock(out):  # one run at a time in a folder: a second one would mix their data and results
+        return _run_finite_cce(config, out, resume=resume, progress=progress, on_iteration=on_iteration, model=model,
+                               fallback=fallback)
+
+
+def dataset_record(config: FiniteCCEConfig, out: Path | None) -> dict | None:
+    """``{"digest", "source"}`` of the run's saved dataset (None without one): what a checkpoint records."""
+    if config.evaluator == "exact":
+        return None
+    path = Path(config.dataset) if config.dataset else (None if out is None else out / "dataset")
+    meta = None if path is None else path / METADATA_FILE
+    if meta is None or not meta.is_file():
+        return None
+    return {"digest": json.loads(meta.read_text()).get("digest"), "source": str(path)}
+
+
+def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progress: bool,
+                    on_iteration: Callable[[dict], None] | None, model: CMDPModel | None,
+                    fallback: torch.Tensor | None) -> dict[str, Any]:
     ckpt_path = out / "checkpoint.pt"
     # settings added after a checkpoint was written take their defaults
     # (iterations may grow and bootstrap only touches the summary)
@@ -255,7 +282,9 @@ def run_finite_cce(
     env, population, trainer = parts["env"], parts["population"], parts["trainer"]
     model64 = env.model.to(dtype=torch.float64)
     K = env.num_constraints
+    data = dataset_record(config, out)
     if state is not None:
+        check_resume_data(state, data, out)
         restore_trainer(trainer, state, ckpt_path)
     elapsed = state["elapsed"] if state is not None else 0.0
 
@@ -267,6 +296,7 @@ def run_finite_cce(
         trainer, config.iterations, ckpt_path, config=config.to_dict(), make_row=make_row, rows=rows,
         elapsed=elapsed, metrics_csv=out / "metrics.csv", progress=progress, desc=config.benchmark,
         postfix=("exact_value", "exact_constraint_0"), on_iteration=on_iteration, algorithm="cce",
+        extra={"dataset": data},
     )
 
     final_theta = trainer.mean.clone()
@@ -295,7 +325,7 @@ def run_finite_cce(
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     save_policy_file(out, kind="table", benchmark=config.benchmark, algorithm="cce", config=config.to_dict(),
                      probs=table, theta=final_theta,
-                     **({} if certificate is None else {"certificate": certificate.to_dict()}))
+                     **({} if certificate is None else {"certificate": certificate.to_dict()}), **model_record(env))
     return summary
 
 

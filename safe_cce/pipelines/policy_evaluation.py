@@ -88,6 +88,10 @@ def evaluate_policy_file(
     name = benchmark or trained_on
     if name is None:
         raise ValueError(f"{file} does not say which benchmark it was trained on: pass --benchmark NAME.")
+    model_file = policy.get("model_file") or cfg.get("model")
+    if model_file is not None and benchmark is None:  # trained on a user's CMDP: rebuild it from its file
+        return _evaluate_on_model_file(file, policy, cfg, model_file, env_kwargs or {}, monte_carlo, episodes, steps,
+                                       seed)
     if name not in envs.BENCHMARKS:
         raise ValueError(f"unknown benchmark {name!r}; choose one of {sorted(envs.BENCHMARKS)}.")
     if trained_on is not None and benchmark is not None and benchmark != trained_on:
@@ -100,7 +104,34 @@ def evaluate_policy_file(
         mc = _vehicle_recipe_monte_carlo(policy, extra, episodes, steps, seed)
         return {"policy": str(file), "benchmark": "vehicle", "algorithm": "recipes.vehicle", "monte_carlo": mc,
                 "env_kwargs": kwargs}
-    env = envs.make(name, **kwargs)
+    return _evaluate_on(file, policy, cfg, name, kwargs, lambda **extra: envs.make(name, **kwargs, **extra),
+                        monte_carlo, episodes, steps, seed)
+
+
+def _evaluate_on_model_file(file: Path, policy: dict, cfg: dict, model_file: str, extra: dict, monte_carlo: bool,
+                            episodes: int, steps: int | None, seed: int | None) -> dict[str, Any]:
+    """A policy trained on a model file, evaluated on that file's CMDP (refused when the file changed since)."""
+    from envs.model_file import load_model_file, model_digest
+
+    model, thresholds = load_model_file(model_file)
+    recorded = policy.get("model_digest")
+    if recorded is not None and model_digest(model) != recorded:
+        raise ValueError(f"{file} was trained on a model with content hash {recorded}, but {model_file} now holds one "
+                         f"with hash {model_digest(model)}: restore the model file the run used, or retrain on it.")
+    kwargs = {**(cfg.get("env_kwargs") or {}), **extra}
+    alpha = kwargs.pop("alpha", thresholds.tolist())
+    unknown = set(kwargs) - {"horizon", "seed"}
+    if unknown:
+        raise ValueError(f"a model file's CMDP takes env arguments alpha, horizon, seed; not {sorted(unknown)}.")
+    name = str(policy.get("benchmark") or Path(model_file).stem)
+    return _evaluate_on(file, policy, cfg, name, {**kwargs, "alpha": alpha, "model_file": str(model_file)},
+                        lambda **more: envs.FiniteCMDPEnv(model, thresholds=alpha, **{**kwargs, **more}),
+                        monte_carlo, episodes, steps, seed)
+
+
+def _evaluate_on(file: Path, policy: dict, cfg: dict, name: str, kwargs: dict, make, monte_carlo: bool, episodes: int,
+                 steps: int | None, seed: int | None) -> dict[str, Any]:
+    env = make()
     finite = isinstance(env, envs.FiniteCMDPEnv)
     result: dict[str, Any] = {"policy": str(file), "benchmark": name, "env_kwargs": kwargs,
                               "algorithm": policy.get("algorithm", "cce" if cfg else None),
@@ -129,7 +160,7 @@ def evaluate_policy_file(
             raise ValueError(f"'actor' in {file} is not callable (expected a TorchRL actor module).")
         if steps is None:
             steps = env.horizon if not finite else max(1, min(1000, math.ceil(math.log(1e-6) / math.log(env.gamma))))
-        mc_env = envs.make(name, **kwargs, batch_size=[episodes], horizon=max(steps, 1))
+        mc_env = make(batch_size=[episodes], horizon=max(steps, 1))
         seed = 0 if seed is None else seed
         ret = rollout_returns(mc_env, actor, steps, seed=seed)
         v, v_se = mean_and_standard_error(ret["value"].double())

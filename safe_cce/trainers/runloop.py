@@ -2,25 +2,101 @@
 
 A run's ``checkpoint.pt`` holds ``{"format_version", "algorithm", "config", "trainer", "rows",
 "elapsed"}``. :func:`open_run` is the one resume check: it refuses to overwrite a run without
-``resume``, a checkpoint of another algorithm or of a newer format, and a config that differs
-(naming each setting as ``checkpoint -> now``); :func:`restore_trainer` refuses a trainer state
-with missing or unexpected fields.
+``resume``, a checkpoint of another algorithm or of a newer format, a config that differs
+(naming each setting as ``checkpoint -> now``) and a budget below the iterations already run;
+:func:`check_resume_data` refuses to resume on other data than the checkpoint records (its
+``"dataset"`` entry: content hash and source); :func:`restore_trainer` refuses a trainer state
+with missing or unexpected fields. :func:`run_lock` holds a run folder for one run at a time.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import json
+import os
+import socket
 import time
+import warnings
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 from safe_cce.trainers.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 __all__ = ["run_checkpointed", "write_rows_csv", "read_rows_csv", "open_run", "restore_trainer", "describe_config_diff",
-           "CHECKPOINT_FORMAT"]
+           "check_resume_data", "run_lock", "RunLockedError", "LOCK_FILE", "CHECKPOINT_FORMAT"]
 
 # 1: adds "format_version" and "algorithm"; files without them (format 0) are read as before
 CHECKPOINT_FORMAT = 1
 _MISSING = object()
+LOCK_FILE = "run.lock"
+
+
+class RunLockedError(RuntimeError):
+    """Another run holds the run folder (its lock file names the process)."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, but another user's
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def run_lock(out: str | Path) -> Iterator[Path]:
+    """Hold ``out`` for one run: ``out/run.lock`` is created atomically (``O_EXCL``) with this pid and host.
+
+    A second run into the same folder is refused (:class:`RunLockedError`, naming the lock and
+    its owner); a lock left by a process of this host that no longer runs is stale and taken
+    over (with a warning). The lock is removed however the block ends; a folder this call
+    created is removed again when the block fails and leaves it empty (nothing half-written).
+
+    Examples:
+        >>> import tempfile
+        >>> d = tempfile.mkdtemp()
+        >>> with run_lock(d) as lock:
+        ...     lock.name
+        'run.lock'
+    """
+    out = Path(out)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    lock = out / LOCK_FILE
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%d %H:%M:%S")}
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                owner = json.loads(lock.read_text() or "{}")
+            except (OSError, ValueError):
+                owner = {}
+            pid, host = owner.get("pid"), owner.get("host")
+            if isinstance(pid, int) and host == me["host"] and not _pid_alive(pid):
+                warnings.warn(f"removed the stale lock {lock} (pid {pid} on {host} is no longer running).", stacklevel=3)
+                lock.unlink(missing_ok=True)
+                continue
+            who = f"pid {pid} on {host}, since {owner.get('since', '?')}" if pid else "an unreadable lock"
+            raise RunLockedError(
+                f"{out} is in use by another run (lock {lock}: {who}); wait for it to finish or choose another --out. "
+                f"If no run is using it (e.g. that process died on another machine), delete {lock}.") from None
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        break
+    else:  # pragma: no cover - a race with another process taking the stale lock first
+        raise RunLockedError(f"{out} is in use by another run (lock {lock}); choose another --out.")
+    ok = False
+    try:
+        yield lock
+        ok = True
+    finally:
+        lock.unlink(missing_ok=True)
+        if created and not ok:
+            with contextlib.suppress(OSError):
+                out.rmdir()  # only when empty
 
 
 def describe_config_diff(saved: dict, now: dict) -> str:
@@ -87,6 +163,11 @@ def open_run(
     if theirs is not None and theirs != algorithm:
         raise ValueError(f"{out} holds a {theirs} run, not a {algorithm} one: resume it with `safe-cce train {theirs}`, "
                          "or choose another --out.")
+    done = len(state["rows"])
+    if isinstance(config.get("iterations"), int) and config["iterations"] < done:
+        raise ValueError(f"--resume with iterations {config['iterations']}, but the run in {out} has already finished "
+                         f"{done}: a run cannot be shortened. Pass --iterations {done} or more to continue or extend it "
+                         f"(e.g. --iterations {2 * done}), or choose another --out for a shorter run.")
     keep = set(may_differ)
     saved = {**(defaults or {}), **state["config"], **{k: config[k] for k in keep if k in config}}
     now = {**config}
@@ -94,6 +175,33 @@ def open_run(
         raise ValueError(f"--resume with a different configuration than the checkpoint: {describe_config_diff(saved, now)}"
                          "; rerun with the checkpoint's settings, or choose another --out for the new ones.")
     return state
+
+
+def check_resume_data(state: dict, record: dict | None, out: str | Path) -> None:
+    """Refuse to resume on other data than the checkpoint's run trained on.
+
+    Args:
+        state: the checkpoint (its ``"dataset"`` entry ``{"digest", "source"}``, absent in files
+            written before checkpoints recorded it: those resume with a warning).
+        record: this run's data, ``{"digest", "source"}`` (None: a run without data).
+        out: the run folder, for the message.
+
+    Raises:
+        ValueError: naming both content hashes and sources, and the fix.
+    """
+    saved = state.get("dataset")
+    if record is None or (saved is None and "dataset" in state):
+        return
+    if saved is None:
+        warnings.warn(f"the checkpoint in {out} does not record its dataset (written by an older safe_cce): resuming on "
+                      f"{record['source']} without checking that it is the data the run started on.", stacklevel=2)
+        return
+    if saved.get("digest") != record.get("digest"):
+        raise ValueError(
+            f"--resume on other data: the run in {out} trained on {saved.get('source')} (content hash "
+            f"{str(saved.get('digest'))[:16]}), but {record['source']} now holds data with hash "
+            f"{str(record.get('digest'))[:16]}. Resume with the run's own data (restore it, or pass it with --dataset), "
+            "or train on the new data in another --out.")
 
 
 def restore_trainer(trainer, state: dict, path: str | Path = "the checkpoint") -> None:
@@ -146,6 +254,7 @@ def run_checkpointed(
     postfix: tuple[str, str] | None = None,
     on_iteration: Callable[[dict], None] | None = None,
     algorithm: str | None = None,
+    extra: dict | None = None,
 ) -> float:
     """Step ``trainer`` until ``trainer.iteration == total``, checkpointing after every step.
 
@@ -166,6 +275,7 @@ def run_checkpointed(
         progress: show a tqdm bar (``desc``; ``postfix`` names the V and G row keys shown).
         on_iteration: called with each new row.
         algorithm: the trainer's name, stored so a resume with another trainer is refused.
+        extra: further JSON-like entries of the checkpoint (e.g. ``"dataset"``: the data's hash).
 
     Returns:
         the elapsed training seconds.
@@ -181,7 +291,7 @@ def run_checkpointed(
             row["wall_seconds"] = elapsed
             rows.append(row)
             save_checkpoint({"format_version": CHECKPOINT_FORMAT, "algorithm": algorithm, "config": config,
-                             "trainer": trainer.state_dict(), "rows": rows, "elapsed": elapsed}, checkpoint)
+                             "trainer": trainer.state_dict(), "rows": rows, "elapsed": elapsed, **(extra or {})}, checkpoint)
             bar.update(1)
             if postfix is not None:
                 bar.set_postfix(V=f"{row[postfix[0]]:.3f}", G=f"{row[postfix[1]]:.3f}")
