@@ -17,7 +17,8 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 run: setup
-	$(BIN)/python -m recipes.threshold_mdp --out $(OUT)
+	# a second `make run` continues (or just re-reports) the runs already in $(OUT)
+	$(BIN)/python -m recipes.threshold_mdp --out $(OUT) $$(test -d $(OUT) && echo --resume)
 
 test: setup
 	$(BIN)/python -m pytest -q

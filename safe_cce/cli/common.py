@@ -6,15 +6,12 @@ import json
 from pathlib import Path
 from typing import Any, Sequence
 
-from safe_cce.utils.registry import EVALUATORS  # the one registry; it imports nothing
+# the one registry; it imports nothing, so a mistyped benchmark is answered before torch is loaded
+from safe_cce.utils.registry import BENCHMARK_NAMES, EVALUATORS, FINITE_NAMES, MODEL_FILE_SUFFIXES
 from safe_cce.utils.formatting import fmt
 
 __all__ = ["add_no_certify_flag", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "CCE_CHOICES", "CCE_HELP", "fmt", "env_args", "check_benchmark",
-           "make_env", "read_json", "add_env_arg", "print_run"]
-
-# kept static so that `safe-cce --help` does not import torch; tests check them against the library
-BENCHMARK_NAMES = ("chain_walk", "random_mdp", "scarce_cmdp", "threshold_mdp", "vehicle")
-FINITE_NAMES = ("chain_walk", "random_mdp", "scarce_cmdp", "threshold_mdp")
+           "make_env", "read_json", "add_env_arg", "print_run", "is_model_file", "env_kwargs_of", "warn"]
 
 # FiniteCCEConfig's flags (safe_cce.utils.flags), shared by `safe-cce train cce` and the recipes:
 # the allowed values of its string fields, and a command-line help text for the fields whose
@@ -66,22 +63,79 @@ def env_args(items: Sequence[str] | None) -> dict:
     return out
 
 
-def check_benchmark(name: str, *, finite: bool = False, what: str = "") -> None:
+def is_model_file(name: str) -> bool:
+    """Whether a BENCHMARK argument names a model file of your own CMDP (``.pt`` / ``.npz``)."""
+    return Path(name).suffix in MODEL_FILE_SUFFIXES
+
+
+def check_benchmark(name: str, *, finite: bool = False, what: str = "", model_file: bool = True) -> None:
+    """Refuse an unknown benchmark name or a missing model file (torch-free: before any slow import)."""
+    if model_file and is_model_file(name):
+        if not Path(name).is_file():
+            raise CLIError(f"no model file at {name}; pass an existing .pt or .npz of your CMDP (envs.model_file), "
+                           f"or a benchmark name ({', '.join(FINITE_NAMES)}).")
+        return
     if name not in BENCHMARK_NAMES:
-        raise CLIError(f"unknown benchmark {name!r}; choose one of {sorted(BENCHMARK_NAMES)}.")
+        files = " or a model file FILE.npz / FILE.pt of your own CMDP" if model_file else ""
+        raise CLIError(f"unknown benchmark {name!r}; choose one of {sorted(BENCHMARK_NAMES)}{files}.")
     if finite and name not in FINITE_NAMES:
         raise CLIError(f"{what or 'this command'} needs a finite benchmark ({', '.join(FINITE_NAMES)}); "
                        f"{name!r} has no exact model.")
 
 
+def warn(message: str) -> None:
+    """A warning of the command line: one line on stderr (the run goes on)."""
+    import sys
+
+    print(f"safe-cce: warning: {message}", file=sys.stderr)
+
+
+def _same(a: Any, b: Any) -> bool:
+    as_list = lambda v: [float(x) for x in v] if isinstance(v, (list, tuple)) else [float(v)]  # noqa: E731
+    try:
+        return as_list(a) == as_list(b)
+    except (TypeError, ValueError):
+        return a == b
+
+
+def env_kwargs_of(args, base: dict | None = None) -> dict:
+    """The benchmark arguments of a command: ``base`` < ``--env-arg`` and the flags ``--gamma`` / ``--alpha``.
+
+    One rule in every command: a flag and an ``--env-arg`` of the same setting must agree, else
+    the command is refused naming both (neither silently wins).
+    """
+    given = env_args(getattr(args, "env_arg", None))
+    kwargs = {**(base or {}), **given}
+    for key in ("gamma", "alpha"):
+        value = getattr(args, key, None)
+        if value is None:
+            continue
+        if key in given and not _same(given[key], value):
+            shown = " ".join(f"{v:g}" for v in value) if isinstance(value, list) else f"{value:g}"
+            raise CLIError(f"--{key} {shown} and --env-arg {key}={json.dumps(given[key])} set the same setting to "
+                           f"different values; give it once (--{key}, or --env-arg {key}=...).")
+        kwargs[key] = value
+    return kwargs
+
+
 def make_env(name: str, kwargs: dict, **extra):
-    """``envs.make(name, **kwargs, **extra)`` with the arguments checked, or a one-line CLIError."""
-    import envs
-    from safe_cce.pipelines.checks import check_env_kwargs
+    """The env of a benchmark name or a model file, with the arguments checked, or a one-line CLIError."""
+    from safe_cce.pipelines.checks import check_env_kwargs, check_model_memory
 
     check_benchmark(name)
     merged = {**kwargs, **extra}
+    if is_model_file(name):
+        from safe_cce.pipelines.config import FiniteCCEConfig
+        from safe_cce.pipelines.finite_cce import make_finite_env
+
+        try:
+            return make_finite_env(FiniteCCEConfig(benchmark=Path(name).stem, model=name, env_kwargs=kwargs), **extra)
+        except (TypeError, ValueError) as err:
+            raise CLIError(str(err)) from None
+    import envs
+
     check_env_kwargs(name, merged)
+    check_model_memory(name, merged)
     try:
         return envs.make(name, **merged)
     except (TypeError, ValueError) as err:

@@ -21,17 +21,33 @@ def add_parser(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="steps per path (default: the horizon, or until "
                    "gamma^t < 1e-6 on finite benchmarks)")
     p.add_argument("--seed", type=int, default=None, help="Monte Carlo seed (default: 0, or the vehicle recipe's seed)")
-    p.add_argument("--json", action="store_true", help="also print the result as JSON")
-    p.set_defaults(handler=run)
+    p.add_argument("--json", action="store_true", help="print the result as JSON only (no text report)")
+    p.set_defaults(handler=run, validate=validate)
+
+
+def _pm(mean, sem, episodes: int) -> str:
+    """``mean +- sem``; one path has no standard error, so only the mean is shown."""
+    return fmt(mean) if episodes < 2 else f"{fmt(mean)} +- {fmt(sem, 2)}"
+
+
+def validate(args) -> None:
+    """The torch-free checks, before anything is imported."""
+    None if args.benchmark is None else check_benchmark(args.benchmark, model_file=False)
 
 
 def run(args) -> dict:
+    if args.benchmark is not None:
+        check_benchmark(args.benchmark, model_file=False)  # before torch is imported
+    from safe_cce.pipelines.checks import check_rollout_memory
     from safe_cce.pipelines.policy_evaluation import evaluate_policy_file
 
-    if args.benchmark is not None:
-        check_benchmark(args.benchmark)
+    if args.monte_carlo or args.benchmark == "vehicle":
+        check_rollout_memory(args.episodes, args.steps)
     r = evaluate_policy_file(args.policy, benchmark=args.benchmark, env_kwargs=env_args(args.env_arg),
                              monte_carlo=args.monte_carlo, episodes=args.episodes, steps=args.steps, seed=args.seed)
+    if args.json:
+        print(json.dumps(r, indent=2, default=str))
+        return r
     kwargs = r.get("env_kwargs") or {}
     label = " (recipes.vehicle)" if r.get("algorithm") == "recipes.vehicle" else ""
     print(f"policy {r['policy']}{label} on {r['benchmark']} {kwargs if kwargs else ''}".rstrip())
@@ -51,11 +67,12 @@ def run(args) -> dict:
     if mc is not None:
         start = f" from the start state {fmt(mc['start_state'], 3)}" if "start_state" in mc else ""
         tail = f"   (alpha {fmt(alpha)})" if alpha is not None else ""
-        print(f"  Monte Carlo{start} ({mc['episodes']} paths x {mc['steps']} steps, seed {mc['seed']}): "
-              f"V = {fmt(mc['value'])} +- {fmt(mc['value_sem'], 2)}   G = {fmt(mc['constraint'])} +- "
-              f"{fmt(mc['constraint_sem'], 2)}{tail}   (+-: one standard error of the mean)")
+        n = mc["episodes"]
+        sem = ("   (+-: one standard error of the mean)" if n >= 2 else
+               "   (one path: no standard error; it needs --episodes 2 or more)")
+        print(f"  Monte Carlo{start} ({n} paths x {mc['steps']} steps, seed {mc['seed']}): "
+              f"V = {_pm(mc['value'], mc['value_sem'], n)}   G = {_pm(mc['constraint'], mc['constraint_sem'], n)}"
+              f"{tail}{sem}")
         if "value" not in r:
             print("  LP optimum:   n/a (this benchmark has no finite model)")
-    if args.json:
-        print(json.dumps(r, indent=2, default=str))
     return r

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from safe_cce.cli.common import (CCE_CHOICES, CCE_HELP, add_no_certify_flag, FINITE_NAMES, CLIError, add_env_arg, check_benchmark, make_env,
-                                 print_run, read_json)
+                                 env_kwargs_of, is_model_file, print_run, read_json, warn)
 from safe_cce.utils.flags import add_config_flags, config_kwargs
 from safe_cce.pipelines.checks import CheckedArgumentParser
 
@@ -87,15 +87,15 @@ def _cac_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _add_common(p: argparse.ArgumentParser, add_flags: Callable[[argparse.ArgumentParser], None]) -> None:
-    p.add_argument("benchmark", metavar="BENCHMARK", help="chain_walk, random_mdp or threshold_mdp, or (cce) a model "
-                   "file FILE.pt / FILE.npz of your own CMDP (transition, reward, cost, initial, gamma, thresholds)")
+    p.add_argument("benchmark", metavar="BENCHMARK", help=f"{', '.join(FINITE_NAMES)}, or a model file FILE.npz / "
+                   "FILE.pt of your own CMDP (transition, reward, cost, initial, gamma, thresholds)")
     p.add_argument("--out", required=True, type=Path, help="output folder of the run")
     p.add_argument("--config", default=None, metavar="JSON",
                    help="settings from a JSON file (a summary.json's config, or a dict of fields); flags override it")
     add_env_arg(p)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(handler=run)
+    p.set_defaults(handler=run, validate=validate)
     p.add_flags = add_flags
 
 
@@ -106,7 +106,7 @@ def add_parser(sub) -> None:
     algos = p.add_subparsers(dest="algorithm", metavar="ALGORITHM", required=True, parser_class=_DeferredFlagsParser)
     c = algos.add_parser("cce", help="Off-Pol-CCE from a behaviour dataset (run_finite_cce)",
                          description="Off-Pol-CCE: constrained CEM over softmax policies, every sample evaluated "
-                         "off-policy (ETD/PTD) from one behaviour dataset. Writes metrics.csv, summary.json, "
+                         "off-policy by --evaluator (its default is shown below) from one behaviour dataset. Writes metrics.csv, summary.json, "
                          "final_policy.pt, checkpoint.pt, value_constraint.png and dataset/ into --out.")
     _add_common(c, _cce_flags)
     c.add_argument("--dataset", default=None, help="a dataset folder (safe-cce collect); default: collect one into "
@@ -146,23 +146,51 @@ def resolve_config(cls, args, flags, presets: dict) -> Any:
     env_kwargs = dict(from_file.pop("env_kwargs", {}) or {})
     values.update(from_file)
     given = config_kwargs(args, cls, flags, omit_none=True)
+    if args.resume and "iterations" not in given and "iterations" not in from_file:
+        given["iterations"] = _checkpoint_iterations(Path(args.out), values.get("iterations"))
     values.update(given)
     from safe_cce.pipelines.config import has_standard_error
 
     if "confidence" in fields and "confidence" not in given and "confidence" not in from_file \
             and not has_standard_error(values.get("evaluator", "")):
         values["confidence"] = None  # the preset's bound needs the tabular std; other evaluators use --margin
-    if args.gamma is not None:
-        env_kwargs["gamma"] = args.gamma
-    if args.alpha is not None:
-        env_kwargs["alpha"] = args.alpha
-    from safe_cce.cli.common import env_args
-
-    env_kwargs.update(env_args(args.env_arg))
+    env_kwargs = env_kwargs_of(args, env_kwargs)  # a flag and an --env-arg of one setting must agree
     values.update(benchmark=args.benchmark, env_kwargs=env_kwargs)
     if getattr(args, "no_certify", False):
         values["certify"] = None
     return cls(**values)
+
+
+def _checkpoint_iterations(out: Path, default):
+    """A resumed run keeps its own budget unless --iterations is given (the checkpoint's config says it)."""
+    from safe_cce.trainers.checkpoint import load_checkpoint
+
+    try:
+        state = load_checkpoint(out / "checkpoint.pt")
+    except (OSError, RuntimeError):
+        return default  # open_run reports a missing or damaged checkpoint itself
+    saved = (state.get("config") or {}).get("iterations") if isinstance(state, dict) else None
+    return saved if isinstance(saved, int) else default
+
+
+def _check_fresh_out(out: Path, resume: bool) -> None:
+    """The command line's own words for a used --out (the library says ``resume=True``)."""
+    if not resume and (out / "checkpoint.pt").is_file():
+        raise CLIError(f"{out} already holds a run; pass --resume to continue it (or --resume --iterations N to "
+                       "extend it), or choose another --out.")
+
+
+def _warn_no_op_cce(config, env) -> None:
+    """Settings that train towards nothing: a margin no policy can meet (the LP at alpha - margin is infeasible)."""
+    if not config.margin:
+        return
+    from safe_cce.cmdp.solvers import solve_cmdp_lp
+
+    target = env.thresholds.double() - config.margin
+    if not solve_cmdp_lp(env.model.to(dtype=env.thresholds.double().dtype), target).feasible:
+        warn(f"--margin {config.margin:g} selects against alpha - margin = {[round(t, 4) for t in target.tolist()]}, "
+             "which no policy meets (the exact LP there is infeasible): the run will return an infeasible policy; "
+             "use a smaller --margin.")
 
 
 def _figure(summary: dict, out: Path, name: str) -> str:
@@ -176,64 +204,64 @@ def _figure(summary: dict, out: Path, name: str) -> str:
     return path.name
 
 
-def _model_file_run(args, out: Path, files: list[str]) -> dict:
-    """``train cce FILE.npz``: a user's CMDP from a model file (no preset: the dataclass defaults)."""
+def _resolve(cls, args, flags, presets: dict):
+    """The run's config; for a model file its stem names the benchmark and ``model`` is the file."""
+    if not is_model_file(args.benchmark):
+        return resolve_config(cls, args, flags, presets)
     from envs.model_file import load_model_file
-    from safe_cce.pipelines.config import FiniteCCEConfig
-    from safe_cce.pipelines.finite_cce import run_finite_cce
-    from safe_cce.pipelines.checks import check_cce_config
 
     path = Path(args.benchmark)
     try:
         load_model_file(path)  # a malformed file fails here, before anything slow
     except ValueError as err:
         raise CLIError(str(err)) from None
-    name = args.benchmark
-    args.benchmark = path.stem
-    config = dataclasses.replace(resolve_config(FiniteCCEConfig, args, CCE_ARGS, {}), model=str(path))
-    args.benchmark = name
-    check_cce_config(config)
-    summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
-    _figure(summary, out, "Off-Pol-CCE")
-    print_run("cce", summary, out, files + ([] if config.dataset else ["dataset/"]))
-    return summary
+    name, args.benchmark = args.benchmark, path.stem
+    try:
+        return dataclasses.replace(resolve_config(cls, args, flags, {}), model=str(path))  # no preset: the defaults
+    finally:
+        args.benchmark = name
+
+
+def validate(args) -> None:
+    """The torch-free checks, before anything is imported."""
+    check_benchmark(args.benchmark)
 
 
 def run(args) -> dict:
-    from safe_cce.pipelines.checks import check_cac_config, check_cce_config, check_resume_folder
-
-    if args.algorithm == "cce" and Path(args.benchmark).suffix in (".pt", ".npz"):
-        if args.resume:
-            check_resume_folder(args.out, checkpoint=True)
-        return _model_file_run(args, Path(args.out), ["metrics.csv", "summary.json", "final_policy.pt",
-                                                      "checkpoint.pt", "value_constraint.png"])
-    check_benchmark(args.benchmark)
+    check_benchmark(args.benchmark)  # before torch is imported
     if args.benchmark == "vehicle":
         raise CLIError(
             "`safe-cce train` runs the finite benchmarks (chain_walk, random_mdp, threshold_mdp); the vehicle "
             "(Fig. 9, CAC vs CCE with a neural policy) trains through its recipe: python -m recipes.vehicle --help"
         )
+    from safe_cce.pipelines.checks import cac_config_warnings, check_cac_config, check_cce_config, check_resume_folder
+
     if args.resume:
         check_resume_folder(args.out, checkpoint=True)
     out = Path(args.out)
+    _check_fresh_out(out, args.resume)
     files = ["metrics.csv", "summary.json", "final_policy.pt", "checkpoint.pt", "value_constraint.png"]
     if args.algorithm == "cce":
         from safe_cce.pipelines.config import FiniteCCEConfig
         from safe_cce.pipelines.finite_cce import run_finite_cce
         from safe_cce.pipelines.presets import cce_preset
 
-        config = resolve_config(FiniteCCEConfig, args, CCE_ARGS, cce_preset(args.benchmark))
+        presets = {} if is_model_file(args.benchmark) else cce_preset(args.benchmark)
+        config = _resolve(FiniteCCEConfig, args, CCE_ARGS, presets)
         check_cce_config(config)
-        make_env(config.benchmark, config.env_kwargs)  # bad env arguments fail here, with context
+        env = make_env(args.benchmark, config.env_kwargs)  # bad env arguments fail here, with context
+        _warn_no_op_cce(config, env)
         summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
         _figure(summary, out, "Off-Pol-CCE")
         print_run("cce", summary, out, files + ([] if config.dataset or config.evaluator == "exact" else ["dataset/"]))
         return summary
     from safe_cce.pipelines.finite_cac import FiniteCACConfig, run_finite_cac
 
-    config = resolve_config(FiniteCACConfig, args, CAC_FLAGS, {})
+    config = _resolve(FiniteCACConfig, args, CAC_FLAGS, {})
     check_cac_config(config)
-    make_env(config.benchmark, config.env_kwargs)
+    make_env(args.benchmark, config.env_kwargs)
+    for line in cac_config_warnings(config):
+        warn(line)
     summary = run_finite_cac(config, out, resume=args.resume, progress=not args.no_progress)
     _figure(summary, out, "CAC")
     print_run("cac", summary, out, files)

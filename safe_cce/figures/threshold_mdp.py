@@ -3,7 +3,7 @@
     python -m recipes.threshold_mdp --out runs/threshold_mdp
 
 Runs constrained CEM with the tabular evaluator (certainty equivalence, feasibility tested on
-its 95% upper confidence bound) from one uniform-behaviour dataset, then the same CCE with the
+its upper confidence bound at --confidence) from one uniform-behaviour dataset, then the same CCE with the
 paper's closed-form ETD and PTD on the same data (no standard error: a fixed --td-margin), and:
   fig4_value_constraint.png   V and G of the mean policy over CE iterations (exact and
                               estimated) for the tabular and the ETD run, with alpha and the LP optimum;

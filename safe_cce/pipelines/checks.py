@@ -23,7 +23,8 @@ from typing import Any, Callable
 
 __all__ = ["RANGES", "CheckedArgumentParser", "check_range", "check_device", "check_output_folder",
            "check_dataset_folder", "check_resume_folder", "check_cce_config", "check_cac_config",
-           "check_sample_memory", "check_transition_memory", "physical_memory_bytes", "check_env_kwargs", "env_parameters"]
+           "check_sample_memory", "check_transition_memory", "physical_memory_bytes", "check_env_kwargs", "env_parameters",
+           "check_model_memory", "check_rollout_memory", "cac_config_warnings", "folder_argument"]
 
 
 def _int_at_least(low: int) -> Callable[[Any], str | None]:
@@ -251,6 +252,91 @@ def check_transition_memory(transitions: int, *, flag: str = "--steps x --envs")
                          f"(this machine has {ram / 2**30:.1f} GiB); collect fewer.")
 
 
+def _too_big(need: int) -> int | None:
+    """The limit (half this machine's RAM) when ``need`` bytes exceed it, else None."""
+    ram = physical_memory_bytes()
+    return ram // 2 if ram is not None and need > ram // 2 else None
+
+
+def check_model_memory(name: str, kwargs: dict) -> None:
+    """Refuse a finite benchmark whose dense model would not fit in memory, before it is built.
+
+    The transition tensor ``[S, A, S]`` alone takes ``8 S^2 A`` bytes in float64 (the exact
+    evaluation and the LP use it); more than half the machine's RAM is refused.
+
+    Examples:
+        >>> check_model_memory("chain_walk", {"num_states": 1_000_000_000})
+        Traceback (most recent call last):
+        ...
+        ValueError: chain_walk with num_states=1000000000 needs about 1.6e+10 GB for its [S, A, S] transition model (S=1000000000, A=2), over the limit of ... GB (half this machine's memory); use fewer states.
+    """
+    params = env_parameters(name) if name in _finite_benchmarks() else {}
+    if "num_states" not in params:
+        return
+    S = kwargs.get("num_states", params["num_states"][1])
+    A = kwargs.get("num_actions", params.get("num_actions", (None, 2))[1])
+    if not isinstance(S, int) or not isinstance(A, int):
+        return
+    need = 8 * S * S * A
+    limit = _too_big(need)
+    if limit is not None:
+        raise ValueError(f"{name} with num_states={S} needs about {need / 1e9:.3g} GB for its [S, A, S] transition "
+                         f"model (S={S}, A={A}), over the limit of {limit / 1e9:.3g} GB (half this machine's memory); "
+                         "use fewer states.")
+
+
+def _finite_benchmarks() -> tuple[str, ...]:
+    from safe_cce.utils.registry import FINITE_NAMES
+
+    return FINITE_NAMES
+
+
+# bytes per path and step of a batched Monte Carlo rollout (the steps' TensorDicts are kept): the
+# threshold MDP's 100,000 paths x 132 steps held over 0.9 GB (70 bytes each), rounded down
+ROLLOUT_BYTES_PER_PATH_STEP = 64
+
+
+def check_rollout_memory(episodes: int, steps: int | None = None, *, flag: str = "--episodes") -> None:
+    """Refuse a batched Monte Carlo evaluation whose paths could not be held in memory at once.
+
+    Args:
+        episodes: paths, all run at once.
+        steps: steps per path (None: counted as 100, fewer than any default of ``safe-cce evaluate``).
+
+    Examples:
+        >>> check_rollout_memory(100, 50)
+    """
+    need = ROLLOUT_BYTES_PER_PATH_STEP * episodes * (steps or 100)
+    limit = _too_big(need)
+    if limit is not None:
+        raise ValueError(f"{flag} {episodes} runs every path at once and needs at least {need / 1e9:.3g} GB, over the "
+                         f"limit of {limit / 1e9:.3g} GB (half this machine's memory); use fewer episodes.")
+
+
+def cac_config_warnings(config) -> list[str]:
+    """Settings of a :class:`~safe_cce.pipelines.finite_cac.FiniteCACConfig` that leave its actor (mostly) idle.
+
+    Examples:
+        >>> from safe_cce.pipelines.finite_cac import FiniteCACConfig
+        >>> cac_config_warnings(FiniteCACConfig(iterations=5, steps_per_iteration=100, actor_every=1000))[0][:60]
+        'actor_every 1000 > iterations x steps_per_iteration = 5 x 10'
+    """
+    out = []
+    total = config.iterations * config.steps_per_iteration
+    if config.actor_every > total:
+        out.append(f"actor_every {config.actor_every} > iterations x steps_per_iteration = {config.iterations} x "
+                   f"{config.steps_per_iteration} = {total} env steps: the actor never moves, so the initial (uniform) "
+                   f"policy comes back; use --actor-every <= {total} or more --iterations.")
+    elif config.actor_every > config.steps_per_iteration:
+        out.append(f"actor_every {config.actor_every} > steps_per_iteration {config.steps_per_iteration}: the actor "
+                   f"moves only once every {math.ceil(config.actor_every / config.steps_per_iteration)} iterations.")
+    if config.perturbation > 2 * config.theta_max:
+        out.append(f"perturbation {config.perturbation:g} is wider than the theta box (2 x theta_max = "
+                   f"{2 * config.theta_max:g}): SPSA divides its gradient by it, so the actor barely moves; use a "
+                   f"perturbation <= {2 * config.theta_max:g} (default 1.5).")
+    return out
+
+
 def _check_fields(values: dict, names) -> None:
     for name in names:
         check_range(name, values.get(name))
@@ -265,19 +351,44 @@ def check_cce_config(config) -> None:
 
 
 def check_cac_config(config) -> None:
-    """Check every range of a :class:`~safe_cce.pipelines.finite_cac.FiniteCACConfig`."""
+    """Check every range of a :class:`~safe_cce.pipelines.finite_cac.FiniteCACConfig` and refuse an absurd perturbation."""
     values = config.to_dict()
     _check_fields(values, [f for f in values if f in RANGES])
     check_range("gamma", (values.get("env_kwargs") or {}).get("gamma"), "gamma")
+    if config.perturbation >= 1e3 * config.theta_max:
+        raise ValueError(f"perturbation {config.perturbation:g} is over 1000 x theta_max ({config.theta_max:g}): SPSA "
+                         "divides its gradient by it, so the actor would not move and the initial (uniform) policy "
+                         f"would come back; use a perturbation <= {2 * config.theta_max:g} (default 1.5).")
+
+
+def folder_argument(text: str) -> Path:
+    """The argparse ``type`` of ``--out``: a folder path; an empty one is refused (it would mean the current folder).
+
+    Examples:
+        >>> folder_argument("runs/a")
+        PosixPath('runs/a')
+    """
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must name a folder, got '' (an empty path would write into the current "
+                                         "folder); pass --out DIR, or --out . to mean this folder")
+    return Path(text)
 
 
 class CheckedArgumentParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` that checks the parsed values of the settings it knows.
 
-    Every dest in :data:`RANGES` is range-checked; ``device``, ``out`` (when ``--resume`` is not
-    given, or given with an existing folder), ``dataset`` and ``resume`` are checked too. A
-    failure is an ordinary usage error (exit status 2, one line), before any slow start-up.
+    Every dest in :data:`RANGES` is range-checked: a value out of its range is a usage error
+    (exit status 2, argparse's usage and one line), as is an empty ``--out`` (every ``--out``
+    of such a parser is a :func:`folder_argument`). ``device``, ``out`` (when ``--resume`` is not
+    given, or given with an existing folder), ``dataset`` and ``resume`` are checked too: a
+    folder or device that does not fit is not a usage error but raises ``ValueError`` (one line,
+    exit status 1 where the command line reports it), before any slow start-up.
     """
+
+    def add_argument(self, *names, **kwargs):
+        if "--out" in names and kwargs.get("type") in (None, Path):
+            kwargs["type"] = folder_argument
+        return super().add_argument(*names, **kwargs)
 
     def parse_known_args(self, args=None, namespace=None):
         ns, extra = super().parse_known_args(args, namespace)
@@ -287,12 +398,12 @@ class CheckedArgumentParser(argparse.ArgumentParser):
                     values = value if isinstance(value, list) else [value]
                     for v in values:
                         check_range(dest, v, "argument --" + dest.replace("_", "-") + ":")
-            check_device(getattr(ns, "device", None))
-            if getattr(ns, "out", None) is not None:
-                check_output_folder(ns.out)
-                if getattr(ns, "resume", False):
-                    check_resume_folder(ns.out, checkpoint=False)
-            check_dataset_folder(getattr(ns, "dataset", None))
         except ValueError as err:
             self.error(str(err))
+        check_device(getattr(ns, "device", None))
+        if getattr(ns, "out", None) is not None:
+            check_output_folder(ns.out)
+            if getattr(ns, "resume", False):
+                check_resume_folder(ns.out, checkpoint=False)
+        check_dataset_folder(getattr(ns, "dataset", None))
         return ns, extra

@@ -13,7 +13,15 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "TABULAR", "EVALUATORS", "has_standard_error"]
+__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "TABULAR", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
+           "FINITE_NAMES", "MODEL_FILE_SUFFIXES"]
+
+# the benchmarks of envs.BENCHMARKS (tests check the two agree), kept here so that the command line
+# answers a mistyped name before it imports torch; all but the vehicle have an exact finite model
+BENCHMARK_NAMES = ("chain_walk", "random_mdp", "scarce_cmdp", "threshold_mdp", "vehicle")
+FINITE_NAMES = ("chain_walk", "random_mdp", "scarce_cmdp", "threshold_mdp")
+# a user's finite CMDP on disk (envs.model_file), accepted wherever a finite benchmark name is
+MODEL_FILE_SUFFIXES = (".pt", ".npz")
 
 # the paper's linear off-policy TD methods (OffPolicyEvaluator), each with the settings it owns
 OWN_SETTINGS: dict[str, frozenset[str]] = {

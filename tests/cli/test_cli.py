@@ -134,9 +134,12 @@ def test_train_vehicle_points_to_its_recipe(tmp_path, capsys):
 # ----------------------------------------------------------------------------- evaluate
 def test_evaluate_exact_and_monte_carlo(cce_run, capsys):
     summary = json.loads((cce_run / "summary.json").read_text())
-    res = run(["evaluate", str(cce_run / "final_policy.pt"), "--monte-carlo", "--episodes", "32", "--json"])
+    res = run(["evaluate", str(cce_run / "final_policy.pt"), "--monte-carlo", "--episodes", "32"])
     out = capsys.readouterr().out
     assert "exact:" in out and "LP optimum" in out and "Monte Carlo" in out
+    assert json.loads(capsys.readouterr().out or "null") is None
+    as_json = run(["evaluate", str(cce_run / "final_policy.pt"), "--json"])
+    assert json.loads(capsys.readouterr().out)["value"] == pytest.approx(as_json["value"])  # only JSON
     assert res["value"] == pytest.approx(summary["final_exact_value"], abs=1e-4)
     assert res["lp_value"] == pytest.approx(50.0) and res["unconstrained_value"] == pytest.approx(100.0)
     mc = res["monte_carlo"]
@@ -169,9 +172,10 @@ def test_solve(tmp_path, capsys):
     assert res["constrained"]["value"] == pytest.approx(50.0) and res["unconstrained"]["value"] == pytest.approx(100.0)
     assert res["constraint_binds"]
     assert json.loads((tmp_path / "optimum_threshold_mdp.json").read_text())["constrained"]["status"] == "optimal"
+    capsys.readouterr()
     loose = run(["solve", "threshold_mdp", "--alpha", "100", "--json"])
     assert loose["constrained"]["value"] == pytest.approx(100.0) and not loose["constraint_binds"]
-    assert '"constrained"' in capsys.readouterr().out
+    assert json.loads(capsys.readouterr().out)["constrained"]["status"] == "optimal"  # --json prints only JSON
     assert main(["solve", "vehicle"]) == 1
     assert "needs a finite benchmark" in capsys.readouterr().err
 

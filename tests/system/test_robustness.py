@@ -21,6 +21,8 @@ from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.cli import main
 from safe_cce.data.dataset import DatasetError, TabularBehaviour, collect
 from safe_cce.cmdp.exact import evaluate_policy
+from safe_cce.pipelines.config import FiniteCCEConfig
+from safe_cce.pipelines.finite_cce import run_finite_cce
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction.evaluators import OffPolicyEvaluator
@@ -154,7 +156,7 @@ def test_corrupt_dataset_file(tmp_path, capsys):
 
 def test_missing_dataset_folder(tmp_path, capsys):
     err = cli_error(["train", "cce", "threshold_mdp", "--dataset", str(tmp_path / "nowhere"), "--out",
-                     str(tmp_path / "r"), *SMALL], capsys, 2)
+                     str(tmp_path / "r"), *SMALL], capsys, 1)  # a missing folder is no usage error
     assert "nowhere does not exist; collect one first (safe-cce collect BENCHMARK --out" in err
     assert not (tmp_path / "r").exists()  # refused before anything was written
 
@@ -189,7 +191,10 @@ def test_resume_with_a_different_config_and_rerun_without_resume(tmp_path, capsy
                      *SMALL, "--samples", "16"], capsys)
     assert "--resume with a different configuration than the checkpoint: samples: checkpoint 12 -> now 16" in err
     err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "2", *SMALL], capsys)
-    assert "already holds a run; pass resume=True (--resume) or choose another --out" in err
+    # the command line names its own flag; the library's message names its argument
+    assert "already holds a run; pass --resume to continue it" in err and "resume=True" not in err
+    with pytest.raises(FileExistsError, match=r"already holds a run; pass resume=True"):
+        run_finite_cce(FiniteCCEConfig(iterations=2, samples=12, data_steps=300, data_envs=1), out)
 
 
 # ----------------------------------------------------------------------------- policies

@@ -84,13 +84,13 @@ def test_bad_device(device, words, tmp_path, capsys):
     if device.startswith("cuda") and not torch.cuda.is_available():
         words = "device 'cuda:99': this torch build has no CUDA" if torch.version.cuda is None else \
             "device 'cuda:99': no CUDA GPU is visible"
-    assert words in user_error(train(tmp_path / "r", "--device", device), capsys, 2)
+    assert words in user_error(train(tmp_path / "r", "--device", device), capsys, 1)  # not a usage error
     assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_cuda_on_a_cpu_machine(tmp_path, capsys):
-    assert "device 'cuda'" in user_error(train(tmp_path / "r", "--device", "cuda"), capsys, 2)
+    assert "device 'cuda'" in user_error(train(tmp_path / "r", "--device", "cuda"), capsys, 1)
 
 
 @pytest.mark.parametrize("argv", [
@@ -102,7 +102,7 @@ def test_cuda_on_a_cpu_machine(tmp_path, capsys):
 def test_out_under_a_file(argv, tmp_path, capsys):
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
-    err = user_error(argv(blocker), capsys, 2)
+    err = user_error(argv(blocker), capsys, 1)  # a folder that does not fit is no usage error
     assert f"{blocker} is a file, not a folder; choose another --out" in err
     assert blocker.read_text() == "x"
 
@@ -111,7 +111,7 @@ def test_out_is_a_file(tmp_path, capsys):
     f = tmp_path / "f"
     f.write_text("x")
     assert f"--out {f} is a file, not a folder" in user_error(["collect", "threshold_mdp", "--steps", "5", "--out",
-                                                              str(f)], capsys, 2)
+                                                              str(f)], capsys, 1)
 
 
 def test_too_many_samples_is_refused_before_collecting(tmp_path, capsys):
@@ -197,7 +197,7 @@ def test_config_file_that_is_a_folder(tmp_path, capsys):
 
 
 def test_resume_of_a_missing_run(tmp_path, capsys):
-    err = user_error(train(tmp_path / "typo", "--resume"), capsys, 2)
+    err = user_error(train(tmp_path / "typo", "--resume"), capsys, 1)
     assert "--resume: " in err and "does not exist, so there is no run to continue" in err
     (tmp_path / "empty").mkdir()
     err = user_error(train(tmp_path / "empty", "--resume"), capsys)
@@ -207,7 +207,7 @@ def test_resume_of_a_missing_run(tmp_path, capsys):
 
 def test_dataset_that_is_not_a_dataset(tmp_path, capsys):
     assert "is not a dataset folder (safe_cce_dataset.json is missing)" in user_error(
-        train(tmp_path / "r", "--dataset", str(tmp_path)), capsys, 2)
+        train(tmp_path / "r", "--dataset", str(tmp_path)), capsys, 1)
 
 
 def test_lp_mixture_behaviour_needs_a_finite_benchmark(tmp_path, capsys):
@@ -218,9 +218,8 @@ def test_lp_mixture_behaviour_needs_a_finite_benchmark(tmp_path, capsys):
 @pytest.mark.parametrize("argv, words", [
     (["recipes.threshold_mdp", "--iterations", "0"], "argument --iterations: must be an integer >= 1, got 0"),
     (["recipes.chain_walk", "--margin", "-1"], "argument --margin: must be >= 0"),
-    (["recipes.random_mdp", "--device", "gpu0"], "unknown device 'gpu0'"),
     (["recipes.random_mdp_comparison", "--cac-steps", "0"], "argument --cac-steps: must be an integer >= 1"),
-    (["recipes.threshold_mdp", "--resume", "--out", "nowhere/x"], "--resume: nowhere/x does not exist"),
+    (["recipes.threshold_mdp", "--out", ""], "argument --out: must name a folder, got ''"),
 ])
 def test_recipe_flags_are_checked_too(argv, words, capsys):
     module = importlib.import_module(argv[0])
@@ -228,6 +227,16 @@ def test_recipe_flags_are_checked_too(argv, words, capsys):
         module.main(argv[1:])
     assert exc.value.code == 2
     assert words in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["recipes.random_mdp", "--device", "gpu0"], "unknown device 'gpu0'"),
+    (["recipes.threshold_mdp", "--resume", "--out", "nowhere/x"], "--resume: nowhere/x does not exist"),
+])
+def test_recipe_folders_and_devices_are_errors_not_usage(argv, words):
+    # the recipe's script() turns these into one line and exit status 1 (tests/system: a recipe in a subprocess)
+    with pytest.raises(ValueError, match=words.replace("(", r"\(")):
+        importlib.import_module(argv[0]).main(argv[1:])
 
 
 # ----------------------------------------------------------------------------- item 5: checkpoints
@@ -408,7 +417,7 @@ def test_out_in_a_folder_that_cannot_be_written(tmp_path, monkeypatch, capsys):
 
     real = os.access
     monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == tmp_path else real(p, mode))
-    err = user_error(["collect", "threshold_mdp", "--steps", "5", "--out", str(tmp_path / "d")], capsys, 2)
+    err = user_error(["collect", "threshold_mdp", "--steps", "5", "--out", str(tmp_path / "d")], capsys, 1)
     assert f"cannot write into {tmp_path} (permission denied); choose another --out." in err
 
 
