@@ -160,9 +160,14 @@ def run_args(args) -> dict:
     bar.close()
     counts = {s: sum(r["status"] == s for r in result["records"]) for s in ("done", "skipped", "failed")}
     print(result["files"]["markdown"].read_text())
+    earlier = f" (and {len(result['earlier'])} finished trial(s) of earlier grids in the tables)" if result.get("earlier") else ""
     print(f"[sweep] {counts['done']} run, {counts['skipped']} already finished, {counts['failed']} failed, in "
-          f"{result['seconds']:.1f} s; results in {args.out}: results.md, results.csv, trials.csv, "
+          f"{result['seconds']:.1f} s{earlier}; results in {args.out}: results.md, results.csv, trials.csv, "
           + ", ".join(p.name for p in result["files"]["figures"]))
+    failed = [r for r in result["records"] if r["status"] == "failed"]
+    if failed:
+        raise ValueError(f"{len(failed)} of {total} trial(s) failed (first: {failed[0]['key']}: {failed[0]['error']}); "
+                         f"each folder's error.txt has the traceback, and running the same command again retries them.")
     return result
 
 

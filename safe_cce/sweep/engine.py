@@ -30,7 +30,7 @@ from typing import Callable, Sequence
 from safe_cce.sweep import methods as M
 from safe_cce.sweep.spec import SweepSpec, Trial, expand
 
-__all__ = ["run_trial", "run_sweep", "ENGINES"]
+__all__ = ["run_trial", "run_sweep", "check_trial_settings", "finished_elsewhere", "ENGINES"]
 
 ENGINES = ("local", "ray")
 SUMMARY, TRIAL, RECORD, ERROR = "summary.json", "trial.json", "record.json", "error.txt"
@@ -215,6 +215,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, engine: str = "local", num_cp
     if engine not in ENGINES:
         raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}.")
     trials = expand(spec)
+    check_trial_settings(trials)  # a bad value fails here, before any trial runs or anything is written
     out = Path(out)
     (out / "trials").mkdir(parents=True, exist_ok=True)
     _write(out / "sweep.json", {"spec": spec.to_dict(), "trials": [t.key for t in trials]})
@@ -225,5 +226,40 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, engine: str = "local", num_cp
     else:
         records = _run_ray(trials, root, on_trial, num_cpus=num_cpus, address=address)
     seconds = time.perf_counter() - start
-    results, files = write_results(records, out)
-    return {"records": records, "results": results, "files": files, "seconds": seconds, "engine": engine}
+    earlier = finished_elsewhere(root, {t.key for t in trials})
+    results, files = write_results([*records, *earlier], out)
+    return {"records": records, "earlier": earlier, "results": results, "files": files, "seconds": seconds,
+            "engine": engine}
+
+
+def check_trial_settings(trials: Sequence[Trial]) -> None:
+    """Refuse a setting out of its range (:data:`safe_cce.pipelines.checks.RANGES`) in any trial, naming it.
+
+    Raises:
+        ValueError: ``sweep setting samples=0: must be an integer >= 2, got 0; ...``.
+    """
+    from safe_cce.pipelines.checks import RANGES
+
+    for trial in trials:
+        env = trial.config.get("env_kwargs") or {}
+        for key, value, shown in [*((k, v, k) for k, v in trial.config.items()), ("gamma", env.get("gamma"), "env.gamma")]:
+            rule = RANGES.get(key)
+            msg = None if rule is None or value is None else rule(value)
+            if msg:
+                raise ValueError(f"sweep setting {shown}={json.dumps(value)} {msg}; fix it in --set, --grid or the spec "
+                                 "(no trial was run).")
+
+
+def finished_elsewhere(root: Path, keys: set[str]) -> list[dict]:
+    """The records of finished trials in ``root`` that are not among ``keys`` (e.g. of an earlier, larger grid).
+
+    The results tables are over every finished trial in the sweep folder, so a re-run with a
+    smaller grid adds to them instead of dropping the others.
+    """
+    out = []
+    for path in sorted(Path(root).rglob(RECORD)):
+        record = _read(path)
+        if (record is not None and record.get("status") == "done" and record.get("key") not in keys
+                and (path.parent / SUMMARY).is_file()):
+            out.append({**record, "status": "skipped"})
+    return out

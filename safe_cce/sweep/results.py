@@ -115,7 +115,8 @@ def _plot(rows: list[dict], out: Path) -> list[Path]:
 
     paths = []
     for benchmark in dict.fromkeys(r["benchmark"] for r in rows):
-        mine = [r for r in rows if r["benchmark"] == benchmark and r["threshold"] is not None]
+        # groups where every seed failed have no numbers to draw
+        mine = [r for r in rows if r["benchmark"] == benchmark and r["threshold"] is not None and r["seeds"] > 0]
         xs = sorted({r["threshold"] for r in mine})
         if not xs:
             continue
@@ -128,8 +129,9 @@ def _plot(rows: list[dict], out: Path) -> list[Path]:
                       for name, pts in lines.items()} for q in ("ratio", "G")}
         curves["G"]["alpha (G = alpha)"] = (xs, [0.0] * len(xs))
         path = out / f"{benchmark}_vs_threshold.png"
-        plot_curves(path, [{"ylabel": "V / V* (1: constrained optimum)", "curves": curves["ratio"], "x": xs},
-                           {"ylabel": "exact G", "curves": curves["G"], "x": xs}],
+        plot_curves(path, [{"ylabel": "V / V* (1: constrained optimum)", "curves": curves["ratio"], "x": xs,
+                            "markers": True},
+                           {"ylabel": "exact G", "curves": curves["G"], "x": xs, "markers": True}],
                     xlabel="threshold alpha", title=f"{benchmark}: mean +- std over seeds")
         paths.append(path)
     return paths

@@ -60,7 +60,8 @@ def plot_curves(
         panels: each a mapping with ``"ylabel"``, ``"curves"`` (name -> y values, or
             name -> (y, band) with band the half-width of a shaded region) and optionally
             ``"hlines"`` (name -> y), ``"x"`` (shared x values), ``"xs"`` (name -> x values
-            of that curve), ``"logx"`` (a log-scaled x axis) and ``"ylim"`` (``(low, high)``).
+            of that curve), ``"logx"`` (a log-scaled x axis), ``"ylim"`` (``(low, high)``) and ``"markers"``
+            (a marker on every point; always for a curve of one point).
         xlabel: x-axis label.
         title: figure title.
         styles: optional name -> matplotlib line keywords (``color``, ``linestyle``, ...) of a curve.
@@ -85,9 +86,10 @@ def plot_curves(
                 ys, band = ys
             ys = np.asarray(ys, dtype=float)
             x = np.asarray(panel.get("xs", {}).get(name, panel.get("x", np.arange(len(ys)))), dtype=float)
-            (line,) = ax.plot(x, ys, label=name, marker="o" if len(ys) <= 30 and "xs" in panel else None,
-                              zorder=3,
-                              **styles.get(name, {}))
+            # a line of one point draws nothing without its marker
+            marked = len(ys) == 1 or (len(ys) <= 30 and ("xs" in panel or panel.get("markers")))
+            (line,) = ax.plot(x, ys, label=name, **{"marker": "o" if marked else None, "zorder": 3,
+                                                    **styles.get(name, {})})
             handles.setdefault(name, line)
             if band is not None:
                 band = np.asarray(band, dtype=float)

@@ -227,9 +227,11 @@ def test_command_line_flags_spec_file_and_errors(tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "s" / "trials" / "random_mdp" / "cce-exact").iterdir()) == [
         "alpha=0.5", "alpha=1"]
     assert cli_main(argv) == 0 and "0 run, 2 already finished" in capsys.readouterr().out
-    assert cli_main([*argv, "--set", "iterations=4"]) == 0  # other settings into the same folders: refused
-    printed = capsys.readouterr().out
-    assert "0 run, 0 already finished, 2 failed" in printed and "holds a trial with other settings (['iterations'])" in printed
+    assert cli_main([*argv, "--set", "iterations=4"]) == 1  # other settings into the same folders: refused, loudly
+    captured = capsys.readouterr()
+    assert "0 run, 0 already finished, 2 failed" in captured.out
+    assert "holds a trial with other settings (['iterations'])" in captured.out
+    assert captured.err.startswith("safe-cce: error: 2 of 2 trial(s) failed") and captured.err.count("\n") == 1
     assert sweep_main(["--benchmarks", "random_mdp", "--methods", "cce-bogus", "--out", str(tmp_path / "x")]) == 1
     err = capsys.readouterr().err.strip()
     assert err.startswith("safe-cce sweep: error: unknown method 'cce-bogus'") and "\n" not in err
