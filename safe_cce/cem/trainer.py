@@ -116,6 +116,10 @@ class ConstrainedCEM:
         self.evaluator = evaluator
         self.distribution = distribution
         device, dtype = distribution.mean.device, distribution.mean.dtype
+        if isinstance(thresholds, str) or (isinstance(thresholds, (list, tuple))
+                                           and any(isinstance(t, str) for t in thresholds)):
+            raise TypeError(f"thresholds must be numbers (a float, or one per constraint), got {thresholds!r}: "
+                            "pass e.g. 0.0 or [0.0], not a string.")
         alpha = torch.as_tensor(thresholds, dtype=dtype, device=device)
         alpha = alpha.reshape(1) if alpha.dim() == 0 else alpha
         if alpha.dim() != 1 or alpha.numel() == 0 or torch.isnan(alpha).any():

@@ -267,6 +267,21 @@ class BehaviourDataset(BaseDatasetExperienceReplay):
 
 
 # --------------------------------------------------------------------------- collection
+def _check_collect_arguments(env, behaviour, num_steps) -> None:
+    """What :func:`collect` refuses before its first step: a non-integer count, a behaviour that is no callable or of another action count."""
+    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
+        raise ValueError(f"num_steps must be an integer >= 1 (steps per env copy), got {num_steps!r}.")
+    if not callable(behaviour):
+        raise TypeError(f"behaviour must be a callable obs -> action probabilities [*B, A] (e.g. UniformBehaviour(A) "
+                        f"or TabularBehaviour(table)), got {behaviour!r}; the names ('uniform', ...) are for "
+                        "collect_benchmark / safe-cce collect.")
+    A = getattr(behaviour, "num_actions", None)
+    n = getattr(getattr(env, "action_spec", None), "n", None) or getattr(env, "num_actions", None)
+    if A is not None and n is not None and int(A) != int(n):
+        raise ValueError(f"the behaviour has {A} actions but the env has {n}; build it for this env "
+                         f"(e.g. UniformBehaviour({n})).")
+
+
 def collect(
     env,
     behaviour: Callable[[torch.Tensor], torch.Tensor],
@@ -295,8 +310,7 @@ def collect(
     Returns:
         a :class:`BehaviourDataset` in trajectory order.
     """
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}.")
+    _check_collect_arguments(env, behaviour, num_steps)
     import safe_cce
 
     gen = torch.Generator().manual_seed(int(seed))

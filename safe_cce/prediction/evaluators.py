@@ -106,6 +106,8 @@ class OffPolicyEvaluator(KeyedEvaluator):
         super().__init__()
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be a discount in [0, 1), got {gamma!r}.")
         td = as_transitions(dataset, dataset_keys)
         validate_transitions(td, num_actions=population.num_actions)
         self.population, self.method, self.gamma = population, method, float(gamma)

@@ -60,7 +60,8 @@ class KeyedEvaluator(TensorDictModuleBase):
         """The input TensorDict (built from a bare tensor if needed) and its validated theta."""
         key = self._tensor_keys.theta
         if isinstance(tensordict, torch.Tensor):
-            tensordict = TensorDict({key: tensordict}, batch_size=tensordict.shape[:1])
+            theta = tensordict.unsqueeze(0) if tensordict.dim() == 1 else tensordict  # one [d] vector: N = 1
+            tensordict = TensorDict({key: theta}, batch_size=theta.shape[:1])
         if key not in tensordict.keys(include_nested=True):
             raise KeyError(f"{type(self).__name__} reads {key!r}; the input has {sorted(map(str, tensordict.keys()))}.")
         return tensordict, self.population.check_theta(tensordict.get(key))

@@ -176,8 +176,12 @@ class TabularEvaluator(KeyedEvaluator):
                 raise ValueError("the data record no trajectory start (is_init); pass initial=[S] explicitly.")
             initial = data.start_count / data.start_count.sum()
         initial = torch.as_tensor(initial, dtype=torch.float64).reshape(-1)
-        if initial.shape != (S,) or (initial < 0).any() or abs(float(initial.sum()) - 1) > 1e-6:
+        if initial.shape != (S,):
             raise ValueError(f"initial must be a probability vector [S] = [{S}]; got shape {tuple(initial.shape)}.")
+        if (initial < 0).any() or abs(float(initial.sum()) - 1) > 1e-6:
+            raise ValueError(f"initial must be a probability vector: non-negative and summing to 1; it sums to "
+                             f"{float(initial.sum()):.6g} (min {float(initial.min()):.3g}); normalise it "
+                             "(initial / initial.sum()).")
         self.initial = initial
         self._prepare()
         self._init_keys()
