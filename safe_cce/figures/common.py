@@ -97,8 +97,13 @@ def run(config: FiniteCCEConfig, out: Path, args) -> dict:
     try:
         with limited_threads(args.threads):
             return run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
+    except FileExistsError:  # the library names its argument (resume=True); a recipe's user has a flag
+        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it, or choose another "
+                              "--out.") from None
     except KeyboardInterrupt:
-        print(f"\ninterrupted: the run in {out} resumes from its last finished iteration with --resume", file=sys.stderr)
+        hint = (f"the run in {out} resumes from its last finished iteration with --resume"
+                if (out / "checkpoint.pt").is_file() else "no iteration had finished: run the command again")
+        print(f"\ninterrupted: {hint}", file=sys.stderr)
         raise SystemExit(130)
 
 

@@ -79,6 +79,16 @@ def test_resume_refuses_other_data_naming_both_hashes(tmp_path, capsys):
     assert len(load_checkpoint(out / "checkpoint.pt")["rows"]) == 3
 
 
+def test_resume_refuses_a_replaced_run_dataset(tmp_path, capsys):
+    out = tmp_path / "run"
+    base = train(out, "--data-steps", "40", "--data-envs", "10")
+    assert main([*base, "--iterations", "1"]) == 0  # collects into OUT/dataset
+    assert main(collect(out / "dataset", 5, "--force")) == 0
+    err = error_line([*base, "--iterations", "2", "--resume"], capsys)
+    assert f"--resume on other data: the run in {out} trained on {out / 'dataset'}" in err
+    assert len(load_checkpoint(out / "checkpoint.pt")["rows"]) == 1
+
+
 def test_a_checkpoint_without_a_dataset_hash_resumes_with_a_warning(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(train(out, "--data-steps", "300", "--data-envs", "1", "--iterations", "1")) == 0
@@ -352,3 +362,16 @@ def test_the_ctrl_c_hint_offers_resume_only_where_it_works(tmp_path, monkeypatch
     assert main(train(out, "--iterations", "1", "--data-steps", "300", "--data-envs", "1")) == 0
     assert f"the run in {out} resumes from its last finished iteration with --resume" in interrupted(
         train(out, "--iterations", "2", "--resume"))
+
+
+def test_a_recipe_into_a_used_out_names_its_flag(tmp_path):
+    import importlib
+
+    recipe = importlib.import_module("recipes.threshold_mdp")
+    argv = ["--out", str(tmp_path / "r"), "--iterations", "1", "--samples", "12", "--data-steps", "20",
+            "--data-envs", "10", "--no-compare", "--visit-steps", "10", "--no-progress"]
+    recipe.main(argv)
+    with pytest.raises(FileExistsError, match=r"already holds a run; pass --resume to continue it") as err:
+        recipe.main(argv)
+    assert "resume=True" not in str(err.value)
+    recipe.main([*argv, "--resume"])  # what a second `make run` does
