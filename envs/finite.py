@@ -40,6 +40,10 @@ class FiniteCMDPEnv(EnvBase):
       ``RewardSum(in_keys=["reward", "cost"])`` carry them. ``env.reward_key`` is ambiguous
       and raises: pass keys explicitly.
     - ``"done"``, ``"terminated"``, ``"truncated"``: bool ``[*B, 1]``.
+    - ``"_state"`` (int64 ``[*B]``) and ``"_time_step"`` (int64 ``[*B, 1]``): the env's own copy of
+      the state and clock, which ``_step`` reads, so transforms may drop or cast ``observation``
+      and ``time_step`` (``ExcludeTransform``, ``DTypeCastTransform``); an input without them
+      (a hand-made TensorDict) falls back on ``observation`` / ``time_step``.
 
     Args:
         model: the finite CMDP (transition ``[S, A, S]``, reward ``[S, A]``, cost
@@ -143,11 +147,13 @@ class FiniteCMDPEnv(EnvBase):
         }
         if self.one_hot:
             obs["observation_one_hot"] = OneHot(n=S, shape=(*B, S), dtype=torch.float32, device=self.device)
+        # _step reads the state from its input, so it is env input too; under private keys that
+        # transforms of observation / time_step do not touch
+        obs["_state"] = obs["observation"].clone()
+        obs["_time_step"] = obs["time_step"].clone()
         self.observation_spec = Composite(obs, shape=B, device=self.device)
-        # _step reads the state from its input, so it must be declared as env input too.
         self.state_spec = Composite(
-            observation=obs["observation"].clone(), time_step=obs["time_step"].clone(),
-            shape=B, device=self.device,
+            _state=obs["observation"].clone(), _time_step=obs["time_step"].clone(), shape=B, device=self.device,
         )
         self.action_spec = Categorical(n=A, shape=B, dtype=torch.int64, device=self.device)
         self.reward_spec = Composite(
@@ -161,7 +167,7 @@ class FiniteCMDPEnv(EnvBase):
 
     # -- dynamics -----------------------------------------------------------------------
     def _observe(self, state: torch.Tensor, time_step: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = {"observation": state, "time_step": time_step}
+        out = {"observation": state, "time_step": time_step, "_state": state, "_time_step": time_step}
         if self.one_hot:
             out["observation_one_hot"] = torch.nn.functional.one_hot(state, self.num_states).to(torch.float32)
         return out
@@ -182,11 +188,14 @@ class FiniteCMDPEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         m = self.model
-        s = tensordict["observation"]
+        s = tensordict.get("_state", None)
+        if s is None:
+            s = self._check_index(tensordict["observation"], self.num_states, "observation")
         a = self._check_index(tensordict["action"], self.num_actions, "action")
         rows = m.transition[s, a].reshape(-1, self.num_states)  # [B, S]
         nxt = torch.multinomial(rows, 1, generator=self.rng).reshape(self.batch_size)
-        t = tensordict["time_step"] + 1
+        t = tensordict.get("_time_step", None)
+        t = (tensordict["time_step"] if t is None else t) + 1
         out = {
             **self._observe(nxt, t),
             "reward": m.reward[s, a].unsqueeze(-1).to(torch.float32),
@@ -205,11 +214,14 @@ class FiniteCMDPEnv(EnvBase):
             n = max(B.numel(), 1)
             state = torch.multinomial(self.model.initial, n, replacement=True, generator=self.rng).reshape(B)
             reset = None if tensordict is None else tensordict.get("_reset", None)
-            if reset is not None and "observation" in tensordict.keys():
+            keys = () if tensordict is None else tensordict.keys()
+            own = "_state" in keys
+            if reset is not None and (own or "observation" in keys):
                 # partial reset: copies outside the mask keep their state and clock
                 keep = ~reset.reshape(B)
-                state = torch.where(keep, tensordict["observation"], state)
-                time_step = torch.where(keep.unsqueeze(-1), tensordict["time_step"], time_step)
+                state = torch.where(keep, tensordict["_state" if own else "observation"], state)
+                time_step = torch.where(keep.unsqueeze(-1), tensordict["_time_step" if own else "time_step"],
+                                        time_step)
         out = {**self._observe(state, time_step), **self._flags(torch.zeros((*B, 1), dtype=torch.bool,
                                                                             device=self.device))}
         return TensorDict(out, batch_size=B, device=self.device)

@@ -19,9 +19,10 @@ constructor (``gamma``, ``alpha``, ``horizon``, ``seed``, ...). Spaces and signa
 - finite benchmarks: ``Discrete(S)`` observations (the state index, ``np.int64``);
   the vehicle: ``Box(-inf, inf, (6,), float32)`` ``(x, y, psi, v_x, v_y, r)``;
 - ``Discrete(A)`` actions;
-- ``info["cost"]``: the constraint cost of the step as a float when there is one constraint
-  (the safety-gymnasium / OmniSafe convention), ``info["costs"]``: all ``K`` costs as a float32
-  array (always); ``info["time_step"]``; ``reset`` returns ``info["thresholds"]`` (alpha);
+- ``info["cost"]``: the ``K`` constraint costs of the step as a float32 array ``[K]`` (also for
+  ``K = 1``), the form torchrl's ``default_info_dict_reader("cost")`` reads into
+  ``("next", "cost")`` ``[K]`` under ``GymWrapper`` / ``GymEnv``; ``info["costs"]``: the same
+  array (the older name); ``info["time_step"]``; ``reset`` returns ``info["thresholds"]`` (alpha);
 - ``terminated`` is the benchmark's (False for the infinite-horizon CMDPs), ``truncated``
   rises at the benchmark's ``horizon`` (no extra ``TimeLimit`` is added).
 
@@ -63,7 +64,7 @@ class SafeCCEGymEnv(gymnasium.Env):
         >>> obs, info = env.reset(seed=0)
         >>> obs, reward, terminated, truncated, info = env.step(1)
         >>> float(reward), info["cost"]
-        (10.0, 5.0)
+        (10.0, array([5.], dtype=float32))
     """
 
     metadata = {"render_modes": []}
@@ -132,7 +133,7 @@ class SafeCCEGymEnv(gymnasium.Env):
         truncated = bool(nxt.get("truncated").item())
         self._td = nxt.exclude("reward", "cost")
         info = {
-            "cost": float(cost[0]) if self.num_constraints == 1 else cost.copy(),
+            "cost": cost.copy(),
             "costs": cost,
             "time_step": int(nxt.get("time_step").item()),
         }

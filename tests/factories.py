@@ -38,3 +38,14 @@ def small_trajectory_problem(T=240, m=5, N=3, C=3, seed=3, zeros=True, one_hot=F
         eta[torch.rand(N, T, generator=g) < 0.1] = 0.0
     starts = torch.rand(T, generator=g) < 0.03
     return phi, nphi, sig, eta, starts
+
+
+def step_with_actions(env, actions, *, seed: int, keys) -> "TensorDict":
+    """``[B, T]`` of the ``("next", key)`` entries of ``env`` stepped (with resets) through ``actions [B, T]``."""
+    env.set_seed(seed)
+    td, out = env.reset(), []
+    for t in range(actions.shape[1]):
+        td["action"] = actions[:, t]
+        step, td = env.step_and_maybe_reset(td)
+        out.append(step["next"].select(*keys, strict=False))
+    return torch.stack(out, 1)

@@ -88,6 +88,8 @@ class StraightPathNavigation(EnvBase):
       (both in the reward spec; ``env.reward_key`` is ambiguous: pass keys explicitly).
     - ``"done"``, ``"terminated"``, ``"truncated"``: bool ``[*B, 1]``; ``truncated`` at
       ``horizon``; ``terminated`` when ``|y| > road_half_width`` (off by default).
+    - ``"_state"`` / ``"_time_step"``: the env's own copy of the car state and clock, which
+      ``_step`` reads, so transforms may drop or cast ``observation`` and ``time_step``.
 
     Args:
         params: a :class:`VehicleParams` or a mapping of its fields. Defaults to Ahn's car on a
@@ -302,13 +304,16 @@ class StraightPathNavigation(EnvBase):
             self._consts_of, self._consts = self.params, constants(self.params)
             self._kernel_consts = torch.tensor(constant_values(self._consts), dtype=torch.float64)
         euler = None if self.params.integrator == "rk4" else self.params
+        state, clock = tensordict.get("_state", None), tensordict.get("_time_step", None)
+        if state is None:  # a hand-made input: the public keys
+            state, clock = tensordict["observation"], tensordict["time_step"]
         if self._use_kernel and euler is None:
-            return self._kernel_step(tensordict, a)
+            return self._kernel_step(state, clock, a)
         if self._single_car and euler is None:
             i = a.item()
             if not 0 <= i < len(self._action_rows):
                 self._check_action(a)  # raises the message that names the valid range
-            return self._single_car_step(tensordict["observation"], self._action_rows[i], tensordict["time_step"])
+            return self._single_car_step(state, self._action_rows[i], clock)
         try:
             action = self._action_table.index_select(0, a.reshape(-1))
         except IndexError:
@@ -316,17 +321,16 @@ class StraightPathNavigation(EnvBase):
             raise
         half_width = self.road_half_width
         obs, t, reward, cost, terminated, truncated, done = self._batched_step(
-            self._consts, tensordict["observation"], action.reshape(*B, 4), tensordict["time_step"], self.horizon,
+            self._consts, state, action.reshape(*B, 4), clock, self.horizon,
             self.speed_weight, self.target_speed, self.reward_speed == "speed", half_width, euler)
-        out = {"observation": obs, "time_step": t, "reward": reward, "cost": cost,
+        out = {"observation": obs, "time_step": t, "_state": obs, "_time_step": t, "reward": reward, "cost": cost,
                "done": done, "terminated": terminated, "truncated": truncated}
         return TensorDict(out, batch_size=B, device=self.device)
 
-    def _kernel_step(self, tensordict: TensorDictBase, a: torch.Tensor) -> TensorDictBase:
+    def _kernel_step(self, state: torch.Tensor, clock: torch.Tensor, a: torch.Tensor) -> TensorDictBase:
         """:func:`~envs.vehicle.task.batched_env_step` (or :meth:`_single_car_step`) as one call of the C kernel."""
         B = self.batch_size
         n = B.numel()
-        state, clock = tensordict["observation"], tensordict["time_step"]
         if state.numel() != 6 * n or clock.numel() != n:  # the kernel reads exactly these many values
             raise ValueError(f"observation {tuple(state.shape)} and time_step {tuple(clock.shape)} must be "
                              f"{(*B, 6)} and {(*B, 1)}.")
@@ -350,7 +354,7 @@ class StraightPathNavigation(EnvBase):
                  t.data_ptr(), terminated.data_ptr(), truncated.data_ptr(), done.data_ptr())
         if bad >= 0:
             self._check_action(a)  # raises the message that names the valid range
-        out = {"observation": obs, "time_step": t, "reward": reward, "cost": cost,
+        out = {"observation": obs, "time_step": t, "_state": obs, "_time_step": t, "reward": reward, "cost": cost,
                "done": done, "terminated": terminated, "truncated": truncated}
         return TensorDict(out, batch_size=B, device=self.device)
 
@@ -376,8 +380,9 @@ class StraightPathNavigation(EnvBase):
         dev = self.device
         signals = torch.tensor(nest([reward, cost]), dtype=torch.float32, device=dev)
         flags = torch.tensor(nest([terminated, truncated, terminated or truncated]), device=dev)
-        out = {"observation": torch.tensor(nest([x, y, psi, vx, vy, r]), dtype=torch.float32, device=dev),
-               "reward": signals[..., :1], "cost": signals[..., 1:], "time_step": torch.tensor(nest([t]), device=dev),
+        obs, clock = torch.tensor(nest([x, y, psi, vx, vy, r]), dtype=torch.float32, device=dev), torch.tensor(nest([t]), device=dev)
+        out = {"observation": obs, "_state": obs, "reward": signals[..., :1], "cost": signals[..., 1:],
+               "time_step": clock, "_time_step": clock,
                "terminated": flags[..., :1], "truncated": flags[..., 1:2], "done": flags[..., 2:]}
         return TensorDict(out, batch_size=B, device=self.device)
 
@@ -394,13 +399,16 @@ class StraightPathNavigation(EnvBase):
                 u = torch.rand((*B, 6), generator=self.rng, device=dev)
                 state = self.initial_low + (self.initial_high - self.initial_low) * u
             reset = None if tensordict is None else tensordict.get("_reset", None)
-            if reset is not None and "observation" in tensordict.keys():
+            keys = () if tensordict is None else tensordict.keys()
+            own = "_state" in keys
+            if reset is not None and (own or "observation" in keys):
                 # partial reset: cars outside the mask keep their state and clock
                 keep = ~reset.reshape(*B, 1)
-                state = torch.where(keep, tensordict["observation"], state)
-                time_step = torch.where(keep, tensordict["time_step"], time_step)
+                state = torch.where(keep, tensordict["_state" if own else "observation"], state)
+                time_step = torch.where(keep, tensordict["_time_step" if own else "time_step"], time_step)
         flags = torch.zeros((*B, 1), dtype=torch.bool, device=dev)
-        out = {"observation": state, "time_step": time_step, "done": flags, "terminated": flags.clone(),
+        out = {"observation": state, "time_step": time_step, "_state": state, "_time_step": time_step,
+               "done": flags, "terminated": flags.clone(),
                "truncated": flags.clone()}
         return TensorDict(out, batch_size=B, device=dev)
 

@@ -175,11 +175,13 @@ def make_specs(batch_size: torch.Size, device: torch.device | None, horizon: int
         "observation": Unbounded(shape=(*B, 6), dtype=torch.float32, device=dev),
         "time_step": Bounded(low=0, high=horizon, shape=(*B, 1), dtype=torch.int64, device=dev),
     }
+    # _step reads the car state from its input, so it is env input (state) too, under private keys
+    # that transforms of observation / time_step (ExcludeTransform, DTypeCastTransform) leave alone
+    private = {"_state": obs["observation"].clone(), "_time_step": obs["time_step"].clone()}
     flag = lambda: Categorical(n=2, shape=(*B, 1), dtype=torch.bool, device=dev)  # noqa: E731
     return {
-        "observation_spec": Composite(obs, shape=B, device=dev),
-        # _step reads the car state from its input, so it is env input (state) too
-        "state_spec": Composite({k: v.clone() for k, v in obs.items()}, shape=B, device=dev),
+        "observation_spec": Composite({**obs, **private}, shape=B, device=dev),
+        "state_spec": Composite({k: v.clone() for k, v in private.items()}, shape=B, device=dev),
         "action_spec": Categorical(n=num_actions, shape=B, dtype=torch.int64, device=dev),
         "reward_spec": Composite(
             reward=Unbounded(shape=(*B, 1), dtype=torch.float32, device=dev),

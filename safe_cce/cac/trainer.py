@@ -45,7 +45,11 @@ class ConstrainedActorCritic(nn.Module):
         initial_features: ``E_beta[phi]`` ``[m]``; defaults to ``phi`` averaged under
             ``env.model.initial`` (required for envs without a finite model).
         critic_step, actor_step, multiplier_step: ``a(n)``, ``b(n)``, ``c(n)`` as callables of
-            the critic step ``n`` (or constants). Defaults: ``PowerSchedule(0.2, 0.55, 1e4)``,
+            the critic step ``n`` (or constants). Defaults: ``PowerSchedule(0.2 / q, 0.55, 1e4)``
+            with ``q = max(1, mean ||phi(s)||^2)`` (over the model's states, or the first reset's
+            observations without a model): a TD(0) step stays stable while ``a ||phi||^2 < 2``, so
+            features with a large norm get a smaller step (one-hot features: ``q = 1``, the
+            tuned ``0.2``; a given ``critic_step`` is used as is),
             ``PowerSchedule(15, 0.7, 1e4)``, ``PowerSchedule(0.02, 0.9, 1e4)`` (tuned on
             10-state CMDPs with one-step signals in ``[-1, 1]`` and gamma 0.8: values of order
             1-5, SPSA differences ``L~ - L`` of order 0.1; scale ``b`` inversely with the value
@@ -91,7 +95,7 @@ class ConstrainedActorCritic(nn.Module):
         maximize: bool | None = None,
         gamma: float | None = None,
         initial_features: torch.Tensor | None = None,
-        critic_step: ScheduleLike = PowerSchedule(0.2, 0.55, 1e4),
+        critic_step: ScheduleLike | None = None,
         actor_step: ScheduleLike = PowerSchedule(15.0, 0.7, 1e4),
         multiplier_step: ScheduleLike = PowerSchedule(0.02, 0.9, 1e4),
         perturbation: float = 1.5,
@@ -161,9 +165,17 @@ class ConstrainedActorCritic(nn.Module):
                 f"initial_features must have shape [{features.dim}]; got {tuple(self.initial_features.shape)}."
             )
 
-        self.critic_step = as_step_size(critic_step, "critic_step")
         self.actor_step = as_step_size(actor_step, "actor_step")
         self.multiplier_step = as_step_size(multiplier_step, "multiplier_step")
+        self.observation_key, self.action_key = observation_key, action_key
+        self.reward_key, self.cost_key, self.terminated_key = reward_key, cost_key, terminated_key
+        self._td = env.reset()
+        if critic_step is None:
+            self.feature_scale = self._mean_sq_feature_norm(model)
+            critic_step = PowerSchedule(0.2 / max(1.0, self.feature_scale), 0.55, 1e4)
+        else:
+            self.feature_scale = None
+        self.critic_step = as_step_size(critic_step, "critic_step")
         if validate_timescales and not check_timescales(self.critic_step, self.actor_step, self.multiplier_step):
             raise ValueError(
                 "step sizes violate the timescale ordering c = o(b), b = o(a) (see check_timescales); "
@@ -174,8 +186,6 @@ class ConstrainedActorCritic(nn.Module):
         self.steps_per_iteration = steps_per_iteration
         self.theta_max, self.lambda_max = float(theta_max), float(lambda_max)
         self.sync_perturbed_critic = bool(sync_perturbed_critic)
-        self.observation_key, self.action_key = observation_key, action_key
-        self.reward_key, self.cost_key, self.terminated_key = reward_key, cost_key, terminated_key
 
         self.generator = make_generator(seed, self.device)
 
@@ -192,9 +202,35 @@ class ConstrainedActorCritic(nn.Module):
         self.num_updates = 0  # critic steps n (env steps of every copy)
         self.actor_updates = 0
         self.iteration = 0
-        self._td = env.reset()
 
     # ------------------------------------------------------------------ helpers
+    def _mean_sq_feature_norm(self, model) -> float:
+        """mean ||phi(s)||^2 over the model's states, or over the first reset's observations."""
+        if model is not None:
+            obs = torch.arange(model.num_states, device=self.device)
+        else:
+            obs = self._td.get(self.observation_key)
+        phi = self.features.features(obs).to(torch.float64).reshape(obs.shape[0], -1)
+        return float((phi ** 2).sum(-1).mean())
+
+    def _check_finite(self, where: str) -> None:
+        """Raise naming the first learned quantity that is no longer finite (the run diverged)."""
+        parts = (("critic weights u (the Lagrangian critic)", self.critic[0]),
+                 ("perturbed critic weights u~", self.critic[1]),
+                 ("constraint critic weights w", self.constraint_critic),
+                 ("actor parameters theta", self.theta), ("Lagrange multipliers lambda", self.multiplier))
+        for name, value in parts:
+            if not torch.isfinite(value).all():
+                step = self.critic_step(self.num_updates)
+                scale = self.feature_scale if self.feature_scale is not None else self._mean_sq_feature_norm(
+                    getattr(self.env, "model", None))
+                raise FloatingPointError(
+                    f"the constrained actor-critic diverged {where} (critic step n = {self.num_updates}): the "
+                    f"{name} are not finite. The TD(0) critics are stable while a(n) ||phi||^2 < 2; here "
+                    f"a(n) = {step:.3g} and mean ||phi||^2 = {scale:.3g}. Pass a smaller critic_step (e.g. "
+                    f"PowerSchedule({0.2 / max(1.0, scale):.3g}, 0.55, 1e4)), normalise the features, or lower "
+                    "actor_step / multiplier_step if the critics are finite and theta or lambda diverged.")
+
     def _per_replica(self, x, shape: tuple[int, ...], name: str) -> torch.Tensor:
         R = self.num_replicas
         if x is None:
@@ -289,7 +325,12 @@ class ConstrainedActorCritic(nn.Module):
         td = self._td
         obs = td.get(self.observation_key)
         probs = self._action_probs(obs)  # [2R, A]
-        action = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
+        try:
+            action = torch.multinomial(probs, 1, generator=self.generator).squeeze(-1)
+        except RuntimeError:  # torch's "probability tensor contains inf, nan": say what diverged
+            self._check_finite("before an action draw")
+            raise FloatingPointError("the actor's action probabilities are not finite although theta is: the "
+                                     "policy's logits overflow at these observations; bound the policy's features.")
         td.set(self.action_key, action)
         td, next_root = self.env.step_and_maybe_reset(td)
 
@@ -321,6 +362,7 @@ class ConstrainedActorCritic(nn.Module):
             self._actor_update(n)
 
     def _actor_update(self, n: int) -> None:
+        self._check_finite("in the critics")  # every actor_every steps: cheap, and before theta is touched
         phi_beta = self.initial_features
         L = self.critic @ phi_beta  # [2, R]; the lambda.alpha term cancels in L~ - L
         G = torch.einsum("m,rmk->rk", phi_beta, self.constraint_critic)

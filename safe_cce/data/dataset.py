@@ -74,12 +74,17 @@ class DatasetError(ValueError):
 
 
 # --------------------------------------------------------------------------- validation
-def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None) -> None:
+def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, ordered: bool = True) -> None:
     """Check a transitions TensorDict ``[T]`` against the dataset layout; raise :class:`DatasetError`.
 
     Checks: 1-D batch, required keys, shapes, NaN/inf in floating entries, behaviour
     probabilities in ``(0, 1]`` for every taken action, actions in range, and that
     ``behaviour_probs`` (when present) is a distribution agreeing with ``behaviour_prob``.
+    With ``ordered`` (estimators that walk the data in time order) also that the first row opens
+    a trajectory or a segment (``is_init`` / ``segment_start``); False for counts-only estimators,
+    which read an unordered or wrapped buffer as well. Other TorchRL forms of the same data
+    (``action_log_prob``, one-hot actions, ``[*B, T]``, ...) are made canonical by
+    :func:`safe_cce.data.layout.standardize_transitions` first.
     """
     if td.batch_dims != 1:
         raise DatasetError(f"transitions must have one batch dimension [T]; got batch_size {tuple(td.batch_size)}.")
@@ -115,7 +120,9 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None) 
         )
     action = td.get("action")
     if action.shape != (T,) or action.is_floating_point():
-        raise DatasetError(f"'action' must be integer indices [T] = [{T}]; got {action.dtype} {tuple(action.shape)}.")
+        raise DatasetError(f"'action' must be integer indices [T] = [{T}]; got {action.dtype} {tuple(action.shape)} "
+                           "(one-hot [T, A] rows are read by safe_cce.data.layout.standardize_transitions, which "
+                           "every evaluator applies).")
     if "behaviour_probs" in keys:
         probs = td.get("behaviour_probs")
         if probs.dim() != 2 or probs.shape[0] != T:
@@ -129,8 +136,11 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None) 
             raise DatasetError("'behaviour_prob' disagrees with 'behaviour_probs' at the taken actions.")
     if num_actions is not None and action.numel() and (action.min() < 0 or action.max() >= num_actions):
         raise DatasetError(f"actions must lie in [0, {num_actions}); got range [{action.min()}, {action.max()}].")
-    if not bool(td.get("is_init").reshape(T)[0]):
-        raise DatasetError("the first transition must open a trajectory (is_init[0] is False): data out of order?")
+    first = bool(td.get("is_init").reshape(T)[0]) or ("segment_start" in keys and bool(td.get("segment_start")[0]))
+    if ordered and not first:
+        raise DatasetError("the first transition must open a trajectory (is_init[0] is False): data out of order? "
+                           "(data that begin mid-trajectory, e.g. one collector batch, go through "
+                           "safe_cce.data.layout.standardize_transitions, which marks the cut)")
 
 
 def _digest(td: TensorDictBase) -> str:
@@ -314,7 +324,10 @@ def collect(
         td.set("behaviour_prob", flat.gather(-1, action.reshape(-1, 1)).reshape(batch))
         td.set("is_init", is_init)
         td, nxt = env.step_and_maybe_reset(td)
-        frames.append(td.exclude("logits", inplace=False))
+        # an env's private state keys ("_state", ...) are its business, not the dataset's
+        private = [k for k in td.keys(include_nested=True, leaves_only=True)
+                   if (k if isinstance(k, str) else k[-1]).startswith("_")]
+        frames.append(td.exclude("logits", *private, inplace=False))
         is_init = td.get(("next", "done")).clone()
         td = nxt
     data = torch.stack(frames, dim=len(batch))  # [*B, T]: one trajectory per copy, in time order

@@ -16,6 +16,7 @@ from tensordict import TensorDict, TensorDictBase
 __all__ = ["DatasetKeys", "NestedKey"]
 
 NestedKey = Union[str, tuple]
+_OPTIONAL = ("behaviour_probs", "is_init", "done", "truncated", "trajectory_ids")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,6 +44,11 @@ class DatasetKeys:
     cost: NestedKey = ("next", "cost")
     terminated: NestedKey = ("next", "terminated")
     behaviour_probs: NestedKey = "behaviour_probs"  # optional: mu(.|s) [A], checked when present
+    # optional: what torchrl pipelines add (a missing is_init is derived from done; ids group trajectories)
+    done: NestedKey = ("next", "done")
+    truncated: NestedKey = ("next", "truncated")
+    trajectory_ids: NestedKey = ("collector", "traj_ids")
+    behaviour_prob_is_log: bool = False  # behaviour_prob names log mu(a_t|s_t) (torchrl's "action_log_prob")
 
     def is_default(self) -> bool:
         return self == DatasetKeys()
@@ -60,10 +66,12 @@ class DatasetKeys:
         out = TensorDict({}, batch_size=td.batch_size, device=td.device)
         missing = []
         for field in dataclasses.fields(self):
+            if field.name == "behaviour_prob_is_log":
+                continue
             theirs, ours = getattr(self, field.name), getattr(default, field.name)
             if theirs in present:
                 out.set(ours, td.get(theirs))
-            elif field.name != "behaviour_probs":
+            elif field.name not in _OPTIONAL:
                 missing.append(f"{field.name} (looked up as {theirs!r})")
         if missing:
             raise KeyError(f"the dataset lacks {', '.join(missing)}; its keys are "

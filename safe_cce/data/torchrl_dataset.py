@@ -172,36 +172,55 @@ def transitions_from_rollout(
     log_prob_key: Any = "action_log_prob",
     logits_key: Any = "logits",
     action_key: Any = "action",
+    previous: TensorDictBase | None = None,
+    warn: bool = True,
 ) -> TensorDictBase:
     """A TorchRL rollout or collector batch ``[*B, T]`` as dataset transitions ``[B * T]``.
 
-    The output has the keys of the dataset layout (``observation``, ``action``,
+    The output has the keys of the dataset layout (``observation``, ``action`` as indices,
     ``behaviour_prob``, ``is_init``, ``("next", {observation, reward, cost, terminated, ...})``,
     and ``behaviour_probs`` when logits are present), trajectory-major: the time series of
-    copy 0, then copy 1, ... (the order ETD needs). ``is_init`` is taken from the
-    ``InitTracker`` key when the env has one, else opened at ``time_step == 0`` or
-    ``step_count == 0``, else at the first step of each copy.
+    copy 0, then copy 1, ... (the order ETD needs); see
+    :func:`~safe_cce.data.layout.standardize_transitions` for the forms it reads.
+
+    ``is_init`` marks true trajectory starts only: it is the ``InitTracker`` key when the env has
+    one, else ``time_step == 0`` or ``step_count == 0``, else the previous step's ``done``. A batch
+    cut (a collector batch that begins mid-trajectory) is not a start: it is written as
+    ``segment_start``, so batches stored one after the other keep the data's start distribution.
+    When the data cannot tell whether a copy's first row starts a trajectory (none of the keys
+    above), trajectory ids and ``previous`` decide (a row whose trajectory id appears in the
+    previous batch continues it); otherwise it is taken for a start, with a warning.
 
     Args:
         td: ``env.rollout(...)`` / a ``Collector`` batch with batch ``[*B, T]`` (time last),
             produced by an actor that writes ``log_prob_key`` (e.g.
             ``population.actor(theta)``, whose ``ProbabilisticActor`` writes
-            ``"action_log_prob"``) or ``logits_key``.
+            ``"action_log_prob"``) or ``logits_key``. Actions may be indices or one-hot.
+        previous: the previous batch of the same collector (raw or converted), when this one is
+            not the first: its ``("collector", "traj_ids")`` tell continuations from starts.
+        warn: warn when starts had to be assumed.
 
     Raises:
         DatasetError: no behaviour log-probability or logits to read mu(a_t|s_t) from, or
             the result fails :func:`~safe_cce.data.dataset.validate_transitions`.
     """
     from safe_cce.data.dataset import validate_transitions
+    from safe_cce.data.layout import TRAJ_IDS, action_indices, standardize_transitions
 
     if td.batch_dims < 1:
         raise DatasetError("a rollout needs a time dimension: batch [T] or [*B, T].")
     keys = set(td.keys(include_nested=True, leaves_only=True))
     out = td.clone(False)
+    n = td.batch_size.numel()
+    if action_key not in keys:
+        raise DatasetError(f"the rollout has no {action_key!r}: pass action_key= naming the actions.")
+    raw_action = td.get(action_key)
+    action = action_indices(raw_action.reshape(n, *raw_action.shape[td.batch_dims:]), n).reshape(td.batch_size)
+    out.set("action", action)
     if logits_key in keys:
         probs = torch.softmax(td.get(logits_key).float(), dim=-1)
         out.set("behaviour_probs", probs)
-        prob = probs.gather(-1, td.get(action_key).long().unsqueeze(-1)).squeeze(-1)
+        prob = probs.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
     elif log_prob_key in keys:
         prob = td.get(log_prob_key).float().exp()
     else:
@@ -218,10 +237,30 @@ def transitions_from_rollout(
     elif "step_count" in keys:
         is_init = td.get("step_count").reshape(td.batch_size) == 0
     else:
-        is_init = torch.zeros(td.batch_size, dtype=torch.bool)
-    is_init[..., 0] = True  # a rollout or batch cut opens a trajectory for the estimator
+        from safe_cce.data.layout import ended_steps, starts_from_done
+
+        ended = ended_steps(td)
+        if ended is None:
+            raise DatasetError("the rollout has no is_init, time_step, step_count or done to find trajectory "
+                               "starts; add torchrl's InitTracker transform to the env.")
+        is_init = starts_from_done(ended)
+        first = torch.ones(td.batch_size[:-1], dtype=torch.bool)
+        if TRAJ_IDS in keys and previous is not None:
+            if TRAJ_IDS not in previous.keys(include_nested=True, leaves_only=True):
+                raise DatasetError("previous= needs ('collector', 'traj_ids') to tell continuations from starts.")
+            seen = previous.get(TRAJ_IDS).reshape(-1)
+            first = ~torch.isin(td.get(TRAJ_IDS)[..., 0], seen)
+        elif warn:
+            import warnings
+
+            warnings.warn(
+                "the rollout has no is_init (InitTracker), time_step or step_count: the first row of each env copy "
+                "is taken for a trajectory start, but a collector batch after the first begins mid-trajectory. Add "
+                "torchrl's InitTracker transform to the env, or pass previous= (the previous batch, with the "
+                "collector's traj_ids).", UserWarning, stacklevel=2)
+        is_init[..., 0] = first
     out.set("is_init", is_init)
-    out = out.reshape(-1)
+    out = standardize_transitions(out, warn=False)
     validate_transitions(out)
     return out
 

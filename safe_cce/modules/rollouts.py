@@ -8,7 +8,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
-__all__ = ["table_actor", "rollout_returns", "visit_proportions"]
+__all__ = ["table_actor", "rollout_returns", "episode_statistics", "visit_proportions"]
 
 
 class _TableLogits(nn.Module):
@@ -41,10 +41,13 @@ def table_actor(probs: torch.Tensor, *, in_key="observation", out_key="action") 
 
 @torch.no_grad()
 def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, seed: int = 0) -> TensorDict:
-    """Discounted returns of a policy over ``num_steps`` decision steps, per env copy.
+    """Discounted returns of a policy, per episode, over ``num_steps`` decision steps per env copy.
 
     The batched env's B copies are B independent sample paths from its start distribution;
-    the actor samples (``ExplorationType.RANDOM``).
+    the actor samples (``ExplorationType.RANDOM``). A copy whose episode ends (``done``) within
+    the ``num_steps`` is reset and starts a new episode, whose return is discounted from its own
+    first step: each episode's return is one sample of the policy's value, never a sum across
+    resets.
 
     Args:
         env: a TorchRL env with ``("next", "reward")`` and ``("next", "cost")``.
@@ -55,9 +58,25 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
             draws (TorchRL actors sample from the global RNG; the caller's state is restored).
 
     Returns:
-        TensorDict ``[B]`` with ``"value_curve"`` [H] and ``"constraint_curve"`` [H, K]:
-        the discounted return accumulated up to each step h, and the final ``"value"`` and
-        ``"constraint"`` [K].
+        TensorDict ``[B]`` with
+
+        - ``"value"``, ``"constraint"`` [K]: the return of each path's *first* episode (cut at
+          ``num_steps`` if it lasts longer): B independent samples from the start distribution,
+          the Monte Carlo estimate ``value.mean()`` (unbiased up to the cut);
+        - ``"value_curve"`` [H], ``"constraint_curve"`` [H, K]: the return of the episode in
+          progress accumulated up to each step h (it restarts at 0 after a reset);
+        - ``"episode_value"`` [H], ``"episode_constraint"`` [H, K]: the return of the path's j-th
+          episode at position j (NaN after the last), ``"episode_done"`` [H] whether it ended
+          within the rollout, ``"num_episodes"``, and ``"episode_value_mean"`` /
+          ``"episode_constraint_mean"`` [K], each path's mean over its ended episodes (its first
+          episode's return when none ended). :func:`episode_statistics` pools them over paths.
+
+    Examples:
+        >>> import envs
+        >>> env = envs.make("threshold_mdp", batch_size=[2], horizon=3)
+        >>> out = rollout_returns(env, table_actor(torch.full((400, 4), 0.25)), 7, seed=0)
+        >>> out["num_episodes"].tolist(), out["episode_done"][0, :3].tolist()
+        ([3, 3], [True, True, False])
     """
     gamma = env.gamma if gamma is None else float(gamma)
     env.set_seed(int(seed))
@@ -66,15 +85,83 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
         td = env.rollout(num_steps, actor, break_when_any_done=False)
     if not env.batch_size:
         td = td.unsqueeze(0)
-    discount = gamma ** torch.arange(td.shape[-1], dtype=torch.float64)
-    reward = td.get(("next", "reward"))[..., 0].double() * discount
-    cost = td.get(("next", "cost")).double() * discount[:, None]
-    value_curve, constraint_curve = reward.cumsum(-1), cost.cumsum(-2)
+    td = td.reshape(-1, td.shape[-1])
+    B, H = td.shape
+    reward = td.get(("next", "reward"))[..., 0].double()
+    cost = td.get(("next", "cost")).double()
+    cost = cost.reshape(B, H, -1)
+    done = td.get(("next", "done")).reshape(B, H)
+    # episode index and step within the episode: a new episode opens after every done
+    episode = torch.zeros(B, H, dtype=torch.long)
+    episode[:, 1:] = done[:, :-1].long().cumsum(-1)
+    steps = torch.arange(H).expand(B, H)
+    first = torch.zeros(B, H, dtype=torch.long)  # the step each episode opened at
+    first[:, 1:] = torch.where(done[:, :-1], steps[:, 1:], torch.zeros_like(steps[:, 1:]))
+    first = first.cummax(-1).values
+    discount = gamma ** (steps - first).double()
+    r, c = reward * discount, cost * discount[..., None]
+    if not done[:, :-1].any():  # one episode per path: the plain cumulative sums (bit for bit as before)
+        value_curve, constraint_curve = r.cumsum(-1), c.cumsum(-2)
+    else:
+        value_curve = _segment_cumsum(r, episode)
+        constraint_curve = torch.stack([_segment_cumsum(c[..., k], episode) for k in range(c.shape[-1])], -1)
+    K = c.shape[-1]
+    ep_value = torch.zeros(B, H, dtype=torch.float64).scatter_add_(1, episode, r)
+    ep_cost = torch.zeros(B, H, K, dtype=torch.float64).scatter_add_(1, episode[..., None].expand(B, H, K), c)
+    count = episode[:, -1] + 1
+    exists = torch.arange(H)[None] < count[:, None]
+    ended = torch.zeros(B, H, dtype=torch.long).scatter_add_(1, episode, done.long()).bool() & exists
+    ep_value = torch.where(exists, ep_value, torch.nan)
+    ep_cost = torch.where(exists[..., None], ep_cost, torch.nan)
+    use = ended.clone()
+    use[:, 0] |= ~ended.any(-1)  # no episode ended: the cut first episode stands for the path
+    n_use = use.sum(-1).double()
+    value_mean = torch.where(use, ep_value, 0.0).sum(-1) / n_use
+    constraint_mean = torch.where(use[..., None], ep_cost, 0.0).sum(-2) / n_use[:, None]
+    # the first episode's return: the curve at its last step (the step before the first reset, or H - 1)
+    last = torch.where(done.any(-1), done.long().argmax(-1), torch.full((B,), H - 1))
+    value = value_curve.gather(1, last[:, None])[:, 0]
+    constraint = constraint_curve.gather(1, last[:, None, None].expand(B, 1, K))[:, 0]
     return TensorDict(
-        {"value_curve": value_curve, "constraint_curve": constraint_curve,
-         "value": value_curve[..., -1], "constraint": constraint_curve[..., -1, :]},
-        batch_size=td.shape[:1],
+        {"value_curve": value_curve, "constraint_curve": constraint_curve, "value": value, "constraint": constraint,
+         "episode_value": ep_value, "episode_constraint": ep_cost, "episode_done": ended, "num_episodes": count,
+         "episode_value_mean": value_mean, "episode_constraint_mean": constraint_mean},
+        batch_size=[B],
     )
+
+
+def _segment_cumsum(x: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
+    """Cumulative sums of ``x`` [B, H] along H that restart where ``segment`` (nondecreasing) changes."""
+    total = x.cumsum(-1)
+    # the running total just before each segment opened, carried forward over the segment
+    before = torch.zeros_like(total)
+    before[:, 1:] = total[:, :-1]
+    opens = torch.ones_like(segment, dtype=torch.bool)
+    opens[:, 1:] = segment[:, 1:] != segment[:, :-1]
+    base = torch.where(opens, before, torch.zeros_like(before))
+    idx = torch.where(opens, torch.arange(x.shape[-1]).expand_as(segment), torch.zeros_like(segment)).cummax(-1).values
+    return total - base.gather(1, idx)
+
+
+def episode_statistics(returns: TensorDict) -> dict[str, torch.Tensor]:
+    """Pool :func:`rollout_returns`' per-episode returns over all paths.
+
+    Returns:
+        dict with ``"value"`` / ``"constraint"`` [K] (the mean return over every episode that
+        ended within the rollout, plus the cut first episode of paths where none ended),
+        ``"value_sem"`` / ``"constraint_sem"`` (their standard errors) and ``"episodes"`` (how
+        many). Episodes that end early are over-represented among those that fit in a window of
+        ``num_steps``; ``returns["value"]`` (the first episodes only) has no such bias.
+    """
+    ended = returns.get("episode_done")
+    use = ended.clone()
+    use[:, 0] |= ~ended.any(-1)
+    v = returns.get("episode_value")[use]
+    g = returns.get("episode_constraint")[use]
+    n = v.shape[0]
+    sem = (lambda x: x.std(0) / n ** 0.5) if n > 1 else (lambda x: torch.zeros_like(x[0]))
+    return {"value": v.mean(), "constraint": g.mean(0), "value_sem": sem(v), "constraint_sem": sem(g),
+            "episodes": torch.tensor(n)}
 
 
 @torch.no_grad()

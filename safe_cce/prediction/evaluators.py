@@ -14,7 +14,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 import dataclasses
 
-from safe_cce.data.dataset import BehaviourDataset, validate_transitions
+from safe_cce.data.dataset import BehaviourDataset, DatasetError, validate_transitions
+from safe_cce.data.layout import segment_starts
 from safe_cce.data.keys import DatasetKeys
 from safe_cce.utils.seeding import make_generator
 from safe_cce.modules.features import StateFeatures
@@ -120,8 +121,11 @@ class OffPolicyEvaluator(KeyedEvaluator):
         # a terminal next state has value 0, whatever its features say
         alive = (~td.get(("next", "terminated")).reshape(-1, 1)).to(dtype)
         next_phi = features.features(next_obs).to(dtype) * alive
-        if initial_features is None:
+        if initial_features is None:  # true starts only: a batch cut is no sample of the start distribution
             starts = td.get("is_init").reshape(-1)
+            if not starts.any():
+                raise DatasetError("the data mark no trajectory start (is_init): pass initial_features=[m], "
+                                   "E_beta[phi(s_0)] of the start distribution, or record starts (InitTracker).")
             initial_features = phi[starts].mean(0)
         initial_features = torch.as_tensor(initial_features, dtype=dtype)
         if initial_features.shape != (phi.shape[1],):
@@ -147,7 +151,8 @@ class OffPolicyEvaluator(KeyedEvaluator):
                              terminal=bool(td.get(("next", "terminated")).any()))
         self.register_buffer("attainable_range", torch.stack([lo, hi]).to(dtype))
         self.register_buffer("initial_features", initial_features)
-        self.register_buffer("starts", td.get("is_init").reshape(-1).clone())
+        # the traces restart at every segment: a trajectory start or a cut (data that resume mid-trajectory)
+        self.register_buffer("starts", segment_starts(td))
         self.register_buffer("actions", td.get("action").long())
         self.register_buffer("log_mu", td.get("behaviour_prob").to(dtype).log())
         self.register_buffer("policy_inputs", population.preprocess(obs))

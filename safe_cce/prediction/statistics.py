@@ -18,6 +18,7 @@ from torchrl.data import ReplayBuffer
 
 from safe_cce.data.keys import DatasetKeys
 from safe_cce.data.dataset import DatasetError, validate_transitions
+from safe_cce.data.layout import TRAJ_IDS, action_indices, standardize_transitions
 
 __all__ = ["TabularStatistics", "as_transitions", "STATISTICS_FILE"]
 
@@ -27,24 +28,47 @@ _TENSORS = ("index", "count", "inv_mu", "signal_sum", "signal_sq", "signal_inv_m
             "signal_min", "signal_max")
 
 
-def as_transitions(dataset, keys: DatasetKeys | None = None) -> TensorDictBase:
-    """The transitions ``[T]`` of any dataset form this library reads, under the library's key names.
+def as_transitions(dataset, keys: DatasetKeys | None = None, *, ordered: bool = True) -> TensorDictBase:
+    """The transitions ``[T]`` of any dataset form this library reads, in the dataset layout.
 
     Accepts a :class:`~safe_cce.data.dataset.BehaviourDataset`, the TorchRL dataset class
-    (:class:`~safe_cce.data.torchrl_dataset.SafeCCEOfflineDataset`), any TorchRL replay buffer holding the
-    transitions in time order, or a transitions TensorDict itself; ``keys`` (a
-    :class:`~safe_cce.data.keys.DatasetKeys`) says where a dataset with other names keeps each entry.
+    (:class:`~safe_cce.data.torchrl_dataset.SafeCCEOfflineDataset`), any TorchRL replay buffer, or a
+    transitions TensorDict itself (``[T]`` or ``[*B, T]``); ``keys`` (a
+    :class:`~safe_cce.data.keys.DatasetKeys`) says where a dataset with other names keeps each entry,
+    and :func:`~safe_cce.data.layout.standardize_transitions` reads TorchRL's forms of the entries
+    (``action_log_prob``, one-hot actions, ``[T]`` costs, collector trajectory ids, a missing
+    ``is_init``). Data in the layout come back unchanged.
+
+    Args:
+        ordered: the caller walks the rows in time order (ETD, PTD): trajectories must be in
+            sequence, and a wrapped circular buffer without trajectory ids is refused. False for
+            estimators that only count transitions.
     """
     if isinstance(dataset, TensorDictBase):
-        return dataset if keys is None else keys.rename(dataset)
-    if hasattr(dataset, "transitions"):
+        td = dataset
+    elif hasattr(dataset, "transitions"):
         td = dataset.transitions()
-        return td if keys is None else keys.rename(td)
-    if isinstance(dataset, ReplayBuffer):
-        return dataset[:] if keys is None else keys.rename(dataset[:])
-    raise TypeError(
-        f"expected a BehaviourDataset, a TorchRL replay buffer or a transitions TensorDict; got {type(dataset).__name__}."
-    )
+    elif isinstance(dataset, ReplayBuffer):
+        td = dataset[:]
+        if ordered and _wrapped(dataset) and TRAJ_IDS not in td.keys(include_nested=True, leaves_only=True):
+            raise DatasetError(
+                f"the replay buffer is a full circular buffer that has wrapped ({dataset.write_count} writes into "
+                f"{len(dataset)} slots): its rows are not in time order and its oldest trajectory is cut. ETD and "
+                "PTD walk the data in time order: keep the Collector's ('collector', 'traj_ids') in the data, use a "
+                "storage that holds all of it, or use a counts-only (tabular) estimator, which reads it as is.")
+    else:
+        raise TypeError(
+            f"expected a BehaviourDataset, a TorchRL replay buffer or a transitions TensorDict; got {type(dataset).__name__}."
+        )
+    return standardize_transitions(td, keys, ordered=ordered)
+
+
+def _wrapped(buffer: ReplayBuffer) -> bool:
+    """Whether a round-robin buffer has overwritten its oldest rows (storage order != write order)."""
+    try:
+        return int(buffer.write_count) > len(buffer)
+    except (AttributeError, TypeError):
+        return False
 
 
 @dataclass
@@ -101,10 +125,13 @@ class TabularStatistics:
         Raises:
             DatasetError: a malformed dataset, or a state index outside ``[0, S)``.
         """
-        td = as_transitions(dataset, keys)
-        validate_transitions(td, num_actions=num_actions)
+        td = as_transitions(dataset, keys, ordered=False)  # counts need no order: any buffer will do
+        validate_transitions(td, num_actions=num_actions, ordered=False)
         S, A = int(num_states), int(num_actions)
         obs, nxt = td.get("observation"), td.get(("next", "observation"))
+        if obs.dim() == 2 and obs.shape[1] == S:  # one-hot states (torchrl's default for Discrete gym spaces)
+            T = obs.shape[0]
+            obs, nxt = action_indices(obs, T, "'observation'"), action_indices(nxt, T, "('next', 'observation')")
         for name, x in (("observation", obs), (("next", "observation"), nxt)):
             if x.is_floating_point() or x.shape != obs.shape[:1] or (x.min() < 0) or (x.max() >= S):
                 raise DatasetError(

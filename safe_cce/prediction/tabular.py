@@ -85,7 +85,9 @@ class TabularEvaluator(KeyedEvaluator):
 
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N] and ``constraint_std`` [N, K] (certainty equivalence; NaN for td0),
-    ``coverage`` [N], the share of the policy's discounted occupancy on visited pairs,
+    ``coverage`` [N], the share of the policy's normalised discounted occupancy that never enters a
+    pair the data do not visit (``1 - sum_{unvisited} rho(s, a)``; episodes that terminate count as
+    covered: termination is no missing data),
     ``attainable`` [N] (every estimate within ``[min signal, max signal] / (1 - gamma)``: always
     so for certainty equivalence, not for td0's importance weights), and with
     ``bound``: ``value_bound`` [N] (the pessimistic end: a lower bound when maximising) and
@@ -275,7 +277,10 @@ class TabularEvaluator(KeyedEvaluator):
         U, W = U[..., :C], U[..., C:]
         totals = torch.einsum("s,nsc->nc", self.initial, U)
         rho = (d.reshape(N, S, 1) * pi3).reshape(N, S * A)  # discounted occupancy
-        coverage = (1 - g) * (rho * self._visited).sum(-1)
+        if self._terminal:  # a terminated episode is no missing data: only mass entering unvisited pairs is
+            coverage = (1 - (rho * ~self._visited).sum(-1)).clamp(0, 1)
+        else:  # the same quantity (the mass that never enters an unvisited pair), as first written
+            coverage = (1 - g) * (rho * self._visited).sum(-1)
         if self.estimator == "certainty-equivalence":
             std, var_pair = self._delta_std(U, rho, self._n_pair)
         else:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+import envs
 from envs import CMDPModel, FiniteCMDPEnv
 from envs.random_mdp import random_mdp_model
 from safe_cce.cac import ConstrainedActorCritic, PowerSchedule, check_timescales, rademacher, spsa_gradient
@@ -261,3 +262,27 @@ def test_critics_track_exact_returns_two_constraints():
     lam_alpha = (cac.multiplier * cac.thresholds).sum(-1)
     lag = est["value_estimate"] - (est["multiplier"] * est["constraint_estimate"]).sum(-1) + lam_alpha
     assert torch.allclose(est["lagrangian"], lag, atol=1e-5)
+
+
+def test_divergence_is_named_and_the_default_critic_step_fits_the_features():
+    """21 Chebyshev features (mean ||phi||^2 ~ 13): the old fixed step a = 0.2 breaks the TD(0)
+    stability condition a ||phi||^2 < 2 and the critic diverges; the error names the critic weights
+    (not torch.multinomial's "inf, nan"). The default step, scaled by the mean squared feature norm,
+    stays finite; with one-hot features (norm 1) it is the tuned 0.2 exactly."""
+    from safe_cce.modules.features import ChebyshevFeatures
+
+    env = envs.make("random_mdp", num_states=10, num_actions=2, seed=0, batch_size=[4])
+    feats = ChebyshevFeatures(20, low=0, high=9)
+    assert feats.dim == 21
+    pop = SoftmaxPopulation(OneHotFeatures(10), 2)
+    old = ConstrainedActorCritic(env, pop, feats, critic_step=PowerSchedule(0.2, 0.55, 1e4))
+    with pytest.raises(FloatingPointError, match=r"critic weights u .* not finite.*mean \|\|phi\|\|\^2 = 12.9"):
+        old.run(2000)
+    new = ConstrainedActorCritic(env, pop, feats)
+    phi = feats.features(torch.arange(10)).double()
+    assert new.feature_scale == pytest.approx(float((phi ** 2).sum(-1).mean()))
+    assert new.critic_step(0) == pytest.approx(0.2 / new.feature_scale)
+    new.run(2000)
+    assert torch.isfinite(new.critic).all() and torch.isfinite(new.theta).all()
+    tabular = ConstrainedActorCritic(env, pop, OneHotFeatures(10))
+    assert tabular.feature_scale == 1.0 and tabular.critic_step(7) == PowerSchedule(0.2, 0.55, 1e4)(7)

@@ -5,10 +5,12 @@ import json
 
 import pytest
 import torch
-from torchrl.envs import RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import DTypeCastTransform, ExcludeTransform, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+import envs
 from envs import CMDPModel, FiniteCMDPEnv
+from factories import step_with_actions
 
 S, A, K = 4, 3, 2
 
@@ -213,3 +215,23 @@ def test_bad_horizon_and_model_type():
         FiniteCMDPEnv(small_model(), horizon=0)
     with pytest.raises(TypeError, match="CMDPModel"):
         FiniteCMDPEnv(small_model().transition)
+
+
+@pytest.mark.parametrize("transform", [
+    lambda: ExcludeTransform("observation"),
+    lambda: ExcludeTransform("time_step"),
+    lambda: DTypeCastTransform(torch.int64, torch.float32, in_keys=["observation", "time_step"]),
+])
+def test_transforms_may_drop_or_cast_observation_and_time_step(transform):
+    """The env keeps its state under private keys, so a transform of the public ones does not
+    break stepping: the rollout under the transform is the plain one (same seed) on every kept key."""
+    base = envs.make("threshold_mdp", batch_size=[3], horizon=4)
+    env = TransformedEnv(envs.make("threshold_mdp", batch_size=[3], horizon=4), transform())
+    check_env_specs(env)
+    actions = torch.randint(0, 4, (3, 9), generator=torch.Generator().manual_seed(0))
+
+    keys = ["reward", "cost", "done", "observation", "time_step", "terminated", "truncated"]
+    ref, got = step_with_actions(base, actions, seed=1, keys=keys), step_with_actions(env, actions, seed=1, keys=keys)
+    assert set(got.keys()) <= set(ref.keys())  # the transform's key is gone (or cast), the rest kept
+    for key in got.keys(True, True):
+        torch.testing.assert_close(got[key], ref[key].to(got[key].dtype), rtol=0, atol=0)

@@ -7,10 +7,12 @@ import math
 import pytest
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs import DTypeCastTransform, ExcludeTransform, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 import envs
 from envs import StraightPathNavigation, VehicleParams
+from factories import step_with_actions
 from envs.vehicle.env import paper_steering_values, vehicle_derivatives, vehicle_step
 
 
@@ -492,6 +494,7 @@ def test_fast_step_matches_the_reference_transcription_and_checks_inputs():
 def _short_state(td, actions):
     bad = td.clone().set("action", actions)
     bad._tensordict["observation"] = torch.zeros(5)  # bypass the batch-size check of set()
+    bad._tensordict["_state"] = torch.zeros(5)  # the env's own copy of the state, which _step reads
     return bad
 
 
@@ -507,3 +510,17 @@ def test_without_a_compiler_the_env_warns_and_steps_in_torch(monkeypatch):
         assert td["next", "observation"].shape == (3, 5, 6) and torch.isfinite(td["next", "observation"]).all()
     finally:
         vk.load_kernel.cache_clear()  # the next env builds (or loads) the real kernel again
+
+
+@pytest.mark.parametrize("transform", [lambda: ExcludeTransform("observation", "time_step"),
+                                       lambda: DTypeCastTransform(torch.float32, torch.float64, in_keys=["observation"])])
+def test_vehicle_transforms_may_drop_or_cast_observation(transform):
+    """The car state travels under private keys: dropping or casting the public ones changes nothing else."""
+    base = envs.make("vehicle", batch_size=[2], horizon=5)
+    env = TransformedEnv(envs.make("vehicle", batch_size=[2], horizon=5), transform())
+    actions = torch.randint(0, base.num_actions, (2, 7), generator=torch.Generator().manual_seed(0))
+
+    keys = ["reward", "cost", "done", "_state"]
+    ref, got = step_with_actions(base, actions, seed=1, keys=keys), step_with_actions(env, actions, seed=1, keys=keys)
+    for key in got.keys(True, True):
+        torch.testing.assert_close(got[key], ref[key], rtol=0, atol=0)

@@ -217,3 +217,33 @@ def test_pipeline_statistics_follow_the_dataset_they_were_built_from(tmp_path):
     torch.testing.assert_close(second.count, fresh.count)
     torch.testing.assert_close(second.signal_sum, fresh.signal_sum)
     assert len(list(data.glob("tabular_statistics-*.pt"))) == 2
+
+
+def _terminating_data(visit_unsafe: bool):
+    """Two states: (0, 0) -> 1, (0, 1) -> end, (1, a) -> end; every episode starts in 0.
+    ``visit_unsafe=False`` leaves the pair (0, 1) out of the data."""
+    rows = [(0, 0, 1, False), (1, 0, 1, True), (0, 0, 1, False), (1, 1, 1, True)]
+    if visit_unsafe:
+        rows.append((0, 1, 0, True))
+    s, a, s2, end = (torch.tensor(x) for x in zip(*rows))
+    T = len(rows)
+    init = torch.tensor([x[0] == 0 for x in rows])
+    return TensorDict({"observation": s, "action": a, "behaviour_prob": torch.full((T,), 0.5), "is_init": init,
+                       "next": {"observation": s2, "reward": torch.ones(T, 1), "cost": torch.zeros(T, 1),
+                                "terminated": end[:, None]}}, batch_size=[T])
+
+
+def test_coverage_counts_termination_as_covered():
+    """Episodes that terminate are no missing data: with every pair visited the coverage is 1 (it
+    was (1 - gamma) times the occupancy before termination); with (0, 1) unvisited and
+    pi(1|0) = p it is exactly 1 - p (the chain enters the unvisited pair once, at the start)."""
+    gamma = 0.9
+    p = torch.tensor([0.0, 0.3, 1.0], dtype=torch.float64)
+    tables = torch.stack([torch.stack([torch.stack([1 - q, q]), torch.tensor([0.5, 0.5], dtype=torch.float64)])
+                          for q in p])  # [3, S, A]
+    full = TabularStatistics.from_dataset(_terminating_data(True), 2, 2)
+    out = TabularEvaluator(full, None, gamma=gamma, initial=torch.tensor([1.0, 0.0])).evaluate_tables(tables)
+    torch.testing.assert_close(out["coverage"], torch.ones(3, dtype=torch.float64))
+    part = TabularStatistics.from_dataset(_terminating_data(False), 2, 2)
+    out = TabularEvaluator(part, None, gamma=gamma, initial=torch.tensor([1.0, 0.0])).evaluate_tables(tables)
+    torch.testing.assert_close(out["coverage"], 1 - p)

@@ -14,6 +14,7 @@ import math
 import warnings
 
 import gymnasium
+import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
@@ -149,12 +150,12 @@ def test_gymnasium_make_every_benchmark(env_id):
     td = ref.reset()
     for t in range(5):
         obs, reward, terminated, truncated, info = env.step(t % env.action_space.n)
-        assert isinstance(info["cost"], float) and info["costs"].shape == (1,)
+        assert info["cost"].dtype == np.float32 and info["cost"].shape == info["costs"].shape == (1,)
         # the same trajectory as the TorchRL env with the same seed and actions
         td["action"] = torch.tensor(t % env.action_space.n)
         out = ref.step(td)["next"]
         assert reward == pytest.approx(out["reward"].item(), abs=1e-6)
-        assert info["cost"] == pytest.approx(out["cost"].item(), abs=1e-6)
+        assert info["cost"][0] == pytest.approx(out["cost"].item(), abs=1e-6)
         torch.testing.assert_close(torch.as_tensor(obs), out["observation"].reshape(torch.as_tensor(obs).shape))
         td = out.exclude("reward", "cost")
     assert truncated and not terminated
@@ -166,7 +167,7 @@ def test_gymnasium_module_form_and_kwargs():
     assert env.unwrapped.gamma == 0.5 and env.unwrapped.thresholds.tolist() == [1.0]
     env.reset(seed=0)
     _, reward, _, _, info = env.step(0)
-    assert (reward, info["cost"]) == (10.0, 5.0)
+    assert (reward, info["cost"].tolist()) == (10.0, [5.0])
 
 
 def test_torchrl_dataset_and_replay_buffer_go_straight_to_the_evaluators(tmp_path):
@@ -204,3 +205,34 @@ def test_set_keys_on_the_off_policy_evaluator_and_on_cem(threshold_uniform):
     cem.set_keys(theta="params", value="reward_return", constraint="cost_return")
     metrics = cem.step()
     assert metrics["num_samples"] == 20 and torch.isfinite(metrics["value_estimate"])
+
+
+@pytest.mark.parametrize("env_id, kwargs, K", [("safe_cce/ThresholdMDP-v0", {}, 1),
+                                               ("safe_cce/RandomMDP-v0", {"num_constraints": 2}, 2)])
+def test_gym_info_cost_through_torchrl_info_reader(env_id, kwargs, K):
+    """info["cost"] is a float32 array [K]: torchrl's default_info_dict_reader writes it as
+    ("next", "cost") [T, K] under GymWrapper / GymEnv, equal to the benchmark's own costs."""
+    from torchrl.data import Unbounded
+    from torchrl.envs import GymEnv, GymWrapper
+    from torchrl.envs.libs.gym import default_info_dict_reader
+
+    spec = {"cost": Unbounded(shape=(K,), dtype=torch.float32)}
+    wrapped = GymWrapper(gymnasium.make(env_id, horizon=6, **kwargs))
+    by_id = GymEnv(env_id, horizon=6, **kwargs)
+    name = gym_envs.GYM_IDS[env_id]
+    actions = torch.tensor([t % 2 for t in range(6)])
+    model = envs.make(name, **kwargs).model
+    for env in (wrapped, by_id):
+        env.set_info_dict_reader(default_info_dict_reader(["cost"], spec=spec))
+        env.set_seed(5)
+        td, costs, states = env.reset(), [], []
+        for a in actions:
+            td["action"] = torch.nn.functional.one_hot(a, env.action_spec.shape[-1])
+            states.append(td["observation"].argmax(-1))  # Discrete observations arrive one-hot
+            td = env.step(td)
+            costs.append(td["next", "cost"])
+            td = td["next"]
+        got = torch.stack(costs)
+        assert got.shape == (6, K) and got.dtype == torch.float32
+        # the model's cost of each visited pair (the env emits expected one-step signals)
+        torch.testing.assert_close(got, model.cost[torch.stack(states), actions].float(), rtol=0, atol=0)

@@ -1,0 +1,254 @@
+"""TorchRL data as the dataset layout: what a ``Collector``, ``env.rollout`` or a replay buffer holds, made canonical.
+
+The dataset layout (:mod:`safe_cce.data.dataset`) is one row per transition, ``[T]``, with integer
+actions, ``behaviour_prob`` = mu(a_t|s_t), ``is_init`` at true trajectory starts and costs
+``("next", "cost")`` ``[T, K]``. TorchRL pipelines write the same facts in other forms;
+:func:`standardize_transitions` reads each of them:
+
+- the behaviour probability as torchrl actors record it, ``action_log_prob`` (a log), or under
+  any key named by :class:`~safe_cce.data.keys.DatasetKeys` (``behaviour_prob_is_log`` says which);
+- one-hot actions ``[T, A]`` (torchrl's default for discrete gym spaces), turned into indices;
+- costs ``[T]`` or ``[T, K]`` of any dtype (rewards stay TorchRL's ``[T, 1]``);
+- data ``[*B, T]`` of B env copies (``SerialEnv``, ``ParallelEnv``, a Collector over several
+  envs), each copy's time series after the other's;
+- collector trajectory ids ``("collector", "traj_ids")``: rows are grouped by trajectory
+  (a buffer filled batch after batch interleaves the copies) and a new id opens a segment;
+- a missing ``is_init``: taken from the previous step's ``done`` (the first row of a copy, whose
+  past is not in the data, is taken for a start with a warning: add torchrl's ``InitTracker``).
+
+A trajectory start (``is_init``) and a batch cut (the data begin, or resume, in the middle of a
+trajectory) are different facts: both restart a trajectory-order estimator's traces, only starts
+are samples of the start distribution. Cuts that are not starts are written as ``segment_start``
+(absent when there are none, so data already in the layout come back unchanged, the same object).
+
+With ``ordered=True`` (ETD, PTD: estimators that walk the data in time order) the rows must form
+trajectories: ``next observation[t] == observation[t + 1]`` unless row ``t + 1`` opens a segment;
+the first break is named. Counts-only estimators (the tabular statistics) pass ``ordered=False``:
+an unordered, shuffled or wrapped circular buffer is then fine.
+"""
+from __future__ import annotations
+
+import warnings
+
+import torch
+from tensordict import TensorDictBase
+
+from safe_cce.data.dataset import DatasetError
+from safe_cce.data.keys import DatasetKeys
+
+__all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
+           "action_indices", "TRAJ_IDS", "SEGMENT_START", "LOG_PROB_KEYS"]
+
+TRAJ_IDS = ("collector", "traj_ids")
+SEGMENT_START = "segment_start"
+# where torchrl actors write log mu(a_t|s_t): ProbabilisticActor(return_log_prob=True) in 0.15, older releases
+LOG_PROB_KEYS = ("action_log_prob", "sample_log_prob")
+
+
+def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tensor:
+    """Integer actions ``[T]`` from indices ``[T]`` / ``[T, 1]`` or one-hot rows ``[T, A]``.
+
+    Raises:
+        DatasetError: float indices, or ``[T, A]`` rows that are not one-hot (one 1, the rest 0).
+
+    Examples:
+        >>> action_indices(torch.tensor([[0, 1, 0], [1, 0, 0]]), 2)
+        tensor([1, 0])
+    """
+    if action.shape == (T,) and not action.is_floating_point() and action.dtype != torch.bool:
+        return action
+    if action.dim() == 2 and action.shape[0] == T and action.shape[1] == 1 and not action.is_floating_point() \
+            and action.dtype != torch.bool:
+        return action[:, 0]
+    if action.dim() == 2 and action.shape[0] == T:
+        ones, zeros = action == 1, action == 0
+        one_hot = (ones | zeros).all(-1) & (ones.sum(-1) == 1)
+        if not one_hot.all():
+            t = int((~one_hot).nonzero()[0])
+            raise DatasetError(
+                f"{name} of shape {tuple(action.shape)} ({action.dtype}) is read as one-hot rows [T, A], but row {t} "
+                f"is {action[t].tolist()}, not one 1 and the rest 0. Store discrete actions as indices [T] (int64) "
+                "or one-hot rows; continuous actions cannot be evaluated by this library.")
+        return action.to(torch.int64).argmax(-1)
+    raise DatasetError(
+        f"{name} must be integer indices [T] = [{T}] or one-hot rows [T, A]; got {action.dtype} "
+        f"{tuple(action.shape)}" + (" (floating indices: cast them with .long())" if action.shape == (T,) else "")
+        + ".")
+
+
+def segment_starts(td: TensorDictBase) -> torch.Tensor:
+    """``[T]`` rows where a trajectory-order estimator restarts: a start (``is_init``) or a cut (``segment_start``).
+
+    The first row always opens one.
+    """
+    starts = td.get("is_init").reshape(-1).clone()
+    if SEGMENT_START in td.keys():
+        starts |= td.get(SEGMENT_START).reshape(-1)
+    starts[0] = True
+    return starts
+
+
+def _get(td: TensorDictBase, key):
+    return td.get(key) if key in td.keys(include_nested=True) else None
+
+
+def ended_steps(td: TensorDictBase) -> torch.Tensor | None:
+    """``[*B, T]`` whether each row's step ended its trajectory (done, or terminated | truncated)."""
+    done = _get(td, ("next", "done"))
+    if done is None:
+        term, trunc = _get(td, ("next", "terminated")), _get(td, ("next", "truncated"))
+        if term is None:
+            return None
+        done = term if trunc is None else (term.bool() | trunc.bool())
+    return done.reshape(td.batch_size).bool()
+
+
+def starts_from_done(ended: torch.Tensor) -> torch.Tensor:
+    """``[*B, T]`` trajectory starts: where the previous step ended; each copy's first row too."""
+    init = torch.zeros(ended.shape, dtype=torch.bool)
+    init[..., 1:] = ended[..., :-1]
+    init[..., 0] = True
+    return init
+
+
+def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None, *, ordered: bool = True,
+                            warn: bool = True) -> TensorDictBase:
+    """A TorchRL TensorDict of transitions (``[T]`` or ``[*B, T]``) in the dataset layout ``[T']``.
+
+    Data already in the layout come back as the same object (so their estimates do not move).
+
+    Args:
+        td: a transitions TensorDict, a collector batch or ``env.rollout`` output (time last).
+        keys: where entries with other names live (:class:`~safe_cce.data.keys.DatasetKeys`).
+        ordered: check that the rows form trajectories in time order (for ETD / PTD); False for
+            estimators that only count transitions.
+        warn: warn when a missing ``is_init`` had to be assumed at a copy's first row.
+
+    Returns:
+        the transitions ``[T']`` (``T' = prod(B) T``), trajectory-major, with ``segment_start`` when
+        some segment opens at a cut.
+
+    Raises:
+        DatasetError: an entry that cannot be read (naming it and the fix), or with ``ordered`` a
+            break in the trajectories (naming the first).
+        KeyError: an entry named by ``keys`` that is missing.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"observation": torch.tensor([[0, 1], [1, 0]]), "action": torch.eye(2)[[1, 0, 0, 1]].reshape(2, 2, 2),
+        ...                  "action_log_prob": torch.full((2, 2), -0.6931), "next": {"observation": torch.tensor([[1, 0], [0, 1]]),
+        ...                  "reward": torch.zeros(2, 2, 1), "cost": torch.ones(2, 2, dtype=torch.float64),
+        ...                  "terminated": torch.zeros(2, 2, 1, dtype=torch.bool)}}, batch_size=[2, 2])
+        >>> out = standardize_transitions(td, warn=False)
+        >>> out["action"].tolist(), out["is_init"].tolist(), tuple(out["next", "cost"].shape)
+        ([1, 0, 0, 1], [True, False, True, False], (4, 1))
+    """
+    if keys is not None and not keys.is_default():
+        td = keys.rename(td)
+    if td.batch_dims < 1:
+        raise DatasetError("transitions need a time dimension: batch [T] or [*B, T] (time last).")
+    present = set(td.keys(include_nested=True, leaves_only=True))
+    changes: dict = {}
+    B, T = td.batch_size[:-1], td.batch_size[-1]
+    # ----------------------------------------------------------- behaviour probability
+    if "behaviour_prob" not in present:
+        log_key = next((k for k in LOG_PROB_KEYS if k in present), None)
+        if log_key is not None:
+            changes["behaviour_prob"] = td.get(log_key).reshape(td.batch_size).exp()
+    elif keys is not None and keys.behaviour_prob_is_log:
+        changes["behaviour_prob"] = td.get("behaviour_prob").reshape(td.batch_size).exp()
+    prob = changes.get("behaviour_prob", _get(td, "behaviour_prob"))
+    if prob is not None and prob.shape != td.batch_size and prob.numel() == td.batch_size.numel():
+        changes["behaviour_prob"] = prob.reshape(td.batch_size)  # [T, 1] -> [T]
+    # ----------------------------------------------------------- actions, signals
+    action = _get(td, "action")
+    if action is not None and (action.shape[td.batch_dims:] != () or action.is_floating_point()
+                               or action.dtype == torch.bool):
+        flat = action.reshape(td.batch_size.numel(), *action.shape[td.batch_dims:])
+        changes["action"] = action_indices(flat, flat.shape[0]).reshape(td.batch_size)
+    cost = _get(td, ("next", "cost"))
+    if cost is not None and cost.shape == td.batch_size:
+        changes[("next", "cost")] = cost.unsqueeze(-1)  # one constraint [T] -> [T, 1]
+    if ("next", "cost") not in present and "cost" in present:
+        raise DatasetError(
+            "the data hold a top-level 'cost' but no ('next', 'cost'): a top-level cost is an observation-spec "
+            "entry (e.g. SafetyGymnasiumWrapper's), the cost of the step *into* that row's state, not of the row's "
+            "step. Keep the ('next', ...) entries (rollouts and collectors do), or if 'cost' really is each row's "
+            "step cost, say so with DatasetKeys(cost='cost').")
+    cost = changes.get(("next", "cost"), _get(td, ("next", "cost")))
+    if cost is not None and not cost.is_floating_point():
+        changes[("next", "cost")] = cost.to(torch.float32)
+    # ----------------------------------------------------------- trajectory starts
+    init = _get(td, "is_init")
+    derived = init is None
+    if derived:
+        ended = ended_steps(td)
+        if ended is None:
+            raise DatasetError("the data have no 'is_init' and no ('next', 'done') / ('next', 'terminated') to derive "
+                               "trajectory starts from; add torchrl's InitTracker transform to the env.")
+        init = starts_from_done(ended)
+        if warn:
+            warnings.warn(
+                "the data have no 'is_init': trajectory starts were taken from the previous step's done, and the "
+                f"first row of each of the {max(B.numel(), 1)} env copies is assumed to start one (it may be a "
+                "collector batch cut). Add torchrl's InitTracker transform to the env so starts are recorded.",
+                UserWarning, stacklevel=2)
+        changes["is_init"] = init
+    elif init.shape != td.batch_size:
+        changes["is_init"] = init.reshape(td.batch_size)
+    init = changes.get("is_init", init).bool()
+    if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and bool(init[0]):
+        if ordered:
+            check_continuity(td)
+        return td  # already the layout: untouched
+    out = td.clone(False)  # a new structure over the same tensors: the caller's TensorDict is not modified
+    for key, value in changes.items():
+        out.set(key, value)
+    # each copy's series opens a segment: its first row is a start or a cut
+    cut = torch.zeros(td.batch_size, dtype=torch.bool)
+    if td.batch_dims > 1:
+        cut[..., 0] = ~init[..., 0]
+    out = out.reshape(-1)
+    cut = cut.reshape(-1)
+    if TRAJ_IDS in present:
+        ids = out.get(TRAJ_IDS).reshape(-1)
+        if ordered:
+            order = torch.sort(ids, stable=True).indices  # a buffer filled batch by batch interleaves copies
+            if not torch.equal(order, torch.arange(order.numel())):
+                out, cut, ids = out[order], cut[order], ids[order]
+        cut[1:] |= ids[1:] != ids[:-1]
+    cut[0] = True
+    cut &= ~out.get("is_init").reshape(-1)
+    if cut.any():
+        out.set(SEGMENT_START, cut)
+    if ordered:
+        check_continuity(out)
+    return out
+
+
+def check_continuity(td: TensorDictBase) -> None:
+    """Raise :class:`DatasetError` where ``next observation[t] != observation[t + 1]`` inside a segment.
+
+    A row opens a segment when it is a start (``is_init``), a cut (``segment_start``), or the row
+    before ended (``done``); everywhere else it must continue the row before.
+    """
+    keys = set(td.keys(include_nested=True, leaves_only=True))
+    if "observation" not in keys or ("next", "observation") not in keys or td.batch_size[0] < 2:
+        return
+    obs, nxt = td.get("observation"), td.get(("next", "observation"))
+    T = obs.shape[0]
+    opens = segment_starts(td)
+    ended = ended_steps(td)
+    if ended is not None:
+        opens[1:] |= ended.reshape(-1)[:-1]
+    same = (nxt[:-1] == obs[1:]).reshape(T - 1, -1).all(-1)
+    broken = ~same & ~opens[1:]
+    if broken.any():
+        t = int(broken.nonzero()[0]) + 1
+        raise DatasetError(
+            f"the transitions are not in trajectory order: row {t - 1}'s next observation differs from row {t}'s "
+            f"observation, and row {t} does not open a trajectory (is_init False). Estimators that walk the data in "
+            "time order (ETD, PTD) need each trajectory's rows in sequence. Fix: keep the ('collector', 'traj_ids') "
+            "the Collector writes (rows are then grouped by trajectory), pass [*B, T] data of several env copies "
+            "unflattened, record starts with torchrl's InitTracker, read a wrapped circular buffer in write order; "
+            "or use a counts-only estimator (the tabular ones), which needs no order.")

@@ -1,0 +1,293 @@
+"""Data in the TorchRL way: each form a TorchRL pipeline produces is accepted and gives the estimates
+of the same data in the library's layout (or of exact evaluation), or is refused with a message that
+says how to fix it.
+
+Canonical reference: ``collect`` on a finite benchmark. TorchRL objects: ``GymEnv`` on gymnasium's
+slippery FrozenLake-v1 with a cost transform and ``InitTracker``, torchrl's ``Collector``,
+``TensorDictReplayBuffer`` and ``SerialEnv``.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, Unbounded
+from torchrl.envs import GymEnv, InitTracker, SerialEnv, Transform, TransformedEnv
+from torchrl.modules import OneHotCategorical, ProbabilisticActor
+
+import envs
+from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
+from safe_cce.data.keys import DatasetKeys
+from safe_cce.data.layout import standardize_transitions
+from safe_cce.data.torchrl_dataset import transitions_from_rollout
+from safe_cce.modules.features import OneHotFeatures
+from safe_cce.modules.policies import SoftmaxPopulation
+from safe_cce.prediction import OffPolicyEvaluator, TabularEvaluator
+from safe_cce.prediction.statistics import TabularStatistics
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+B, H, STEPS = 4, 10, 40  # STEPS a multiple of H: every copy's last row ends an episode
+
+
+# ------------------------------------------------------------------ canonical reference
+@pytest.fixture(scope="module")
+def canon():
+    env = envs.make("random_mdp", num_states=6, num_actions=3, seed=1, batch_size=[B], horizon=H)
+    td = collect(env, UniformBehaviour(3), STEPS, seed=0).transitions()
+    pop = SoftmaxPopulation(OneHotFeatures(6), 3)
+    theta = 0.5 * torch.randn(3, pop.param_dim, generator=torch.Generator().manual_seed(0))
+    return env, td, pop, theta
+
+
+def _estimates(data, pop, theta, *, keys=None, tabular=True, etd=True):
+    out = {}
+    if tabular:
+        out["ce"] = TabularEvaluator(data, pop, gamma=0.9, num_states=6, dataset_keys=keys)(theta)
+    if etd:
+        out["etd"] = OffPolicyEvaluator(data, pop, OneHotFeatures(6), gamma=0.9, dataset_keys=keys)(theta)
+    return out
+
+
+def _same(a, b, rtol=0.0, atol=0.0):
+    for name in a:
+        for key in ("value", "constraint"):
+            torch.testing.assert_close(a[name][key], b[name][key], rtol=rtol, atol=atol)
+
+
+def test_canonical_data_come_back_untouched(canon):
+    _, td, _, _ = canon
+    assert standardize_transitions(td) is td
+
+
+def test_action_log_prob_instead_of_behaviour_prob(canon):
+    _, td, pop, theta = canon
+    ref = _estimates(td, pop, theta)
+    theirs = td.exclude("behaviour_prob", "behaviour_probs")
+    theirs.set("action_log_prob", td["behaviour_prob"].log())
+    _same(_estimates(theirs, pop, theta), ref, rtol=1e-6, atol=1e-9)  # exp(log mu) = mu to float32 rounding
+    # any key, holding a log-probability or a probability, named by DatasetKeys
+    mine = td.exclude("behaviour_prob", "behaviour_probs")
+    mine.set("logmu", td["behaviour_prob"].log())
+    _same(_estimates(mine, pop, theta, keys=DatasetKeys(behaviour_prob="logmu", behaviour_prob_is_log=True)), ref,
+          rtol=1e-6, atol=1e-9)
+    plain = td.exclude("behaviour_prob", "behaviour_probs")
+    plain.set("mu", td["behaviour_prob"])
+    _same(_estimates(plain, pop, theta, keys=DatasetKeys(behaviour_prob="mu")), _estimates(td.exclude(
+        "behaviour_probs"), pop, theta))
+
+
+def test_one_hot_actions_and_float_costs_of_any_shape(canon):
+    _, td, pop, theta = canon
+    ref = _estimates(td, pop, theta)
+    theirs = td.clone()
+    theirs.set("action", torch.nn.functional.one_hot(td["action"], 3))  # GymWrapper's default encoding
+    theirs.set(("next", "cost"), td["next", "cost"][:, 0].double())  # [T] float64 (Safety-Gymnasium's)
+    _same(_estimates(theirs, pop, theta), ref)
+    # the Safety-Gymnasium layout: a top-level (observation-spec) cost beside ("next", "cost")
+    theirs.set("cost", torch.zeros(td.shape[0], dtype=torch.float64))
+    _same(_estimates(theirs, pop, theta), ref)
+    with pytest.raises(DatasetError, match="top-level 'cost'.*DatasetKeys\\(cost='cost'\\)"):
+        _estimates(theirs.exclude(("next", "cost")), pop, theta)
+
+
+def test_bad_action_rows_are_refused_with_the_fix(canon):
+    _, td, pop, theta = canon
+    bad = td.clone()
+    rows = torch.nn.functional.one_hot(td["action"], 3).float()
+    rows[5] = torch.tensor([0.5, 0.5, 0.0])
+    bad.set("action", rows)
+    with pytest.raises(DatasetError, match=r"row 5 is \[0.5, 0.5, 0.0\], not one 1 and the rest 0"):
+        _estimates(bad, pop, theta)
+    bad.set("action", td["action"].float())
+    with pytest.raises(DatasetError, match=r"integer indices.*cast them with \.long\(\)"):
+        _estimates(bad, pop, theta)
+
+
+def test_multi_env_data_unflattened(canon):
+    _, td, pop, theta = canon
+    ref = _estimates(td, pop, theta)
+    _same(_estimates(td.reshape(B, STEPS), pop, theta), ref)  # [B, T], as SerialEnv / a Collector give it
+
+
+def test_missing_is_init_is_derived_from_done(canon):
+    _, td, pop, theta = canon
+    with pytest.warns(UserWarning, match="InitTracker"):
+        out = standardize_transitions(td.exclude("is_init"))
+    assert torch.equal(out["is_init"], td["is_init"])
+    with pytest.warns(UserWarning, match="InitTracker"):
+        _same(_estimates(td.exclude("is_init"), pop, theta), _estimates(td, pop, theta))
+
+
+def test_order_breaks_are_named_for_etd_and_fine_for_counts(canon):
+    _, td, pop, theta = canon
+    # time-major instead of copy-major: copy 0 step 0, copy 1 step 0, ...
+    mixed = td.reshape(B, STEPS).transpose(0, 1).reshape(-1)
+    first = next(t for t in range(1, mixed.shape[0]) if not mixed["is_init"][t]
+                 and not mixed["next", "done"][t - 1] and mixed["next", "observation"][t - 1] != mixed["observation"][t])
+    with pytest.raises(DatasetError, match=f"not in trajectory order: row {first - 1}'s next observation differs "
+                                           f"from row {first}'s"):
+        _estimates(mixed, pop, theta, tabular=False)
+    # counts need no order: the tabular estimates are those of the ordered data
+    _same(_estimates(mixed, pop, theta, etd=False), _estimates(td, pop, theta, etd=False), rtol=1e-12, atol=1e-12)
+
+
+def test_wrapped_circular_buffer(canon):
+    _, td, pop, theta = canon
+    N = 100
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(N))
+    rb.extend(td)  # 160 rows into 100 slots: the oldest 60 overwritten, the storage order wrapped
+    last = td[-N:]  # the rows it holds, in time order (beginning mid-trajectory)
+    ref = TabularEvaluator(last, pop, gamma=0.9, num_states=6)(theta)
+    got = TabularEvaluator(rb, pop, gamma=0.9, num_states=6)(theta)
+    for key in ("value", "constraint"):
+        torch.testing.assert_close(got[key], ref[key], rtol=1e-12, atol=1e-12)
+    with pytest.raises(DatasetError, match="wrapped.*counts-only"):
+        OffPolicyEvaluator(rb, pop, OneHotFeatures(6), gamma=0.9)
+
+
+def test_data_that_begin_mid_trajectory_are_a_cut_not_a_start(canon):
+    _, td, pop, theta = canon
+    part = td[3:]  # a batch that begins mid-trajectory
+    out = standardize_transitions(part)
+    assert out["segment_start"].nonzero().flatten().tolist() == [0]
+    assert torch.equal(out["is_init"], part["is_init"])  # no start invented
+    stats = TabularStatistics.from_dataset(part, 6, 3)
+    assert stats.start_count.sum() == part["is_init"].sum()
+    ev = OffPolicyEvaluator(part, pop, OneHotFeatures(6), gamma=0.9)
+    assert ev.starts[0] and int(ev.starts.sum()) == int(part["is_init"].sum()) + 1
+
+
+# ------------------------------------------------------------------ real torchrl objects on FrozenLake
+HOLES = (5, 7, 11, 12)
+
+
+class LeftColumnCost(Transform):
+    """A user's cost: 1 when the next state is in FrozenLake's left column (one-hot observations)."""
+
+    def _step(self, tensordict, next_tensordict):
+        s = next_tensordict["observation"].argmax(-1)
+        next_tensordict.set("cost", (s % 4 == 0).float().unsqueeze(-1))
+        return next_tensordict
+
+    def _reset(self, tensordict, tensordict_reset):
+        return tensordict_reset
+
+    def transform_reward_spec(self, reward_spec):
+        reward_spec["cost"] = Unbounded(shape=(*reward_spec.shape, 1), dtype=torch.float32)
+        return reward_spec
+
+
+def frozen_lake(init_tracker=True):
+    env = TransformedEnv(GymEnv("FrozenLake-v1", is_slippery=True), LeftColumnCost())
+    return TransformedEnv(env, InitTracker()) if init_tracker else env
+
+
+def uniform_actor(spec):
+    net = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 4), in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(net, in_keys=["logits"], distribution_class=OneHotCategorical, return_log_prob=True,
+                              spec=spec)
+
+
+def collector_batches(make_env, frames, total, seed=0):
+    env = make_env()
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    collector = Collector(env, uniform_actor(env.action_spec), frames_per_batch=frames, total_frames=total)
+    try:
+        return [b.clone() for b in collector]
+    finally:
+        collector.shutdown()
+
+
+def frozen_lake_exact(policy: np.ndarray, gamma: float):
+    """Exact V and G of a policy table [16, 4] on slippery FrozenLake (infinite horizon, terminal = 0)."""
+    import gymnasium
+
+    P = gymnasium.make("FrozenLake-v1", is_slippery=True).unwrapped.P
+    S = 16
+    M, r, c = np.zeros((S, S)), np.zeros(S), np.zeros(S)
+    for s in range(S):
+        for a in range(4):
+            for p, s2, rew, term in P[s][a]:
+                w = policy[s, a] * p
+                r[s] += w * rew
+                c[s] += w * float(s2 % 4 == 0)
+                if not term:
+                    M[s, s2] += w
+    A = np.eye(S) - gamma * M
+    return np.linalg.solve(A, r)[0], np.linalg.solve(A, c)[0]
+
+
+def test_collector_batches_in_a_replay_buffer_match_exact_evaluation():
+    """Per-batch transitions_from_rollout into a TensorDictReplayBuffer: the starts are the true ones
+    (no batch cut counted), and certainty equivalence matches the exact values within its std."""
+    batches = collector_batches(frozen_lake, 500, 8000)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8000))
+    for batch in batches:
+        rb.extend(transitions_from_rollout(batch))
+    data = rb[:]
+    true_starts = torch.cat([b["is_init"].reshape(-1) for b in batches])
+    assert torch.equal(data["is_init"], true_starts)  # batch cuts are not starts
+    assert int(data["segment_start"].sum()) == sum(int(not b["is_init"].reshape(-1)[0]) for b in batches)
+    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+    theta = torch.zeros(1, pop.param_dim)  # the uniform policy
+    out = TabularEvaluator(rb, pop, gamma=0.95, num_states=16)(theta)
+    v, g = frozen_lake_exact(np.full((16, 4), 0.25), 0.95)
+    assert abs(out["value"].item() - v) < 4.5 * out["value_std"].item() + 1e-9, (out["value"].item(), v)
+    assert abs(out["constraint"].item() - g) < 4.5 * out["constraint_std"].item(), (out["constraint"].item(), g)
+
+
+def test_without_init_tracker_previous_batch_tells_cuts_from_starts():
+    batches = collector_batches(frozen_lake, 300, 900)
+    truth = [transitions_from_rollout(b) for b in batches]
+    blind = [b.exclude("is_init", ("next", "is_init")) for b in batches]
+    with pytest.warns(UserWarning, match="InitTracker"):
+        transitions_from_rollout(blind[1])  # cannot tell whether its first row starts an episode
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # with the previous batch's trajectory ids it can
+        got = [transitions_from_rollout(blind[0], warn=False)] + [transitions_from_rollout(b, previous=p)
+                                                                  for p, b in zip(blind, blind[1:])]
+    for a, b in zip(got, truth):
+        assert torch.equal(a["is_init"], b["is_init"])
+    assert any(not bool(t["is_init"][0]) for t in truth[1:])  # some batch does begin mid-episode
+
+
+def test_serial_env_batches_keep_copies_apart():
+    """SerialEnv data: [B, T] as the collector gives it is accepted (a copy whose batch begins
+    mid-episode is a cut, not a start); flattened with reshape(-1) and stripped of the trajectory
+    ids, ETD refuses it at the jump from copy 0 to copy 1."""
+    batches = collector_batches(lambda: SerialEnv(2, frozen_lake), 60, 120)
+    second = batches[1]
+    assert second.batch_size == (2, 30)
+    # the setting this test is about (seed 0): copy 1's batch begins mid-episode, elsewhere than copy 0 ended
+    assert not second["is_init"][1, 0] and not second["next", "done"][0, -1]
+    assert not torch.equal(second["next", "observation"][0, -1], second["observation"][1, 0])
+    out = transitions_from_rollout(second)
+    assert int(out["is_init"].sum()) == int(second["is_init"].sum())
+    assert TabularStatistics.from_dataset(out, 16, 4).start_count.sum() == second["is_init"].sum()
+    flat = second.reshape(-1).exclude(("collector", "traj_ids"))
+    with pytest.raises(DatasetError, match="row 29's next observation differs from row 30's"):
+        standardize_transitions(flat)
+
+
+def test_collector_over_several_envs_grouped_by_trajectory_ids():
+    """A buffer filled batch after batch interleaves the copies; with the collector's traj_ids the rows
+    are regrouped into trajectories, and the counts equal those of each copy's series put together."""
+    batches = collector_batches(lambda: SerialEnv(2, frozen_lake), 40, 400)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(400))
+    for b in batches:
+        rb.extend(b.reshape(-1))  # what users do: flat rows, batch after batch
+    grouped = standardize_transitions(rb[:].exclude("logits"))
+    per_copy = torch.cat([torch.cat([b[i] for b in batches]) for i in range(2)])  # each copy in time order
+    assert grouped["is_init"].sum() == per_copy["is_init"].sum()
+    ids = grouped["collector", "traj_ids"]
+    assert (ids[1:] >= ids[:-1]).all()
+    a = TabularStatistics.from_dataset(rb, 16, 4)
+    b = TabularStatistics.from_dataset(transitions_from_rollout(per_copy.exclude("logits")), 16, 4)
+    assert torch.equal(a.index, b.index) and torch.equal(a.count, b.count) and torch.equal(a.start_count, b.start_count)
