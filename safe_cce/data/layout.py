@@ -190,7 +190,7 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
         if warn:
             warnings.warn(
                 "the data have no 'is_init': trajectory starts were taken from the previous step's done, and the "
-                f"first row of each of the {max(B.numel(), 1)} env copies is assumed to start one (it may be a "
+                f"first row of each env copy ({max(B.numel(), 1)} here) is assumed to start one (it may be a "
                 "collector batch cut). Add torchrl's InitTracker transform to the env so starts are recorded.",
                 UserWarning, stacklevel=2)
         changes["is_init"] = init

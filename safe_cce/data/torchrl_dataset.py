@@ -186,7 +186,8 @@ def transitions_from_rollout(
     ``is_init`` marks true trajectory starts only: it is the ``InitTracker`` key when the env has
     one, else ``time_step == 0`` or ``step_count == 0``, else the previous step's ``done``. A batch
     cut (a collector batch that begins mid-trajectory) is not a start: it is written as
-    ``segment_start``, so batches stored one after the other keep the data's start distribution.
+    ``segment_start`` (always present, so batches concatenate), and batches stored one after the
+    other keep the data's start distribution.
     When the data cannot tell whether a copy's first row starts a trajectory (none of the keys
     above), trajectory ids and ``previous`` decide (a row whose trajectory id appears in the
     previous batch continues it); otherwise it is taken for a start, with a warning.
@@ -205,7 +206,7 @@ def transitions_from_rollout(
             the result fails :func:`~safe_cce.data.dataset.validate_transitions`.
     """
     from safe_cce.data.dataset import validate_transitions
-    from safe_cce.data.layout import TRAJ_IDS, action_indices, standardize_transitions
+    from safe_cce.data.layout import SEGMENT_START, TRAJ_IDS, action_indices, standardize_transitions
 
     if td.batch_dims < 1:
         raise DatasetError("a rollout needs a time dimension: batch [T] or [*B, T].")
@@ -261,6 +262,8 @@ def transitions_from_rollout(
         is_init[..., 0] = first
     out.set("is_init", is_init)
     out = standardize_transitions(out, warn=False)
+    if SEGMENT_START not in out.keys():  # every batch the same keys, so batches concatenate and extend a buffer
+        out.set(SEGMENT_START, torch.zeros(out.batch_size, dtype=torch.bool))
     validate_transitions(out)
     return out
 
