@@ -73,6 +73,8 @@ class DatasetKeys:
                 out.set(ours, td.get(theirs))
             elif field.name not in _OPTIONAL:
                 missing.append(f"{field.name} (looked up as {theirs!r})")
+        if "segment_start" in present:  # a batch cut marked by safe_cce.data.layout: keep it
+            out.set("segment_start", td.get("segment_start"))
         if missing:
             raise KeyError(f"the dataset lacks {', '.join(missing)}; its keys are "
                            f"{sorted(map(str, present))}. Name them with DatasetKeys(...).")
