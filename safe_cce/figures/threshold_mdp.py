@@ -38,6 +38,19 @@ TD_MARGIN = 1.0
 TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
 
 
+def reachable_states(model) -> list[int]:
+    """The states some policy reaches from the start distribution (a closure over every action's transitions).
+
+    Fig. 5 shows each of them even where a policy never visits it (state 100 is the low-cost block's entry).
+    """
+    reach = model.initial > 0
+    while True:
+        grown = reach | (model.transition[reach] > 0).any(0).any(0)
+        if bool((grown == reach).all()):
+            return [int(s) for s in reach.nonzero().flatten()]
+        reach = grown
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = finite_parser(__doc__, out="runs/threshold_mdp", defaults=DEFAULTS)
     parser.add_argument("--visit-steps", type=int, default=4000, help="steps of the Fig. 5 visit count (default: %(default)s)")
@@ -61,10 +74,13 @@ def main(argv: list[str] | None = None) -> dict:
             compare[other] = run(cfg, out / other, args)
             report(other, compare[other], out / other)
     fig4 = dict(runs)
+    selection = {}
     if "etd-lstd" in compare:
         fig4["ETD-LSTD-OffPol-CCE"] = read_rows(out / "etd-lstd")
-    plot_curves(out / "fig4_value_constraint.png", curves_panels(fig4, alpha, lp_value),
-                title="Threshold MDP: Off-Pol-CCE (tabular and ETD estimators)")
+        # ETD has no standard error: its search selects against alpha - margin, drawn beside alpha
+        selection["ETD-LSTD-OffPol-CCE"] = alpha - compare["etd-lstd"]["config"]["margin"]
+    plot_curves(out / "fig4_value_constraint.png", curves_panels(fig4, alpha, lp_value, selection=selection),
+                title="Threshold MDP: Off-Pol-CCE (tabular and ETD estimators)", legend="below")
 
     # Fig. 5: visits of the learned policy vs Q-learning with as many samples as CCE's dataset
     env = envs.make("threshold_mdp", **main_cfg.env_kwargs, batch_size=[1], horizon=args.visit_steps)
@@ -77,9 +93,15 @@ def main(argv: list[str] | None = None) -> dict:
         "Q-learning": visit_proportions(env, table_actor(ql_policy), args.visit_steps, seed=args.seed).numpy(),
     }
     block = lambda s: f"state {s}\nblock {s // 100}: r {env.model.reward[s, 0]:g}, c {env.model.cost[s, 0, 0]:g}"  # noqa: E731
-    plot_visits(out / "fig5_state_visits.png", visits, state_label=block,
+    model64 = env.model.to(dtype=torch.float64)
+    ql_exact = evaluate_policy(model64, ql_policy)
+    exact = {"Off-Pol-CCE": evaluate_policy(model64, policy), "Q-learning": ql_exact}
+    method = {"Off-Pol-CCE": f"Off-Pol-CCE ({main_cfg.evaluator.upper()})", "Q-learning": "Q-learning"}
+    labels = {name: f"{method[name]}: exact V = {float(e['value']):.2f}, G = {float(e['constraint'][0]):.2f} (alpha {alpha:g})"
+              for name, e in exact.items()}
+    plot_visits(out / "fig5_state_visits.png", {labels[n]: v for n, v in visits.items()}, state_label=block,
+                always=reachable_states(env.model),
                 title=f"Threshold MDP: state visits over {args.visit_steps} steps from state 0")
-    ql_exact = evaluate_policy(env.model.to(dtype=torch.float64), ql_policy)
     blocks = {name: [float(v[100 * b : 100 * (b + 1)].sum()) for b in range(4)] for name, v in visits.items()}
 
     result = {"main": summary, "q_learning": {"samples": samples, "exact_value": float(ql_exact["value"]),
@@ -87,7 +109,9 @@ def main(argv: list[str] | None = None) -> dict:
               "visit_share_by_block": blocks}
     if compare:
         fig7 = {f"{m.upper()}-OffPol-CCE": read_rows(out / m) for m in ("etd-lstd", "ptd-lstd") if (out / m).is_dir()}
-        plot_curves(out / "fig7_etd_vs_ptd.png", curves_panels(fig7, alpha, lp_value, exact_only=True),
+        selection7 = {f"{m.upper()}-OffPol-CCE": alpha - r["config"]["margin"] for m, r in compare.items()}
+        plot_curves(out / "fig7_etd_vs_ptd.png", curves_panels(fig7, alpha, lp_value, exact_only=True,
+                                                               selection=selection7), legend="below",
                     title="Threshold MDP: ETD vs PTD inside Off-Pol-CCE (exact V and G of the mean policy)")
         result["compare"] = compare
     write_json(out / "summary.json", result)

@@ -11,35 +11,104 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-__all__ = ["plot_curves", "plot_visits", "plot_trajectories", "value_constraint_panels"]
+__all__ = ["plot_curves", "plot_visits", "plot_trajectories", "value_constraint_panels", "METHOD_COLOURS",
+           "method_colour", "method_style"]
+
+
+# one colour per method in every figure (Figs. 3, 4, 6, 7, 8, train cce): the curve's method is found
+# in its name (see method_colour); the tab10 colours, so an unknown method still gets a distinct one
+METHOD_COLOURS: dict[str, str] = {
+    "tabular": "#1f77b4", "tabular-td0": "#17becf", "etd-lstd": "#2ca02c", "etd": "#bcbd22", "ptd-lstd": "#ff7f0e",
+    "ptd": "#8c564b", "exact": "#7f7f7f", "cac": "#d62728", "empirical-lp": "#9467bd", "q-learning": "#e377c2",
+}
+# line style marks what a curve measures: the exact value solid, the estimate dashed with markers on top
+KIND_STYLES: dict[str, dict] = {
+    "exact": {"linestyle": "-", "linewidth": 2.4, "alpha": 0.85, "marker": None, "zorder": 3},
+    "estimated": {"linestyle": "--", "linewidth": 1.3, "marker": "x", "markersize": 5, "zorder": 4},
+}
+
+
+def method_colour(name: str) -> str | None:
+    """The colour of the method a curve name names (``"ETD-LSTD-OffPol-CCE (exact)"`` -> ETD-LSTD's).
+
+    The longest method name found in ``name`` (case-insensitive, ``_`` read as ``-``) wins, so
+    ``etd-lstd`` is not taken for ``etd``; None when no method is named.
+
+    Examples:
+        >>> method_colour("ETD-LSTD-OffPol-CCE (estimated)") == METHOD_COLOURS["etd-lstd"]
+        True
+        >>> method_colour("ETD-OffPol-CCE") == METHOD_COLOURS["etd"], method_colour("something else")
+        (True, None)
+    """
+    text = name.lower().replace("_", "-")
+    found = [m for m in METHOD_COLOURS if m in text and _whole(text, m)]
+    return METHOD_COLOURS[max(found, key=len)] if found else None
+
+
+def _whole(text: str, word: str) -> bool:
+    """``word`` occurs in ``text`` not as a part of a longer word (``ptd`` is not in ``mdpt``)."""
+    i = text.find(word)
+    while i >= 0:
+        before = text[i - 1] if i > 0 else " "
+        after = text[i + len(word)] if i + len(word) < len(text) else " "
+        if not before.isalnum() and not after.isalnum():
+            return True
+        i = text.find(word, i + 1)
+    return False
+
+
+def method_style(name: str, kind: str | None = None) -> dict:
+    """Matplotlib line keywords of a curve: its method's colour and, for ``kind``, the exact/estimated style."""
+    style = dict(KIND_STYLES.get(kind, {}))
+    colour = method_colour(name)
+    if colour is not None:
+        style["color"] = colour
+    return style
 
 
 def value_constraint_panels(runs: Mapping[str, Sequence[Mapping]], alpha: float, lp_value: float,
-                            exact_only: bool = False) -> list[dict]:
+                            exact_only: bool = False, selection: Mapping[str, float] | None = None) -> list[dict]:
     """The two panels of a training run for :func:`plot_curves`: V and G of the mean policy per iteration.
+
+    Colour marks the method (:func:`method_colour`), line style what is drawn: the exact value
+    solid, the estimate dashed with markers over it, so a run whose estimate equals its exact
+    value still shows both lines.
 
     Args:
         runs: name -> metrics rows (``iteration``, ``exact_value``, ``exact_constraint_0``, and
             ``estimated_*`` unless ``exact_only``).
         alpha: the threshold line of the G panel; lp_value: the optimum line of the V panel.
+        selection: run name -> the level its search selected against (``alpha - margin``), drawn
+            in the run's colour on the G panel where it differs from alpha.
     """
-    value, constraint, x, xs = {}, {}, [], {}
+    value, constraint, x, xs, styles = {}, {}, [], {}, {}
     for name, rows in runs.items():
         run_x = [r["iteration"] for r in rows]
         x = run_x if len(run_x) > len(x) else x
         kinds = ("exact",) if exact_only else ("exact", "estimated")
         for kind in kinds:
             xs[f"{name} ({kind})"] = run_x  # runs of different lengths (e.g. Fig. 6's 200 vs 100 iterations)
+            styles[f"{name} ({kind})"] = method_style(name, kind)
         value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
         constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
         if not exact_only:
             value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
             constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
+    g_lines: dict = {"threshold alpha": alpha}
+    for name, level in (selection or {}).items():
+        if abs(level - alpha) > 1e-12:
+            g_lines[f"{name} selects at alpha - margin = {level:g}"] = (
+                level, {"color": method_colour(name) or "k", "linestyle": "-.", "linewidth": 1.2})
     return [
-        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x, "xs": xs},
-        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": {"threshold alpha": alpha}, "x": x,
-         "xs": xs},
+        {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x, "xs": xs,
+         "styles": styles},
+        {"ylabel": "G^beta of the mean policy", "curves": constraint, "hlines": g_lines, "x": x, "xs": xs,
+         "styles": styles},
     ]
+
+
+# reference lines without a style of their own: black and grey, so that no method's colour is taken
+_HLINE_STYLES = ({"color": "k", "linestyle": "--", "linewidth": 1.0}, {"color": "0.45", "linestyle": ":", "linewidth": 1.4})
 
 
 def plot_curves(
@@ -59,11 +128,13 @@ def plot_curves(
         path: PNG file to write.
         panels: each a mapping with ``"ylabel"``, ``"curves"`` (name -> y values, or
             name -> (y, band) with band the half-width of a shaded region) and optionally
-            ``"hlines"`` (name -> y), ``"x"`` (shared x values), ``"xs"`` (name -> x values
-            of that curve), ``"logx"`` (a log-scaled x axis) and ``"ylim"`` (``(low, high)``).
+            ``"hlines"`` (name -> y, or name -> (y, line keywords)), ``"x"`` (shared x values),
+            ``"xs"`` (name -> x values of that curve), ``"styles"`` (name -> line keywords, over
+            ``styles``), ``"logx"`` (a log-scaled x axis) and ``"ylim"`` (``(low, high)``).
         xlabel: x-axis label.
         title: figure title.
-        styles: optional name -> matplotlib line keywords (``color``, ``linestyle``, ...) of a curve.
+        styles: optional name -> matplotlib line keywords (``color``, ``linestyle``, ...) of a curve;
+            a curve that names a method (:func:`method_colour`) and has no ``color`` gets the method's.
         legend: ``"inside"`` (a legend in each panel, default) or ``"below"`` (one legend under
             the panels, so that it covers no curve or reference line).
 
@@ -75,6 +146,7 @@ def plot_curves(
     styles = styles or {}
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
     handles: dict = {}
+    plain: dict = {}
     for ax, panel in zip(axes[0], panels):
         xs = np.asarray(panel.get("x", []), dtype=float)
         if xs.size == 0 or np.all(xs == np.round(xs)):  # iterations and steps: no fractional ticks
@@ -85,15 +157,21 @@ def plot_curves(
                 ys, band = ys
             ys = np.asarray(ys, dtype=float)
             x = np.asarray(panel.get("xs", {}).get(name, panel.get("x", np.arange(len(ys)))), dtype=float)
-            (line,) = ax.plot(x, ys, label=name, marker="o" if len(ys) <= 30 and "xs" in panel else None,
-                              zorder=3,
-                              **styles.get(name, {}))
+            style = {"marker": "o" if len(ys) <= 30 and "xs" in panel else None, "zorder": 3,
+                     **styles.get(name, {}), **panel.get("styles", {}).get(name, {})}
+            if "color" not in style and method_colour(name) is not None:  # a method has one colour in every figure
+                style["color"] = method_colour(name)
+            (line,) = ax.plot(x, ys, label=name, **style)
             handles.setdefault(name, line)
             if band is not None:
                 band = np.asarray(band, dtype=float)
                 ax.fill_between(x, ys - band, ys + band, color=line.get_color(), alpha=0.15, linewidth=0, zorder=1)
-        for i, (name, y) in enumerate(panel.get("hlines", {}).items()):
-            handles.setdefault(name, ax.axhline(y, linestyle="--", color=f"C{(i + 5) % 10}", label=name, zorder=2))
+        for name, y in panel.get("hlines", {}).items():
+            if isinstance(y, tuple):
+                y, style = y
+            else:  # one style per reference line of the figure, so the shared legend tells them apart
+                style = plain.setdefault(name, _HLINE_STYLES[len(plain) % len(_HLINE_STYLES)])
+            handles.setdefault(name, ax.axhline(y, label=name, zorder=2, **style))
         if panel.get("logx"):
             ax.set_xscale("log")
         if panel.get("ylim") is not None:
@@ -138,6 +216,7 @@ def plot_visits(
     state_label: Callable[[int], str] | None = None,
     min_share: float = 0.005,
     max_states: int = 24,
+    always: Sequence[int] = (),
 ) -> Path:
     """Grouped bars of state-visit proportions for several policies (the paper's Fig. 5).
 
@@ -147,18 +226,20 @@ def plot_visits(
 
     Args:
         path: PNG file to write.
-        proportions: policy name -> visit proportions ``[S]``.
+        proportions: policy name -> visit proportions ``[S]`` (a name that names a method gets its colour).
         title: figure title.
         state_label: state index -> tick label (default ``"state s"``).
+        always: states that get a bar even where no policy reaches ``min_share`` (e.g. every
+            state reachable from the start, so that a policy's 0% is visible, not dropped).
     """
     props = {name: np.asarray(p, dtype=float) for name, p in proportions.items()}
     S = len(next(iter(props.values())))
-    shown = sorted({int(s) for p in props.values() for s in np.flatnonzero(p >= min_share)})
+    shown = sorted({int(s) for p in props.values() for s in np.flatnonzero(p >= min_share)} | {int(s) for s in always})
     label = state_label or (lambda s: f"state {s}")
     if len(shown) > max_states:
         fig, ax = plt.subplots(figsize=(9, 3.8))
         for name, p in props.items():
-            ax.step(np.arange(S), p, where="mid", label=name)
+            ax.step(np.arange(S), p, where="mid", label=name, color=method_colour(name))
         ax.set_xlabel("state")
         ax.set_ylabel("proportion of visits")
         return _finish(fig, ax, path, title)
@@ -170,8 +251,9 @@ def plot_visits(
     for i, (name, p) in enumerate(props.items()):
         heights = [float(p[s]) for s in shown] + ([rest[name]] if with_rest else [])
         pos = np.arange(len(ticks)) + (i - (n - 1) / 2) * width
-        bars = ax.bar(pos, heights, width=width, label=name)
-        ax.bar_label(bars, labels=[f"{h:.0%}" if h >= min_share else "" for h in heights], fontsize=8, padding=2)
+        bars = ax.bar(pos, heights, width=width, label=name, color=method_colour(name))
+        ax.bar_label(bars, labels=[f"{h:.0%}" if h >= min_share or s in always else ""
+                                   for h, s in zip(heights, shown + [None])], fontsize=8, padding=2)
     ax.set_xticks(np.arange(len(ticks)), ticks, fontsize=8)
     ax.set_ylim(0, 1.08 * max(1e-9, max(max(float(p[shown].max()) if shown else 0, rest[k]) for k, p in props.items())) + 0.05)
     ax.set_ylabel("proportion of visits")
