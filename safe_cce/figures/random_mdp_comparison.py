@@ -49,17 +49,13 @@ import torch
 
 import envs
 from safe_cce.baselines.full_model import full_model_baselines
-from safe_cce.cac import ConstrainedActorCritic, PowerSchedule
 from safe_cce.utils.flags import add_config_flags, config_kwargs
 from safe_cce.modules.rollouts import rollout_returns, table_actor
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.pipelines.config import FiniteCCEConfig
+from safe_cce.pipelines.finite_cac import FiniteCACConfig, train_finite_cac
 from safe_cce.pipelines.finite_cce import run_finite_cce
-from safe_cce.modules.features import OneHotFeatures
-from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.utils.plotting import plot_curves
-from safe_cce.modules.policies import SoftmaxPopulation
-from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.pipelines.checks import CheckedArgumentParser
 from safe_cce.prediction import METHODS as OFF_POLICY_METHODS
 from safe_cce.utils.threads import add_threads_argument, limited_threads
@@ -118,70 +114,25 @@ def cce_config(args) -> FiniteCCEConfig:
 
 
 # ---------------------------------------------------------------------------- CAC
-def cac_config(args) -> dict:
-    """Everything a CAC checkpoint must agree on (``steps`` may grow on resume)."""
-    return {"env_kwargs": env_kwargs(args), "seed": args.seed, "replicas": args.cac_replicas,
-            "horizon": args.cac_horizon, "actor_scale": args.cac_actor_scale, "actor_every": args.cac_actor_every,
-            "steps": args.cac_steps}
+def cac_config(args) -> FiniteCACConfig:
+    """The CAC run: the one CAC pipeline (:func:`~safe_cce.pipelines.finite_cac.run_finite_cac`) at this figure's
+    settings. One trainer iteration is ``--cac-checkpoint-every`` env steps (a checkpoint each), the last one
+    shorter so that ``--cac-steps`` is honoured exactly; every copy restarts from beta after ``--cac-horizon``."""
+    return FiniteCACConfig(
+        benchmark="random_mdp", env_kwargs={**env_kwargs(args), "horizon": args.cac_horizon, "env_seed": args.seed},
+        seed=args.seed, steps_per_iteration=max(1, args.cac_checkpoint_every), total_steps=args.cac_steps,
+        replicas=args.cac_replicas, actor_every=args.cac_actor_every, actor_scale=args.cac_actor_scale,
+    )
 
 
 def run_cac(args, out: Path) -> dict:
-    """Train CAC for ``--cac-steps`` steps per env copy, checkpointing into ``out``; resumable.
+    """Train (or resume) CAC into ``out`` with :func:`~safe_cce.pipelines.finite_cac.train_finite_cac`.
 
-    One trainer step is ``--cac-checkpoint-every`` env steps (the last one shorter, so
-    ``--cac-steps`` is honoured exactly), driven by the library's run loop and resume check
-    (:mod:`safe_cce.trainers.runloop`) like every other pipeline.
+    Returns its summary with ``"probs"``: the learned policy (the mean of the replicas' tables, the
+    pipeline's one convention) in float64.
     """
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.pt"
-    config = cac_config(args)
-    state = open_run(out, config, algorithm="cac", resume=args.resume, may_differ=("steps",))
-    R = args.cac_replicas
-    env = envs.make("random_mdp", **config["env_kwargs"], batch_size=[2 * R], horizon=args.cac_horizon,
-                    env_seed=args.seed)
-    S, A = env.num_states, env.num_actions
-    feats = OneHotFeatures(S)
-    chunk = max(1, args.cac_checkpoint_every)
-    cac = ConstrainedActorCritic(
-        env, SoftmaxPopulation(feats, A), feats, seed=args.seed, steps_per_iteration=chunk,
-        actor_step=PowerSchedule(args.cac_actor_scale, 0.7, 1e4), actor_every=args.cac_actor_every,
-    )
-    model = env.model.to(dtype=torch.float64)
-    if state is not None:
-        restore_trainer(cac, state, ckpt)
-    rows = state["rows"] if state is not None else []
-
-    def next_chunk(_row=None) -> None:
-        cac.steps_per_iteration = max(1, min(chunk, args.cac_steps - cac.num_updates))
-
-    def make_row(m) -> dict:
-        ev = evaluate_policy(model, cac.policy_table(S).double())
-        est = cac.replica_estimates()
-        return {"steps": cac.num_updates, "env_steps": cac.env_steps,
-                "exact_value_mean": float(ev["value"].mean()),
-                "exact_constraint_mean": float(ev["constraint"][:, 0].mean()),
-                "estimated_value_mean": float(est["value_estimate"].mean()),
-                "estimated_constraint_mean": float(est["constraint_estimate"][:, 0].mean()),
-                "multiplier_mean": float(est["multiplier"][:, 0].mean())}
-
-    next_chunk()
-    elapsed = run_checkpointed(
-        cac, math.ceil(args.cac_steps / chunk), ckpt, config=config, make_row=make_row, rows=rows,
-        elapsed=state["elapsed"] if state is not None else 0.0, metrics_csv=out / "metrics.csv",
-        progress=not args.no_progress, desc="CAC", postfix=("exact_value_mean", "exact_constraint_mean"),
-        on_iteration=next_chunk, algorithm="cac",
-    )
-    tables = cac.policy_table(S).double()  # [R, S, A]
-    est = cac.replica_estimates()
-    per_replica = evaluate_policy(model, tables)
-    probs = tables.mean(0)
-    save_policy_file(out, kind="table", benchmark="random_mdp", algorithm="cac", config=config, probs=probs,
-                     replica_probs=tables.float())
-    return {"probs": probs, "env_steps": cac.env_steps, "steps_per_copy": cac.num_updates, "wall_seconds": elapsed,
-            "replica_exact_value": per_replica["value"].tolist(),
-            "replica_exact_constraint": per_replica["constraint"].tolist(),
-            "multiplier": cac.multiplier.tolist(), "estimated_value": float(est["value_estimate"].mean()),
-            "estimated_constraint": est["constraint_estimate"].mean(0).tolist()}
+    run = train_finite_cac(cac_config(args), out, resume=args.resume, progress=not args.no_progress)
+    return {**run["summary"], "probs": run["policy"]}
 
 
 # ---------------------------------------------------------------------------- evaluation
@@ -266,8 +217,11 @@ def _run(args) -> dict:
             "mc_constraint": c["constraint_mean"][-1].tolist(), "mc_constraint_se": c["constraint_se"][-1].tolist(),
             "samples": samples.get(m), "wall_seconds": walls.get(m, base_wall),
         }
-    methods[CAC_NAME].update({k: cac[k] for k in ("estimated_value", "estimated_constraint", "steps_per_copy",
-                                                  "replica_exact_value", "replica_exact_constraint", "multiplier")})
+    methods[CAC_NAME].update({"estimated_value": cac["estimated_value"],
+                              "estimated_constraint": cac["estimated_constraint"],
+                              "steps_per_copy": cac["steps_per_copy"], "replica_exact_value": cac["replica_exact_values"],
+                              "replica_exact_constraint": cac["replica_exact_constraints"],
+                              "multiplier": cac["replica_multipliers"]})
     cce_rows = []
     if (out / "cce" / "metrics.csv").is_file():
         with open(out / "cce" / "metrics.csv") as f:

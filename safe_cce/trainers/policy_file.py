@@ -6,7 +6,8 @@ benchmark; ``"vehicle"``: the vehicle recipe's policy parameters ``"theta"``), `
 ``"algorithm"``, the training ``"config"`` and extras (``"theta"`` of a table policy, CAC's
 replicas). ``safe-cce evaluate`` (:func:`safe_cce.pipelines.policy_evaluation.evaluate_policy_file`) reads the
 ``kind`` and ``benchmark`` fields; files written before the schema (no ``format_version``), a
-bare ``[S, A]`` tensor and a dict with an ``"actor"`` module are still read. A run folder stands
+bare ``[S, A]`` tensor and a dict with an ``"actor"`` module are still read (and CAC's
+``"probs_replicas"`` of older files as ``"replica_probs"``). A run folder stands
 for its ``final_policy.pt``.
 """
 from __future__ import annotations
@@ -34,7 +35,7 @@ def save_policy_file(out: str | Path, *, kind: str, benchmark: str, algorithm: s
         algorithm: ``"cce"``, ``"cac"``, ``"empirical-lp"``, ...
         config: the training config (JSON-like).
         probs, theta: the policy.
-        **extra: further tensors or JSON-like entries (e.g. CAC's ``probs_replicas``).
+        **extra: further tensors or JSON-like entries (e.g. CAC's ``replica_probs``).
 
     Examples:
         >>> import tempfile
@@ -102,6 +103,9 @@ def load_policy_file(path: str | Path) -> dict:
                          "(truncated, or not written by torch.save?)") from None
     if isinstance(obj, torch.Tensor):
         obj = {"probs": obj}
+    if isinstance(obj, dict) and "probs_replicas" in obj and "replica_probs" not in obj:
+        # CAC files written before the one CAC pipeline named the replicas' tables so
+        obj["replica_probs"] = obj.pop("probs_replicas")
     if not isinstance(obj, dict) or policy_kind(obj) == "unknown":
         keys = sorted(obj) if isinstance(obj, dict) else type(obj).__name__
         raise ValueError(f"policy file {path} holds {keys}; expected a dict with 'probs' (a [S, A] table, as in "

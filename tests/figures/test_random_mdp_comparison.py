@@ -90,7 +90,7 @@ def test_cac_resume_equals_uninterrupted(tiny_run, tmp_path):
     assert first["methods"]["CAC"]["steps_per_copy"] == 200
     with pytest.raises(FileExistsError):
         recipe.main([*TINY, "--cac-steps", "400", "--out", str(out)])
-    with pytest.raises(ValueError, match="different configuration than the checkpoint: horizon: checkpoint 20 -> now 7"):
+    with pytest.raises(ValueError, match=r"different configuration than the checkpoint: env_kwargs: checkpoint .*'horizon': 20.* -> now .*'horizon': 7"):
         recipe.main([*TINY, "--cac-steps", "400", "--cac-horizon", "7", "--resume", "--out", str(out)])
     second = recipe.main([*TINY, "--cac-steps", "400", "--resume", "--out", str(out)])
     assert second["methods"]["CAC"]["samples"] == 400 * 2 * 2
@@ -99,3 +99,20 @@ def test_cac_resume_equals_uninterrupted(tiny_run, tmp_path):
     assert torch.equal(full, resumed)
     assert second["methods"]["CAC"]["exact_value"] == pytest.approx(
         json.loads((out_full / "summary.json").read_text())["methods"]["CAC"]["exact_value"], abs=1e-12)
+
+
+def test_cac_is_the_one_pipeline(tiny_run, tmp_path):
+    """Fig. 8's CAC is run_finite_cac at the figure's settings: the same summary numbers and policy file."""
+    from safe_cce.pipelines.finite_cac import run_finite_cac
+
+    out_full, summary = tiny_run
+    args = recipe.build_parser().parse_args([*TINY, "--cac-steps", "400", "--out", str(tmp_path)])
+    direct = run_finite_cac(recipe.cac_config(args), tmp_path / "cac")
+    cac = summary["methods"]["CAC"]
+    assert cac["exact_value"] == direct["final_exact_value"] and cac["samples"] == direct["env_steps"]
+    assert cac["replica_exact_value"] == direct["replica_exact_values"]
+    fig, own = (torch.load(p / "final_policy.pt") for p in (out_full / "cac", tmp_path / "cac"))
+    assert torch.equal(fig["probs"], own["probs"]) and torch.equal(fig["replica_probs"], own["replica_probs"])
+    # the learned policy is the state-wise mean of the replicas' tables (two replicas here)
+    assert own["replica_probs"].shape[0] == 2
+    assert torch.allclose(own["probs"], own["replica_probs"].double().mean(0).float(), atol=1e-6)
