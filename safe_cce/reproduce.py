@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from safe_cce.utils.formatting import fmt as _fmt
+from safe_cce.utils.formatting import fmt as _fmt, fmt_se
 
 __all__ = ["Recipe", "RECIPES", "reproduce", "run_recipe", "write_report", "recipe_names"]
 
@@ -111,7 +111,7 @@ def _measure_vehicle(summary: dict, out: Path) -> dict[str, str]:
     for name, r in summary["monte_carlo"].items():
         used = summary.get("samples_used", {}).get(name)
         feas = summary.get("feasible", {}).get(name)
-        parts.append(f"{name}: V = {_fmt(r['value_mean'])} +- {_fmt(r['value_se'], 2)}, G = "
+        parts.append(f"{name}: V = {_fmt(r['value_mean'])} +- {fmt_se(r['value_se'], '.2g')}, G = "
                      f"{_fmt(r['constraint_mean'])} +- {_fmt(r['constraint_se'], 2)}"
                      + (f" (feasible: {_fmt(feas)})" if feas is not None else "")
                      + (f", {used} samples" if used is not None else ""))

@@ -50,7 +50,8 @@ import torch
 import envs
 from safe_cce.baselines.full_model import full_model_baselines
 from safe_cce.utils.flags import add_config_flags, config_kwargs
-from safe_cce.modules.rollouts import rollout_returns, table_actor
+from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns, table_actor
+from safe_cce.utils.formatting import fmt_se
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.pipelines.config import FiniteCCEConfig
 from safe_cce.pipelines.finite_cac import FiniteCACConfig, train_finite_cac
@@ -144,14 +145,12 @@ def _write_csv(rows: list[dict], path: Path) -> None:
 
 
 def mc_curves(probs: torch.Tensor, args) -> dict[str, torch.Tensor]:
-    """Mean and standard error over ``--eval-paths`` paths of the cumulative discounted curves."""
+    """Mean and standard error over ``--eval-paths`` paths of the cumulative discounted curves (NaN for one path)."""
     env = envs.make("random_mdp", **env_kwargs(args), batch_size=[args.eval_paths], horizon=args.eval_steps,
                     env_seed=args.seed + 1)
     td = rollout_returns(env, table_actor(probs.float()), args.eval_steps, seed=args.seed + 1)
-    v, g = td["value_curve"], td["constraint_curve"]  # [B, H], [B, H, K]
-    n = v.shape[0]
-    se = (lambda x: x.std(0, unbiased=True) / math.sqrt(n)) if n > 1 else (lambda x: torch.zeros_like(x[0]))
-    return {"value_mean": v.mean(0), "value_se": se(v), "constraint_mean": g.mean(0), "constraint_se": se(g)}
+    (v_mean, v_se), (g_mean, g_se) = (mean_and_standard_error(td[k]) for k in ("value_curve", "constraint_curve"))
+    return {"value_mean": v_mean, "value_se": v_se, "constraint_mean": g_mean, "constraint_se": g_se}
 
 
 def _panel(curves: dict, methods, key: str, ylabel: str, hlines: dict) -> dict:
@@ -269,8 +268,8 @@ def report(summary: dict, out: Path) -> None:
     print(f"{'method':16s} {'exact V':>9s} {'MC V@H':>16s} {'exact G':>9s} {'MC G@H':>16s} {'samples':>9s} {'wall s':>7s}")
     for m, r in summary["methods"].items():
         samples = "model" if r["samples"] is None else str(r["samples"])
-        print(f"{m:16s} {r['exact_value']:9.4f} {r['mc_value']:9.4f}+-{r['mc_value_se']:.3f} "
-              f"{r['exact_constraint'][0]:9.4f} {r['mc_constraint'][0]:9.4f}+-{r['mc_constraint_se'][0]:.3f} "
+        print(f"{m:16s} {r['exact_value']:9.4f} {r['mc_value']:9.4f}+-{fmt_se(r['mc_value_se'], '.3f')} "
+              f"{r['exact_constraint'][0]:9.4f} {r['mc_constraint'][0]:9.4f}+-{fmt_se(r['mc_constraint_se'][0], '.3f')} "
               f"{samples:>9s} {r['wall_seconds']:7.1f}")
     print(f"wall time {summary['wall_seconds_total']:.1f} s (training over all resumes + evaluation; this call "
           f"{summary['wall_seconds_this_call']:.1f} s); figures, metrics.csv and summary.json in {out}")

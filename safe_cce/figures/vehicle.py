@@ -36,7 +36,9 @@ from pathlib import Path
 
 import torch
 
+from safe_cce.modules.rollouts import mean_and_standard_error
 from safe_cce.utils.flags import add_config_flags, config_kwargs
+from safe_cce.utils.formatting import fmt_se
 from safe_cce.utils.plotting import plot_curves, plot_trajectories
 from safe_cce.vehicle.steering_behaviour import SteeringControllerBehaviour, noiseless
 from safe_cce.utils.threads import add_threads_argument, limited_threads
@@ -242,8 +244,7 @@ def _online(search: dict | None, mc: dict | None) -> dict | None:
 
 
 def _se(t: torch.Tensor) -> torch.Tensor:
-    n = t.shape[0]
-    return t.std(0) / n**0.5 if n > 1 else torch.zeros_like(t[0])
+    return mean_and_standard_error(t)[1]
 
 
 def _last(history: list[dict]) -> dict:
@@ -262,7 +263,7 @@ def report(summary: dict, out: Path) -> None:
         tail = f", {used} samples" if used is not None else ""
         if name == ONLINE:
             tail = f", online: {used} env steps, gains {summary['online_upper_bound']['best_gains']}"
-        print(f"  {name:21s} V = {s['value_mean']:8.4f} +- {s['value_se']:.4f}   "
-              f"G = {s['constraint_mean'][0]:.4f} +- {s['constraint_se'][0]:.4f}{tail}")
+        print(f"  {name:21s} V = {s['value_mean']:8.4f} +- {fmt_se(s['value_se'])}   "
+              f"G = {s['constraint_mean'][0]:.4f} +- {fmt_se(s['constraint_se'][0])}{tail}")
     print(f"  wall time {summary['wall_seconds']:.1f} s "
           f"({', '.join(f'{k} {v:.1f} s' for k, v in summary['stage_seconds'].items())}); outputs in {out}")

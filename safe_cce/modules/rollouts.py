@@ -1,6 +1,8 @@
 """Evaluating learned policies in an env: batched Monte Carlo returns and state-visit counts."""
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -8,7 +10,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
-__all__ = ["table_actor", "rollout_returns", "visit_proportions"]
+__all__ = ["table_actor", "rollout_returns", "visit_proportions", "mean_and_standard_error"]
 
 
 class _TableLogits(nn.Module):
@@ -40,8 +42,28 @@ def table_actor(probs: torch.Tensor, *, in_key="observation", out_key="action") 
 
 
 @torch.no_grad()
-def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, seed: int = 0) -> TensorDict:
-    """Discounted returns of a policy over ``num_steps`` decision steps, per env copy.
+def mean_and_standard_error(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean over dim 0 (the runs) and its standard error ``std / sqrt(n)`` (unbiased std).
+
+    The one standard error of every Monte Carlo estimate (``safe-cce evaluate``, Figs. 8 and 9).
+    One run has no spread to measure, so its standard error is NaN (not 0, which would claim an
+    exact estimate); :func:`safe_cce.utils.formatting.fmt_se` prints it as ``n/a (one run)``.
+
+    Examples:
+        >>> m, se = mean_and_standard_error(torch.tensor([1.0, 3.0]))
+        >>> float(m), float(se)
+        (2.0, 1.0)
+        >>> mean_and_standard_error(torch.tensor([[1.0, 2.0]]))[1]
+        tensor([nan, nan])
+    """
+    n = x.shape[0]
+    se = x.std(0, unbiased=True) / math.sqrt(n) if n > 1 else torch.full_like(x[0], math.nan)
+    return x.mean(0), se
+
+
+def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, seed: int = 0,
+                    with_path: bool = False) -> TensorDict:
+    """Discounted returns of a policy over ``num_steps`` decision steps, per env copy: the one Monte Carlo.
 
     The batched env's B copies are B independent sample paths from its start distribution;
     the actor samples (``ExplorationType.RANDOM``).
@@ -53,11 +75,13 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
         gamma: discount (default ``env.gamma``).
         seed: seeds the env's transitions and, in a forked torch RNG, the actor's action
             draws (TorchRL actors sample from the global RNG; the caller's state is restored).
+        with_path: also return ``"path"`` ``[H + 1, ...]``: the observations, the start included.
 
     Returns:
         TensorDict ``[B]`` with ``"value_curve"`` [H] and ``"constraint_curve"`` [H, K]:
         the discounted return accumulated up to each step h, and the final ``"value"`` and
-        ``"constraint"`` [K].
+        ``"constraint"`` [K] (and ``"path"`` with ``with_path``). Their mean and standard error
+        over the B paths: :func:`mean_and_standard_error`.
     """
     gamma = env.gamma if gamma is None else float(gamma)
     env.set_seed(int(seed))
@@ -70,11 +94,14 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
     reward = td.get(("next", "reward"))[..., 0].double() * discount
     cost = td.get(("next", "cost")).double() * discount[:, None]
     value_curve, constraint_curve = reward.cumsum(-1), cost.cumsum(-2)
-    return TensorDict(
+    out = TensorDict(
         {"value_curve": value_curve, "constraint_curve": constraint_curve,
          "value": value_curve[..., -1], "constraint": constraint_curve[..., -1, :]},
         batch_size=td.shape[:1],
     )
+    if with_path:
+        out["path"] = torch.cat([td.get("observation")[:, :1], td.get(("next", "observation"))], dim=1).double()
+    return out
 
 
 @torch.no_grad()

@@ -15,24 +15,11 @@ import torch
 import envs
 from safe_cce.cmdp.report import optimum_reference, policy_report
 from safe_cce.cmdp.solvers import solve_cmdp_lp
-from safe_cce.modules.rollouts import rollout_returns, table_actor
+from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns, table_actor
 from safe_cce.pipelines.checks import check_env_kwargs
 from safe_cce.trainers.policy_file import load_policy_file, policy_kind, resolve_policy_path
 
-__all__ = ["evaluate_policy_file", "mean_and_standard_error"]
-
-
-def mean_and_standard_error(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean over dim 0 and its standard error (std / sqrt(n); NaN for one sample).
-
-    Examples:
-        >>> m, se = mean_and_standard_error(torch.tensor([1.0, 3.0]))
-        >>> float(m), float(se)
-        (2.0, 1.0)
-    """
-    n = x.shape[0]
-    se = x.std(0, unbiased=True) / math.sqrt(n) if n > 1 else torch.full_like(x[0], math.nan)
-    return x.mean(0), se
+__all__ = ["evaluate_policy_file", "mean_and_standard_error"]  # the standard error lives in modules.rollouts
 
 
 def _vehicle_recipe_monte_carlo(policy: dict, kwargs: dict, episodes: int, steps: int | None, seed: int | None) -> dict:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-__all__ = ["fmt"]
+__all__ = ["fmt", "fmt_se"]
 
 
 def fmt(v: Any, digits: int = 4) -> str:
@@ -23,3 +23,15 @@ def fmt(v: Any, digits: int = 4) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(fmt(x, digits) for x in v) + "]"
     return str(v)
+
+
+def fmt_se(se: float | None, spec: str = ".4f") -> str:
+    """A standard error as text: ``format(se, spec)``, or ``n/a (one run)`` for NaN (one run has none).
+
+    Examples:
+        >>> fmt_se(0.01234), fmt_se(float("nan"))
+        ('0.0123', 'n/a (one run)')
+    """
+    if se is None:
+        return "n/a"
+    return "n/a (one run)" if math.isnan(float(se)) else format(float(se), spec)

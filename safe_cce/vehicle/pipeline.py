@@ -369,24 +369,18 @@ def monte_carlo(config: VehicleConfig, actor, *, runs: int | None = None, steps:
         ``[runs, steps, K]`` (discounted sums up to each step), ``"value"`` ``[runs]``,
         ``"constraint"`` ``[runs, K]``, ``"x"`` / ``"y"`` ``[runs, steps + 1]`` (the path, start
         included), and over runs the means and standard errors ``"value_mean"``,
-        ``"value_se"``, ``"constraint_mean"`` ``[K]``, ``"constraint_se"`` ``[K]`` (SE 0 for one run).
+        ``"value_se"``, ``"constraint_mean"`` ``[K]``, ``"constraint_se"`` ``[K]`` (SE NaN for one run).
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns
 
     runs = config.mc_runs if runs is None else int(runs)
     steps = config.eval_steps if steps is None else int(steps)
     seed = config.seed if seed is None else int(seed)
     env = make_vehicle_env(config, runs, horizon=steps, seed=seed)
-    env.set_seed(seed)
-    with torch.random.fork_rng(), set_exploration_type(ExplorationType.RANDOM):
-        torch.manual_seed(seed)
-        td = env.rollout(steps, actor, break_when_any_done=False)
-    discount = env.gamma ** torch.arange(steps, dtype=torch.float64)
-    value_curve = (td.get(("next", "reward"))[..., 0].double() * discount).cumsum(-1)
-    constraint_curve = (td.get(("next", "cost")).double() * discount[:, None]).cumsum(-2)
-    obs = torch.cat([td.get("observation")[:, :1], td.get(("next", "observation"))], dim=1).double()
-    value, constraint = value_curve[:, -1], constraint_curve[:, -1]
-    se = (lambda t: t.std(0) / math.sqrt(runs)) if runs > 1 else (lambda t: torch.zeros_like(t[0]))
+    td = rollout_returns(env, actor, steps, seed=seed, with_path=True)
+    value_curve, constraint_curve, obs = td["value_curve"], td["constraint_curve"], td["path"]
+    value, constraint = td["value"], td["constraint"]
+    se = lambda t: mean_and_standard_error(t)[1]  # noqa: E731
     return {"value_curve": value_curve, "constraint_curve": constraint_curve, "value": value,
             "constraint": constraint, "x": obs[..., 0], "y": obs[..., 1],
             "value_mean": value.mean(), "value_se": se(value),

@@ -37,3 +37,20 @@ def test_exact_value_matches_monte_carlo(name, kwargs):
         se = sample.std() / B**0.5
         # 4.5 standard errors: a false alarm has probability < 1e-5 per comparison
         assert abs(sample.mean() - truth) < 4.5 * se + 1e-6, (name, sample.mean().item(), truth.item(), se.item())
+
+
+def test_one_standard_error_by_hand_and_nan_for_one_run():
+    """The one standard error (every Monte Carlo: evaluate, Figs. 8 and 9): std/sqrt(n); one run has none."""
+    import math
+
+    from safe_cce.modules.rollouts import mean_and_standard_error
+    from safe_cce.utils.formatting import fmt_se
+
+    x = torch.tensor([[1.0, 10.0], [2.0, 10.0], [6.0, 10.0]], dtype=torch.float64)
+    mean, se = mean_and_standard_error(x)
+    by_hand = math.sqrt(((1 - 3) ** 2 + (2 - 3) ** 2 + (6 - 3) ** 2) / 2) / math.sqrt(3)
+    assert mean.tolist() == [3.0, 10.0] and se[0].item() == pytest.approx(by_hand) and se[1].item() == 0.0
+    _, se1 = mean_and_standard_error(x[:1])
+    assert torch.isnan(se1).all()
+    assert fmt_se(float(se1[0])) == "n/a (one run)" and fmt_se(0.5, ".3f") == "0.500"
+

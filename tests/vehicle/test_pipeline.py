@@ -266,3 +266,18 @@ def test_cce_beats_the_noiseless_controller_at_the_defaults(tmp_path):
     assert float(quiet["value_mean"]) == pytest.approx(-1.1132, abs=1e-3) and float(quiet["value_se"]) < 1e-6
     assert float(cce["value_mean"] - quiet["value_mean"]) > 3 * float(cce["value_se"])
     assert float(cce["constraint_mean"][0] + 3 * cce["constraint_se"][0]) <= float(env.thresholds[0])
+
+
+def test_vehicle_monte_carlo_is_rollout_returns():
+    """The vehicle's Monte Carlo is the one rollout_returns (same paths, same sums) and its standard error."""
+    from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns
+    from safe_cce.vehicle.pipeline import VehicleConfig, make_vehicle_env, monte_carlo
+    from safe_cce.vehicle.steering_behaviour import SteeringControllerBehaviour
+
+    cfg = VehicleConfig()
+    actor = SteeringControllerBehaviour.from_env(make_vehicle_env(cfg, 1)).actor()
+    mc = monte_carlo(cfg, actor, runs=3, steps=15, seed=4)
+    ref = rollout_returns(make_vehicle_env(cfg, 3, horizon=15, seed=4), actor, 15, seed=4, with_path=True)
+    assert torch.equal(mc["value_curve"], ref["value_curve"]) and torch.equal(mc["x"], ref["path"][..., 0])
+    assert torch.equal(mc["value_se"], mean_and_standard_error(ref["value"])[1])
+    assert torch.isnan(monte_carlo(cfg, actor, runs=1, steps=5, seed=4)["value_se"])
