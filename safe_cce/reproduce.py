@@ -21,11 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from safe_cce.pipelines.presets import QUICK_ARGS
 from safe_cce.utils.formatting import fmt as _fmt, fmt_se
 
 __all__ = ["Recipe", "RECIPES", "reproduce", "run_recipe", "write_report", "recipe_names"]
-
-_FINITE_QUICK = ["--iterations", "2", "--samples", "12", "--data-steps", "200", "--data-envs", "1", "--no-progress"]
 
 
 def _first_row(path: Path) -> dict | None:
@@ -147,7 +146,7 @@ class Recipe:
     figures: tuple[str, ...]
     title: str
     claims: dict  # figure -> the paper's claim
-    quick: tuple[str, ...] | None  # quick argv when the module defines no QUICK_ARGS
+    quick: tuple[str, ...] | None  # the recipe's quick argv (safe_cce.pipelines.presets.QUICK_ARGS)
     measure: Callable[..., dict] | None
     images: tuple[str, ...] = ()
     summary_file: str = "summary.json"
@@ -156,11 +155,11 @@ class Recipe:
 RECIPES: list[Recipe] = [
     Recipe("solve_benchmarks", ("Optima",), "Exact LP optima of the finite benchmarks",
            {"Optima": "(not in the paper) the exact constrained optimum that each learner should approach"},
-           (), _measure_optima, (), "optima.json"),
+           QUICK_ARGS["solve_benchmarks"], _measure_optima, (), "optima.json"),
     Recipe("chain_walk", ("Fig. 3",), "Chain walk, Off-Pol-CCE with ETD",
            {"Fig. 3": "alpha = 8: the initial policy is not safe; the agent quickly moves to safe policies and later "
                       "finds safe policies with a higher objective value."},
-           tuple(_FINITE_QUICK), _measure_chain_walk, ("fig3_value_constraint.png",)),
+           QUICK_ARGS["chain_walk"], _measure_chain_walk, ("fig3_value_constraint.png",)),
     Recipe("threshold_mdp", ("Fig. 4", "Fig. 5", "Fig. 7"), "Threshold MDP: CCE with ETD, visits vs Q-learning, ETD vs PTD",
            {"Fig. 4": "alpha = 0, ETD, 50 CE iterations: the initial policy is safe with a low constraint value; G rises "
                       "as V improves; the policy after 50 updates is safe with a high objective value.",
@@ -169,24 +168,20 @@ RECIPES: list[Recipe] = [
                       "and 300-399; the paper's policy gets V = 37.]",
             "Fig. 7": "the ETD vs PTD comparison of Fig. 6, repeated on the threshold MDP (the text says no more "
                       "than that)."},
-           tuple(_FINITE_QUICK + ["--visit-steps", "100"]), _measure_threshold,
+           QUICK_ARGS["threshold_mdp"], _measure_threshold,
            ("fig4_value_constraint.png", "fig5_state_visits.png", "fig7_etd_vs_ptd.png")),
     Recipe("random_mdp", ("Fig. 6",), "Random MDP: ETD vs PTD inside Off-Pol-CCE",
            {"Fig. 6": "alpha = 0, 100 CE iterations, start state 0, cost-to-go minimised: with ETD a steady improvement "
                       "from a feasible initial policy; with PTD no significant change of the constraint value."},
-           tuple(_FINITE_QUICK), _measure_random_mdp, ("fig6_etd_vs_ptd.png",)),
+           QUICK_ARGS["random_mdp"], _measure_random_mdp, ("fig6_etd_vs_ptd.png",)),
     Recipe("random_mdp_comparison", ("Fig. 8",), "Random MDP: CAC vs Off-Pol-CCE vs value iteration",
            {"Fig. 8": "cost-to-go over 100 steps, 50 paths: CAC and Off-Pol-CCE are comparable (value iteration, MDPT, "
                       "is optimal); their G (alpha = 100) lies midway between MDPT_MinConstr and MDPT_MaxConstr."},
-           ("--cce-iterations", "2", "--samples", "12", "--data-steps", "20", "--data-envs", "10", "--cac-steps", "200",
-            "--cac-replicas", "1", "--cac-checkpoint-every", "100", "--eval-paths", "4", "--eval-steps", "10",
-            "--no-progress"), _measure_random_mdp_comparison, ("fig8a_cost_to_go.png", "fig8b_constraint_return.png")),
+           QUICK_ARGS["random_mdp_comparison"], _measure_random_mdp_comparison, ("fig8a_cost_to_go.png", "fig8b_constraint_return.png")),
     Recipe("vehicle", ("Fig. 9",), "Straight-path vehicle: CAC vs Off-Pol-CCE",
            {"Fig. 9": "alpha = 1, gamma = 0.9, 10 Monte Carlo runs of 400 steps, 1e6 learning iterations each: "
                       "Off-Pol-CCE learns better safe policies than CAC (higher V and lower G)."},
-           ("--iterations", "1", "--samples", "12", "--data-steps", "20", "--data-envs", "4", "--cac-steps", "64",
-            "--cac-steps-per-iteration", "32", "--mc-runs", "2", "--eval-steps", "20", "--plot-steps", "10",
-            "--no-progress"), _measure_vehicle, ("fig9_value_constraint.png", "fig9_trajectories.png")),
+           QUICK_ARGS["vehicle"], _measure_vehicle, ("fig9_value_constraint.png", "fig9_trajectories.png")),
 ]
 
 
@@ -207,7 +202,7 @@ def run_recipe(recipe: Recipe, sub: Path, quick: bool) -> tuple[str, Any, str]:
         return "failed", None, f"{module_name} has no main(argv)"
     argv = ["--out", str(sub)]
     if quick:
-        argv += list(getattr(module, "QUICK_ARGS", recipe.quick or ()))
+        argv += list(recipe.quick or ())
     try:
         summary = module.main(argv)
     except SystemExit as err:

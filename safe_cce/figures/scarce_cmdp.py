@@ -26,12 +26,13 @@ import argparse
 import csv
 import json
 import math
+import sys
 from pathlib import Path
 
 import torch
 
 from safe_cce.pipelines.checks import CheckedArgumentParser
-from safe_cce.pipelines.presets import cce_preset
+from safe_cce.pipelines.presets import QUICK_ARGS, cce_preset
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 
 __all__ = ["main", "collect_scarce_dataset", "METHODS", "SIZES", "DEFAULTS"]
@@ -52,7 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="CE iterations (default: the scarce_cmdp preset's)")
     p.add_argument("--samples", type=int, default=None, help="CE samples per iteration (default: the preset's)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods (default: all)")
-    p.add_argument("--quick", action="store_true", help="a smoke run: seeds 0-1, n = 10, 100, 1000, 30 x 100 searches")
+    p.add_argument("--quick", action="store_true", help="a smoke run: " + " ".join(QUICK_ARGS["scarce_cmdp"])
+                   + " (safe_cce.pipelines.presets.QUICK_ARGS), before your flags: yours win")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_threads_argument(p)
     return p
@@ -172,11 +174,16 @@ def _plot(summary: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> dict:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The flags; with ``--quick``, the quick ones (:data:`~safe_cce.pipelines.presets.QUICK_ARGS`) under the user's."""
     args = _parser().parse_args(argv)
     if args.quick:
-        args.seeds, args.trajectories = args.seeds[:2], [10, 100, 1000]
-        args.iterations, args.samples = args.iterations or 30, args.samples or 100
+        args = _parser().parse_args([*QUICK_ARGS["scarce_cmdp"], *(argv if argv is not None else sys.argv[1:])])
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
     from tqdm import tqdm
 
     args.out.mkdir(parents=True, exist_ok=True)

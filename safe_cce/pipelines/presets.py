@@ -9,7 +9,7 @@ report one optimum.
 """
 from __future__ import annotations
 
-__all__ = ["CCE_PRESETS", "cce_preset"]
+__all__ = ["CCE_PRESETS", "cce_preset", "QUICK_CONFIG", "QUICK_ARGS"]
 
 CCE_PRESETS: dict[str, dict] = {
     "threshold_mdp": dict(iterations=50, samples=100, elite_fraction=0.1, margin=0.0, confidence=0.99, data_envs=200,
@@ -34,3 +34,28 @@ def cce_preset(benchmark: str) -> dict:
         0.99
     """
     return dict(CCE_PRESETS.get(benchmark, {}))
+
+
+# ---------------------------------------------------------------------------- quick
+# What "quick" means, in one place: a smoke test of the pipelines (seconds, not the paper's numbers).
+# QUICK_CONFIG: the config fields of `safe-cce reproduce --seeds ... --quick` (the sweep's trials);
+# QUICK_ARGS: each figure recipe's arguments under `safe-cce reproduce --quick`, and the scarce-data
+# study's own --quick (placed before the user's flags, so those win).
+QUICK_CONFIG: dict = {"iterations": 2, "samples": 12, "data_steps": 200, "data_envs": 1, "steps_per_iteration": 100,
+                      "bootstrap": 0}
+_FINITE_QUICK = ("--iterations", str(QUICK_CONFIG["iterations"]), "--samples", str(QUICK_CONFIG["samples"]),
+                 "--data-steps", str(QUICK_CONFIG["data_steps"]), "--data-envs", str(QUICK_CONFIG["data_envs"]),
+                 "--no-progress")
+QUICK_ARGS: dict[str, tuple[str, ...]] = {
+    "solve_benchmarks": (),
+    "chain_walk": _FINITE_QUICK,
+    "threshold_mdp": (*_FINITE_QUICK, "--visit-steps", "100"),
+    "random_mdp": _FINITE_QUICK,
+    "random_mdp_comparison": ("--cce-iterations", "2", "--samples", "12", "--data-steps", "20", "--data-envs", "10",
+                              "--cac-steps", "200", "--cac-replicas", "1", "--cac-checkpoint-every", "100",
+                              "--eval-paths", "4", "--eval-steps", "10", "--no-progress"),
+    "vehicle": ("--iterations", "1", "--samples", "12", "--data-steps", "20", "--data-envs", "4", "--cac-steps", "64",
+                "--cac-steps-per-iteration", "32", "--mc-runs", "2", "--eval-steps", "20", "--plot-steps", "10",
+                "--no-progress"),
+    "scarce_cmdp": ("--seeds", "0", "1", "--trajectories", "10", "100", "1000", "--iterations", "30", "--samples", "100"),
+}

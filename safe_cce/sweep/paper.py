@@ -10,13 +10,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
+from safe_cce.pipelines.presets import QUICK_CONFIG
 from safe_cce.sweep.spec import FINITE, SweepSpec
 
 __all__ = ["paper_spec", "run_paper_seeds", "QUICK"]
 
-# the reproduce command's --quick settings (a smoke test of the pipelines, not the paper's numbers)
-QUICK = {"iterations": 2, "samples": 12, "data_steps": 200, "data_envs": 1, "steps_per_iteration": 100,
-         "bootstrap": 0}
+# the reproduce command's --quick settings: the one definition of quick (safe_cce.pipelines.presets)
+QUICK = QUICK_CONFIG
 # the figures' methods beside the recipe's own CCE evaluator
 FIGURE_METHODS = {"chain_walk": [], "threshold_mdp": ["cce-etd-lstd", "cce-ptd-lstd"],
                   "random_mdp": ["cce-etd-lstd", "cce-ptd-lstd", "cac"]}
