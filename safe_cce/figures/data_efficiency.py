@@ -94,8 +94,8 @@ def aggregate(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parser().parse_args(argv)
-    if min(args.sizes) < 20 or args.samples <= 10 or min(args.seeds) < 0:
-        parser().error("--sizes must be >= 20 transitions, --samples > 10 and --seeds >= 0")
+    if min(args.sizes) < 20:  # --samples and --seeds: the one range check (safe_cce.pipelines.checks.RANGES)
+        parser().error("argument --sizes: must be >= 20 transitions (the random MDP's paths are 20 steps)")
     with limited_threads(args.threads):
         return _run(args)
 

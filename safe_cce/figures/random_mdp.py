@@ -15,7 +15,7 @@ from __future__ import annotations
 
 
 from safe_cce.figures.common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
-from safe_cce.pipelines.presets import cce_preset
+from safe_cce.pipelines.presets import cce_preset, td_preset
 from safe_cce.utils.plotting import plot_curves
 
 # The search: 400 samples, rank-weighted elites moving the mean all the way (smoothing 1) and a slowly
@@ -24,16 +24,16 @@ from safe_cce.utils.plotting import plot_curves
 # the training settings live in safe_cce.pipelines.presets (so `safe-cce train cce random_mdp` trains the same way);
 # the recipe adds the benchmark's figure threshold
 DEFAULTS = {**cce_preset("random_mdp"), "alpha": [-0.5]}
-# ETD / PTD at the paper's settings on 1000 paths of 20 steps (long paths made ETD's estimates overfit:
-# estimated -1.07 vs exact -0.02 with 20 x 1000-step paths); they have no standard error, so no bound.
-TD_SETTINGS = dict(iterations=100, samples=100, data_envs=1000, data_steps=20, weighting="uniform", smoothing=0.7,
-                   std_smoothing=0.5, confidence=None)
+# ETD / PTD at the paper's settings (safe_cce.pipelines.presets.TD_PRESETS, with the reasons); no standard
+# error, so no bound
+TD_SETTINGS = td_preset("random_mdp")
+TD_MARGIN = TD_SETTINGS.pop("margin")
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = finite_parser(__doc__, out="runs/random_mdp", defaults=DEFAULTS)
     parser.add_argument("--no-compare", action="store_true", help="run only --evaluator, not ETD and PTD")
-    parser.add_argument("--td-margin", type=float, default=0.0,
+    parser.add_argument("--td-margin", type=float, default=TD_MARGIN,
                         help="safety margin of the ETD/PTD runs (default: %(default)s)")
     args = parser.parse_args(argv)
     env_kwargs = {"initial_state": 0}

@@ -22,7 +22,7 @@ import envs
 from safe_cce.figures.common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
 from safe_cce.modules.rollouts import table_actor, visit_proportions
 from safe_cce.cmdp.exact import evaluate_policy
-from safe_cce.pipelines.presets import cce_preset
+from safe_cce.pipelines.presets import cce_preset, td_preset
 from safe_cce.utils.plotting import plot_curves, plot_visits
 from safe_cce.baselines.qlearning import q_learning
 
@@ -34,8 +34,9 @@ from safe_cce.baselines.qlearning import q_learning
 # the training settings live in safe_cce.pipelines.presets (so `safe-cce train cce threshold_mdp` trains the same way);
 # the recipe adds the benchmark's figure threshold
 DEFAULTS = {**cce_preset("threshold_mdp"), "alpha": [0.0], "gamma": 0.9}
-TD_MARGIN = 1.0
-TD_SETTINGS = dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5)
+# ETD/PTD's settings and margin: safe_cce.pipelines.presets.TD_PRESETS (the sweep reads them there too)
+TD_SETTINGS = td_preset("threshold_mdp")
+TD_MARGIN = TD_SETTINGS.pop("margin")
 
 
 def reachable_states(model) -> list[int]:

@@ -11,7 +11,12 @@ Judgements made here (documented in the README's bad-input table):
 
 - ``margin`` must be >= 0: a negative margin would select against ``alpha + |margin|``, a
   silently looser constraint; to loosen it, raise ``alpha`` instead (the same effect, visible).
-- seeds must be >= 0; iteration and size counts >= 1; ``bootstrap`` is 0 (off) or >= 2.
+- seeds must be >= 0; iteration and size counts >= 1; ``bootstrap`` is 0 (off) or >= 2; ``samples``
+  > 10, the CEM trainer's own rule (Algorithm 1 of the paper, ``safe_cce.utils.schedules.MIN_SAMPLES``).
+
+One rule per setting name, for every config dataclass that has the field (FiniteCCEConfig,
+FiniteCACConfig, VehicleConfig) and every flag of that dest; ``tests/pipelines/test_checks.py``
+checks that every numeric field of the finite configs has one.
 """
 from __future__ import annotations
 
@@ -53,6 +58,14 @@ def _bootstrap(v) -> str | None:
     return None
 
 
+def _samples(v) -> str | None:
+    from safe_cce.utils.schedules import MIN_SAMPLES
+
+    if isinstance(v, bool) or not isinstance(v, int) or v < MIN_SAMPLES:
+        return f"must be an integer > {MIN_SAMPLES - 1} (Algorithm 1 of the paper), got {v!r}"
+    return None
+
+
 def _margin(v) -> str | None:
     msg = _real(0.0, math.inf)(v)
     if msg and isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
@@ -67,7 +80,7 @@ _POSITIVE = _real(0.0, math.inf, low_open=True)
 
 # setting (argparse dest / config field) -> rule returning an error text or None
 RANGES: dict[str, Callable[[Any], str | None]] = {
-    "iterations": _POS_INT, "samples": _int_at_least(2), "seed": _NONNEG_INT,
+    "iterations": _POS_INT, "samples": _samples, "seed": _NONNEG_INT, "seeds": _NONNEG_INT,
     "elite_fraction": _UNIT_OPEN_LOW, "lam": _real(0.0, 1.0), "pt": _real(0.0, 1.0, low_open=True, high_open=True),
     "ridge": _real(0.0, math.inf), "step_size": _POSITIVE, "gamma": _real(0.0, 1.0, high_open=True),
     "data_steps": _POS_INT, "data_envs": _POS_INT, "data_horizon": _POS_INT, "order": _POS_INT,
@@ -82,7 +95,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "eval_paths": _POS_INT, "eval_steps": _POS_INT,
     # constrained actor-critic
     "steps_per_iteration": _POS_INT, "replicas": _POS_INT, "actor_every": _POS_INT, "perturbation": _POSITIVE,
-    "theta_max": _POSITIVE, "lambda_max": _POSITIVE,
+    "theta_max": _POSITIVE, "lambda_max": _POSITIVE, "total_steps": _POS_INT, "actor_scale": _POSITIVE,
 }
 
 

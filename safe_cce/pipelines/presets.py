@@ -9,7 +9,7 @@ report one optimum.
 """
 from __future__ import annotations
 
-__all__ = ["CCE_PRESETS", "cce_preset", "QUICK_CONFIG", "QUICK_ARGS"]
+__all__ = ["CCE_PRESETS", "cce_preset", "TD_PRESETS", "td_preset", "QUICK_CONFIG", "QUICK_ARGS"]
 
 CCE_PRESETS: dict[str, dict] = {
     "threshold_mdp": dict(iterations=50, samples=100, elite_fraction=0.1, margin=0.0, confidence=0.99, data_envs=200,
@@ -24,6 +24,28 @@ CCE_PRESETS: dict[str, dict] = {
                         behaviour="benchmark", weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.99,
                         margin=0.0, infeasible_rank="violation"),
 }
+
+
+# The figures' ETD/PTD runs (Figs. 4, 6, 7, and the sweep's cce-etd*/cce-ptd* methods): over the CCE preset.
+# They have no standard error, so no confidence bound: a fixed margin instead. The threshold MDP keeps the
+# paper-era recipe's settings with the margin that absorbed their error; the random MDP runs the paper's
+# budget, 100 x 100 on 1000 paths of 20 steps (long paths made ETD's estimates overfit: estimated -1.07 vs
+# exact -0.02 with 20 x 1000-step paths).
+TD_PRESETS: dict[str, dict] = {
+    "threshold_mdp": dict(confidence=None, weighting="uniform", smoothing=0.7, std_smoothing=0.5, margin=1.0),
+    "random_mdp": dict(iterations=100, samples=100, data_envs=1000, data_steps=20, weighting="uniform", smoothing=0.7,
+                       std_smoothing=0.5, confidence=None, margin=0.0),
+}
+
+
+def td_preset(benchmark: str) -> dict:
+    """A copy of the ETD/PTD settings of ``benchmark`` over its CCE preset (empty without one).
+
+    Examples:
+        >>> td_preset("threshold_mdp")["margin"], td_preset("chain_walk")
+        (1.0, {})
+    """
+    return dict(TD_PRESETS.get(benchmark, {}))
 
 
 def cce_preset(benchmark: str) -> dict:

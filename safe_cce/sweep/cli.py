@@ -19,8 +19,8 @@ Run a grid benchmark x method x threshold x config fields x seed, one pipeline r
 OUT/results.csv and OUT/results.md (mean +- std and worst seed over seeds per benchmark x method
 x threshold) and OUT/<benchmark>_vs_threshold.png. Running the same command again skips the
 finished trials, resumes interrupted ones from their checkpoint and retries failed ones.
-Settings: the config's defaults < the benchmark's preset (safe_cce.pipelines.presets; for ETD/PTD the recipe's
-TD_SETTINGS) < --spec < flags; alpha and gamma are the benchmark's own unless set."""
+Settings: the config's defaults < the benchmark's preset (safe_cce.pipelines.presets; for ETD/PTD its
+TD_PRESETS) < --spec < flags; alpha and gamma are the benchmark's own unless set."""
 
 EPILOG = """\
 methods: cce-<evaluator>, one per evaluator of safe_cce.pipelines.config.EVALUATORS{methods};

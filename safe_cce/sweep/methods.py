@@ -7,14 +7,13 @@
   the behaviour data) with ``FiniteCCEConfig``.
 
 Settings resolve as in ``safe-cce train`` and the figure recipes: the config class's defaults <
-the benchmark's preset (``safe_cce.pipelines.presets``; for ETD/PTD the figure's ``TD_SETTINGS`` and
-``TD_MARGIN``, without a confidence bound) < the sweep's overrides < the trial's threshold and
+the benchmark's preset (``safe_cce.pipelines.presets``; for ETD/PTD its ``TD_PRESETS`` entry, without a
+confidence bound) < the sweep's overrides < the trial's threshold and
 seed; alpha and gamma are the benchmark's own unless set.
 """
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from typing import Any, Callable
 
 __all__ = ["method_names", "config_class", "runner", "build_config", "recipe_settings", "check_available",
@@ -97,31 +96,21 @@ def runner(method: str) -> Callable[[Any, Any], dict]:
     return lambda config, out: run(config, out, resume=True, progress=False)
 
 
-def _recipe(benchmark: str):
-    try:
-        return importlib.import_module(f"safe_cce.figures.{benchmark}")
-    except ImportError:
-        return None
-
-
 def recipe_settings(benchmark: str, evaluator: str | None = None) -> dict:
     """The figures' CCE settings of ``benchmark`` for a run with ``evaluator``.
 
     The benchmark's preset (:func:`safe_cce.pipelines.presets.cce_preset`, as ``safe-cce train`` uses); for
-    ETD/PTD also the figure's ``TD_SETTINGS`` and ``TD_MARGIN`` (safe_cce/figures/<benchmark>.py: the
-    figures' ETD/PTD runs); and no confidence bound for an evaluator without a standard error.
+    ETD/PTD also :func:`~safe_cce.pipelines.presets.td_preset` (the figures' ETD/PTD runs, with their
+    margin); and no confidence bound for an evaluator without a standard error.
     """
     from safe_cce.pipelines.config import has_standard_error
     from safe_cce.utils.registry import OFF_POLICY_METHODS
-    from safe_cce.pipelines.presets import cce_preset
+    from safe_cce.pipelines.presets import cce_preset, td_preset
 
     values = cce_preset(benchmark)
     if evaluator is not None and not has_standard_error(evaluator):
-        module = _recipe(benchmark)
         if evaluator in OFF_POLICY_METHODS:
-            values.update(getattr(module, "TD_SETTINGS", {}))
-            if hasattr(module, "TD_MARGIN"):
-                values["margin"] = module.TD_MARGIN
+            values.update(td_preset(benchmark))
         values["confidence"] = None
     return values
 

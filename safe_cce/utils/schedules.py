@@ -31,6 +31,7 @@ __all__ = [
     "as_step_size",
     "check_elite_fraction",
     "check_num_samples",
+    "MIN_SAMPLES",
 ]
 
 Schedule = Callable[[int], float]
@@ -205,12 +206,17 @@ def check_elite_fraction(rho: float, j: int) -> float:
     return float(rho)
 
 
+# Algorithm 1 of the paper draws n_j > 10 samples per iteration: the one rule for every caller (the CEM
+# trainer here, and the range check of every `samples` setting in safe_cce.pipelines.checks)
+MIN_SAMPLES = 11
+
+
 def check_num_samples(n: float, j: int) -> int:
-    """Validate ``n_j`` (rounded to the nearest int) is ``> 10``, as Algorithm 1 requires."""
+    """Validate ``n_j`` (rounded to the nearest int) is ``> 10`` (:data:`MIN_SAMPLES`), as Algorithm 1 requires."""
     if isinstance(n, bool) or not isinstance(n, Real) or not math.isfinite(float(n)):
         raise ValueError(f"num_samples (n_j) must be a number; the schedule gave {n!r} at j = {j}.")
     n_int = int(round(float(n)))
-    if n_int <= 10:
+    if n_int < MIN_SAMPLES:
         raise ValueError(
             f"num_samples (n_j) must be an integer > 10 (Algorithm 1 of the paper); "
             f"the schedule gave {n!r} at j = {j}."

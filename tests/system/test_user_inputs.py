@@ -130,7 +130,7 @@ def test_too_much_data_is_refused(tmp_path, capsys):
 @pytest.mark.parametrize("flag, value, words", [
     ("--iterations", "0", "argument --iterations: must be an integer >= 1, got 0"),
     ("--iterations", "-3", "argument --iterations: must be an integer >= 1, got -3"),
-    ("--samples", "1", "argument --samples: must be an integer >= 2, got 1"),
+    ("--samples", "1", "argument --samples: must be an integer > 10 (Algorithm 1 of the paper), got 1"),
     ("--elite-fraction", "0", "argument --elite-fraction: must be in (0, 1], got 0.0"),
     ("--elite-fraction", "1.5", "argument --elite-fraction: must be in (0, 1], got 1.5"),
     ("--gamma", "1", "argument --gamma: must be in [0, 1), got 1.0"),
@@ -181,8 +181,8 @@ def test_a_negative_margin_in_a_config_file_is_refused_too(tmp_path, capsys):
     assert "margin must be >= 0, got -1.0" in err and not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize("content, words", [({"samples": 0}, "samples must be an integer >= 2, got 0"),
-                                            ({"samples": 12.5}, "samples must be an integer >= 2, got 12.5"),
+@pytest.mark.parametrize("content, words", [({"samples": 0}, "samples must be an integer > 10 (Algorithm 1 of the paper), got 0"),
+                                            ({"samples": 12.5}, "samples must be an integer > 10 (Algorithm 1 of the paper), got 12.5"),
                                             ({"device": "gpu0"}, "unknown device 'gpu0'")])
 def test_bad_values_in_a_config_file(content, words, tmp_path, capsys):
     cfg = tmp_path / "c.json"

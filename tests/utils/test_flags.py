@@ -216,8 +216,8 @@ def test_vehicle_flags_default_to_the_config():
     from safe_cce.vehicle.pipeline import VehicleConfig
 
     assert vehicle_config(parser().parse_args([])) == VehicleConfig()
-    args = parser().parse_args(["--samples", "5", "--policy", "network", "--min-ess", "0"])
-    assert vehicle_config(args) == VehicleConfig(samples=5, policy="network", min_ess=0.0)
+    args = parser().parse_args(["--samples", "15", "--policy", "network", "--min-ess", "0"])
+    assert vehicle_config(args) == VehicleConfig(samples=15, policy="network", min_ess=0.0)
     assert set(VEHICLE_FLAGS) <= {f.name for f in dataclasses.fields(VehicleConfig)}
 
 
