@@ -18,6 +18,9 @@ the seed), and ``import safe_cce.data`` registers the prefix ``"safe_cce"`` (for
 The folder layout is :meth:`safe_cce.data.dataset.BehaviourDataset.save`'s (validated and hash-checked
 on load), so ``safe-cce collect``, ``run_finite_cce`` and this class read each other's data.
 
+:func:`load_or_collect` is the one load-or-collect-and-check of the pipelines (the finite ones and
+the vehicle's): the dataset saved in a folder, checked against the run, else collected and saved.
+
 :func:`transitions_from_rollout` turns what a TorchRL pipeline produced (``env.rollout``, a
 ``Collector`` batch) into the dataset layout, and :func:`collect_benchmark` /
 :func:`make_behaviour` are the collection step that ``safe-cce collect`` and
@@ -42,6 +45,10 @@ __all__ = [
     "make_behaviour",
     "transitions_from_rollout",
     "check_dataset_matches",
+    "check_dataset_for_env",
+    "load_or_collect",
+    "is_saved_dataset",
+    "saved_digest",
     "BEHAVIOURS",
     "default_root",
 ]
@@ -86,6 +93,68 @@ def check_dataset_matches(metadata: dict, env, source: str | Path = "the dataset
         raise ValueError(f"dataset {source} was collected on another {benchmark} model: {{setting: (dataset, "
                          f"training)}} = {diff}; build the env with matching arguments (safe-cce: --env-arg "
                          "KEY=VALUE) or collect a new dataset.")
+
+
+def check_dataset_for_env(dataset: BehaviourDataset, env, source: str | Path = "the dataset") -> None:
+    """Refuse a dataset of another model (:func:`check_dataset_matches`) or with another number of constraints."""
+    check_dataset_matches(dataset.metadata, env, source)
+    if dataset.num_constraints != env.num_constraints:
+        raise ValueError(f"dataset {source} has {dataset.num_constraints} constraint(s), the env {env.num_constraints}.")
+
+
+def is_saved_dataset(path: str | Path | None) -> bool:
+    """Whether ``path`` is a folder written by :meth:`BehaviourDataset.save` (it holds the metadata record)."""
+    return path is not None and (Path(path) / METADATA_FILE).is_file()
+
+
+def saved_digest(path: str | Path | None) -> str | None:
+    """The content hash a saved dataset's metadata record names (None for none, or a record without one).
+
+    Files kept beside a dataset (e.g. its sufficient statistics) are named after it, so that a
+    dataset rewritten in the same folder never reuses what belonged to the one it replaced.
+    """
+    if not is_saved_dataset(path):
+        return None
+    return json.loads((Path(path) / METADATA_FILE).read_text()).get("digest")
+
+
+def load_or_collect(path: str | Path | None, collect_data: Callable[[], BehaviourDataset], *,
+                    check: Callable[[BehaviourDataset, Path], None] | None = None,
+                    required: bool = False) -> BehaviourDataset:
+    """The dataset saved at ``path`` (loaded, hash-checked and ``check``-ed), else ``collect_data()`` saved there.
+
+    The one load-or-collect-and-check of the pipelines (``run_finite_cce``, the vehicle's).
+
+    Args:
+        path: the dataset folder (None: collect and keep in memory only).
+        collect_data: collects the dataset when none is saved at ``path``.
+        check: ``check(dataset, path)`` raises ``ValueError`` when a loaded dataset does not fit the run
+            (e.g. :func:`check_dataset_for_env`); collected data fit by construction.
+        required: the user named ``path``: a folder without a dataset is an error, not a place to collect into.
+
+    Raises:
+        FileNotFoundError: ``required`` and no dataset at ``path``.
+
+    Examples:
+        >>> import tempfile, envs
+        >>> folder = Path(tempfile.mkdtemp()) / "data"
+        >>> env = envs.make("threshold_mdp", batch_size=[2], horizon=5)
+        >>> first = load_or_collect(folder, lambda: collect(env, UniformBehaviour(4), 5, seed=0))
+        >>> again = load_or_collect(folder, lambda: 1 / 0, check=lambda ds, p: check_dataset_for_env(ds, env, p))
+        >>> len(first), len(again), saved_digest(folder) is not None
+        (10, 10, True)
+    """
+    if is_saved_dataset(path):
+        dataset = BehaviourDataset.load(path)
+        if check is not None:
+            check(dataset, Path(path))
+        return dataset
+    if required:
+        raise FileNotFoundError(f"no dataset at {path}; collect one first (safe-cce collect).")
+    dataset = collect_data()
+    if path is not None:
+        dataset.save(path)
+    return dataset
 
 
 def default_root() -> Path:

@@ -27,8 +27,8 @@ import envs
 from envs.finite import FiniteCMDPEnv
 from envs.model_file import load_model_file, model_digest
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.data.dataset import METADATA_FILE, BehaviourDataset, collect
-from safe_cce.data.torchrl_dataset import check_dataset_matches, make_behaviour
+from safe_cce.data.dataset import BehaviourDataset, collect
+from safe_cce.data.torchrl_dataset import check_dataset_for_env, load_or_collect, make_behaviour, saved_digest
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.report import optimum_reference, policy_report
 from safe_cce.modules.features import ChebyshevFeatures, OneHotFeatures
@@ -103,21 +103,15 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         return {"env": env, "dataset": None, "population": population, "evaluator": evaluator, "holdout": None,
                 "trainer": _trainer(config, env, population, evaluator)}
     data_path = Path(config.dataset) if config.dataset else (out / "dataset" if out is not None else None)
-    if data_path is not None and (data_path / METADATA_FILE).is_file():
-        dataset = BehaviourDataset.load(data_path)
-        check_dataset_matches(dataset.metadata, env, data_path)
-        if dataset.num_constraints != env.num_constraints:
-            raise ValueError(
-                f"dataset {data_path} has {dataset.num_constraints} constraint(s), the env {env.num_constraints}."
-            )
-    elif config.dataset:
-        raise FileNotFoundError(f"no dataset at {config.dataset}; collect one first (safe-cce collect).")
-    else:
+
+    def collect_data() -> BehaviourDataset:
         horizon = config.data_horizon or config.data_steps
         data_env = make_finite_env(config, model, batch_size=[config.data_envs], horizon=horizon)
-        dataset = collect(data_env, make_behaviour(config.behaviour, env), config.data_steps, seed=config.seed, progress=progress)
-        if data_path is not None:
-            dataset.save(data_path)
+        return collect(data_env, make_behaviour(config.behaviour, env), config.data_steps, seed=config.seed,
+                       progress=progress)
+
+    dataset = load_or_collect(data_path, collect_data, check=lambda ds, path: check_dataset_for_env(ds, env, path),
+                              required=bool(config.dataset))
 
     S = env.num_states
     parts = {"env": env, "dataset": dataset, "population": population, "holdout": None}
@@ -162,8 +156,7 @@ def _statistics(dataset: BehaviourDataset, env, data_path: Path | None) -> Tabul
     The cached file is named after the dataset's content hash, so a dataset rewritten in the same
     folder (``collect --force``) never reuses the statistics of the one it replaced.
     """
-    meta = None if data_path is None else data_path / METADATA_FILE
-    digest = json.loads(meta.read_text()).get("digest") if meta is not None and meta.is_file() else None
+    digest = saved_digest(data_path)
     cache = data_path / f"tabular_statistics-{digest[:16]}.pt" if digest else None
     if cache is not None and cache.is_file():
         return TabularStatistics.load(cache)

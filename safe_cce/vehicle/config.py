@@ -14,6 +14,7 @@ import torch
 import envs
 from safe_cce.baselines.cloning import clone_behaviour
 from safe_cce.data.dataset import BehaviourDataset, collect
+from safe_cce.data.torchrl_dataset import load_or_collect
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.vehicle.steering_behaviour import SteeringControllerBehaviour
@@ -158,9 +159,10 @@ def start_features(features: StateFeatures, config: VehicleConfig) -> torch.Tens
 
 
 def vehicle_dataset(config: VehicleConfig, path: str | Path | None = None, *, progress: bool = False) -> BehaviourDataset:
-    """The behaviour dataset: loaded from ``path`` if one is saved there, else collected (and saved)."""
-    if path is not None and (Path(path) / "safe_cce_dataset.json").is_file():
-        ds = BehaviourDataset.load(path)
+    """The behaviour dataset: loaded from ``path`` if one is saved there (and checked against ``config``), else
+    collected (and saved): :func:`safe_cce.data.torchrl_dataset.load_or_collect`."""
+
+    def check(ds: BehaviourDataset, path: Path) -> None:
         want = {"data_envs": config.data_envs, "data_steps": config.data_steps, "seed": config.seed}
         got = {"data_envs": ds.metadata.get("num_envs"), "data_steps": ds.metadata.get("num_steps"),
                "seed": ds.metadata.get("seed")}
@@ -171,13 +173,13 @@ def vehicle_dataset(config: VehicleConfig, path: str | Path | None = None, *, pr
                            ("train_horizon", config.train_horizon)):
             if json.loads(json.dumps(ds.metadata.get(key))) != json.loads(json.dumps(value)):
                 raise ValueError(f"the dataset in {path} has {key} = {ds.metadata.get(key)!r}; the config asks for {value!r}.")
-        return ds
-    env = make_vehicle_env(config, config.data_envs)
-    ds = collect(env, make_behaviour(config, env), config.data_steps, seed=config.seed, progress=progress,
-                 metadata={"start": list(config.start), "train_horizon": config.train_horizon})
-    if path is not None:
-        ds.save(path)
-    return ds
+
+    def collect_data() -> BehaviourDataset:
+        env = make_vehicle_env(config, config.data_envs)
+        return collect(env, make_behaviour(config, env), config.data_steps, seed=config.seed, progress=progress,
+                       metadata={"start": list(config.start), "train_horizon": config.train_horizon})
+
+    return load_or_collect(path, collect_data, check=check)
 
 
 def make_policy(config: VehicleConfig, env) -> PolicyPopulation:
