@@ -10,8 +10,10 @@ each final policy exactly. One search budget for both CCE runs (--iterations, --
 than the recipes' so the grid stays affordable. Closed-form ETD costs time and memory linear in T
 (its one-hot features are dense [T, S]), so it runs up to --etd-max-transitions.
 
+The grid runs as sweeps (safe_cce.sweep, into out/sweep/<benchmark>-{all,etd}/: one trial folder each,
+finished trials skipped and interrupted ones resumed on a rerun; --engine ray runs them as Ray tasks).
 Writes results.csv (one row per trial), summary.json (mean, worst and infeasible share per
-benchmark x method x size) and fig_data_efficiency.png. Finished trials are skipped on a rerun.
+benchmark x method x size) and fig_data_efficiency.png; a failed trial makes the run fail, naming it.
 """
 from __future__ import annotations
 
@@ -23,11 +25,10 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from safe_cce.pipelines.config import FiniteCCEConfig
-from safe_cce.pipelines.empirical_lp import run_empirical_lp
-from safe_cce.pipelines.finite_cce import run_finite_cce
-from safe_cce.utils.plotting import plot_curves
 from safe_cce.pipelines.checks import CheckedArgumentParser
+from safe_cce.sweep import SweepSpec, run_sweep
+from safe_cce.sweep.engine import ENGINES
+from safe_cce.utils.plotting import plot_curves
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 
 BENCHMARKS = {
@@ -52,31 +53,55 @@ def parser() -> argparse.ArgumentParser:
                    help="one-sided level of the tabular/LP bound in [0.5, 1) (default: %(default)s)")
     p.add_argument("--etd-max-transitions", type=int, default=10_000,
                    help="largest dataset ETD runs on (default: %(default)s)")
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="run the trials here, one at a time, or as Ray tasks (safe_cce.sweep; default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_threads_argument(p)
     return p
 
 
-def trial_config(benchmark: str, size: int, seed: int, method: str, args) -> FiniteCCEConfig:
+def overrides(benchmark: str, method: str, args) -> dict:
+    """The config fields of one trial over the class defaults and the presets (the sweep's order, below).
+
+    The data-efficiency search: rank-weighted elites moving the mean all the way, a slowly shrinking
+    std, no bootstrap; the tabular evaluator and the LP test the one-sided ``--confidence`` bound,
+    ETD (no standard error) the estimate itself with margin 0.
+    """
     spec = BENCHMARKS[benchmark]
-    steps = spec["data_steps"]
-    evaluator = "etd-lstd" if method == "cce-etd-lstd" else "tabular"
-    return FiniteCCEConfig(
-        benchmark=benchmark, env_kwargs=dict(spec["env_kwargs"]), seed=seed, iterations=args.iterations,
-        samples=args.samples, evaluator=evaluator, data_envs=max(1, size // steps), data_steps=steps,
-        confidence=None if evaluator == "etd-lstd" else args.confidence, infeasible_rank=spec["infeasible_rank"],
-        weighting="rank", smoothing=1.0, std_smoothing=0.2, bootstrap=0,
-    )
+    return dict(iterations=args.iterations, samples=args.samples, data_steps=spec["data_steps"],
+                confidence=None if method == "cce-etd-lstd" else args.confidence,
+                infeasible_rank=spec["infeasible_rank"], weighting="rank", smoothing=1.0, std_smoothing=0.2,
+                bootstrap=0)
 
 
-def run_trial(benchmark: str, size: int, seed: int, method: str, args) -> dict:
-    out = args.out / benchmark / f"n{size}" / f"seed{seed}" / method
-    cfg = trial_config(benchmark, size, seed, method, args)
-    if (out / "summary.json").is_file():
-        return json.loads((out / "summary.json").read_text())
-    if method == "empirical-lp":
-        return run_empirical_lp(cfg, out)
-    return run_finite_cce(cfg, out, resume=(out / "checkpoint.pt").is_file())
+def data_envs(benchmark: str, size: int) -> int:
+    """Trajectories of ``BENCHMARKS[benchmark]["data_steps"]`` steps that make ``size`` transitions."""
+    return max(1, size // BENCHMARKS[benchmark]["data_steps"])
+
+
+def sweep_specs(args) -> dict[str, SweepSpec]:
+    """The grid as sweeps (:mod:`safe_cce.sweep`): per benchmark one over every size, one over ETD's sizes.
+
+    Each trial's config is the sweep's: :func:`safe_cce.sweep.methods.build_config` (the class
+    defaults < the benchmark's presets < :func:`overrides` < the trial's threshold and seed); the
+    ``data_envs`` axis is the dataset size.
+    """
+    specs = {}
+    for b in args.benchmarks:
+        spec = BENCHMARKS[b]
+        env = {f"env.{k}": v for k, v in spec["env_kwargs"].items() if k != "alpha"}
+        for group, methods, sizes in (
+                ("all", [m for m in args.methods if m != "cce-etd-lstd"], args.sizes),
+                ("etd", [m for m in args.methods if m == "cce-etd-lstd"],
+                 [n for n in args.sizes if n <= args.etd_max_transitions])):
+            if not methods or not sizes:
+                continue
+            specs[f"{b}-{group}"] = SweepSpec(
+                benchmarks=[b], methods=methods, seeds=list(args.seeds), thresholds=[spec["env_kwargs"]["alpha"]],
+                config={**env, **{k: v for k, v in overrides(b, methods[0], args).items() if k != "confidence"}},
+                method_config={m: {"confidence": overrides(b, m, args)["confidence"]} for m in methods},
+                grid={"data_envs": sorted({data_envs(b, n) for n in sizes})})
+    return specs
 
 
 def aggregate(rows: list[dict]) -> dict:
@@ -104,13 +129,22 @@ def _run(args) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     trials = [(b, n, s, m) for b in args.benchmarks for n in args.sizes for s in args.seeds for m in args.methods
               if not (m == "cce-etd-lstd" and n > args.etd_max_transitions)]
+    bar = tqdm(total=len(trials), disable=args.no_progress, desc="trials")
+    records = {}
+    for name, spec in sweep_specs(args).items():  # finished trials are skipped, interrupted ones resumed
+        result = run_sweep(spec, args.out / "sweep" / name, engine=args.engine, on_trial=lambda r: bar.update())
+        records.update({(r["benchmark"], r["data_envs"], r["seed"], r["method"]): r for r in result["records"]})
+    bar.close()
+    failed = [r for r in records.values() if r["status"] == "failed"]
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {len(records)} trials failed (first: {failed[0]['key']}: "
+                           f"{failed[0]['error']}); see error.txt in their folders under {args.out / 'sweep'}.")
     rows = []
-    for b, n, s, m in tqdm(trials, disable=args.no_progress, desc="trials"):
-        summary = run_trial(b, n, s, m, args)
-        rows.append({"benchmark": b, "method": m, "transitions": n, "seed": s,
-                     "fraction_of_lp_optimum": summary["fraction_of_lp_optimum"],
-                     "exact_value": summary["final_exact_value"], "exact_constraint": summary["final_exact_constraint"][0],
-                     "feasible": summary["final_feasible"], "wall_seconds": summary.get("wall_seconds", math.nan)})
+    for b, n, s, m in trials:
+        r = records[(b, data_envs(b, n), s, m)]
+        rows.append({"benchmark": b, "method": m, "transitions": n, "seed": s, "fraction_of_lp_optimum": r["ratio"],
+                     "exact_value": r["value"], "exact_constraint": r["constraint"][0], "feasible": r["feasible"],
+                     "wall_seconds": r.get("wall_seconds", math.nan)})
     with open(args.out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
