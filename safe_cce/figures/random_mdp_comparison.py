@@ -56,7 +56,7 @@ from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.pipelines.config import FiniteCCEConfig
 from safe_cce.pipelines.finite_cac import FiniteCACConfig, train_finite_cac
 from safe_cce.pipelines.finite_cce import run_finite_cce
-from safe_cce.utils.plotting import plot_curves
+from safe_cce.utils.plotting import method_style, plot_curves
 from safe_cce.pipelines.checks import CheckedArgumentParser
 from safe_cce.prediction import METHODS as OFF_POLICY_METHODS
 from safe_cce.utils.threads import add_threads_argument, limited_threads
@@ -247,9 +247,10 @@ def _run(args) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
     lp_line = {"LP optimum (exact)": lp["lp_value"]} if lp["feasible"] else {}
+    styles = {CCE_NAME: method_style(args.evaluator)}  # Off-Pol-CCE in its evaluator's colour
     plot_curves(out / "fig8a_cost_to_go.png",
                 [_panel(curves, (CAC_NAME, CCE_NAME, "MDPT"), "value", "cost-to-go up to step h (lower: better)", lp_line)],
-                xlabel="decision step h",
+                xlabel="decision step h", styles=styles,
                 title=f"Fig. 8(a): cost-to-go, {args.eval_paths} paths from s0")
     lo = min(float(curves[m]["constraint_mean"][:, 0].min()) for m in METHODS)
     hi = max(float(curves[m]["constraint_mean"][:, 0].max()) for m in METHODS)
@@ -257,7 +258,7 @@ def _run(args) -> dict:
     alpha_line = {"threshold alpha": args.alpha} if lo - span <= args.alpha <= hi + span else {}
     plot_curves(out / "fig8b_constraint_return.png",
                 [_panel(curves, METHODS, "constraint", "constraint return up to step h", alpha_line)],
-                xlabel="decision step h",
+                xlabel="decision step h", styles=styles,
                 title=f"Fig. 8(b): constraint return (alpha = {args.alpha:g}{'' if alpha_line else ', off chart'})")
     report(summary, out)
     return summary

@@ -39,7 +39,7 @@ import torch
 from safe_cce.modules.rollouts import mean_and_standard_error
 from safe_cce.utils.flags import add_config_flags, config_kwargs
 from safe_cce.utils.formatting import fmt_se
-from safe_cce.utils.plotting import plot_curves, plot_trajectories
+from safe_cce.utils.plotting import METHOD_COLOURS, method_style, plot_curves, plot_trajectories
 from safe_cce.vehicle.steering_behaviour import SteeringControllerBehaviour, noiseless
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 from safe_cce.vehicle.online_gain_search import DEFAULT_GAIN_GRID, controller_gain_search, gain_grid
@@ -61,8 +61,9 @@ from safe_cce.vehicle.pipeline import (
 TRAJECTORIES_PER_POLICY = 3
 ONLINE = "gain search (online)"
 # the learned policies stand out; the baselines are thinner, the online reference dashed
-STYLES = {"Off-Pol-CCE": {"color": "C0", "linewidth": 2.2}, "CAC": {"color": "C1", "linewidth": 1.6},
-          "behaviour cloning": {"color": "C2", "linewidth": 1.2}, "behaviour": {"color": "C4", "linewidth": 1.2},
+# the methods in their colour of every figure (safe_cce.utils.plotting.METHOD_COLOURS; Off-Pol-CCE: its evaluator's)
+STYLES = {"Off-Pol-CCE": {"linewidth": 2.2}, "CAC": {"color": METHOD_COLOURS["cac"], "linewidth": 1.6},
+          "behaviour cloning": {"color": "#8c6d31", "linewidth": 1.2}, "behaviour": {"color": "#393b79", "linewidth": 1.2},
           "noiseless controller": {"color": "k", "linestyle": ":", "linewidth": 1.6},
           ONLINE: {"color": "0.45", "linestyle": "--", "linewidth": 1.4}}
 
@@ -192,7 +193,7 @@ def _main(args) -> dict:
         {"ylabel": "V^beta, zoomed on the best policies", "curves": value_curves, "x": steps, "ylim": zoom},
         {"ylabel": "G^beta (discounted cost so far)", "curves": cost_curves, "hlines": {"alpha_1": alpha}, "x": steps},
     ], xlabel="decision step", title=f"Straight-path vehicle: {config.mc_runs} Monte Carlo runs, gamma {probe.gamma}",
-        styles=STYLES, legend="below")
+        styles={**STYLES, "Off-Pol-CCE": {**STYLES["Off-Pol-CCE"], **method_style(config.evaluator)}}, legend="below")
     paths = {n: [(r["x"][i, : h + 1].numpy(), r["y"][i, : h + 1].numpy())
                  for i in range(min(TRAJECTORIES_PER_POLICY, r["x"].shape[0]))] for n, r in mc.items()}
     plot_trajectories(out / "fig9_trajectories.png", paths,

@@ -23,7 +23,7 @@ METHOD_COLOURS: dict[str, str] = {
 }
 # line style marks what a curve measures: the exact value solid, the estimate dashed with markers on top
 KIND_STYLES: dict[str, dict] = {
-    "exact": {"linestyle": "-", "linewidth": 2.4, "alpha": 0.85, "marker": None, "zorder": 3},
+    "exact": {"linestyle": "-", "linewidth": 3.0, "alpha": 0.5, "marker": None, "zorder": 3},
     "estimated": {"linestyle": "--", "linewidth": 1.3, "marker": "x", "markersize": 5, "zorder": 4},
 }
 
@@ -82,23 +82,29 @@ def value_constraint_panels(runs: Mapping[str, Sequence[Mapping]], alpha: float,
             in the run's colour on the G panel where it differs from alpha.
     """
     value, constraint, x, xs, styles = {}, {}, [], {}, {}
+    unnamed = iter(_RUN_COLOURS)
     for name, rows in runs.items():
         run_x = [r["iteration"] for r in rows]
         x = run_x if len(run_x) > len(x) else x
         kinds = ("exact",) if exact_only else ("exact", "estimated")
+        colour = method_colour(name) or next(unnamed, None)  # a run's exact and estimated lines share one colour
         for kind in kinds:
             xs[f"{name} ({kind})"] = run_x  # runs of different lengths (e.g. Fig. 6's 200 vs 100 iterations)
-            styles[f"{name} ({kind})"] = method_style(name, kind)
+            styles[f"{name} ({kind})"] = {**KIND_STYLES[kind], **({"color": colour} if colour else {})}
         value[f"{name} (exact)"] = [r["exact_value"] for r in rows]
         constraint[f"{name} (exact)"] = [r["exact_constraint_0"] for r in rows]
         if not exact_only:
             value[f"{name} (estimated)"] = [r["estimated_value"] for r in rows]
             constraint[f"{name} (estimated)"] = [r["estimated_constraint_0"] for r in rows]
     g_lines: dict = {"threshold alpha": alpha}
+    levels: dict[float, list[str]] = {}  # runs selecting at one level share one line (none hides another)
     for name, level in (selection or {}).items():
         if abs(level - alpha) > 1e-12:
-            g_lines[f"{name} selects at alpha - margin = {level:g}"] = (
-                level, {"color": method_colour(name) or "k", "linestyle": "-.", "linewidth": 1.2})
+            levels.setdefault(float(level), []).append(name)
+    for level, names in levels.items():
+        colour = (method_colour(names[0]) or "k") if len(names) == 1 else "0.25"
+        g_lines[f"{', '.join(names)} select{'s' if len(names) == 1 else ''} at alpha - margin = {level:g}"] = (
+            level, {"color": colour, "linestyle": "-.", "linewidth": 1.2})
     return [
         {"ylabel": "V^beta of the mean policy", "curves": value, "hlines": {"LP optimum": lp_value}, "x": x, "xs": xs,
          "styles": styles},
@@ -107,6 +113,8 @@ def value_constraint_panels(runs: Mapping[str, Sequence[Mapping]], alpha: float,
     ]
 
 
+# runs whose name names no method: colours that no method has
+_RUN_COLOURS = ("#393b79", "#000000", "#8c6d31", "#6b6ecf", "#7b4173", "#3b6e6e")
 # reference lines without a style of their own: black and grey, so that no method's colour is taken
 _HLINE_STYLES = ({"color": "k", "linestyle": "--", "linewidth": 1.0}, {"color": "0.45", "linestyle": ":", "linewidth": 1.4})
 
@@ -134,7 +142,8 @@ def plot_curves(
         xlabel: x-axis label.
         title: figure title.
         styles: optional name -> matplotlib line keywords (``color``, ``linestyle``, ...) of a curve;
-            a curve that names a method (:func:`method_colour`) and has no ``color`` gets the method's.
+            a curve that names a method (:func:`method_colour`) and has no ``color`` gets the method's,
+            any other one a colour that no method has (the same in every panel).
         legend: ``"inside"`` (a legend in each panel, default) or ``"below"`` (one legend under
             the panels, so that it covers no curve or reference line).
 
@@ -147,6 +156,7 @@ def plot_curves(
     fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
     handles: dict = {}
     plain: dict = {}
+    others: dict = {}
     for ax, panel in zip(axes[0], panels):
         xs = np.asarray(panel.get("x", []), dtype=float)
         if xs.size == 0 or np.all(xs == np.round(xs)):  # iterations and steps: no fractional ticks
@@ -159,8 +169,8 @@ def plot_curves(
             x = np.asarray(panel.get("xs", {}).get(name, panel.get("x", np.arange(len(ys)))), dtype=float)
             style = {"marker": "o" if len(ys) <= 30 and "xs" in panel else None, "zorder": 3,
                      **styles.get(name, {}), **panel.get("styles", {}).get(name, {})}
-            if "color" not in style and method_colour(name) is not None:  # a method has one colour in every figure
-                style["color"] = method_colour(name)
+            if "color" not in style:  # a method has one colour in every figure; other curves get none of those
+                style["color"] = method_colour(name) or others.setdefault(name, _RUN_COLOURS[len(others) % len(_RUN_COLOURS)])
             (line,) = ax.plot(x, ys, label=name, **style)
             handles.setdefault(name, line)
             if band is not None:

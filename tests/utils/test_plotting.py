@@ -80,3 +80,21 @@ def test_reachable_states_keep_their_bar_at_zero(tmp_path, figures):
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["CCE: V = 1.00", "QL: V = 2.00"]
     assert "0%" in [t.get_text() for t in ax.texts]
 
+
+
+def test_runs_at_one_selection_level_share_one_visible_line(tmp_path, figures):
+    """Fig. 7: ETD and PTD both select at alpha - 1; one line names both instead of one hiding the other."""
+    runs = {"ETD-LSTD-OffPol-CCE": _rows(3), "PTD-LSTD-OffPol-CCE": _rows(3)}
+    sel = {"ETD-LSTD-OffPol-CCE": -1.0, "PTD-LSTD-OffPol-CCE": -1.0}
+    plot_curves(tmp_path / "f.png", value_constraint_panels(runs, 0.0, 1.0, exact_only=True, selection=sel))
+    lines = [name for name in _lines(figures[0], panel=1) if "alpha - margin" in name]
+    assert lines == ["ETD-LSTD-OffPol-CCE, PTD-LSTD-OffPol-CCE select at alpha - margin = -1"]
+
+
+def test_a_run_without_a_method_name_keeps_one_colour(tmp_path, figures):
+    """`safe-cce train`'s figure names its run "Off-Pol-CCE": its exact and estimated lines share a colour."""
+    plot_curves(tmp_path / "f.png", value_constraint_panels({"Off-Pol-CCE": _rows(3)}, 0.0, 1.0))
+    lines = _lines(figures[0])
+    exact, est = lines["Off-Pol-CCE (exact)"], lines["Off-Pol-CCE (estimated)"]
+    assert mcolors.to_hex(exact.get_color()) == mcolors.to_hex(est.get_color())
+    assert mcolors.to_hex(exact.get_color()) not in METHOD_COLOURS.values()
