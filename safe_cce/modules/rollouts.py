@@ -1,6 +1,8 @@
 """Evaluating learned policies in an env: batched Monte Carlo returns and state-visit counts."""
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
@@ -8,7 +10,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor
 
-__all__ = ["table_actor", "rollout_returns", "episode_statistics", "visit_proportions"]
+__all__ = ["table_actor", "rollout_returns", "episode_statistics", "visit_proportions", "mean_and_standard_error"]
 
 
 class _TableLogits(nn.Module):
@@ -39,8 +41,28 @@ def table_actor(probs: torch.Tensor, *, in_key="observation", out_key="action") 
                               distribution_class=torch.distributions.Categorical)
 
 
+def mean_and_standard_error(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean over dim 0 (the runs) and its standard error ``std / sqrt(n)`` (unbiased std).
+
+    The one standard error of every Monte Carlo estimate (``safe-cce evaluate``, Figs. 8 and 9).
+    One run has no spread to measure, so its standard error is NaN (not 0, which would claim an
+    exact estimate); :func:`safe_cce.utils.formatting.fmt_se` prints it as ``n/a (one run)``.
+
+    Examples:
+        >>> m, se = mean_and_standard_error(torch.tensor([1.0, 3.0]))
+        >>> float(m), float(se)
+        (2.0, 1.0)
+        >>> mean_and_standard_error(torch.tensor([[1.0, 2.0]]))[1]
+        tensor([nan, nan])
+    """
+    n = x.shape[0]
+    se = x.std(0, unbiased=True) / math.sqrt(n) if n > 1 else torch.full_like(x[0], math.nan)
+    return x.mean(0), se
+
+
 @torch.no_grad()
-def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, seed: int = 0) -> TensorDict:
+def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, seed: int = 0,
+                    with_path: bool = False) -> TensorDict:
     """Discounted returns of a policy, per episode, over ``num_steps`` decision steps per env copy.
 
     The batched env's B copies are B independent sample paths from its start distribution;
@@ -56,6 +78,7 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
         gamma: discount (default ``env.gamma``).
         seed: seeds the env's transitions and, in a forked torch RNG, the actor's action
             draws (TorchRL actors sample from the global RNG; the caller's state is restored).
+        with_path: also return ``"path"`` ``[H + 1, ...]``: the observations, the start included.
 
     Returns:
         TensorDict ``[B]`` with
@@ -69,7 +92,10 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
           episode at position j (NaN after the last), ``"episode_done"`` [H] whether it ended
           within the rollout, ``"num_episodes"``, and ``"episode_value_mean"`` /
           ``"episode_constraint_mean"`` [K], each path's mean over its ended episodes (its first
-          episode's return when none ended). :func:`episode_statistics` pools them over paths.
+          episode's return when none ended). :func:`episode_statistics` pools them over paths;
+        - ``"path"`` with ``with_path``.
+
+        Their mean and standard error over the B paths: :func:`mean_and_standard_error`.
 
     Examples:
         >>> import envs
@@ -122,12 +148,15 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
     last = torch.where(done.any(-1), done.long().argmax(-1), torch.full((B,), H - 1))
     value = value_curve.gather(1, last[:, None])[:, 0]
     constraint = constraint_curve.gather(1, last[:, None, None].expand(B, 1, K))[:, 0]
-    return TensorDict(
+    out = TensorDict(
         {"value_curve": value_curve, "constraint_curve": constraint_curve, "value": value, "constraint": constraint,
          "episode_value": ep_value, "episode_constraint": ep_cost, "episode_done": ended, "num_episodes": count,
          "episode_value_mean": value_mean, "episode_constraint_mean": constraint_mean},
         batch_size=[B],
     )
+    if with_path:
+        out["path"] = torch.cat([td.get("observation")[:, :1], td.get(("next", "observation"))], dim=1).double()
+    return out
 
 
 def _segment_cumsum(x: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
@@ -149,7 +178,7 @@ def episode_statistics(returns: TensorDict) -> dict[str, torch.Tensor]:
     Returns:
         dict with ``"value"`` / ``"constraint"`` [K] (the mean return over every episode that
         ended within the rollout, plus the cut first episode of paths where none ended),
-        ``"value_sem"`` / ``"constraint_sem"`` (their standard errors) and ``"episodes"`` (how
+        ``"value_sem"`` / ``"constraint_sem"`` (their standard errors, :func:`mean_and_standard_error`) and ``"episodes"`` (how
         many). Episodes that end early are over-represented among those that fit in a window of
         ``num_steps``; ``returns["value"]`` (the first episodes only) has no such bias.
     """
@@ -158,10 +187,9 @@ def episode_statistics(returns: TensorDict) -> dict[str, torch.Tensor]:
     use[:, 0] |= ~ended.any(-1)
     v = returns.get("episode_value")[use]
     g = returns.get("episode_constraint")[use]
-    n = v.shape[0]
-    sem = (lambda x: x.std(0) / n ** 0.5) if n > 1 else (lambda x: torch.zeros_like(x[0]))
-    return {"value": v.mean(), "constraint": g.mean(0), "value_sem": sem(v), "constraint_sem": sem(g),
-            "episodes": torch.tensor(n)}
+    (value, value_sem), (constraint, constraint_sem) = mean_and_standard_error(v), mean_and_standard_error(g)
+    return {"value": value, "constraint": constraint, "value_sem": value_sem, "constraint_sem": constraint_sem,
+            "episodes": torch.tensor(v.shape[0])}
 
 
 @torch.no_grad()

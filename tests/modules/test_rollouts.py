@@ -85,3 +85,20 @@ def test_rollout_returns_without_resets_are_the_plain_discounted_sums():
     discount = env.gamma ** torch.arange(20, dtype=torch.float64)
     assert torch.equal(out["value"], (td["next", "reward"][..., 0].double() * discount).cumsum(-1)[:, -1])
     assert torch.equal(out["episode_value"][:, 0], out["value"]) and out["num_episodes"].eq(1).all()
+
+
+def test_one_standard_error_by_hand_and_nan_for_one_run():
+    """The one standard error (every Monte Carlo: evaluate, Figs. 8 and 9): std/sqrt(n); one run has none."""
+    import math
+
+    from safe_cce.modules.rollouts import mean_and_standard_error
+    from safe_cce.utils.formatting import fmt_se
+
+    x = torch.tensor([[1.0, 10.0], [2.0, 10.0], [6.0, 10.0]], dtype=torch.float64)
+    mean, se = mean_and_standard_error(x)
+    by_hand = math.sqrt(((1 - 3) ** 2 + (2 - 3) ** 2 + (6 - 3) ** 2) / 2) / math.sqrt(3)
+    assert mean.tolist() == [3.0, 10.0] and se[0].item() == pytest.approx(by_hand) and se[1].item() == 0.0
+    _, se1 = mean_and_standard_error(x[:1])
+    assert torch.isnan(se1).all()
+    assert fmt_se(float(se1[0])) == "n/a (one run)" and fmt_se(0.5, ".3f") == "0.500"
+
