@@ -2,7 +2,8 @@
 
 Every pipeline writes its final policy with :func:`save_policy_file`: a dict with
 ``"format_version"``, ``"kind"`` (``"table"``: a ``[S, A]`` ``"probs"`` table of a finite
-benchmark; ``"vehicle"``: the vehicle recipe's policy parameters ``"theta"``), ``"benchmark"``,
+benchmark; ``"vehicle"``: the vehicle recipe's policy parameters ``"theta"``; ``"parameters"``: the
+``"theta"`` of any policy family, written by :func:`safe_cce.pipelines.offline_cce.run_offline_cce`), ``"benchmark"``,
 ``"algorithm"``, the training ``"config"`` and extras (``"theta"`` of a table policy, CAC's
 replicas). ``safe-cce evaluate`` (:func:`safe_cce.pipelines.policy_evaluation.evaluate_policy_file`) reads the
 ``kind`` and ``benchmark`` fields; files written before the schema (no ``format_version``), a
@@ -20,7 +21,7 @@ __all__ = ["resolve_policy_path", "load_policy_file", "save_policy_file", "polic
            "POLICY_FORMAT"]
 
 POLICY_FORMAT = 1
-_KINDS = ("table", "vehicle")
+_KINDS = ("table", "vehicle", "parameters")
 
 
 def save_policy_file(out: str | Path, *, kind: str, benchmark: str, algorithm: str, config: dict,
@@ -29,7 +30,7 @@ def save_policy_file(out: str | Path, *, kind: str, benchmark: str, algorithm: s
 
     Args:
         out: the run folder.
-        kind: ``"table"`` (needs ``probs`` ``[S, A]``) or ``"vehicle"`` (needs ``theta``).
+        kind: ``"table"`` (needs ``probs`` ``[S, A]``), ``"vehicle"`` or ``"parameters"`` (need ``theta``).
         benchmark: the benchmark it was trained on.
         algorithm: ``"cce"``, ``"cac"``, ``"empirical-lp"``, ...
         config: the training config (JSON-like).
@@ -47,8 +48,8 @@ def save_policy_file(out: str | Path, *, kind: str, benchmark: str, algorithm: s
         raise ValueError(f"kind must be one of {_KINDS}; got {kind!r}.")
     if kind == "table" and (not isinstance(probs, torch.Tensor) or probs.dim() != 2):
         raise ValueError("a 'table' policy needs probs, a [S, A] tensor.")
-    if kind == "vehicle" and not isinstance(theta, torch.Tensor):
-        raise ValueError("a 'vehicle' policy needs theta, a tensor of the recipe's policy parameters.")
+    if kind in ("vehicle", "parameters") and not isinstance(theta, torch.Tensor):
+        raise ValueError(f"a {kind!r} policy needs theta, a tensor of the policy parameters.")
     record: dict[str, Any] = {"format_version": POLICY_FORMAT, "kind": kind, "benchmark": benchmark,
                               "algorithm": algorithm, "config": config}
     if probs is not None:

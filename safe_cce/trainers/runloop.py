@@ -11,7 +11,7 @@ from __future__ import annotations
 import csv
 import time
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Sequence
 
 from safe_cce.trainers.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
@@ -146,11 +146,12 @@ def run_checkpointed(
     postfix: tuple[str, str] | None = None,
     on_iteration: Callable[[dict], None] | None = None,
     algorithm: str | None = None,
+    row_hooks: Sequence[Callable[[object, object], dict | None]] = (),
 ) -> float:
     """Step ``trainer`` until ``trainer.iteration == total``, checkpointing after every step.
 
-    Each step's metrics become a row (``make_row``, timed with the step; ``wall_seconds`` is
-    appended); the checkpoint holds ``config``, ``trainer.state_dict()``, the rows and the
+    Each step's metrics become a row (``make_row``, timed with the step; then each of
+    ``row_hooks`` adds its columns, untimed; ``wall_seconds`` is appended); the checkpoint holds ``config``, ``trainer.state_dict()``, the rows and the
     elapsed time, so a stopped run resumes from its last finished step. The rows are written
     to ``metrics_csv`` however the loop ends (Ctrl-C included).
 
@@ -164,7 +165,11 @@ def run_checkpointed(
         elapsed: seconds spent so far.
         metrics_csv: CSV file of the rows.
         progress: show a tqdm bar (``desc``; ``postfix`` names the V and G row keys shown).
-        on_iteration: called with each new row.
+        on_iteration: called with each new row, after its checkpoint is written.
+        row_hooks: ``hook(trainer, metrics) -> dict | None`` each, called after each step (like
+            torchrl's trainer hooks): the columns it returns join the row before it is
+            checkpointed (e.g. an exact or Monte Carlo check of the current policy; evaluation
+            time is not training time, so it is left out of ``wall_seconds``).
         algorithm: the trainer's name, stored so a resume with another trainer is refused.
 
     Returns:
@@ -176,8 +181,11 @@ def run_checkpointed(
     try:
         while trainer.iteration < total:
             start = time.perf_counter()
-            row = make_row(trainer.step())
+            metrics = trainer.step()
+            row = make_row(metrics)
             elapsed += time.perf_counter() - start
+            for hook in row_hooks:
+                row.update(hook(trainer, metrics) or {})
             row["wall_seconds"] = elapsed
             rows.append(row)
             save_checkpoint({"format_version": CHECKPOINT_FORMAT, "algorithm": algorithm, "config": config,

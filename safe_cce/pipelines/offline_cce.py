@@ -1,0 +1,581 @@
+"""Off-Pol-CCE on any TorchRL problem with a cost: your env, your data, your policy family, one call.
+
+:func:`run_offline_cce` takes what a TorchRL user has (an env or its specs, a dataset of
+transitions, a policy family, value features, an evaluator name or factory and the CEM
+settings of :class:`OfflineCCEConfig`) and writes a run folder::
+
+    metrics.csv       per iteration: estimated V and G of the search mean, feasible samples, ESS, ...
+                      (and the columns of any ``row_hooks``, e.g. an exact or Monte Carlo check)
+    summary.json      config, problem, data parts, final estimate (with whether it is attainable),
+                      the held-out certificate and the one-line claim
+    final_policy.pt   the returned policy's parameters (``kind="parameters"``, or the caller's kind)
+    checkpoint.pt     trainer state + rows (``resume=True`` continues exactly)
+
+It drives the trainer through the one checkpointed loop
+(:func:`~safe_cce.trainers.runloop.run_checkpointed`, with its hooks); the vehicle pipeline
+(:func:`safe_cce.vehicle.pipeline.run_vehicle_cce`) is an instance of it.
+
+Safety: with ``certify`` (default 0.95) whole trajectories are held out (``holdout_fraction``);
+the search sees the rest; the search's policy, its interpolations toward the ``fallback``
+parameters and the fallback itself are then estimated on the held-out part with a standard
+error (the evaluator's own ``constraint_std``, else its trajectory bootstrap) and a candidate is
+*certified* when its estimate is attainable (inside ``[min signal, max signal] / (1 - gamma)``)
+and ``G + z SE < alpha`` for every cost (``z`` at ``1 - delta / M`` for ``M`` candidates). The
+claim is a normal approximation resting on the evaluator's consistency (for tabular data the
+exact certificate is :mod:`safe_cce.certification`); when no candidate qualifies, the fallback
+(else the search's policy) comes back labelled NOT certified, never feasible.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from statistics import NormalDist
+from typing import Any, Callable, Iterable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
+from safe_cce.certification.split import split_trajectories
+from safe_cce.data.dataset import DatasetError, validate_transitions
+from safe_cce.modules.features import OneHotFeatures, StateFeatures
+from safe_cce.modules.policies import NeuralPopulation, PolicyPopulation
+from safe_cce.pipelines.checks import check_cce_config
+from safe_cce.pipelines.policy_evaluation import mean_and_standard_error
+from safe_cce.prediction.estimators import make_estimator
+from safe_cce.prediction.functional.bounds import attainable, value_range
+from safe_cce.prediction.statistics import as_transitions
+from safe_cce.prediction.tabular import TabularEvaluator
+from safe_cce.trainers.contract import estimate_row
+from safe_cce.trainers.policy_file import save_policy_file
+from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
+from safe_cce.utils.registry import OFF_POLICY_METHODS, TABULAR
+
+__all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
+           "make_offline_evaluator", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS"]
+
+# the evaluator names run_offline_cce builds itself (a callable factory is the extension point)
+OFFLINE_EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS)
+# the search policy's share in the candidates tried between it and the fallback
+INTERPOLATIONS = (1.0, 0.5, 0.25)
+
+
+@dataclass
+class OfflineCCEConfig:
+    """Settings of :func:`run_offline_cce` (all JSON-serialisable).
+
+    Attributes:
+        seed: seeds the split, CEM and the bootstrap.
+        iterations, samples, elite_fraction: M, n_j, rho of the CE search.
+        init_std, min_std, smoothing, std_smoothing, covariance: the search distribution.
+        weighting, infeasible_rank, strict: elite selection (``strict``: feasible is ``G < alpha``).
+        margin: CEM selects against ``alpha - margin``.
+        evaluator: a name of :data:`OFFLINE_EVALUATORS` (a factory passed to
+            :func:`run_offline_cce` replaces it); evaluator_settings: its own settings
+            (e.g. ``{"lam": 0.1, "ridge": 1e-3}``).
+        certify: the level of the held-out check (None: no hold-out, nothing certified).
+        holdout_fraction: the share of trajectories held out, in ``(0, 1)``.
+        bootstrap: trajectory-bootstrap replicates of the held-out standard error when the
+            evaluator gives none (>= 2).
+    """
+
+    seed: int = 0
+    iterations: int = 20
+    samples: int = 100
+    elite_fraction: float = 0.1
+    init_std: float = 0.5
+    min_std: float = 0.02
+    smoothing: float = 0.7
+    std_smoothing: float = 0.5
+    covariance: str = "diagonal"
+    weighting: str = "uniform"
+    infeasible_rank: str = "objective"
+    strict: bool = True
+    margin: float = 0.0
+    evaluator: str = "etd-lstd"
+    evaluator_settings: dict = field(default_factory=dict)
+    certify: float | None = 0.95
+    holdout_fraction: float = 0.5
+    bootstrap: int = 100
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class OfflineProblem:
+    """What the pipeline needs to know of the env: actions, discount, thresholds, direction.
+
+    Attributes:
+        num_actions: A (discrete actions).
+        gamma: the discount.
+        thresholds: ``[K]`` alpha.
+        maximize: whether the objective is maximised.
+        num_states: S when observations are state indices (a ``Categorical`` spec), else None.
+    """
+
+    num_actions: int
+    gamma: float
+    thresholds: torch.Tensor
+    maximize: bool = True
+    num_states: int | None = None
+
+    @classmethod
+    def from_env(cls, env, *, gamma: float | None = None, thresholds=None, maximize: bool | None = None):
+        """Read the problem off a TorchRL env (or anything with its ``action_spec``).
+
+        ``gamma`` and ``thresholds`` default to the env's own attributes (the benchmarks of
+        ``envs/`` have them; a gymnasium env has neither: pass them).
+
+        Examples:
+            >>> import envs
+            >>> p = OfflineProblem.from_env(envs.make("chain_walk"))
+            >>> p.num_actions, p.num_states, p.gamma
+            (2, 450, 0.95)
+        """
+        spec = getattr(env, "action_spec", None)
+        if spec is None:
+            raise TypeError(f"expected a TorchRL env (or an object with its action_spec); got {type(env).__name__}.")
+        space = getattr(spec, "space", None)
+        if getattr(space, "n", None) is not None:
+            num_actions = int(space.n)
+        else:
+            raise ValueError(f"the env's action spec is {type(spec).__name__}; offline CCE searches softmax policies "
+                             "over discrete actions: use a Categorical or OneHot action spec (GymWrapper does by default).")
+        gamma = getattr(env, "gamma", None) if gamma is None else gamma
+        if gamma is None or not 0.0 < float(gamma) < 1.0:
+            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}: pass gamma= (the env has none of its own).")
+        thresholds = getattr(env, "thresholds", None) if thresholds is None else thresholds
+        if thresholds is None:
+            raise ValueError("no constraint thresholds: pass thresholds=[alpha_1, ...] (one per cost).")
+        alpha = torch.as_tensor(thresholds, dtype=torch.float32).reshape(-1)
+        if alpha.numel() == 0 or not torch.isfinite(alpha).all():
+            raise ValueError(f"thresholds must be finite numbers, one per cost; got {thresholds!r}.")
+        if maximize is None:
+            model = getattr(env, "model", None)
+            maximize = bool(getattr(model, "maximize", True))
+        num_states = None
+        obs_spec = getattr(env, "observation_spec", None)
+        if obs_spec is not None and "observation" in obs_spec.keys():
+            n = getattr(getattr(obs_spec["observation"], "space", None), "n", None)
+            num_states = None if n is None else int(n)
+        return cls(num_actions, float(gamma), alpha, bool(maximize), num_states)
+
+    def to_dict(self) -> dict:
+        return {"num_actions": self.num_actions, "gamma": self.gamma, "thresholds": self.thresholds.tolist(),
+                "maximize": self.maximize, "num_states": self.num_states}
+
+
+def as_population(policy, num_actions: int) -> PolicyPopulation:
+    """The searchable family of ``policy``: a :class:`~safe_cce.modules.policies.PolicyPopulation`
+    as is; an ``nn.Module`` producing logits, or a TorchRL ``ProbabilisticActor`` whose first
+    module writes ``"logits"`` from ``"observation"`` (``population.actor(theta)``, your own
+    actor), as a :class:`~safe_cce.modules.policies.NeuralPopulation` over its parameters.
+
+    Examples:
+        >>> pop = as_population(nn.Linear(4, 2), 2)
+        >>> type(pop).__name__, pop.param_dim
+        ('NeuralPopulation', 10)
+    """
+    if isinstance(policy, PolicyPopulation):
+        population = policy
+    else:
+        network = _logits_network(policy)
+        population = NeuralPopulation(network, num_actions)
+    if population.num_actions != num_actions:
+        raise ValueError(f"the policy family has {population.num_actions} actions, the env {num_actions}.")
+    return population
+
+
+def _logits_network(policy) -> nn.Module:
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    if isinstance(policy, TensorDictSequential):  # a ProbabilisticActor: [logits module, distribution]
+        first = policy.module[0]
+        if isinstance(first, TensorDictModule) and list(first.out_keys) == ["logits"] \
+                and list(first.in_keys) == ["observation"]:
+            return first.module
+        raise ValueError("the actor's first module must write 'logits' from 'observation' (in_keys=['observation'], "
+                         "out_keys=['logits']); pass that network itself, or a PolicyPopulation.")
+    if isinstance(policy, TensorDictModule):
+        return _logits_network(TensorDictSequential(policy))
+    if isinstance(policy, nn.Module):
+        return policy
+    raise TypeError(f"policy must be a PolicyPopulation (e.g. SoftmaxPopulation), an nn.Module producing logits or a "
+                    f"ProbabilisticActor; got {type(policy).__name__}.")
+
+
+def offline_transitions(data, keys=None, *, num_actions: int | None = None) -> TensorDictBase:
+    """The transitions ``[T]`` of any dataset form, in the library's layout, validated.
+
+    Accepts what :func:`~safe_cce.prediction.statistics.as_transitions` reads; a collector's
+    own layout (``action_log_prob`` or ``logits`` instead of ``behaviour_prob``, time last) goes
+    through :func:`~safe_cce.data.torchrl_dataset.transitions_from_rollout` first.
+    """
+    td = as_transitions(data, keys)
+    if "behaviour_prob" not in td.keys() and ("action_log_prob" in td.keys() or "logits" in td.keys()):
+        from safe_cce.data.torchrl_dataset import transitions_from_rollout
+
+        td = transitions_from_rollout(td)
+    try:
+        validate_transitions(td, num_actions=num_actions)
+    except DatasetError as err:
+        raise DatasetError(f"{err} (the env has {num_actions} actions)" if num_actions else str(err)) from None
+    return td
+
+
+def make_offline_evaluator(evaluator, data, population: PolicyPopulation, features: StateFeatures | None,
+                           problem: OfflineProblem, *, initial_features: torch.Tensor | None = None,
+                           settings: dict | None = None):
+    """The batched evaluator of ``population`` on ``data``.
+
+    Args:
+        evaluator: a name of :data:`OFFLINE_EVALUATORS` (a TabularEvaluator for the tabular names,
+            needing state indices; the paper's ETD / PTD for the others) or a factory
+            ``(data, population, features, *, gamma, initial_features) -> evaluator`` (the
+            extension point: any callable ``theta [N, d] -> TensorDict`` with ``value`` and
+            ``constraint``, e.g. a :class:`~safe_cce.prediction.reliable.ReliableEvaluator`).
+        settings: the named evaluator's own settings.
+    """
+    settings = dict(settings or {})
+    if callable(evaluator) and not isinstance(evaluator, str):
+        return evaluator(data, population, features, gamma=problem.gamma, initial_features=initial_features)
+    if evaluator in TABULAR:
+        if problem.num_states is None:
+            raise ValueError(f"the {evaluator!r} evaluator counts state indices; this env's observations are not "
+                             "(no Categorical observation spec): choose one of "
+                             f"{list(OFF_POLICY_METHODS)} with value features.")
+        initial = None if initial_features is None else torch.as_tensor(initial_features, dtype=torch.float64)
+        return TabularEvaluator(data, population, gamma=problem.gamma, num_states=problem.num_states,
+                                initial=initial, estimator=TABULAR[evaluator], maximize=problem.maximize, **settings)
+    if evaluator in OFF_POLICY_METHODS:
+        if features is None:
+            raise ValueError(f"the {evaluator!r} evaluator needs value features phi(s) (a StateFeatures).")
+        return make_estimator(evaluator, data, population, features, gamma=problem.gamma,
+                              initial_features=initial_features, **settings)
+    raise ValueError(f"evaluator must be one of {list(OFFLINE_EVALUATORS)} or a factory "
+                     f"(data, population, features, *, gamma, initial_features) -> evaluator; got {evaluator!r}.")
+
+
+def _search_row(metrics, samples: int) -> dict:
+    row = {**estimate_row(metrics), "samples_used": samples}
+    for key in ("num_feasible", "elite_value_mean", "value_q50", "std_mean", "ess_mean", "mean_ess",
+                "mean_attainable"):
+        if key in metrics.keys():
+            row[key] = float(metrics[key])
+    return row
+
+
+def _signal_range(td: TensorDictBase, gamma: float) -> torch.Tensor:
+    signals = torch.cat([td.get(("next", "reward")).double(), td.get(("next", "cost")).double()], -1)
+    lo, hi = value_range(signals.amin(0), signals.amax(0), gamma, terminal=bool(td.get(("next", "terminated")).any()))
+    return torch.stack([lo, hi])
+
+
+def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, str]:
+    """``([M], [M, K], how)``: the estimates' standard errors, the evaluator's own or bootstrapped."""
+    if "constraint_std" in out.keys() and torch.isfinite(out.get("constraint_std")).all():
+        return out.get("value_std").double(), out.get("constraint_std").double(), "the evaluator's standard error"
+    if hasattr(evaluator, "bootstrap"):
+        boot = evaluator.bootstrap(theta, replicates=replicates, seed=seed)
+        return (boot.get("value").double().std(0), boot.get("constraint").double().std(0),
+                f"trajectory bootstrap ({replicates} replicates)")
+    raise ValueError(f"{type(evaluator).__name__} gives no standard error and has no bootstrap(): the held-out check "
+                     "cannot be made. Use an evaluator with one, or certify=None (then nothing is certified).")
+
+
+def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, thresholds: torch.Tensor, *,
+                       confidence: float, signal_range: torch.Tensor, maximize: bool = True, strict: bool = True,
+                       fallback: str | None = None, replicates: int = 100, seed: int = 0) -> dict:
+    """Test candidate parameters on held-out data; return the one to use and what may be claimed.
+
+    Each candidate ``theta [d]`` is estimated by ``evaluator`` (built on data the search never
+    saw) with a standard error; it is certified when every estimate lies in the attainable range
+    and ``G_k + z SE_k`` meets ``alpha_k`` (``<`` when ``strict``) for every cost, ``z`` the normal
+    quantile at ``1 - (1 - confidence) / M`` (Bonferroni over the ``M`` candidates). Among the
+    certified, the best pessimistic value ``V - z SE`` wins; a certified ``fallback`` is kept
+    unless another's pessimistic value beats its estimate. With none certified the fallback
+    (else the first candidate) is returned, not certified.
+
+    Args:
+        candidates: label -> ``[d]`` parameters (in order; the first is the search's).
+        evaluator: the held-out evaluator.
+        thresholds: ``[K]`` alpha.
+        confidence: the overall level ``1 - delta``.
+        signal_range: ``[2, 1 + K]`` attainable totals (lows, highs) of reward and costs.
+        fallback: the label of the fallback candidate (or None).
+
+    Returns:
+        a JSON-like dict: ``certified``, ``choice``, ``theta`` (a tensor), ``confidence``,
+        ``z``, ``standard_error``, the chosen candidate's ``value_estimate``, ``value_bound``,
+        ``constraint_estimate``, ``constraint_bound``, ``attainable``, ``candidates`` (one record
+        each) and ``message``.
+    """
+    labels = list(candidates)
+    theta = torch.stack([candidates[k].reshape(-1) for k in labels]).float()
+    with torch.no_grad():
+        out = evaluator(theta)
+    value, constraint = out.get("value").double().reshape(-1), out.get("constraint").double().reshape(len(labels), -1)
+    v_se, g_se, how = _standard_errors(evaluator, out, theta, replicates, seed)
+    alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
+    z = NormalDist().inv_cdf(1.0 - (1.0 - float(confidence)) / len(labels))
+    totals = torch.cat([value[:, None], constraint], -1)
+    ok_range = attainable(totals, signal_range)
+    if "attainable" in out.keys():
+        ok_range &= out.get("attainable").reshape(-1).bool()
+    g_bound = constraint + z * g_se.reshape(constraint.shape)
+    v_bound = value - z * v_se.reshape(-1) if maximize else value + z * v_se.reshape(-1)
+    meets = (g_bound < alpha) if strict else (g_bound <= alpha)
+    finite = torch.isfinite(totals).all(-1) & torch.isfinite(g_bound).all(-1) & torch.isfinite(v_bound)
+    certified = meets.all(-1) & ok_range & finite
+    records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
+                "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
+                "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se.reshape(constraint.shape)[i].tolist(),
+                "attainable": bool(ok_range[i]), "certified": bool(certified[i])} for i, k in enumerate(labels)]
+    sign = 1.0 if maximize else -1.0
+    score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))
+    fb = labels.index(fallback) if fallback in labels else None
+    if fb is not None and bool(certified[fb]):  # a safe fallback stays unless a candidate surely beats it
+        better = certified & (sign * v_bound > sign * value[fb])
+        better[fb] = False
+        pick = int(torch.where(better, score, torch.full_like(score, -math.inf)).argmax()) if bool(better.any()) else fb
+    elif bool(certified.any()):
+        pick = int(score.argmax())
+    else:
+        pick = fb if fb is not None else 0
+    ok = bool(certified[pick])
+    level = f"{100 * confidence:g}%"
+    if ok:
+        message = (f"certified feasible at {level} ({records[pick]['label']}; normal approximation with the held-out "
+                   f"{how}): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
+    else:
+        why = ("its estimate lies outside the attainable range " f"{signal_range.tolist()}"
+               if not bool(ok_range[pick]) else
+               f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
+        message = f"NOT certified: returned {records[pick]['label']}; {why}"
+    return {"certified": ok, "choice": labels[pick], "theta": theta[pick].clone(), "confidence": float(confidence),
+            "z": z, "standard_error": how, "value_estimate": float(value[pick]), "value_bound": float(v_bound[pick]),
+            "constraint_estimate": constraint[pick].tolist(), "constraint_bound": g_bound[pick].tolist(),
+            "attainable": bool(ok_range[pick]), "thresholds": alpha.tolist(), "candidates": records,
+            "message": message}
+
+
+def run_offline_cce(
+    env,
+    dataset,
+    policy,
+    features: StateFeatures | None,
+    out: str | Path,
+    *,
+    config: OfflineCCEConfig | None = None,
+    evaluator: str | Callable | None = None,
+    gamma: float | None = None,
+    thresholds=None,
+    maximize: bool | None = None,
+    initial_features: torch.Tensor | None = None,
+    theta0: torch.Tensor | None = None,
+    fallback: torch.Tensor | None = None,
+    dataset_keys=None,
+    resume: bool = False,
+    progress: bool = False,
+    on_iteration: Callable[[dict], None] | None = None,
+    row_hooks: Sequence[Callable[[Any, Any], dict | None]] = (),
+    make_row: Callable[[Any], dict] | None = None,
+    checkpoint_config: dict | None = None,
+    may_differ: Iterable[str] = ("iterations", "bootstrap"),
+    policy_file: dict | None = None,
+    desc: str = "offline CCE",
+) -> dict[str, Any]:
+    """Run (or resume) Off-Pol-CCE from one dataset on any TorchRL env with a cost.
+
+    Args:
+        env: the TorchRL env (or an object with its ``action_spec``, ``observation_spec``);
+            read by :meth:`OfflineProblem.from_env`, never stepped.
+        dataset: the behaviour data: a :class:`~safe_cce.data.dataset.BehaviourDataset`, a
+            TorchRL replay buffer, a transitions TensorDict, or a collector batch
+            (:func:`offline_transitions`).
+        policy: the family searched (:func:`as_population`): a ``SoftmaxPopulation``, a network,
+            or your ``ProbabilisticActor``.
+        features: the value features phi(s) (None for the tabular evaluators).
+        out: the run folder.
+
+    Keyword Args:
+        config: :class:`OfflineCCEConfig` (default settings when None).
+        evaluator: overrides ``config.evaluator``: a name or a factory (:func:`make_offline_evaluator`).
+        gamma, thresholds, maximize: the problem where the env does not say (a gymnasium env).
+        initial_features: ``E_beta[phi(s_0)]`` (default: the mean over the data's trajectory starts).
+        theta0: the search's initial mean (default: the family's own start: the network's
+            parameters, or zeros).
+        fallback: parameters returned when nothing is certified (e.g. the behaviour's, when the
+            family holds it); also a candidate, with interpolations toward it.
+        dataset_keys: a :class:`~safe_cce.data.keys.DatasetKeys` for data with other names.
+        resume: continue the run in ``out`` (same settings; ``iterations`` may grow).
+        progress: a tqdm bar.
+        on_iteration: called with each row.
+        row_hooks: ``hook(trainer, metrics) -> dict`` each, columns added to every row
+            (:func:`~safe_cce.trainers.runloop.run_checkpointed`).
+        make_row, checkpoint_config, may_differ, policy_file, desc: for pipelines built on this
+            one (the vehicle's): the row builder, the config stored and compared on resume, the
+            settings a resume may change, the ``save_policy_file`` kind / benchmark / config,
+            the bar's label.
+
+    Returns:
+        the summary (also written to ``out/summary.json``) plus, not written, ``"theta"`` (the
+        returned parameters), ``"search_theta"``, ``"population"``, ``"history"`` and
+        ``"trainer"``.
+
+    Examples:
+        >>> import tempfile, envs
+        >>> from safe_cce.data import UniformBehaviour, collect
+        >>> from safe_cce.modules import SoftmaxPopulation
+        >>> env = envs.make("chain_walk")
+        >>> data = collect(envs.make("chain_walk", batch_size=[20]), UniformBehaviour(2), 100, seed=0)
+        >>> pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+        >>> cfg = OfflineCCEConfig(iterations=3, samples=30, evaluator="tabular")
+        >>> s = run_offline_cce(env, data, pop, None, tempfile.mkdtemp(), config=cfg)
+        >>> s["iterations"], s["claim"].split(":")[0] in ("NOT certified", "certified feasible at 95% (search; normal approximation with the held-out the evaluator's standard error)")
+        (3, True)
+    """
+    config = OfflineCCEConfig() if config is None else config
+    check_cce_config(config)
+    if config.certify is not None and not 0.5 <= float(config.certify) < 1.0:
+        raise ValueError(f"certify must lie in [0.5, 1) (a one-sided level) or be None, got {config.certify}.")
+    if config.bootstrap < 2:
+        raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
+    problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
+    population = as_population(policy, problem.num_actions)
+    spec = config.evaluator if evaluator is None else evaluator
+    td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions)
+    if theta0 is None:
+        theta0 = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
+    theta0 = population.check_theta(torch.as_tensor(theta0).float())[0]
+    if fallback is not None:
+        fallback = population.check_theta(torch.as_tensor(fallback).float())[0]
+
+    out = Path(out)
+    from safe_cce.data.dataset import _digest  # the dataset's content hash: a resume on other data is refused
+
+    run_config = checkpoint_config if checkpoint_config is not None else {
+        **config.to_dict(), "evaluator": spec if isinstance(spec, str) else getattr(spec, "__qualname__", repr(spec)),
+        "problem": problem.to_dict(), "param_dim": population.param_dim, "data_digest": _digest(td),
+        "theta0": theta0.tolist(), "fallback": None if fallback is None else fallback.tolist()}
+    run_config = json.loads(json.dumps(run_config))
+    state = open_run(out, run_config, algorithm="cce", resume=resume, may_differ=may_differ)
+
+    search_td, holdout_td = td, None
+    if config.certify is not None:
+        search_td, holdout_td = split_trajectories(td, config.holdout_fraction, seed=config.seed)
+    settings = config.evaluator_settings
+    search_eval = make_offline_evaluator(spec, search_td, population, features, problem,
+                                         initial_features=initial_features, settings=settings)
+    distribution = GaussianSearchDistribution(
+        theta0.clone(), std=config.init_std, covariance=config.covariance, smoothing=config.smoothing,
+        std_smoothing=config.std_smoothing, min_std=config.min_std)
+    trainer = ConstrainedCEM(
+        search_eval, distribution, problem.thresholds - config.margin, num_samples=config.samples,
+        elite_fraction=config.elite_fraction, maximize=problem.maximize, infeasible_rank=config.infeasible_rank,
+        weighting=config.weighting, strict=config.strict, seed=config.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    elapsed = 0.0
+    if state is not None:
+        restore_trainer(trainer, state, out / "checkpoint.pt")
+        rows, elapsed = state["rows"], state["elapsed"]
+    samples = int(search_td.batch_size[0])
+    elapsed = run_checkpointed(
+        trainer, config.iterations, out / "checkpoint.pt", config=run_config,
+        make_row=make_row or (lambda m: _search_row(m, samples)), rows=rows, elapsed=elapsed,
+        metrics_csv=out / "metrics.csv", progress=progress, desc=desc,
+        postfix=("estimated_value", "estimated_constraint_0"), on_iteration=on_iteration, algorithm="cce",
+        row_hooks=row_hooks)
+
+    search_theta = trainer.mean.clone()
+    with torch.no_grad():
+        final = search_eval(search_theta[None].to(trainer.mean.dtype))
+    fvalue, fconstraint = float(final.get("value").reshape(-1)[0]), final.get("constraint").reshape(-1).tolist()
+    frange = _signal_range(search_td, problem.gamma)
+    fattainable = bool(attainable(torch.tensor([[fvalue, *fconstraint]], dtype=torch.float64), frange)[0])
+    if "attainable" in final.keys():
+        fattainable &= bool(final.get("attainable").reshape(-1)[0])
+    summary: dict[str, Any] = {
+        "config": config.to_dict(), "problem": problem.to_dict(),
+        "evaluator": run_config.get("evaluator", str(spec)), "param_dim": population.param_dim,
+        "iterations": trainer.iteration, "wall_seconds": elapsed,
+        "dataset_transitions": int(td.batch_size[0]), "dataset_trajectories": int(td.get("is_init").sum()),
+        "search_transitions": samples,
+        "final_estimate": {"value": fvalue, "constraint": fconstraint, "attainable": fattainable,
+                           "attainable_range": frange.tolist(), "data": "search part"},
+    }
+    theta = search_theta
+    if holdout_td is not None:
+        holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
+                                              initial_features=initial_features, settings=settings)
+        candidates = {"search": search_theta}
+        if fallback is not None:
+            for w in INTERPOLATIONS[1:]:
+                candidates[f"interpolation {w:g}"] = fallback + w * (search_theta.to(fallback) - fallback)
+            candidates["fallback"] = fallback
+        cert = certify_parameters(candidates, holdout_eval, problem.thresholds, confidence=config.certify,
+                                  signal_range=_signal_range(holdout_td, problem.gamma), maximize=problem.maximize,
+                                  strict=config.strict, fallback="fallback" if fallback is not None else None,
+                                  replicates=config.bootstrap, seed=config.seed)
+        theta = cert.pop("theta")
+        cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
+                        "holdout_trajectories": int(holdout_td.get("is_init").sum()),
+                        "holdout_fraction": config.holdout_fraction, "split_seed": config.seed}
+        summary["certificate"] = cert
+        summary["claim"] = cert["message"]
+    else:
+        summary["certificate"] = None
+        summary["claim"] = ("not certified (certify=None): the estimates are the search's own"
+                            + ("" if fattainable else "; the final estimate lies outside the attainable range "
+                               f"{frange.tolist()}, so it is an artefact of the evaluator, not a value"))
+    summary["certified"] = summary["certificate"] is not None and bool(summary["certificate"]["certified"])
+    summary["returned"] = summary["certificate"]["choice"] if summary["certificate"] else "search"
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    name = env.config.get("name") if isinstance(getattr(env, "config", None), dict) else None
+    file_kw: dict[str, Any] = {"kind": "parameters", "benchmark": str(name or type(env).__name__),
+                               "config": run_config, "certified": summary["certified"], "claim": summary["claim"]}
+    if problem.num_states is not None and hasattr(population, "probs_table"):  # `safe-cce evaluate` reads the table
+        file_kw.update(kind="table", probs=population.probs_table(theta[None], problem.num_states)[0])
+    save_policy_file(out, algorithm="cce", theta=theta, **{**file_kw, **(policy_file or {})})
+    return {**summary, "theta": theta, "search_theta": search_theta, "population": population, "history": rows,
+            "trainer": trainer}
+
+
+@torch.no_grad()
+def episode_returns(env, actor, *, gamma: float, steps: int, seed: int = 0) -> dict:
+    """Monte Carlo V and G of ``actor``: the first episode of each copy of a batched env.
+
+    Each copy of ``env`` (batch ``[B]``) runs from its reset for ``steps`` steps; rewards and
+    costs after its first ``done`` are dropped (an auto-reset starts a new episode, which is not
+    this one's return), so ``steps`` should make ``gamma ** steps`` negligible.
+
+    Returns:
+        dict of floats: ``value_mean``, ``value_se``, ``constraint_mean`` ``[K]``,
+        ``constraint_se`` ``[K]`` (standard errors over the B episodes), ``episodes``, ``steps``.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    if not env.batch_size:
+        raise ValueError("episode_returns needs a batched env (one episode per copy), e.g. GymWrapper over "
+                         "gymnasium.make_vec(..., vectorization_mode='sync').")
+    env.set_seed(int(seed))
+    with torch.random.fork_rng(), set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(int(seed))
+        td = env.rollout(int(steps), actor, break_when_any_done=False)
+    done = td.get(("next", "done")).reshape(*td.shape[:2], -1).any(-1)
+    alive = torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], 1).long().cumprod(1).double()
+    discount = gamma ** torch.arange(td.shape[1], dtype=torch.float64) * alive
+    value = (td.get(("next", "reward")).reshape(*td.shape[:2]).double() * discount).sum(1)
+    cost = td.get(("next", "cost")).reshape(*td.shape[:2], -1).double()
+    constraint = (cost * discount[..., None]).sum(1)
+    vm, vse = mean_and_standard_error(value)
+    gm, gse = mean_and_standard_error(constraint)
+    return {"value_mean": float(vm), "value_se": float(vse), "constraint_mean": gm.tolist(),
+            "constraint_se": gse.tolist(), "episodes": int(td.shape[0]), "steps": int(td.shape[1])}
