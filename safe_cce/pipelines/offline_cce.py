@@ -443,8 +443,6 @@ def run_offline_cce(
     """
     config = OfflineCCEConfig() if config is None else config
     check_cce_config(config)
-    if config.certify is not None and not 0.5 <= float(config.certify) < 1.0:
-        raise ValueError(f"certify must lie in [0.5, 1) (a one-sided level) or be None, got {config.certify}.")
     if config.bootstrap < 2:
         raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
@@ -554,7 +552,9 @@ def episode_returns(env, actor, *, gamma: float, steps: int, seed: int = 0) -> d
 
     Each copy of ``env`` (batch ``[B]``) runs from its reset for ``steps`` steps; rewards and
     costs after its first ``done`` are dropped (an auto-reset starts a new episode, which is not
-    this one's return), so ``steps`` should make ``gamma ** steps`` negligible.
+    this one's return), so ``steps`` should make ``gamma ** steps`` negligible. Pass a fresh env
+    (torchrl's ``reset`` of a used gymnasium vector env resets only the finished copies, so a
+    second call would not start every episode at the start distribution).
 
     Returns:
         dict of floats: ``value_mean``, ``value_se``, ``constraint_mean`` ``[K]``,

@@ -1,0 +1,234 @@
+"""run_offline_cce: exact resume, bad inputs refused with a fix, a tabular case judged by exact
+evaluation, the held-out check never certifying an unattainable estimate, and the gym path."""
+from __future__ import annotations
+
+import csv
+import json
+import re
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+import envs
+from safe_cce.certification import behaviour_start
+from safe_cce.cmdp.exact import evaluate_policy
+from safe_cce.data import collect
+from safe_cce.data.dataset import DatasetError
+from safe_cce.data.torchrl_dataset import make_behaviour
+from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
+from safe_cce.pipelines.offline_cce import (OfflineCCEConfig, as_population, certify_parameters, episode_returns,
+                                            run_offline_cce)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def scarce():
+    """The data-scarce CMDP (seed 3: a feasible behaviour worth 0.88 of V*), 400 trajectories of 50 steps."""
+    env = envs.make("scarce_cmdp", seed=3)
+    data = collect(envs.make("scarce_cmdp", seed=3, batch_size=[400], horizon=50), make_behaviour("benchmark", env),
+                   50, seed=0)
+    population = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+    return env, data, population
+
+
+def _cfg(**kw):
+    return OfflineCCEConfig(**{"iterations": 4, "samples": 30, "evaluator": "tabular", "seed": 1, **kw})
+
+
+def _exact(env, population, theta):
+    model = env.model.to(dtype=torch.float64)
+    return evaluate_policy(model, population.probs_table(theta[None].float(), env.num_states)[0].double())
+
+
+def _strip(rows):
+    return [{k: v for k, v in r.items() if k != "wall_seconds"} for r in rows]
+
+
+def test_interrupted_and_resumed_run_equals_the_uninterrupted_one(scarce, tmp_path):
+    env, data, population = scarce
+    fallback = behaviour_start(env.behaviour_table)
+    whole = run_offline_cce(env, data, population, None, tmp_path / "a", config=_cfg(), fallback=fallback)
+
+    def stop_after_two(row):
+        if row["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_offline_cce(env, data, population, None, tmp_path / "b", config=_cfg(), fallback=fallback,
+                        on_iteration=stop_after_two)
+    assert len(list(csv.DictReader(open(tmp_path / "b" / "metrics.csv")))) == 2  # written however the loop ended
+    resumed = run_offline_cce(env, data, population, None, tmp_path / "b", config=_cfg(), fallback=fallback,
+                              resume=True)
+    assert torch.equal(whole["search_theta"], resumed["search_theta"]) and torch.equal(whole["theta"], resumed["theta"])
+    assert _strip(whole["history"]) == _strip(resumed["history"])
+    assert whole["certificate"]["candidates"] == resumed["certificate"]["candidates"]
+    # a longer run continues the same one
+    longer = run_offline_cce(env, data, population, None, tmp_path / "b", config=_cfg(iterations=6),
+                             fallback=fallback, resume=True)
+    assert longer["iterations"] == 6 and _strip(longer["history"][:4]) == _strip(whole["history"])
+
+
+def test_tabular_case_against_exact_evaluation(scarce, tmp_path):
+    """The row hook's exact column is the search mean's exact value; the returned policy is feasible
+    in truth and no worse than the behaviour; its held-out bounds hold in truth."""
+    env, data, population = scarce
+    fallback = behaviour_start(env.behaviour_table)
+
+    def exact_row(trainer, metrics):
+        ex = _exact(env, population, trainer.mean)
+        return {"exact_value": float(ex["value"]), "exact_constraint_0": float(ex["constraint"][0])}
+
+    res = run_offline_cce(env, data, population, None, tmp_path / "run", config=_cfg(iterations=15, samples=60),
+                          fallback=fallback, row_hooks=[exact_row])
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert float(rows[-1]["exact_value"]) == pytest.approx(float(_exact(env, population, res["search_theta"])["value"]),
+                                                           abs=1e-6)
+    alpha = float(env.thresholds[0])
+    returned, behaviour = _exact(env, population, res["theta"]), _exact(env, population, fallback)
+    assert float(returned["constraint"][0]) <= alpha
+    assert float(returned["value"]) >= float(behaviour["value"]) - 1e-6
+    cert = res["certificate"]
+    chosen = next(c for c in cert["candidates"] if c["label"] == cert["choice"])
+    # the held-out bounds hold in truth (certainty equivalence is pessimistic on pairs seen rarely)
+    assert float(returned["constraint"][0]) <= chosen["constraint_bound"][0]
+    assert float(returned["value"]) >= chosen["value_bound"]
+    saved = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert saved["claim"] == cert["message"] and saved["certified"] == cert["certified"]
+    policy = torch.load(tmp_path / "run" / "final_policy.pt", weights_only=False)
+    assert policy["kind"] == "table" and torch.allclose(
+        policy["probs"], population.probs_table(res["theta"][None], env.num_states)[0])
+
+
+class _Fixed:
+    """An evaluator returning given estimates with a tiny standard error."""
+
+    def __init__(self, value, constraint):
+        self.value, self.constraint = torch.tensor(value), torch.tensor(constraint)
+
+    def __call__(self, theta):
+        n = theta.shape[0]
+        return TensorDict(value=self.value[:n], constraint=self.constraint[:n, None],
+                          value_std=torch.full((n,), 1e-3), constraint_std=torch.full((n, 1), 1e-3), batch_size=[n])
+
+
+def test_an_unattainable_estimate_is_never_certified():
+    # range: V in [0, 20], G in [0, 20]; "search" claims V = 25 (impossible) with a tiny G
+    ev = _Fixed([25.0, 10.0], [0.1, 1.0])
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
+    cert = certify_parameters(cand, ev, torch.tensor([2.0]), confidence=0.95, signal_range=rng, fallback="fallback")
+    search = cert["candidates"][0]
+    assert not search["attainable"] and not search["certified"]
+    assert cert["choice"] == "fallback" and cert["certified"]  # the fallback's estimate is attainable and meets alpha
+    # with no fallback the unattainable search comes back, said NOT certified and why
+    cert = certify_parameters({"search": torch.zeros(2)}, ev, torch.tensor([2.0]), confidence=0.95, signal_range=rng)
+    assert not cert["certified"] and "NOT certified" in cert["message"] and "attainable range" in cert["message"]
+
+
+def test_a_certified_fallback_is_kept_unless_beaten_surely():
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
+    # the search's pessimistic value 10 - z 1e-3 does not beat the fallback's estimate 10.0
+    cert = certify_parameters(cand, _Fixed([10.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
+                              signal_range=rng, fallback="fallback")
+    assert cert["choice"] == "fallback"
+    cert = certify_parameters(cand, _Fixed([12.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
+                              signal_range=rng, fallback="fallback")
+    assert cert["choice"] == "search" and cert["certified"]
+
+
+class _NoGamma:
+    """An env's specs without gamma or thresholds (as a gymnasium env has)."""
+
+    def __init__(self, env):
+        self.action_spec, self.observation_spec = env.action_spec, env.observation_spec
+
+
+@pytest.mark.parametrize("case, error, words", [
+    ("evaluator", ValueError, "evaluator must be one of"),
+    ("policy", TypeError, "policy must be a PolicyPopulation"),
+    ("actions", ValueError, "the policy family has 3 actions, the env 4"),
+    ("gamma", ValueError, "pass gamma="),
+    ("thresholds", ValueError, "pass thresholds="),
+    ("keys", DatasetError, "missing keys"),
+    ("features", ValueError, "needs value features"),
+    ("certify", ValueError, "certify must be in [0.5, 1)"),
+    ("samples", ValueError, "samples"),
+    ("theta0", ValueError, "theta must have shape"),
+])
+def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_uniform, tmp_path, case, error, words):
+    env, population, data = threshold_uniform
+    args = dict(env=env, dataset=data, policy=population, features=None, out=tmp_path / "run", config=_cfg())
+    if case == "evaluator":
+        args["config"] = _cfg(evaluator="magic")
+    elif case == "policy":
+        args["policy"] = "softmax"
+    elif case == "actions":
+        args["policy"] = SoftmaxPopulation(OneHotFeatures(env.num_states), 3)
+    elif case == "gamma":
+        args["env"] = _NoGamma(env)
+    elif case == "thresholds":
+        args.update(env=_NoGamma(env), gamma=0.9)
+    elif case == "keys":
+        args["dataset"] = data.transitions().exclude("behaviour_prob")
+    elif case == "features":
+        args["config"] = _cfg(evaluator="etd-lstd")
+    elif case == "certify":
+        args["config"] = _cfg(certify=0.2)
+    elif case == "samples":
+        args["config"] = _cfg(samples=0)
+    elif case == "theta0":
+        args["theta0"] = torch.zeros(3)
+    with pytest.raises(error, match=re.escape(words)):
+        run_offline_cce(**args)
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_a_run_folder_is_not_overwritten_and_a_resume_must_match(threshold_uniform, tmp_path):
+    env, population, data = threshold_uniform
+    run_offline_cce(env, data, population, None, tmp_path / "run", config=_cfg(iterations=1))
+    with pytest.raises(FileExistsError, match="resume=True"):
+        run_offline_cce(env, data, population, None, tmp_path / "run", config=_cfg(iterations=1))
+    with pytest.raises(ValueError, match="samples: checkpoint 30 -> now 40"):
+        run_offline_cce(env, data, population, None, tmp_path / "run", config=_cfg(iterations=1, samples=40),
+                        resume=True)
+
+
+def test_a_users_network_or_actor_is_a_population():
+    net = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
+    from tensordict.nn import TensorDictModule
+    from torchrl.modules import ProbabilisticActor
+
+    actor = ProbabilisticActor(TensorDictModule(net, in_keys=["observation"], out_keys=["logits"]),
+                               in_keys=["logits"], distribution_class=torch.distributions.Categorical)
+    pop = as_population(actor, 2)
+    obs = torch.randn(5, 4)
+    # the population's member at the network's own parameters is the user's policy
+    assert torch.allclose(pop.log_probs(pop.initial_theta(), obs)[0], torch.log_softmax(net(obs), -1), atol=1e-6)
+    with pytest.raises(ValueError, match="'logits' from 'observation'"):
+        as_population(ProbabilisticActor(TensorDictModule(net, in_keys=["obs"], out_keys=["logits"]),
+                                         in_keys=["logits"], distribution_class=torch.distributions.Categorical), 2)
+
+
+def test_gym_cartpole_path_with_a_tiny_budget(tmp_path):
+    """CartPole-v1 through torchrl, a cost transform, a Collector: the run writes its outputs, says
+    what it claims, and an uncertified run returns the behaviour (the fallback)."""
+    from safe_cce.figures import cartpole_cce as cp
+
+    population, theta_b = cp.policy_family(), cp.behaviour_theta()
+    data = cp.collect(population, theta_b, 600, 0.1, seed=0)
+    assert data.batch_size[0] == 600 and bool(data["is_init"][0])
+    cfg = OfflineCCEConfig(iterations=2, samples=12, bootstrap=10, evaluator=cp.default_evaluator())
+    res = run_offline_cce(cp.make_env(0.1), data, population, cp.value_features(), tmp_path / "run", config=cfg,
+                          gamma=0.95, thresholds=[2.5], theta0=theta_b, fallback=theta_b)
+    for name in ("metrics.csv", "summary.json", "final_policy.pt", "checkpoint.pt"):
+        assert (tmp_path / "run" / name).is_file()
+    cert = res["certificate"]
+    assert all(c["attainable"] or not c["certified"] for c in cert["candidates"])
+    if not res["certified"]:
+        assert "NOT certified" in res["claim"] and torch.equal(res["theta"], theta_b)
+    mc = episode_returns(cp.make_env(0.1, num_envs=20), population.actor(theta_b), gamma=0.95, steps=100, seed=0)
+    assert 0.0 < mc["value_mean"] <= 20.0 and mc["episodes"] == 20
