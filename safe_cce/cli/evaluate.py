@@ -27,11 +27,13 @@ def add_parser(sub) -> None:
 
 def run(args) -> dict:
     from safe_cce.pipelines.policy_evaluation import evaluate_policy_file
+    from safe_cce.vehicle.pipeline import vehicle_policy_monte_carlo
 
     if args.benchmark is not None:
         check_benchmark(args.benchmark)
     r = evaluate_policy_file(args.policy, benchmark=args.benchmark, env_kwargs=env_args(args.env_arg),
-                             monte_carlo=args.monte_carlo, episodes=args.episodes, steps=args.steps, seed=args.seed)
+                             monte_carlo=args.monte_carlo, episodes=args.episodes, steps=args.steps, seed=args.seed,
+                             vehicle_monte_carlo=vehicle_policy_monte_carlo)
     kwargs = r.get("env_kwargs") or {}
     label = " (recipes.vehicle)" if r.get("algorithm") == "recipes.vehicle" else ""
     print(f"policy {r['policy']}{label} on {r['benchmark']} {kwargs if kwargs else ''}".rstrip())

@@ -57,7 +57,7 @@ from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointe
 from safe_cce.utils.registry import OFF_POLICY_METHODS, TABULAR
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
-           "make_offline_evaluator", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS"]
+           "make_offline_evaluator", "make_cce_trainer", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS"]
 
 # the evaluator names run_offline_cce builds itself (a callable factory is the extension point)
 OFFLINE_EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS)
@@ -365,6 +365,18 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             "message": message}
 
 
+def make_cce_trainer(evaluator, theta0: torch.Tensor, problem: OfflineProblem, config: OfflineCCEConfig) -> ConstrainedCEM:
+    """The constrained-CEM trainer of ``config`` around ``theta0`` ``[d]``, selecting against
+    ``alpha - margin`` (the search of :func:`run_offline_cce` and :func:`~safe_cce.vehicle.pipeline.build_vehicle_cce`)."""
+    distribution = GaussianSearchDistribution(
+        theta0.clone(), std=config.init_std, covariance=config.covariance, smoothing=config.smoothing,
+        std_smoothing=config.std_smoothing, min_std=config.min_std)
+    return ConstrainedCEM(
+        evaluator, distribution, problem.thresholds - config.margin, num_samples=config.samples,
+        elite_fraction=config.elite_fraction, maximize=problem.maximize, infeasible_rank=config.infeasible_rank,
+        weighting=config.weighting, strict=config.strict, seed=config.seed)
+
+
 def run_offline_cce(
     env,
     dataset,
@@ -421,8 +433,8 @@ def run_offline_cce(
             (:func:`~safe_cce.trainers.runloop.run_checkpointed`).
         make_row, checkpoint_config, may_differ, policy_file, desc: for pipelines built on this
             one (the vehicle's): the row builder, the config stored and compared on resume, the
-            settings a resume may change, the ``save_policy_file`` kind / benchmark / config,
-            the bar's label.
+            settings a resume may change, the ``save_policy_file`` arguments (``kind``,
+            ``benchmark``, ``config``, extras; replacing the default ones), the bar's label.
 
     Returns:
         the summary (also written to ``out/summary.json``) plus, not written, ``"theta"`` (the
@@ -471,13 +483,7 @@ def run_offline_cce(
     settings = config.evaluator_settings
     search_eval = make_offline_evaluator(spec, search_td, population, features, problem,
                                          initial_features=initial_features, settings=settings)
-    distribution = GaussianSearchDistribution(
-        theta0.clone(), std=config.init_std, covariance=config.covariance, smoothing=config.smoothing,
-        std_smoothing=config.std_smoothing, min_std=config.min_std)
-    trainer = ConstrainedCEM(
-        search_eval, distribution, problem.thresholds - config.margin, num_samples=config.samples,
-        elite_fraction=config.elite_fraction, maximize=problem.maximize, infeasible_rank=config.infeasible_rank,
-        weighting=config.weighting, strict=config.strict, seed=config.seed)
+    trainer = make_cce_trainer(search_eval, theta0, problem, config)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     elapsed = 0.0
@@ -541,7 +547,7 @@ def run_offline_cce(
                                "config": run_config, "certified": summary["certified"], "claim": summary["claim"]}
     if problem.num_states is not None and hasattr(population, "probs_table"):  # `safe-cce evaluate` reads the table
         file_kw.update(kind="table", probs=population.probs_table(theta[None], problem.num_states)[0])
-    save_policy_file(out, algorithm="cce", theta=theta, **{**file_kw, **(policy_file or {})})
+    save_policy_file(out, algorithm="cce", theta=theta, **(file_kw if policy_file is None else policy_file))
     return {**summary, "theta": theta, "search_theta": search_theta, "population": population, "history": rows,
             "trainer": trainer}
 

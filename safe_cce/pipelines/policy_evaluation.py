@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -35,25 +35,6 @@ def mean_and_standard_error(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     return x.mean(0), se
 
 
-def _vehicle_recipe_monte_carlo(policy: dict, kwargs: dict, episodes: int, steps: int | None, seed: int | None) -> dict:
-    try:
-        from safe_cce.vehicle.pipeline import VehicleConfig, make_policy, make_vehicle_env, monte_carlo
-
-        # files written before the controller-family default have no "policy": they hold the network
-        config = {"policy": "network", **policy["config"]}
-        vc = VehicleConfig(**{**config, "env_kwargs": {**config.get("env_kwargs", {}), **kwargs}})
-        population = make_policy(vc, make_vehicle_env(vc, 1))
-    except (ImportError, TypeError) as err:
-        raise ValueError(f"cannot rebuild the vehicle recipe's policy ({err}); this safe_cce does not match the "
-                         "recipe that wrote the file.") from None
-    seed = vc.seed if seed is None else seed
-    r = monte_carlo(vc, population.actor(policy["theta"]), runs=episodes, steps=steps, seed=seed)
-    return {"episodes": episodes, "steps": int(r["value_curve"].shape[-1]), "seed": seed,
-            "value": float(r["value_mean"]), "value_sem": float(r["value_se"]),
-            "constraint": r["constraint_mean"].tolist(), "constraint_sem": r["constraint_se"].tolist(),
-            "start_state": list(vc.start)}
-
-
 def evaluate_policy_file(
     path: str | Path,
     *,
@@ -63,6 +44,7 @@ def evaluate_policy_file(
     episodes: int = 100,
     steps: int | None = None,
     seed: int | None = None,
+    vehicle_monte_carlo: Callable[..., dict] | None = None,
 ) -> dict[str, Any]:
     """Evaluate a policy file on its benchmark (exact on finite ones; Monte Carlo otherwise or on request).
 
@@ -73,6 +55,9 @@ def evaluate_policy_file(
         monte_carlo: also estimate V and G by ``episodes`` batched rollouts of ``steps`` steps
             (default: the horizon, or until gamma^t < 1e-6).
         seed: Monte Carlo seed (default 0, or the vehicle recipe's seed).
+        vehicle_monte_carlo: how a vehicle recipe's file is run,
+            :func:`safe_cce.vehicle.pipeline.vehicle_policy_monte_carlo` (passed in by ``safe-cce
+            evaluate``: the vehicle pipeline is built on this layer, so this layer does not import it).
 
     Returns:
         dict with ``policy``, ``benchmark``, ``env_kwargs``, ``thresholds``; on finite benchmarks
@@ -97,7 +82,10 @@ def evaluate_policy_file(
     kwargs = {**(cfg.get("env_kwargs") or {} if trained_on == name else {}), **extra}
     check_env_kwargs(name, kwargs)
     if vehicle_recipe:
-        mc = _vehicle_recipe_monte_carlo(policy, extra, episodes, steps, seed)
+        if vehicle_monte_carlo is None:
+            raise ValueError(f"{file} is a vehicle recipe's policy: evaluate it with `safe-cce evaluate`, or pass "
+                             "vehicle_monte_carlo=safe_cce.vehicle.pipeline.vehicle_policy_monte_carlo.")
+        mc = vehicle_monte_carlo(policy, extra, episodes, steps, seed)
         return {"policy": str(file), "benchmark": "vehicle", "algorithm": "recipes.vehicle", "monte_carlo": mc,
                 "env_kwargs": kwargs}
     env = envs.make(name, **kwargs)

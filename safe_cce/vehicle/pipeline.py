@@ -73,7 +73,6 @@ from safe_cce.cac import ConstrainedActorCritic
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.utils.schedules import PowerSchedule
 from safe_cce.trainers.contract import estimate_row
-from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.baselines.cloning import clone_behaviour
 from safe_cce.data.dataset import BehaviourDataset
@@ -81,6 +80,7 @@ from safe_cce.modules.features import SelectedFeatures
 from safe_cce.modules.policies import FactorizedPolicyNet
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.reliable import ReliableEvaluator
+from safe_cce.pipelines.offline_cce import OfflineCCEConfig, OfflineProblem, make_cce_trainer, run_offline_cce
 from safe_cce.trainers.runloop import run_checkpointed, write_rows_csv
 from safe_cce.vehicle.steering_behaviour import SteeringControllerBehaviour
 from safe_cce.vehicle.config import (
@@ -108,9 +108,12 @@ __all__ = [
     "vehicle_dataset",
     "build_vehicle_cce",
     "run_vehicle_cce",
+    "search_config",
+    "vehicle_evaluator",
     "build_vehicle_cac",
     "run_vehicle_cac",
     "monte_carlo",
+    "vehicle_policy_monte_carlo",
     "write_rows_csv",
     "ReliableEvaluator",
     "clone_behaviour",
@@ -127,6 +130,9 @@ _EVAL_FIELDS = ("mc_runs", "eval_steps")
 _CCE_FIELDS = ("iterations", "samples", "elite_fraction", "init_std", "min_std", "smoothing", "std_smoothing",
                "covariance", "weighting", "infeasible_rank", "strict", "margin", "evaluator", "lam", "ridge",
                "min_ess", "value_floor", "constraint_ceiling", "chunk")
+# the search settings VehicleConfig shares with OfflineCCEConfig
+_SEARCH_FIELDS = ("seed", "iterations", "samples", "elite_fraction", "init_std", "min_std", "smoothing", "std_smoothing",
+                  "covariance", "weighting", "infeasible_rank", "strict", "margin")
 
 
 def _relevant(config: dict, method: str) -> dict:
@@ -156,6 +162,26 @@ def _open_checkpoint(out: Path, config: VehicleConfig, resume: bool, grow: str):
 
 
 # --------------------------------------------------------------------------- Off-Pol-CCE
+def search_config(config: VehicleConfig) -> OfflineCCEConfig:
+    """The vehicle's CE search as :class:`~safe_cce.pipelines.offline_cce.OfflineCCEConfig` (no hold-out:
+    the vehicle's estimates are checked by Monte Carlo, Fig. 9)."""
+    return OfflineCCEConfig(**{k: getattr(config, k) for k in _SEARCH_FIELDS}, evaluator=config.evaluator,
+                            certify=None)
+
+
+def vehicle_evaluator(config: VehicleConfig, num_constraints: int) -> Callable:
+    """The evaluator factory of :func:`~safe_cce.pipelines.offline_cce.run_offline_cce` for the vehicle:
+    the OPE method of ``config`` inside the :class:`ReliableEvaluator` trust region."""
+    def factory(data, population, features, *, gamma, initial_features):
+        ope = make_estimator(config.evaluator, data, population, features, gamma=gamma,
+                             initial_features=initial_features,
+                             **own_settings(config.evaluator, {"lam": config.lam, "ridge": config.ridge}))
+        return ReliableEvaluator(ope, min_ess=config.min_ess, value_floor=config.value_floor,
+                                 constraint_ceiling=[config.constraint_ceiling] * num_constraints, chunk=config.chunk)
+
+    return factory
+
+
 def build_vehicle_cce(config: VehicleConfig, dataset: BehaviourDataset, theta0: torch.Tensor | None = None):
     """Population, features, (reliable) evaluator and constrained-CEM trainer for ``config``.
 
@@ -166,20 +192,11 @@ def build_vehicle_cce(config: VehicleConfig, dataset: BehaviourDataset, theta0: 
     probe = make_vehicle_env(config, 1)
     population = make_policy(config, probe)
     features = make_value_features(config)
-    ope = make_estimator(config.evaluator, dataset, population, features, gamma=probe.gamma,
-                         initial_features=start_features(features, config),
-                         **own_settings(config.evaluator, {"lam": config.lam, "ridge": config.ridge}))
-    K = probe.num_constraints
-    evaluator = ReliableEvaluator(ope, min_ess=config.min_ess, value_floor=config.value_floor,
-                                  constraint_ceiling=[config.constraint_ceiling] * K, chunk=config.chunk)
+    problem = OfflineProblem.from_env(probe)
+    evaluator = vehicle_evaluator(config, len(problem.thresholds))(
+        dataset, population, features, gamma=probe.gamma, initial_features=start_features(features, config))
     mean = torch.zeros(population.param_dim) if theta0 is None else theta0.float()
-    distribution = GaussianSearchDistribution(
-        mean, std=config.init_std, covariance=config.covariance, smoothing=config.smoothing,
-        std_smoothing=config.std_smoothing, min_std=config.min_std)
-    trainer = ConstrainedCEM(
-        evaluator, distribution, probe.thresholds - config.margin, num_samples=config.samples,
-        elite_fraction=config.elite_fraction, maximize=True, infeasible_rank=config.infeasible_rank,
-        weighting=config.weighting, strict=config.strict, seed=config.seed)
+    trainer = make_cce_trainer(evaluator, mean, problem, search_config(config))
     return {"population": population, "features": features, "evaluator": evaluator, "trainer": trainer,
             "thresholds": probe.thresholds.tolist()}
 
@@ -209,13 +226,16 @@ def run_vehicle_cce(
 ) -> dict[str, Any]:
     """Run (or resume) Off-Pol-CCE on the vehicle from one behaviour dataset, checkpointed.
 
-    Writes into ``out``: ``checkpoint.pt`` (after every iteration; ``resume=True`` continues
-    from it exactly as the uninterrupted run would), ``metrics.csv`` (per iteration: the
-    ETD estimates of the mean policy's V and G, ESS, ...), ``final_policy.pt``
-    (``{"theta", "config"}``) and ``dataset/`` when no dataset is passed.
+    An instance of :func:`~safe_cce.pipelines.offline_cce.run_offline_cce`: the vehicle env, its
+    policy family, value features, the ETD evaluator in the :class:`ReliableEvaluator` trust
+    region (:func:`vehicle_evaluator`), ``beta``'s start features, no hold-out. Writes into
+    ``out``: ``checkpoint.pt`` (after every iteration; ``resume=True`` continues from it exactly
+    as the uninterrupted run would), ``metrics.csv`` (per iteration: the ETD estimates of the
+    mean policy's V and G, ESS, ...), ``summary.json`` (the generic pipeline's),
+    ``final_policy.pt`` (``{"theta", "config"}``) and ``dataset/`` when no dataset is passed.
 
     Args:
-        config: the settings (``iterations`` may grow on resume; nothing else may change).
+        config: the settings (``iterations`` may grow on resume; nothing else the search reads may change).
         out: output folder.
         dataset: the behaviour data (default: loaded from / collected into ``out/dataset``).
         theta0: the initial mean (default: :func:`initial_theta`); ignored on resume.
@@ -226,38 +246,30 @@ def run_vehicle_cce(
         ``"population"``, ``"samples_used"`` (dataset transitions), ``"wall_seconds"``,
         ``"iterations"`` and ``"best_feasible"`` (the trainer's record, or None).
     """
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    state = _open_checkpoint(out, config, resume, "iterations")
-    start = time.perf_counter()
+    resuming = resume and (out / "checkpoint.pt").is_file()
     if dataset is None:
         dataset = vehicle_dataset(config, out / "dataset", progress=progress)
     probe = make_vehicle_env(config, 1)
     population = make_policy(config, probe)
-    if state is None and theta0 is None:
-        theta0 = initial_theta(config, population, dataset)
-    parts = build_vehicle_cce(config, dataset, theta0)
-    trainer, population = parts["trainer"], parts["population"]
-    K = len(parts["thresholds"])
-    rows: list[dict] = []
-    elapsed = time.perf_counter() - start
-    if state is not None:
-        trainer.load_state_dict(state["trainer"])
-        rows, elapsed = state["rows"], state["elapsed"]
+    if theta0 is None:  # on resume the checkpoint's mean replaces it
+        theta0 = torch.zeros(population.param_dim) if resuming else initial_theta(config, population, dataset)
+    features = make_value_features(config)
+    K = probe.num_constraints
     samples = len(dataset)
-    elapsed = run_checkpointed(
-        trainer, config.iterations, out / "checkpoint.pt", config=config.to_dict(),
-        make_row=lambda m: _cce_row(m, K, samples), rows=rows, elapsed=elapsed, metrics_csv=out / "metrics.csv",
-        progress=progress, desc="Off-Pol-CCE", postfix=("estimated_value", "estimated_constraint_0"),
-        on_iteration=on_iteration,
-    )
-    theta = trainer.mean.clone()
-    save_policy_file(out, kind="vehicle", benchmark="vehicle", algorithm="cce", config=config.to_dict(), theta=theta)
-    best = trainer.best_feasible
+    # what the CCE run reads; the CAC and evaluation settings may change on resume
+    others = [k for k in config.to_dict() if k.startswith("cac_") or k in _EVAL_FIELDS]
+    res = run_offline_cce(
+        probe, dataset, population, features, out, config=search_config(config),
+        evaluator=vehicle_evaluator(config, K), initial_features=start_features(features, config), theta0=theta0,
+        resume=resume, progress=progress, on_iteration=on_iteration, make_row=lambda m: _cce_row(m, K, samples),
+        checkpoint_config=config.to_dict(), may_differ=("iterations", *others), desc="Off-Pol-CCE",
+        policy_file={"kind": "vehicle", "benchmark": "vehicle", "config": config.to_dict()})
+    best = res["trainer"].best_feasible
     best = None if best is None else {k: v.clone() for k, v in best.items()}
-    return {"theta": theta, "history": rows, "population": population, "samples_used": samples,
-            "wall_seconds": elapsed, "iterations": trainer.iteration, "best_feasible": best}
+    return {"theta": res["theta"], "history": res["history"], "population": population, "samples_used": samples,
+            "wall_seconds": res["wall_seconds"], "iterations": res["iterations"], "best_feasible": best}
 
 
 # --------------------------------------------------------------------------- CAC
@@ -391,3 +403,22 @@ def monte_carlo(config: VehicleConfig, actor, *, runs: int | None = None, steps:
             "constraint": constraint, "x": obs[..., 0], "y": obs[..., 1],
             "value_mean": value.mean(), "value_se": se(value),
             "constraint_mean": constraint.mean(0), "constraint_se": se(constraint)}
+
+
+def vehicle_policy_monte_carlo(policy: dict, kwargs: dict, episodes: int, steps: int | None, seed: int | None) -> dict:
+    """Monte Carlo V and G of a vehicle recipe's policy file (``policy``: the loaded dict), as
+    ``safe-cce evaluate`` reports them (:func:`~safe_cce.pipelines.policy_evaluation.evaluate_policy_file`)."""
+    try:
+        # files written before the controller-family default have no "policy": they hold the network
+        config = {"policy": "network", **policy["config"]}
+        vc = VehicleConfig(**{**config, "env_kwargs": {**config.get("env_kwargs", {}), **kwargs}})
+        population = make_policy(vc, make_vehicle_env(vc, 1))
+    except TypeError as err:
+        raise ValueError(f"cannot rebuild the vehicle recipe's policy ({err}); this safe_cce does not match the "
+                         "recipe that wrote the file.") from None
+    seed = vc.seed if seed is None else seed
+    r = monte_carlo(vc, population.actor(policy["theta"]), runs=episodes, steps=steps, seed=seed)
+    return {"episodes": episodes, "steps": int(r["value_curve"].shape[-1]), "seed": seed,
+            "value": float(r["value_mean"]), "value_sem": float(r["value_se"]),
+            "constraint": r["constraint_mean"].tolist(), "constraint_sem": r["constraint_se"].tolist(),
+            "start_state": list(vc.start)}
