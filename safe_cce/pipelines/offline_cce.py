@@ -22,8 +22,10 @@ error (the evaluator's own ``constraint_std``, else its trajectory bootstrap) an
 *certified* when its estimate is attainable (inside ``[min signal, max signal] / (1 - gamma)``)
 and ``G + z SE < alpha`` for every cost (``z`` at ``1 - delta / M`` for ``M`` candidates). The
 claim is a normal approximation resting on the evaluator's consistency (for tabular data the
-exact certificate is :mod:`safe_cce.certification`); when no candidate qualifies, the fallback
-(else the search's policy) comes back labelled NOT certified, never feasible.
+exact certificate is :mod:`safe_cce.certification`). A candidate replaces the fallback only when
+it is certified and its pessimistic value beats the fallback's estimate; otherwise the fallback
+comes back, certified only if its own bounds hold (else the search's policy, when there is no
+fallback), and an uncertified policy is labelled NOT certified, never feasible.
 """
 from __future__ import annotations
 
@@ -298,9 +300,11 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     saw) with a standard error; it is certified when every estimate lies in the attainable range
     and ``G_k + z SE_k`` meets ``alpha_k`` (``<`` when ``strict``) for every cost, ``z`` the normal
     quantile at ``1 - (1 - confidence) / M`` (Bonferroni over the ``M`` candidates). Among the
-    certified, the best pessimistic value ``V - z SE`` wins; a certified ``fallback`` is kept
-    unless another's pessimistic value beats its estimate. With none certified the fallback
-    (else the first candidate) is returned, not certified.
+    certified, the best pessimistic value ``V - z SE`` wins; but a ``fallback`` (the behaviour,
+    say) is kept unless a certified candidate's pessimistic value beats the fallback's estimate,
+    so what comes back is, as far as the data can tell, no worse than the fallback (safe policy
+    improvement). The fallback is labelled certified only when its own bounds hold. Without a
+    fallback and with none certified the first candidate comes back, not certified.
 
     Args:
         candidates: label -> ``[d]`` parameters (in order; the first is the search's).
@@ -340,14 +344,14 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     sign = 1.0 if maximize else -1.0
     score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))
     fb = labels.index(fallback) if fallback in labels else None
-    if fb is not None and bool(certified[fb]):  # a safe fallback stays unless a candidate surely beats it
+    if fb is not None:  # the fallback stays unless a certified candidate surely improves on it
         better = certified & (sign * v_bound > sign * value[fb])
         better[fb] = False
         pick = int(torch.where(better, score, torch.full_like(score, -math.inf)).argmax()) if bool(better.any()) else fb
     elif bool(certified.any()):
         pick = int(score.argmax())
     else:
-        pick = fb if fb is not None else 0
+        pick = 0
     ok = bool(certified[pick])
     level = f"{100 * confidence:g}%"
     if ok:

@@ -128,7 +128,7 @@ def test_an_unattainable_estimate_is_never_certified():
     assert not cert["certified"] and "NOT certified" in cert["message"] and "attainable range" in cert["message"]
 
 
-def test_a_certified_fallback_is_kept_unless_beaten_surely():
+def test_the_fallback_is_kept_unless_a_certified_candidate_surely_beats_it():
     rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
     cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
     # the search's pessimistic value 10 - z 1e-3 does not beat the fallback's estimate 10.0
@@ -138,6 +138,10 @@ def test_a_certified_fallback_is_kept_unless_beaten_surely():
     cert = certify_parameters(cand, _Fixed([12.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
                               signal_range=rng, fallback="fallback")
     assert cert["choice"] == "search" and cert["certified"]
+    # a fallback the held-out data do not certify is still kept over a certified but worse candidate
+    cert = certify_parameters(cand, _Fixed([8.0, 10.0], [1.0, 3.0]), torch.tensor([2.0]), confidence=0.95,
+                              signal_range=rng, fallback="fallback")
+    assert cert["choice"] == "fallback" and not cert["certified"] and "NOT certified" in cert["message"]
 
 
 class _NoGamma:
