@@ -28,7 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")  # see conftest.py
 
 
 def test_the_readme_has_the_blocks_these_tests_run():
-    assert len(PYTHON) == 4 and len(BASH) == 2 and len(BLOCKS) == 6, [lang for lang, _ in BLOCKS]
+    assert len(PYTHON) == 5 and len(BASH) == 2 and len(BLOCKS) == 7, [lang for lang, _ in BLOCKS]
 
 
 def _exec(code: str, tmp_path, monkeypatch, capsys) -> str:
@@ -60,6 +60,24 @@ def test_certified_block(tmp_path, monkeypatch, capsys):
     assert "n = 10: NOT certified" in out and "n = 1000: certified feasible at 99%" in out, out
     for g, alpha in re.findall(r"G = ([-\d.]+) \(alpha ([-\d.]+)\)", out):
         assert float(g) <= float(alpha), out
+
+
+def test_offline_cce_block(tmp_path, monkeypatch, capsys):
+    """The 'Your own TorchRL problem' block verbatim (CartPole-v1, 3,000 transitions): the claim is
+    printed, and the returned policy is the behaviour when not certified (the same Monte Carlo
+    numbers), or feasible by Monte Carlo when certified."""
+    block = next(c for c in PYTHON if "run_offline_cce" in c and "CartPole" in c)
+    out = _exec(block, tmp_path, monkeypatch, capsys)
+    claim = re.search(r"returned the (\S+) policy: (.*)", out)
+    assert claim, out
+    mc = dict(re.findall(r"(returned|behaviour)\s+Monte Carlo V = ([-\d.]+ \+- [\d.]+, G = [-\d.]+ \+- [\d.]+)", out))
+    assert set(mc) == {"returned", "behaviour"}, out
+    if claim.group(2).startswith("NOT certified"):
+        assert claim.group(1) == "fallback" and mc["returned"] == mc["behaviour"], out
+    else:
+        assert claim.group(2).startswith("certified feasible at 95%"), out
+        g, se = map(float, re.search(r"G = ([-\d.]+) \+- ([\d.]+)", mc["returned"]).groups())
+        assert g <= 2.5 + 3 * se, out
 
 
 def test_tour_verbatim(tmp_path, monkeypatch, capsys):
