@@ -33,6 +33,7 @@ from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.report import optimum_reference, policy_report
 from safe_cce.modules.features import ChebyshevFeatures, OneHotFeatures
 from safe_cce.pipelines.config import EVALUATORS, TABULAR, FiniteCCEConfig, has_standard_error
+from safe_cce.utils.registry import Q_EVALUATORS
 from safe_cce.pipelines.summary import empirical_lp_summary, final_estimate, infeasible_after_first, metrics_row
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -42,6 +43,7 @@ from safe_cce.certification import (anchored_population, behaviour_start, behavi
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
+from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
@@ -140,6 +142,12 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
             stats, population, gamma=env.gamma, initial=env.model.initial.double(),
             estimator=TABULAR[config.evaluator], maximize=env.model.maximize, **bound,
         )
+    elif config.evaluator in Q_EVALUATORS:  # LSTDQ on one-hot (state, action) features, its ridge from the data
+        evaluator = LSTDQEvaluator(
+            search_data, population, OneHotFeatures(S), gamma=env.gamma, initial_observations=torch.arange(S),
+            initial_weights=env.model.initial.double(), maximize=env.model.maximize, seed=config.seed,
+        ).to(config.device)
+        bound = {}
     else:
         vfeat = OneHotFeatures(S)
         initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()

@@ -18,6 +18,7 @@ from safe_cce.baselines.empirical_lp import solve_empirical_lp
 from safe_cce.prediction.statistics import TabularStatistics
 from safe_cce.prediction.evaluators import OffPolicyEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
+from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 
 __all__ = ["metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_after_first",
            "describe_final_estimate"]
@@ -70,9 +71,16 @@ def empirical_lp_summary(parts: dict, env, config: FiniteCCEConfig, model64, ref
     return out
 
 
+def _z_bound(est: dict, confidence: float) -> list[float]:
+    """The constraints' one-sided normal upper bounds ``G + z sd`` at ``confidence``."""
+    z = NormalDist().inv_cdf(confidence)
+    return [g + z * sd for g, sd in zip(est["constraint"], est["constraint_sd"])]
+
+
 def final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> dict:
     """The final policy's estimate and its sampling error: the delta-method std of the tabular
-    evaluator (with the confidence bound used), or a trajectory bootstrap of an off-policy one."""
+    evaluator (with the confidence bound used), the linearised trajectory bootstrap of LSTDQ, or a
+    trajectory bootstrap of an off-policy one."""
     out = evaluator(theta[None])
     est = {"value": float(out["value"][0]), "constraint": [float(c) for c in out["constraint"][0]]}
     if isinstance(evaluator, TabularEvaluator) and evaluator.estimator == "certainty-equivalence":
@@ -83,8 +91,13 @@ def final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> d
             est.update(bound=evaluator.bound, bound_scale=evaluator.bound_scale, confidence=evaluator.confidence,
                        constraint_bound=[float(c) for c in out["constraint_bound"][0]], data="search part")
         elif config.confidence is not None:
-            z = NormalDist().inv_cdf(config.confidence)
-            est["constraint_bound"] = [g + z * sd for g, sd in zip(est["constraint"], est["constraint_sd"])]
+            est["constraint_bound"] = _z_bound(est, config.confidence)
+        return est
+    if isinstance(evaluator, LSTDQEvaluator):  # its own (linearised) trajectory-bootstrap std
+        est.update(sd_method="bootstrap", bootstrap_replicates=evaluator.replicates, margin=config.margin,
+                   value_sd=float(out["value_std"][0]), constraint_sd=[float(c) for c in out["constraint_std"][0]])
+        if config.confidence is not None:
+            est["constraint_bound"] = _z_bound(est, config.confidence)
         return est
     if config.bootstrap and isinstance(evaluator, OffPolicyEvaluator):
         if evaluator.num_trajectories < 2:

@@ -17,6 +17,10 @@ policies and signals at once.
   importance-weighted TD(0); its cost does not grow with the number of transitions.
 * :class:`ExactEvaluator`: the same contract, evaluated exactly on a known finite CMDP (an
   oracle for ablations: it separates CEM's search error from the estimation error).
+* :class:`LSTDQEvaluator`: the same contract for function approximation without importance
+  ratios: the LSTDQ fixed point of each target policy's linear action value
+  (:func:`~safe_cce.prediction.functional.lstdq.lstdq`), one batched solve for the population,
+  with a trajectory-bootstrap standard error (and a ``"delta"`` bound).
 * :class:`ReliableEvaluator`: a trust region around the behaviour for any of them (estimates
   with a low importance-weight ESS or outside the attainable range are replaced by bounds).
 """
@@ -36,6 +40,7 @@ from safe_cce.prediction.oracle import ExactEvaluator  # noqa: E402
 from safe_cce.prediction.reliable import ReliableEvaluator  # noqa: E402
 from safe_cce.prediction.statistics import TabularStatistics  # noqa: E402
 from safe_cce.prediction.tabular import TabularEvaluator  # noqa: E402
+from safe_cce.prediction.q_evaluation import LSTDQEvaluator  # noqa: E402
 from safe_cce.prediction.estimators import (  # noqa: E402
     ESTIMATORS, EmphaticLSTD, EmphaticTD, PerturbedLSTD, PerturbedTD, make_estimator,
 )
@@ -51,6 +56,7 @@ __all__ = [
     "ExactEvaluator",
     "ReliableEvaluator",
     "TabularEvaluator",
+    "LSTDQEvaluator",
     "TabularStatistics",
     "METHODS",
     "emphatic_td",

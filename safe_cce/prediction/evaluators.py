@@ -20,6 +20,7 @@ from safe_cce.utils.seeding import make_generator
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional.emphatic import emphatic_lstd, emphatic_td
+from safe_cce.prediction.functional.lstdq import trajectory_draws
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.prediction.functional.bounds import attainable, value_range
 from safe_cce.prediction.keys import KeyedEvaluator
@@ -231,22 +232,15 @@ class OffPolicyEvaluator(KeyedEvaluator):
             >>> boot["constraint"].shape, boot["constraint"].std(0).shape  # [B, N, K]; the std [N, K]
             (torch.Size([20, 3, 1]), torch.Size([3, 1]))
         """
-        if int(replicates) < 2:
-            raise ValueError(f"replicates must be at least 2 (a spread needs two draws), got {replicates}.")
         g = make_generator(seed)
         theta = self.population.check_theta(theta).to(self.phi.device)
         first = self.starts.nonzero().squeeze(-1)
-        if len(first) < 2:
-            raise ValueError(
-                f"the bootstrap redraws whole trajectories and this dataset has {len(first)}: collect several "
-                "(e.g. more env copies or a shorter horizon) to measure the estimate's sampling error."
-            )
+        draws = trajectory_draws(len(first), replicates, g)  # the draws LSTDQEvaluator.bootstrap makes too
         lengths = torch.diff(first, append=torch.tensor([self.num_transitions], device=first.device))
         values, constraints = [], []
         with torch.no_grad():
             eta = self.importance_ratios(theta)
-            for _ in range(int(replicates)):  # one dataset per replicate; all N policies at once inside
-                pick = torch.randint(len(first), (len(first),), generator=g).to(first.device)
+            for pick in draws.to(first.device):  # one dataset per replicate; all N policies at once inside
                 n = lengths[pick]
                 # positions first[pick] + 0..len-1, trajectory after trajectory
                 offsets = torch.repeat_interleave(first[pick] - (torch.cumsum(n, 0) - n), n)

@@ -12,7 +12,21 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["KeyedEvaluator"]
+__all__ = ["KeyedEvaluator", "EstimateKeys"]
+
+
+@dataclasses.dataclass
+class EstimateKeys:
+    """The keys of an evaluator with a standard error and an optional bound (``_AcceptedKeys``)."""
+
+    theta: str = "theta"
+    value: str = "value"
+    constraint: str = "constraint"
+    value_std: str = "value_std"
+    constraint_std: str = "constraint_std"
+    attainable: str = "attainable"
+    value_bound: str = "value_bound"
+    constraint_bound: str = "constraint_bound"
 
 
 class KeyedEvaluator(TensorDictModuleBase):
@@ -54,6 +68,8 @@ class KeyedEvaluator(TensorDictModuleBase):
     def _refresh_keys(self) -> None:
         keys = dataclasses.asdict(self._tensor_keys)
         self.in_keys = [keys.pop("theta")]
+        if getattr(self, "bound", "") is None:  # an evaluator with bounds writes them only when asked for one
+            keys.pop("value_bound", None), keys.pop("constraint_bound", None)
         self.out_keys = list(keys.values())
 
     def _read_theta(self, tensordict: TensorDictBase | torch.Tensor) -> tuple[TensorDictBase, torch.Tensor]:

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from statistics import NormalDist
 from typing import Literal
 
 import torch
@@ -38,7 +37,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional._policy_solve import Solver, choose_solver, solve_dense, solve_policy_systems
 from safe_cce.prediction.statistics import TabularStatistics
-from safe_cce.prediction.functional.bounds import (BOUNDS, BoundInputs, attainable, certificate_bound,
+from safe_cce.prediction.functional.bounds import (BOUNDS, BoundInputs, attainable, certificate_bound, delta_bound,
                                                    certificate_radius, pessimistic_direction, robust_bound,
                                                    robust_radii, value_range)
 from safe_cce.prediction.keys import KeyedEvaluator
@@ -182,12 +181,6 @@ class TabularEvaluator(KeyedEvaluator):
         self._prepare()
         self._init_keys()
 
-    def _refresh_keys(self) -> None:
-        super()._refresh_keys()
-        if self.bound is None:  # the bound keys are written only when a bound is asked for
-            skip = {self._tensor_keys.value_bound, self._tensor_keys.constraint_bound}
-            self.out_keys = [k for k in self.out_keys if k not in skip]
-
     # ------------------------------------------------------------------ helpers
     def worst_signal(self) -> torch.Tensor:
         """``[C]`` the pessimistic one-step signal: the worst observed reward, then the largest costs."""
@@ -297,8 +290,7 @@ class TabularEvaluator(KeyedEvaluator):
         st, delta = self.statistics, 1 - self.confidence
         sign = pessimistic_direction(st.num_signals, self.maximize)
         if self.bound == "delta":
-            z = NormalDist().inv_cdf(1 - delta / st.num_signals)  # Bonferroni over the C signals
-            return totals + sign * z * std
+            return delta_bound(totals, std, self.confidence, self.maximize)
         lo, hi = self._range
         inputs = BoundInputs(U, totals, rho, self._n_pair, (st.signal_max - st.signal_min).double(), lo, hi,
                              self.gamma, float(st.start_count.sum()) if self.initial_from_data else None,

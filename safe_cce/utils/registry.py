@@ -7,13 +7,13 @@ pipelines' config (:mod:`safe_cce.pipelines.config`), the CLI choices and help
 
 Examples:
     >>> EVALUATORS
-    ('tabular', 'tabular-td0', 'etd', 'etd-lstd', 'ptd', 'ptd-lstd', 'exact')
-    >>> has_standard_error("tabular"), sorted(OWN_SETTINGS["etd-lstd"])
-    (True, ['chunk_size', 'lam', 'ridge'])
+    ('tabular', 'tabular-td0', 'etd', 'etd-lstd', 'ptd', 'ptd-lstd', 'lstdq', 'exact')
+    >>> has_standard_error("tabular"), has_standard_error("lstdq"), sorted(OWN_SETTINGS["etd-lstd"])
+    (True, True, ['chunk_size', 'lam', 'ridge'])
 """
 from __future__ import annotations
 
-__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "TABULAR", "EVALUATORS", "has_standard_error"]
+__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error"]
 
 # the paper's linear off-policy TD methods (OffPolicyEvaluator), each with the settings it owns
 OWN_SETTINGS: dict[str, frozenset[str]] = {
@@ -23,10 +23,12 @@ OWN_SETTINGS: dict[str, frozenset[str]] = {
 OFF_POLICY_METHODS = tuple(OWN_SETTINGS)
 # the tabular sufficient-statistics estimators (TabularEvaluator), by pipeline name
 TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
+# the action-value estimators without importance ratios (LSTDQEvaluator; its ridge is chosen from the data)
+Q_EVALUATORS = ("lstdq",)
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)
-EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, "exact")
+EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, *Q_EVALUATORS, "exact")
 
 
 def has_standard_error(evaluator: str) -> bool:
-    """Whether ``evaluator`` returns the standard error a confidence bound needs (certainty equivalence)."""
-    return TABULAR.get(evaluator) == "certainty-equivalence"
+    """Whether ``evaluator`` returns the standard error a confidence bound needs (certainty equivalence, LSTDQ)."""
+    return TABULAR.get(evaluator) == "certainty-equivalence" or evaluator in Q_EVALUATORS

@@ -68,7 +68,7 @@ from statistics import NormalDist
 
 import torch
 
-__all__ = ["BOUNDS", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction",
+__all__ = ["BOUNDS", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction", "delta_bound",
            "value_range", "attainable"]
 
 BOUNDS = ("delta", "certificate", "robust")
@@ -84,6 +84,19 @@ def pessimistic_direction(num_signals: int, maximize: bool, dtype=torch.float64)
     if maximize:
         sign[0] = -1.0
     return sign
+
+
+def delta_bound(totals: torch.Tensor, std: torch.Tensor, confidence: float, maximize: bool) -> torch.Tensor:
+    """``[N, C]`` the ``"delta"`` bound: each estimate moved ``z std`` to its pessimistic side, ``z`` the
+    normal quantile of ``confidence`` shared (Bonferroni) over the ``C`` signals.
+
+    Examples:
+        >>> delta_bound(torch.tensor([[1.0, 2.0]]), torch.tensor([[0.1, 0.1]]), 0.95, maximize=True)
+        tensor([[0.8040, 2.1960]])
+    """
+    C = totals.shape[-1]
+    z = NormalDist().inv_cdf(1 - (1 - confidence) / C)
+    return totals + pessimistic_direction(C, maximize).to(totals) * z * std
 
 
 def value_range(signal_min: torch.Tensor, signal_max: torch.Tensor, gamma: float,

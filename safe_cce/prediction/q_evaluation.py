@@ -1,0 +1,307 @@
+"""Off-policy evaluation by LSTDQ: a linear action value fitted to the data, no importance products.
+
+:class:`LSTDQEvaluator` has the evaluator contract of :class:`~safe_cce.prediction.TabularEvaluator`
+(``theta [N, d]`` in; ``value``, ``constraint``, their ``*_std``, ``attainable`` and, with
+``bound=``, ``value_bound`` / ``constraint_bound`` out) for function approximation: the action
+value ``Q(s, a) = psi(s, a)^T w`` with ``psi(s, a) = onehot(a) (x) f(s)`` solves the projected
+Bellman equation of each target policy (:func:`~safe_cce.prediction.functional.lstdq.lstdq`), with
+the policy's expectation ``sum_a pi(a|s') psi(s', a)`` at the next state. The data's actions
+are regressed on, so no per-step importance ratio (and no product of them) appears; with one-hot
+state features the estimate is the certainty-equivalent one (the count-based model, evaluated
+exactly). The standard error is a trajectory bootstrap of the linearised estimate
+(:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence`): whole trajectories are redrawn
+with replacement, batched over replicates and policies, without a re-solve; :meth:`bootstrap`
+re-solves (for checks and the pipelines' summaries).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from safe_cce.data.dataset import validate_transitions
+from safe_cce.data.keys import DatasetKeys
+from safe_cce.modules.features import StateFeatures
+from safe_cce.modules.policies import PolicyPopulation
+from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
+from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_influence, trajectory_draws,
+                                                  trajectory_ids)
+from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
+from safe_cce.prediction.statistics import as_transitions
+from safe_cce.utils.seeding import make_generator
+
+__all__ = ["LSTDQEvaluator"]
+
+# rows of the [B, N, d, d] re-solving bootstrap built at once (bounds its memory)
+_RESOLVE_BYTES = 2**28
+
+
+class LSTDQEvaluator(KeyedEvaluator):
+    """Batched LSTDQ evaluation of a policy population, with a trajectory-bootstrap standard error.
+
+    Args:
+        dataset: the behaviour transitions in time order (a
+            :class:`~safe_cce.data.dataset.BehaviourDataset`, the TorchRL dataset class, a TorchRL
+            replay buffer or a transitions TensorDict ``[T]``). Needs ``observation``, ``action``
+            (integer ``[T]``), ``("next", "observation")``, ``("next", "reward")`` ``[T, 1]``,
+            ``("next", "cost")`` ``[T, K]``, ``("next", "terminated")`` and ``is_init``;
+            ``behaviour_prob`` is checked when present and never needed. A terminated transition
+            does not bootstrap (the value after it is 0); a truncated one does, from its
+            ``("next", "observation")``.
+        population: the target policy family over ``A`` discrete actions (``theta [N, population.param_dim]``).
+        features: the state feature map ``f(s)`` of dimension ``F``; the action value's features
+            are ``onehot(a) (x) f(s)`` (``d = A F``).
+
+    Keyword Args:
+        gamma: discount factor in ``[0, 1)``.
+        ridge: Tikhonov term of ``A``; None (default) chooses it by construction,
+            ``(1 - gamma) tr(E[psi psi^T]) / (d T)`` (:func:`~safe_cce.prediction.functional.lstdq.default_ridge`).
+        replicates: trajectory-bootstrap replicates B of the standard error (>= 2).
+        seed: an int seed (or ``torch.Generator``) for the bootstrap's draws, drawn once at
+            construction so every call uses the same resampled datasets.
+        bound: None, or ``"delta"``: ``value_bound`` / ``constraint_bound`` = the estimate moved
+            ``z std`` to its pessimistic side, ``z`` the normal quantile of ``confidence`` shared
+            (Bonferroni) over the ``1 + K`` signals, as :class:`~safe_cce.prediction.TabularEvaluator`'s.
+        confidence: the bound's level in ``[0.5, 1)``.
+        maximize: whether the objective is maximised (sets the pessimistic side of the value).
+        initial_observations: ``[J, ...]`` observations of the start states; default the dataset's
+            trajectory starts (``is_init``), whose sampling error then enters the std.
+        initial_weights: ``[J]`` probabilities of ``initial_observations`` (default uniform), e.g.
+            ``initial_observations=torch.arange(S), initial_weights=model.initial`` for a known
+            start distribution over a finite env's states.
+        signal_range: ``([C], [C])`` known smallest and largest one-step signals (reward, then
+            costs) for the attainable range; default: the observed ones.
+        dtype: computation dtype (float64 default).
+        dataset_keys: where a dataset with other key names keeps each entry
+            (:class:`~safe_cce.data.keys.DatasetKeys`).
+
+    Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
+    ``value_std`` [N], ``constraint_std`` [N, K], ``attainable`` [N] (every estimate within
+    ``[min signal, max signal] / (1 - gamma)``, widened to 0 when paths can end), and with ``bound``
+    ``value_bound`` [N], ``constraint_bound`` [N, K].
+
+    Examples:
+        >>> import envs
+        >>> from safe_cce.data.dataset import collect
+        >>> from safe_cce.data.torchrl_dataset import make_behaviour
+        >>> from safe_cce.modules.features import OneHotFeatures
+        >>> from safe_cce.modules.policies import SoftmaxPopulation
+        >>> env = envs.make("chain_walk")
+        >>> ds = collect(envs.make("chain_walk", batch_size=[8]), make_behaviour("uniform", env), 50, seed=0)
+        >>> pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+        >>> ev = LSTDQEvaluator(ds, pop, OneHotFeatures(env.num_states), gamma=env.gamma, bound="delta")
+        >>> out = ev(torch.zeros(64, pop.param_dim))  # 64 policies, one batched solve
+        >>> out["value"].shape, out["constraint_std"].shape, out["attainable"].dtype
+        (torch.Size([64]), torch.Size([64, 1]), torch.bool)
+    """
+
+    _AcceptedKeys = EstimateKeys
+
+    def __init__(
+        self,
+        dataset,
+        population: PolicyPopulation,
+        features: StateFeatures,
+        *,
+        gamma: float,
+        ridge: float | None = None,
+        replicates: int = 200,
+        seed: int | torch.Generator = 0,
+        bound: str | None = None,
+        confidence: float = 0.95,
+        maximize: bool = True,
+        initial_observations: torch.Tensor | None = None,
+        initial_weights: torch.Tensor | None = None,
+        signal_range: tuple[torch.Tensor, torch.Tensor] | None = None,
+        dtype: torch.dtype = torch.float64,
+        dataset_keys: DatasetKeys | None = None,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= float(gamma) < 1.0:
+            raise ValueError(f"gamma must lie in [0, 1), got {gamma}.")
+        if bound not in (None, "delta"):
+            raise ValueError(f"bound must be None or 'delta' (z std beside each estimate), got {bound!r}.")
+        if not 0.5 <= float(confidence) < 1.0:
+            raise ValueError(f"confidence must lie in [0.5, 1), got {confidence}.")
+        if ridge is not None and not float(ridge) >= 0:
+            raise ValueError(f"ridge must be None (chosen from the data) or >= 0, got {ridge}.")
+        self.population, self.gamma, self.dtype = population, float(gamma), dtype
+        self.bound, self.confidence, self.maximize = bound, float(confidence), bool(maximize)
+        self.replicates = int(replicates)
+        td = as_transitions(dataset, dataset_keys)
+        if "behaviour_prob" not in td.keys():  # LSTDQ never reads it; the layout check does
+            td = td.clone(False).set("behaviour_prob", torch.ones(td.batch_size))
+        validate_transitions(td, num_actions=population.num_actions)
+        T, A = td.batch_size[0], population.num_actions
+        obs, next_obs = td.get("observation"), td.get(("next", "observation"))
+        terminated = td.get(("next", "terminated")).reshape(-1)
+        f, f_next = self._state_features(features, obs), self._state_features(features, next_obs)
+        self.num_features = A * f.shape[1]
+        phi = (torch.nn.functional.one_hot(td.get("action").long(), A).to(dtype)[:, :, None] * f[:, None]).reshape(T, -1)
+        f_next = f_next * (~terminated)[:, None].to(dtype)  # a terminal next state has value 0
+        next_inputs = population.preprocess(next_obs)
+        signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], -1).to(dtype)
+        self.num_constraints = signals.shape[1] - 1
+
+        # repeated transitions (every one, in a finite env) enter once, with their count as weight
+        key = torch.cat([phi, f_next, signals, next_inputs.reshape(T, -1).to(dtype)], 1)
+        rows, inverse, counts = torch.unique(key, dim=0, return_inverse=True, return_counts=True)
+        first = torch.full((rows.shape[0],), T, dtype=torch.long).scatter_reduce_(0, inverse, torch.arange(T), "amin")
+        self.register_buffer("phi", phi[first])
+        self.register_buffer("f_next", f_next[first])
+        self.register_buffer("signals", signals[first])
+        self.register_buffer("next_inputs", next_inputs[first])
+        self.register_buffer("counts", counts.to(dtype))
+        self.register_buffer("row_of", inverse)  # [T] transition -> merged row
+        self.ridge = default_ridge(self.phi, self.gamma, self.counts) if ridge is None else float(ridge)
+
+        starts = td.get("is_init").reshape(-1)
+        traj = trajectory_ids(starts)
+        self.register_buffer("trajectory", traj)
+        self.num_trajectories = int(traj[-1]) + 1
+        self.starts_from_data = initial_observations is None
+        if initial_observations is None:  # the layout check made is_init[0] a start
+            start_obs, start_traj = obs[starts], traj[starts]
+        else:
+            start_obs = torch.as_tensor(initial_observations)
+            if start_obs.shape[1:] != obs.shape[1:] or start_obs.shape[0] < 1:
+                raise ValueError(f"initial_observations must be [J, *observation shape] = [J, "
+                                 f"{', '.join(map(str, obs.shape[1:]))}]; got {tuple(start_obs.shape)}.")
+            start_traj = None
+        if initial_weights is None:
+            initial_weights = torch.ones(start_obs.shape[0])
+        elif initial_observations is None:
+            raise ValueError("initial_weights weigh initial_observations; pass both (or neither, for the data's starts).")
+        initial_weights = torch.as_tensor(initial_weights, dtype=dtype).reshape(-1)
+        if initial_weights.shape != start_obs.shape[:1] or (initial_weights < 0).any() or initial_weights.sum() <= 0:
+            raise ValueError(f"initial_weights must be [J] = [{start_obs.shape[0]}] non-negative weights of the "
+                             f"start observations with a positive sum; got {tuple(initial_weights.shape)}.")
+        self.register_buffer("start_weights", initial_weights / initial_weights.sum())
+        self.register_buffer("start_f", self._state_features(features, start_obs))
+        self.register_buffer("start_inputs", population.preprocess(start_obs))
+        self.register_buffer("start_traj", start_traj)
+
+        if signal_range is None:
+            signal_range = (signals.amin(0), signals.amax(0))
+        lo, hi = value_range(torch.as_tensor(signal_range[0]).reshape(-1), torch.as_tensor(signal_range[1]).reshape(-1),
+                             self.gamma, terminal=bool(terminated.any()))
+        if lo.numel() != signals.shape[1]:
+            raise ValueError(f"signal_range must hold {signals.shape[1]} entries each (reward, then each cost).")
+        self.register_buffer("attainable_range", torch.stack([lo, hi]).to(dtype))
+        # the resampled datasets: drawn once, so every call (and every CEM iteration) sees the same ones
+        draws = trajectory_draws(self.num_trajectories, self.replicates, make_generator(seed))
+        boot = torch.zeros(self.replicates, self.num_trajectories, dtype=dtype)
+        boot.scatter_add_(1, draws, torch.ones_like(draws, dtype=dtype))
+        self.register_buffer("boot_shift", boot - 1)  # [B, J] each trajectory's extra copies
+        self._init_keys()
+
+    def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
+        f = features.features(obs).to(self.dtype)
+        if f.dim() != 2 or f.shape[0] != obs.shape[0] or f.shape[1] != features.dim:
+            raise ValueError(f"features must map {obs.shape[0]} observations to [{obs.shape[0]}, {features.dim}]; "
+                             f"got {tuple(f.shape)}. Pass a StateFeatures for this observation "
+                             f"(observation shape {tuple(obs.shape[1:])}).")
+        if not torch.isfinite(f).all():
+            raise ValueError("the state features contain NaN or inf; check the feature map's bounds and the data.")
+        return f
+
+    @property
+    def num_transitions(self) -> int:
+        return self.row_of.shape[0]
+
+    # ------------------------------------------------------------------ the solve
+    def _expected(self, theta: torch.Tensor, inputs: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        """``[N, R, A F]``: ``sum_a pi(a|s) onehot(a) (x) f(s)`` for each policy and row."""
+        pi = self.population.log_probs_from(theta, inputs).exp().to(self.dtype)  # [N, R, A]
+        return (pi[..., :, None] * f[None, :, None, :]).flatten(-2)
+
+    def solve(self, theta: torch.Tensor, weights: torch.Tensor | None = None) -> dict:
+        """The LSTDQ weights and start-state estimates of ``theta [N, d]``.
+
+        Args:
+            theta: ``[N, d]`` policies.
+            weights: None (the data), or ``[B, R]`` weights of the merged rows (a resampled dataset each).
+
+        Returns:
+            dict with ``w`` ``[(B,) N, A F, 1 + K]``, ``A`` (the systems), ``next_phi_bar`` ``[N, R, A F]``,
+            ``u`` ``[N, A F]`` (the mean start feature) and ``totals`` ``[(B,) N, 1 + K]``.
+        """
+        theta = self.population.check_theta(theta).to(self.phi.device)
+        nbar = self._expected(theta, self.next_inputs, self.f_next)
+        w, A = lstdq(self.phi, nbar, self.signals, self.gamma, weights=self.counts if weights is None else weights,
+                     ridge=self.ridge, return_system=True)
+        start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
+        q_start = torch.einsum("njd,...ndc->...njc", start, w)
+        return {"w": w, "A": A, "next_phi_bar": nbar, "u": torch.einsum("j,njd->nd", self.start_weights, start),
+                "q_start": q_start, "totals": torch.einsum("j,...njc->...nc", self.start_weights, q_start)}
+
+    def forward(self, tensordict: TensorDictBase | torch.Tensor) -> TensorDictBase:
+        """Evaluate ``theta [N, d]`` (a tensor, or a TensorDict with the ``theta`` key).
+
+        Returns:
+            the TensorDict ``[N]`` with every output key written.
+        """
+        tensordict, theta = self._read_theta(tensordict)
+        home = theta.device
+        with torch.no_grad():
+            sol = self.solve(theta)
+            totals = sol["totals"]
+            std = self._bootstrap_std(sol)
+        out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
+               "constraint_std": std[:, 1:], "attainable": attainable(totals, self.attainable_range)}
+        if self.bound is not None:
+            bound = delta_bound(totals, std, self.confidence, self.maximize)
+            out.update(value_bound=bound[:, 0], constraint_bound=bound[:, 1:])
+        for name, value in out.items():
+            tensordict.set(getattr(self._tensor_keys, name), value.to(home))
+        return tensordict
+
+    def _bootstrap_std(self, sol: dict) -> torch.Tensor:
+        """``[N, C]`` std over the bootstrap datasets of the linearised estimate."""
+        infl = lstdq_influence(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.signals, self.gamma,
+                               sol["u"], self.counts)  # [N, R, C] per unit weight of a merged row
+        N, _, C = infl.shape
+        per_traj = infl.new_zeros(N, self.num_trajectories, C)
+        per_traj.index_add_(1, self.trajectory, infl[:, self.row_of])
+        if self.starts_from_data:  # the start states were sampled too
+            q = sol["q_start"]
+            per_traj.index_add_(1, self.start_traj, (q - q.mean(-2, keepdim=True)) / q.shape[-2])
+        shift = torch.einsum("bj,njc->bnc", self.boot_shift, per_traj)
+        return shift.std(0)
+
+    def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:
+        """Re-solving trajectory bootstrap: each replicate redraws whole trajectories and solves again.
+
+        The same draws as :meth:`~safe_cce.prediction.OffPolicyEvaluator.bootstrap` for a seed,
+        batched over replicates and policies (in chunks that bound memory); its std checks the
+        linearised one :meth:`forward` writes.
+
+        Args:
+            theta: ``[N, d]`` policies.
+            replicates: number of resampled datasets B.
+            seed: an int seed or a ``torch.Generator``.
+
+        Returns:
+            TensorDict ``[B, N]`` with ``"value"`` and ``"constraint"`` ``[B, N, K]``.
+        """
+        theta = self.population.check_theta(theta).to(self.phi.device)
+        draws = trajectory_draws(self.num_trajectories, replicates, make_generator(seed))
+        counts = torch.zeros(int(replicates), self.num_trajectories, dtype=self.dtype)
+        counts.scatter_add_(1, draws, torch.ones_like(draws, dtype=self.dtype))
+        rows = counts.new_zeros(int(replicates), self.phi.shape[0])
+        rows.index_add_(1, self.row_of, counts[:, self.trajectory])  # [B, R] weight of each merged row
+        if self.starts_from_data:
+            start_w = counts[:, self.start_traj]  # [B, J]: a start counts as often as its trajectory
+        d = self.phi.shape[1]
+        step = max(1, _RESOLVE_BYTES // (theta.shape[0] * d * d * 8))
+        totals = []
+        with torch.no_grad():
+            for chunk in range(0, int(replicates), step):  # chunks bound memory; all policies at once inside
+                sol = self.solve(theta, rows[chunk:chunk + step])
+                q = sol["q_start"]  # [b, N, J, C]
+                if self.starts_from_data:
+                    sw = start_w[chunk:chunk + step, None, :, None]
+                    totals.append((q * sw).sum(-2) / sw.sum(-2))
+                else:
+                    totals.append(sol["totals"])
+        est = torch.cat(totals)
+        return TensorDict(value=est[..., 0], constraint=est[..., 1:], batch_size=[int(replicates), theta.shape[0]])
