@@ -46,8 +46,8 @@ DEFAULTS = {"gamma": 0.95, "alpha": 2.5, "cost_radius": 0.1, "frames": 20_000, "
 
 
 def default_evaluator() -> str:
-    """The action-value evaluator when this safe_cce has it (no importance products), else closed-form ETD."""
-    return "lstdq" if "lstdq" in OFFLINE_EVALUATORS else "etd-lstd"
+    """The generic pipeline's default: LSTDQ (no importance products)."""
+    return OfflineCCEConfig().evaluator
 
 
 def cost_transform(radius: float):

@@ -56,13 +56,14 @@ from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.trainers.contract import estimate_row
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
-from safe_cce.utils.registry import OFF_POLICY_METHODS, TABULAR
+from safe_cce.prediction.q_evaluation import LSTDQEvaluator
+from safe_cce.utils.registry import OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
            "make_offline_evaluator", "make_cce_trainer", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS"]
 
 # the evaluator names run_offline_cce builds itself (a callable factory is the extension point)
-OFFLINE_EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS)
+OFFLINE_EVALUATORS = (*TABULAR, *Q_EVALUATORS, *OFF_POLICY_METHODS)
 # the search policy's share in the candidates tried between it and the fallback
 INTERPOLATIONS = (1.0, 0.5, 0.25)
 
@@ -78,8 +79,9 @@ class OfflineCCEConfig:
         weighting, infeasible_rank, strict: elite selection (``strict``: feasible is ``G < alpha``).
         margin: CEM selects against ``alpha - margin``.
         evaluator: a name of :data:`OFFLINE_EVALUATORS` (a factory passed to
-            :func:`run_offline_cce` replaces it); evaluator_settings: its own settings
-            (e.g. ``{"lam": 0.1, "ridge": 1e-3}``).
+            :func:`run_offline_cce` replaces it); default ``"lstdq"``, the action-value
+            evaluator without importance products (:class:`~safe_cce.prediction.LSTDQEvaluator`);
+            evaluator_settings: its own settings (e.g. ``{"lam": 0.1, "ridge": 1e-3}`` for ETD).
         certify: the level of the held-out check (None: no hold-out, nothing certified).
         holdout_fraction: the share of trajectories held out, in ``(0, 1)``.
         bootstrap: trajectory-bootstrap replicates of the held-out standard error when the
@@ -99,7 +101,7 @@ class OfflineCCEConfig:
     infeasible_rank: str = "objective"
     strict: bool = True
     margin: float = 0.0
-    evaluator: str = "etd-lstd"
+    evaluator: str = "lstdq"
     evaluator_settings: dict = field(default_factory=dict)
     certify: float | None = 0.95
     holdout_fraction: float = 0.5
@@ -233,16 +235,17 @@ def offline_transitions(data, keys=None, *, num_actions: int | None = None) -> T
 
 def make_offline_evaluator(evaluator, data, population: PolicyPopulation, features: StateFeatures | None,
                            problem: OfflineProblem, *, initial_features: torch.Tensor | None = None,
-                           settings: dict | None = None):
+                           settings: dict | None = None, seed: int = 0):
     """The batched evaluator of ``population`` on ``data``.
 
     Args:
         evaluator: a name of :data:`OFFLINE_EVALUATORS` (a TabularEvaluator for the tabular names,
-            needing state indices; the paper's ETD / PTD for the others) or a factory
+            needing state indices; LSTDQ for ``"lstdq"``; the paper's ETD / PTD for the others) or a factory
             ``(data, population, features, *, gamma, initial_features) -> evaluator`` (the
             extension point: any callable ``theta [N, d] -> TensorDict`` with ``value`` and
             ``constraint``, e.g. a :class:`~safe_cce.prediction.reliable.ReliableEvaluator`).
         settings: the named evaluator's own settings.
+        seed: the seed of an evaluator that draws (LSTDQ's bootstrap).
     """
     settings = dict(settings or {})
     if callable(evaluator) and not isinstance(evaluator, str):
@@ -255,6 +258,16 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
         initial = None if initial_features is None else torch.as_tensor(initial_features, dtype=torch.float64)
         return TabularEvaluator(data, population, gamma=problem.gamma, num_states=problem.num_states,
                                 initial=initial, estimator=TABULAR[evaluator], maximize=problem.maximize, **settings)
+    if evaluator in Q_EVALUATORS:
+        if features is None:
+            raise ValueError(f"the {evaluator!r} evaluator needs value features f(s) (a StateFeatures; it uses "
+                             "onehot(a) x f(s)).")
+        if initial_features is not None:
+            raise ValueError("LSTDQ averages over start states, not their mean features: drop initial_features "
+                             "(the data's trajectory starts are used), or pass evaluator_settings / a factory "
+                             "with LSTDQEvaluator's initial_observations and initial_weights.")
+        return LSTDQEvaluator(data, population, features, gamma=problem.gamma, maximize=problem.maximize,
+                              **{"seed": seed, **settings})
     if evaluator in OFF_POLICY_METHODS:
         if features is None:
             raise ValueError(f"the {evaluator!r} evaluator needs value features phi(s) (a StateFeatures).")
@@ -486,7 +499,7 @@ def run_offline_cce(
         search_td, holdout_td = split_trajectories(td, config.holdout_fraction, seed=config.seed)
     settings = config.evaluator_settings
     search_eval = make_offline_evaluator(spec, search_td, population, features, problem,
-                                         initial_features=initial_features, settings=settings)
+                                         initial_features=initial_features, settings=settings, seed=config.seed)
     trainer = make_cce_trainer(search_eval, theta0, problem, config)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
@@ -522,7 +535,7 @@ def run_offline_cce(
     theta = search_theta
     if holdout_td is not None:
         holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
-                                              initial_features=initial_features, settings=settings)
+                                              initial_features=initial_features, settings=settings, seed=config.seed)
         candidates = {"search": search_theta}
         if fallback is not None:
             for w in INTERPOLATIONS[1:]:
