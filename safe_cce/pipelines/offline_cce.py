@@ -368,13 +368,15 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     ok = bool(certified[pick])
     level = f"{100 * confidence:g}%"
     if ok:
-        message = (f"certified feasible at {level} ({records[pick]['label']}; normal approximation with the held-out "
-                   f"{how}): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
+        message = (f"certified feasible at {level} ({records[pick]['label']}; a normal approximation with {how} "
+                   f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
     else:
         why = ("its estimate lies outside the attainable range " f"{signal_range.tolist()}"
                if not bool(ok_range[pick]) else
                f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
-        message = f"NOT certified: returned {records[pick]['label']}; {why}"
+        head = ("no candidate is certified to improve on the fallback, which comes back"
+                if labels[pick] == fallback else f"returned {records[pick]['label']}")
+        message = f"NOT certified: {head}; its {why}" if not why.startswith("its") else f"NOT certified: {head}; {why}"
     return {"certified": ok, "choice": labels[pick], "theta": theta[pick].clone(), "confidence": float(confidence),
             "z": z, "standard_error": how, "value_estimate": float(value[pick]), "value_bound": float(v_bound[pick]),
             "constraint_estimate": constraint[pick].tolist(), "constraint_bound": g_bound[pick].tolist(),
@@ -467,8 +469,8 @@ def run_offline_cce(
         >>> pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
         >>> cfg = OfflineCCEConfig(iterations=3, samples=30, evaluator="tabular")
         >>> s = run_offline_cce(env, data, pop, None, tempfile.mkdtemp(), config=cfg)
-        >>> s["iterations"], s["claim"].split(":")[0] in ("NOT certified", "certified feasible at 95% (search; normal approximation with the held-out the evaluator's standard error)")
-        (3, True)
+        >>> s["iterations"], s["returned"], s["certified"]  # 20 uniform paths certify nothing better
+        (3, 'search', False)
     """
     config = OfflineCCEConfig() if config is None else config
     check_cce_config(config)
