@@ -86,6 +86,11 @@ class OfflineCCEConfig:
         holdout_fraction: the share of trajectories held out, in ``(0, 1)``.
         bootstrap: trajectory-bootstrap replicates of the held-out standard error when the
             evaluator gives none (>= 2).
+        search_bound: with ``certify`` and an evaluator with a standard error of its own
+            (``"tabular"``, ``"lstdq"``), the search tests feasibility on its ``G + z std`` bound
+            at the level each candidate is tested at, so that what it selects is likely to pass
+            the held-out check (otherwise it selects on the estimate and the check rejects
+            policies the search put just under alpha).
     """
 
     seed: int = 0
@@ -106,6 +111,7 @@ class OfflineCCEConfig:
     certify: float | None = 0.95
     holdout_fraction: float = 0.5
     bootstrap: int = 100
+    search_bound: bool = True
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -384,16 +390,18 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             "message": message}
 
 
-def make_cce_trainer(evaluator, theta0: torch.Tensor, problem: OfflineProblem, config: OfflineCCEConfig) -> ConstrainedCEM:
+def make_cce_trainer(evaluator, theta0: torch.Tensor, problem: OfflineProblem, config: OfflineCCEConfig,
+                     bound_key: str | None = None) -> ConstrainedCEM:
     """The constrained-CEM trainer of ``config`` around ``theta0`` ``[d]``, selecting against
-    ``alpha - margin`` (the search of :func:`run_offline_cce` and :func:`~safe_cce.vehicle.pipeline.build_vehicle_cce`)."""
+    ``alpha - margin`` (the search of :func:`run_offline_cce` and :func:`~safe_cce.vehicle.pipeline.build_vehicle_cce`);
+    ``bound_key``: test feasibility on that evaluator output instead of the estimate."""
     distribution = GaussianSearchDistribution(
         theta0.clone(), std=config.init_std, covariance=config.covariance, smoothing=config.smoothing,
         std_smoothing=config.std_smoothing, min_std=config.min_std)
     return ConstrainedCEM(
         evaluator, distribution, problem.thresholds - config.margin, num_samples=config.samples,
         elite_fraction=config.elite_fraction, maximize=problem.maximize, infeasible_rank=config.infeasible_rank,
-        weighting=config.weighting, strict=config.strict, seed=config.seed)
+        weighting=config.weighting, strict=config.strict, seed=config.seed, bound_key=bound_key)
 
 
 def run_offline_cce(
@@ -500,9 +508,14 @@ def run_offline_cce(
     if config.certify is not None:
         search_td, holdout_td = split_trajectories(td, config.holdout_fraction, seed=config.seed)
     settings = config.evaluator_settings
+    search_settings, bound_key = settings, None
+    if config.certify is not None and config.search_bound and spec in ("tabular", *Q_EVALUATORS):
+        # the level each held-out candidate is tested at (Bonferroni over the candidates)
+        level = 1.0 - (1.0 - config.certify) / (len(INTERPOLATIONS) + 1 if fallback is not None else 1)
+        search_settings, bound_key = {**settings, "bound": "delta", "confidence": level}, "constraint_bound"
     search_eval = make_offline_evaluator(spec, search_td, population, features, problem,
-                                         initial_features=initial_features, settings=settings, seed=config.seed)
-    trainer = make_cce_trainer(search_eval, theta0, problem, config)
+                                         initial_features=initial_features, settings=search_settings, seed=config.seed)
+    trainer = make_cce_trainer(search_eval, theta0, problem, config, bound_key=bound_key)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     elapsed = 0.0
