@@ -142,15 +142,19 @@ class LSTDQEvaluator(KeyedEvaluator):
         signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], -1).to(dtype)
         self.num_constraints = signals.shape[1] - 1
 
-        # repeated transitions (every one, in a finite env) enter once, with their count as weight
-        key = torch.cat([phi, f_next, signals, next_inputs.reshape(T, -1).to(dtype)], 1)
+        # transitions with the same features (every repeat, in a finite env) enter once, weighted by their
+        # count, with their mean signal: A and b are the same, and a call costs the same for any T
+        key = torch.cat([phi, f_next, next_inputs.reshape(T, -1).to(dtype)], 1)
         rows, inverse, counts = torch.unique(key, dim=0, return_inverse=True, return_counts=True)
         first = torch.full((rows.shape[0],), T, dtype=torch.long).scatter_reduce_(0, inverse, torch.arange(T), "amin")
+        counts = counts.to(dtype)
         self.register_buffer("phi", phi[first])
         self.register_buffer("f_next", f_next[first])
-        self.register_buffer("signals", signals[first])
+        self.register_buffer("signals", signals.new_zeros(len(first), signals.shape[1]).index_add_(0, inverse, signals)
+                             / counts[:, None])
+        self.register_buffer("transition_signals", signals)  # the bootstrap's TD errors are per transition
         self.register_buffer("next_inputs", next_inputs[first])
-        self.register_buffer("counts", counts.to(dtype))
+        self.register_buffer("counts", counts)
         self.register_buffer("row_of", inverse)  # [T] transition -> merged row
         self.ridge = default_ridge(self.phi, self.gamma, self.counts) if ridge is None else float(ridge)
 
@@ -214,12 +218,14 @@ class LSTDQEvaluator(KeyedEvaluator):
         pi = self.population.log_probs_from(theta, inputs).exp().to(self.dtype)  # [N, R, A]
         return (pi[..., :, None] * f[None, :, None, :]).flatten(-2)
 
-    def solve(self, theta: torch.Tensor, weights: torch.Tensor | None = None) -> dict:
+    def solve(self, theta: torch.Tensor, weights: torch.Tensor | None = None,
+              signals: torch.Tensor | None = None) -> dict:
         """The LSTDQ weights and start-state estimates of ``theta [N, d]``.
 
         Args:
             theta: ``[N, d]`` policies.
             weights: None (the data), or ``[B, R]`` weights of the merged rows (a resampled dataset each).
+            signals: with ``weights``, the ``[B, R, C]`` mean signals of the rows in each resampled dataset.
 
         Returns:
             dict with ``w`` ``[(B,) N, A F, 1 + K]``, ``A`` (the systems), ``next_phi_bar`` ``[N, R, A F]``,
@@ -227,8 +233,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         """
         theta = self.population.check_theta(theta).to(self.phi.device)
         nbar = self._expected(theta, self.next_inputs, self.f_next)
-        w, A = lstdq(self.phi, nbar, self.signals, self.gamma, weights=self.counts if weights is None else weights,
-                     ridge=self.ridge, return_system=True)
+        w, A = lstdq(self.phi, nbar, self.signals if signals is None else signals, self.gamma,
+                     weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True)
         start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
         q_start = torch.einsum("njd,...ndc->...njc", start, w)
         return {"w": w, "A": A, "next_phi_bar": nbar, "u": torch.einsum("j,njd->nd", self.start_weights, start),
@@ -257,11 +263,11 @@ class LSTDQEvaluator(KeyedEvaluator):
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate."""
-        infl = lstdq_influence(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.signals, self.gamma,
-                               sol["u"], self.counts)  # [N, R, C] per unit weight of a merged row
+        infl = lstdq_influence(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.transition_signals,
+                               self.gamma, sol["u"], self.counts, rows=self.row_of)  # [N, T, C]
         N, _, C = infl.shape
         per_traj = infl.new_zeros(N, self.num_trajectories, C)
-        per_traj.index_add_(1, self.trajectory, infl[:, self.row_of])
+        per_traj.index_add_(1, self.trajectory, infl)
         if self.starts_from_data:  # the start states were sampled too
             q = sol["q_start"]
             per_traj.index_add_(1, self.start_traj, (q - q.mean(-2, keepdim=True)) / q.shape[-2])
@@ -287,8 +293,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         draws = trajectory_draws(self.num_trajectories, replicates, make_generator(seed))
         counts = torch.zeros(int(replicates), self.num_trajectories, dtype=self.dtype)
         counts.scatter_add_(1, draws, torch.ones_like(draws, dtype=self.dtype))
+        per_transition = counts[:, self.trajectory]  # [B, T] copies of each transition
         rows = counts.new_zeros(int(replicates), self.phi.shape[0])
-        rows.index_add_(1, self.row_of, counts[:, self.trajectory])  # [B, R] weight of each merged row
+        rows.index_add_(1, self.row_of, per_transition)  # [B, R] weight of each merged row
+        sums = counts.new_zeros(int(replicates), self.phi.shape[0], self.signals.shape[1])
+        sums.index_add_(1, self.row_of, per_transition[..., None] * self.transition_signals)
+        signals = torch.where(rows[..., None] > 0, sums / rows.clamp_min(1)[..., None], 0.0)  # each row's mean signal
         if self.starts_from_data:
             start_w = counts[:, self.start_traj]  # [B, J]: a start counts as often as its trajectory
         d = self.phi.shape[1]
@@ -296,7 +306,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         totals = []
         with torch.no_grad():
             for chunk in range(0, int(replicates), step):  # chunks bound memory; all policies at once inside
-                sol = self.solve(theta, rows[chunk:chunk + step])
+                sol = self.solve(theta, rows[chunk:chunk + step], signals[chunk:chunk + step])
                 q = sol["q_start"]  # [b, N, J, C]
                 if self.starts_from_data:
                     sw = start_w[chunk:chunk + step, None, :, None]

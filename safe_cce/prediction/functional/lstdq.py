@@ -34,8 +34,9 @@ def _check(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor,
     if next_phi_bar.dim() != 3 or next_phi_bar.shape[-2:] != (T, d):
         raise ValueError(f"next_phi_bar must be [N, T, d] = [N, {T}, {d}] (the target policy's expected next "
                          f"feature per transition); got {tuple(next_phi_bar.shape)}.")
-    if signals.dim() != 2 or signals.shape[0] != T:
-        raise ValueError(f"signals must be [T, C] = [{T}, C] (reward, then each cost); got {tuple(signals.shape)}.")
+    if signals.dim() not in (2, 3) or signals.shape[-2] != T:
+        raise ValueError(f"signals must be [T, C] = [{T}, C] (reward, then each cost; [B, T, C] with [B, T] "
+                         f"weights); got {tuple(signals.shape)}.")
     if weights is not None and weights.shape[-1] != T:
         raise ValueError(f"weights must be [..., T] = [..., {T}]; got {tuple(weights.shape)}.")
     for name, x in (("phi", phi), ("next_phi_bar", next_phi_bar), ("signals", signals), ("weights", weights)):
@@ -50,7 +51,7 @@ def lstdq_system(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.T
     Args:
         phi: ``[T, d]`` features of the taken pairs.
         next_phi_bar: ``[N, T, d]`` each policy's expected next feature (0 at terminal next states).
-        signals: ``[T, C]`` reward, then each cost.
+        signals: ``[T, C]`` reward, then each cost (or ``[B, T, C]``, one set per replicate).
         gamma: discount factor.
         weights: None, ``[T]`` or ``[B, T]`` transition weights (``B`` replicates).
 
@@ -142,7 +143,7 @@ def lstdq(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor, 
 
 def lstdq_influence(A: torch.Tensor, w: torch.Tensor, phi: torch.Tensor, next_phi_bar: torch.Tensor,
                     signals: torch.Tensor, gamma: float, u: torch.Tensor,
-                    weights: torch.Tensor | None = None) -> torch.Tensor:
+                    weights: torch.Tensor | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:
     """First-order influence of each transition on the estimate ``v = u^T w``.
 
     With ``delta_t = r_t + gamma phi_bar_t^T w - phi_t^T w`` the TD error and ``y = A^{-T} u``,
@@ -153,11 +154,15 @@ def lstdq_influence(A: torch.Tensor, w: torch.Tensor, phi: torch.Tensor, next_ph
 
     Args:
         A: ``[N, d, d]`` and ``w`` ``[N, d, C]`` from :func:`lstdq` (``return_system=True``).
-        phi, next_phi_bar, signals, gamma, weights: as :func:`lstdq_system` (``weights`` ``[T]`` or None).
+        phi, next_phi_bar, gamma, weights: as :func:`lstdq_system` (``weights`` ``[T]`` or None).
+        signals: ``[T, C]``, or with ``rows`` ``[T', C]``: one row per original transition.
         u: ``[N, d]`` each policy's mean expected feature at the start states.
+        rows: None, or ``[T']`` the row of ``phi`` of each original transition (when transitions
+            that share features were merged into one weighted row, their signals may differ).
 
     Returns:
-        ``[N, T, C]``: the influence of one more unit of weight on transition ``t``.
+        ``[N, T, C]`` (``[N, T', C]`` with ``rows``): the influence of one more unit of weight on
+        each transition.
 
     Examples:
         >>> phi = torch.eye(2, dtype=torch.float64)
@@ -171,10 +176,12 @@ def lstdq_influence(A: torch.Tensor, w: torch.Tensor, phi: torch.Tensor, next_ph
     if weights is None:
         weights = torch.ones(T, dtype=phi.dtype, device=phi.device)
     y = torch.linalg.solve(A.transpose(-1, -2), u.to(A).unsqueeze(-1)).squeeze(-1)  # [N, d]
-    q_taken = torch.einsum("td,ndc->ntc", phi, w)
-    q_next = torch.einsum("ntd,ndc->ntc", next_phi_bar, w)
-    delta = signals.to(phi)[None] + gamma * q_next - q_taken
-    return torch.einsum("td,nd->nt", phi, y)[..., None] * delta / weights.sum()
+    # delta = r + gamma phi_bar^T w - phi^T w: the feature part per row, the signal per transition
+    part = gamma * torch.einsum("ntd,ndc->ntc", next_phi_bar, w) - torch.einsum("td,ndc->ntc", phi, w)
+    proj = torch.einsum("td,nd->nt", phi, y)
+    if rows is not None:
+        part, proj = part[:, rows], proj[:, rows]
+    return proj[..., None] * (signals.to(phi)[None] + part) / weights.sum()
 
 
 def trajectory_ids(starts: torch.Tensor) -> torch.Tensor:
