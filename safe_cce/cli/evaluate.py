@@ -40,11 +40,13 @@ def run(args) -> dict:
         check_benchmark(args.benchmark, model_file=False)  # before torch is imported
     from safe_cce.pipelines.checks import check_rollout_memory
     from safe_cce.pipelines.policy_evaluation import evaluate_policy_file
+    from safe_cce.vehicle.pipeline import vehicle_policy_monte_carlo
 
     if args.monte_carlo or args.benchmark == "vehicle":
         check_rollout_memory(args.episodes, args.steps)
     r = evaluate_policy_file(args.policy, benchmark=args.benchmark, env_kwargs=env_args(args.env_arg),
-                             monte_carlo=args.monte_carlo, episodes=args.episodes, steps=args.steps, seed=args.seed)
+                             monte_carlo=args.monte_carlo, episodes=args.episodes, steps=args.steps, seed=args.seed,
+                             vehicle_monte_carlo=vehicle_policy_monte_carlo)
     if args.json:
         print(json.dumps(r, indent=2, default=str))
         return r
