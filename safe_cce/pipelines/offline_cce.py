@@ -48,7 +48,7 @@ from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
 from safe_cce.modules.policies import NeuralPopulation, PolicyPopulation
 from safe_cce.pipelines.checks import check_cce_config
-from safe_cce.pipelines.policy_evaluation import mean_and_standard_error
+from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns
 from safe_cce.prediction.estimators import make_estimator
 from safe_cce.prediction.functional.bounds import attainable, value_range
 from safe_cce.prediction.statistics import as_transitions
@@ -598,22 +598,14 @@ def episode_returns(env, actor, *, gamma: float, steps: int, seed: int = 0) -> d
         dict of floats: ``value_mean``, ``value_se``, ``constraint_mean`` ``[K]``,
         ``constraint_se`` ``[K]`` (standard errors over the B episodes), ``episodes``, ``steps``.
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     if not env.batch_size:
         raise ValueError("episode_returns needs a batched env (one episode per copy), e.g. GymWrapper over "
                          "gymnasium.make_vec(..., vectorization_mode='sync').")
-    env.set_seed(int(seed))
-    with torch.random.fork_rng(), set_exploration_type(ExplorationType.RANDOM):
-        torch.manual_seed(int(seed))
-        td = env.rollout(int(steps), actor, break_when_any_done=False)
-    done = td.get(("next", "done")).reshape(*td.shape[:2], -1).any(-1)
-    alive = torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], 1).long().cumprod(1).double()
-    discount = gamma ** torch.arange(td.shape[1], dtype=torch.float64) * alive
-    value = (td.get(("next", "reward")).reshape(*td.shape[:2]).double() * discount).sum(1)
-    cost = td.get(("next", "cost")).reshape(*td.shape[:2], -1).double()
-    constraint = (cost * discount[..., None]).sum(1)
+    # the one Monte Carlo: each copy's first episode, its discount from its own first step
+    out = rollout_returns(env, actor, int(steps), gamma=gamma, seed=int(seed))
+    value, constraint = out["value"], out["constraint"]
+    td_shape = out["value_curve"].shape
     vm, vse = mean_and_standard_error(value)
     gm, gse = mean_and_standard_error(constraint)
     return {"value_mean": float(vm), "value_se": float(vse), "constraint_mean": gm.tolist(),
-            "constraint_se": gse.tolist(), "episodes": int(td.shape[0]), "steps": int(td.shape[1])}
+            "constraint_se": gse.tolist(), "episodes": int(td_shape[0]), "steps": int(td_shape[1])}
