@@ -18,7 +18,8 @@ __all__ = ["add_no_certify_flag", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES",
 # docstring entry is shared with others (e.g. "covariance, init_std, ...: search distribution")
 CCE_CHOICES = {"evaluator": EVALUATORS, "behaviour": ("uniform", "lp-mixture", "benchmark"),
                "policy_features": ("onehot", "chebyshev"), "covariance": ("identity", "diagonal"),
-               "weighting": ("uniform", "value", "rank"), "infeasible_rank": ("objective", "violation")}
+               "weighting": ("uniform", "value", "rank"), "infeasible_rank": ("objective", "violation"),
+               "anchor_rare": ("keep", "drop", "at_most")}
 CCE_HELP = {
     "samples": "policy samples per CE iteration n_j",
     "elite_fraction": "rho, the elite fraction, in (0, 1]",

@@ -28,7 +28,8 @@ from envs.finite import FiniteCMDPEnv
 from envs.model_file import load_model_file, model_digest
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.data.dataset import BehaviourDataset, collect
-from safe_cce.data.torchrl_dataset import check_dataset_for_env, load_or_collect, make_behaviour, saved_digest
+from safe_cce.data.torchrl_dataset import (check_dataset_for_env, is_saved_dataset, load_or_collect, make_behaviour,
+                                           saved_digest)
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.report import optimum_reference, policy_report
 from safe_cce.modules.features import ChebyshevFeatures, OneHotFeatures
@@ -264,10 +265,9 @@ def dataset_record(config: FiniteCCEConfig, out: Path | None) -> dict | None:
     if config.evaluator == "exact":
         return None
     path = Path(config.dataset) if config.dataset else (None if out is None else out / "dataset")
-    meta = None if path is None else path / METADATA_FILE
-    if meta is None or not meta.is_file():
+    if not is_saved_dataset(path):
         return None
-    return {"digest": json.loads(meta.read_text()).get("digest"), "source": str(path)}
+    return {"digest": saved_digest(path), "source": str(path)}
 
 
 def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progress: bool,

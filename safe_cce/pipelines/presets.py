@@ -19,10 +19,14 @@ CCE_PRESETS: dict[str, dict] = {
                        smoothing=1.0, std_smoothing=0.2),
     "random_mdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=5000, data_steps=20, weighting="rank",
                        smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0, infeasible_rank="violation"),
-    # the random MDP's search on the benchmark's data: 100 trajectories of 50 steps of its own behaviour
+    # the random MDP's search on the benchmark's data: 100 trajectories of 50 steps of its own behaviour.
+    # anchor_rare="drop": its behaviour puts 0.005 on each rare action, which the held-out estimate
+    # values at the worst cost forever; dropping them (SPIBB's rare pairs at 0) raised the certified
+    # V/V* at 1000 trajectories from 0.924 to 0.959 (seeds 0-4), none infeasible. On FrozenLake's
+    # near-uniform behaviour it certified fewer seeds (1 of 3 against 2 of 3), so it is not the default.
     "scarce_cmdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=100, data_steps=50,
                         behaviour="benchmark", weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.99,
-                        margin=0.0, infeasible_rank="violation"),
+                        margin=0.0, infeasible_rank="violation", anchor_rare="drop"),
 }
 
 

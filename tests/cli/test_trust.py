@@ -256,7 +256,7 @@ SWEEP = ["sweep", "--benchmarks", "threshold_mdp", "--methods", "cce-exact", "--
 
 def test_a_bad_sweep_setting_is_refused_before_any_trial(tmp_path, capsys):
     err = error_line([*SWEEP, "--set", "samples=0", "--out", str(tmp_path / "s")], capsys)
-    assert "sweep setting samples=0 must be an integer >= 2, got 0" in err and "no trial was run" in err
+    assert "sweep setting samples=0 must be an integer > 10 (Algorithm 1 of the paper), got 0" in err and "no trial was run" in err
     assert not (tmp_path / "s").exists()
 
 
