@@ -179,9 +179,18 @@ class LSTDQEvaluator(KeyedEvaluator):
         if initial_weights.shape != start_obs.shape[:1] or (initial_weights < 0).any() or initial_weights.sum() <= 0:
             raise ValueError(f"initial_weights must be [J] = [{start_obs.shape[0]}] non-negative weights of the "
                              f"start observations with a positive sum; got {tuple(initial_weights.shape)}.")
-        self.register_buffer("start_weights", initial_weights / initial_weights.sum())
-        self.register_buffer("start_f", self._state_features(features, start_obs))
-        self.register_buffer("start_inputs", population.preprocess(start_obs))
+        # repeated start states enter once, with their total weight
+        start_f, start_inputs = self._state_features(features, start_obs), population.preprocess(start_obs)
+        _, start_row = torch.unique(torch.cat([start_f, start_inputs.reshape(len(start_f), -1).to(dtype)], 1), dim=0,
+                                    return_inverse=True)
+        J = int(start_row.max()) + 1
+        first = torch.full((J,), len(start_row), dtype=torch.long).scatter_reduce_(
+            0, start_row, torch.arange(len(start_row)), "amin")
+        initial_weights = initial_weights / initial_weights.sum()
+        self.register_buffer("start_weights", initial_weights.new_zeros(J).index_add_(0, start_row, initial_weights))
+        self.register_buffer("start_f", start_f[first])
+        self.register_buffer("start_inputs", start_inputs[first])
+        self.register_buffer("start_row", start_row)  # [J0] each start -> its merged row
         self.register_buffer("start_traj", start_traj)
 
         if signal_range is None:
@@ -269,8 +278,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         per_traj = infl.new_zeros(N, self.num_trajectories, C)
         per_traj.index_add_(1, self.trajectory, infl)
         if self.starts_from_data:  # the start states were sampled too
-            q = sol["q_start"]
-            per_traj.index_add_(1, self.start_traj, (q - q.mean(-2, keepdim=True)) / q.shape[-2])
+            q = sol["q_start"][:, self.start_row]  # [N, J0, C], each start equally likely
+            per_traj.index_add_(1, self.start_traj, (q - sol["totals"][:, None]) / q.shape[-2])
         shift = torch.einsum("bj,njc->bnc", self.boot_shift, per_traj)
         return shift.std(0)
 
@@ -300,7 +309,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         sums.index_add_(1, self.row_of, per_transition[..., None] * self.transition_signals)
         signals = torch.where(rows[..., None] > 0, sums / rows.clamp_min(1)[..., None], 0.0)  # each row's mean signal
         if self.starts_from_data:
-            start_w = counts[:, self.start_traj]  # [B, J]: a start counts as often as its trajectory
+            # a start counts as often as its trajectory: [B, J] copies of each merged start row
+            start_w = counts.new_zeros(int(replicates), len(self.start_weights)).index_add_(
+                1, self.start_row, counts[:, self.start_traj])
         d = self.phi.shape[1]
         step = max(1, _RESOLVE_BYTES // (theta.shape[0] * d * d * 8))
         totals = []
