@@ -23,7 +23,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
-from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_influence, trajectory_draws,
+from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_sensitivity, trajectory_draws,
                                                   trajectory_ids)
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
@@ -204,7 +204,17 @@ class LSTDQEvaluator(KeyedEvaluator):
         draws = trajectory_draws(self.num_trajectories, self.replicates, make_generator(seed))
         boot = torch.zeros(self.replicates, self.num_trajectories, dtype=dtype)
         boot.scatter_add_(1, draws, torch.ones_like(draws, dtype=dtype))
-        self.register_buffer("boot_shift", boot - 1)  # [B, J] each trajectory's extra copies
+        shift = (boot - 1)[:, traj]  # [B, T] each transition's extra copies in each resampled dataset
+        # the linearised replicate is linear in the per-transition influences, and those are (row factor) x
+        # (signal + row factor): summing the policy-free parts over each row here leaves [B, R] work per call
+        R = self.phi.shape[0]
+        self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift))
+        self.register_buffer("boot_signals", torch.stack(  # one signal at a time: no [B, T, C] temporary
+            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c])
+             for c in range(signals.shape[1])], -1))
+        if self.starts_from_data:
+            self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights)).index_add_(
+                1, self.start_row, (boot - 1)[:, self.start_traj]) / len(self.start_traj))
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -271,16 +281,14 @@ class LSTDQEvaluator(KeyedEvaluator):
         return tensordict
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
-        """``[N, C]`` std over the bootstrap datasets of the linearised estimate."""
-        infl = lstdq_influence(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.transition_signals,
-                               self.gamma, sol["u"], self.counts, rows=self.row_of)  # [N, T, C]
-        N, _, C = infl.shape
-        per_traj = infl.new_zeros(N, self.num_trajectories, C)
-        per_traj.index_add_(1, self.trajectory, infl)
+        """``[N, C]`` std over the bootstrap datasets of the linearised estimate
+        (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions)."""
+        proj, part = lstdq_sensitivity(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.gamma, sol["u"])
+        proj = proj / self.counts.sum()
+        shift = (torch.einsum("br,nr,nrc->bnc", self.boot_rows, proj, part)
+                 + torch.einsum("brc,nr->bnc", self.boot_signals, proj))
         if self.starts_from_data:  # the start states were sampled too
-            q = sol["q_start"][:, self.start_row]  # [N, J0, C], each start equally likely
-            per_traj.index_add_(1, self.start_traj, (q - sol["totals"][:, None]) / q.shape[-2])
-        shift = torch.einsum("bj,njc->bnc", self.boot_shift, per_traj)
+            shift = shift + torch.einsum("bj,njc->bnc", self.boot_starts, sol["q_start"] - sol["totals"][:, None])
         return shift.std(0)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:

@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["lstdq_system", "lstdq", "default_ridge", "lstdq_influence", "trajectory_draws", "trajectory_ids"]
+__all__ = ["lstdq_system", "lstdq", "default_ridge", "lstdq_influence", "lstdq_sensitivity", "trajectory_draws",
+           "trajectory_ids"]
 
 
 def _check(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor,
@@ -175,13 +176,19 @@ def lstdq_influence(A: torch.Tensor, w: torch.Tensor, phi: torch.Tensor, next_ph
     T = phi.shape[0]
     if weights is None:
         weights = torch.ones(T, dtype=phi.dtype, device=phi.device)
-    y = torch.linalg.solve(A.transpose(-1, -2), u.to(A).unsqueeze(-1)).squeeze(-1)  # [N, d]
-    # delta = r + gamma phi_bar^T w - phi^T w: the feature part per row, the signal per transition
-    part = gamma * torch.einsum("ntd,ndc->ntc", next_phi_bar, w) - torch.einsum("td,ndc->ntc", phi, w)
-    proj = torch.einsum("td,nd->nt", phi, y)
+    proj, part = lstdq_sensitivity(A, w, phi, next_phi_bar, gamma, u)
     if rows is not None:
         part, proj = part[:, rows], proj[:, rows]
     return proj[..., None] * (signals.to(phi)[None] + part) / weights.sum()
+
+
+def lstdq_sensitivity(A: torch.Tensor, w: torch.Tensor, phi: torch.Tensor, next_phi_bar: torch.Tensor,
+                      gamma: float, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two factors of :func:`lstdq_influence` per feature row: ``y^T phi_t`` ``[N, T]`` and the
+    feature part ``gamma phi_bar_t^T w - phi_t^T w`` ``[N, T, C]`` of the TD error (add the signal)."""
+    y = torch.linalg.solve(A.transpose(-1, -2), u.to(A).unsqueeze(-1)).squeeze(-1)  # [N, d]
+    part = gamma * torch.einsum("ntd,ndc->ntc", next_phi_bar, w) - torch.einsum("td,ndc->ntc", phi, w)
+    return torch.einsum("td,nd->nt", phi, y), part
 
 
 def trajectory_ids(starts: torch.Tensor) -> torch.Tensor:
