@@ -253,7 +253,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         theta = self.population.check_theta(theta).to(self.phi.device)
         nbar = self._expected(theta, self.next_inputs, self.f_next)
         w, A = lstdq(self.phi, nbar, self.signals if signals is None else signals, self.gamma,
-                     weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True)
+                     weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True,
+                     check=False)  # data and features were checked at construction, theta by check_theta
         start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
         q_start = torch.einsum("njd,...ndc->...njc", start, w)
         return {"w": w, "A": A, "next_phi_bar": nbar, "u": torch.einsum("j,njd->nd", self.start_weights, start),
@@ -285,8 +286,10 @@ class LSTDQEvaluator(KeyedEvaluator):
         (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions)."""
         proj, part = lstdq_sensitivity(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.gamma, sol["u"])
         proj = proj / self.counts.sum()
-        shift = (torch.einsum("br,nr,nrc->bnc", self.boot_rows, proj, part)
-                 + torch.einsum("brc,nr->bnc", self.boot_signals, proj))
+        N, R, C = part.shape
+        # two GEMMs over the rows ([B, R] @ [R, N C]); never a [B, N, R] intermediate
+        shift = (self.boot_rows @ (proj[..., None] * part).permute(1, 0, 2).reshape(R, N * C)).reshape(-1, N, C)
+        shift = shift + torch.stack([self.boot_signals[..., c] @ proj.T for c in range(C)], -1)
         if self.starts_from_data:  # the start states were sampled too
             shift = shift + torch.einsum("bj,njc->bnc", self.boot_starts, sol["q_start"] - sol["totals"][:, None])
         return shift.std(0)

@@ -46,7 +46,7 @@ def _check(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor,
 
 
 def lstdq_system(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor, gamma: float,
-                 weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 weights: torch.Tensor | None = None, *, check: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """The LSTDQ matrices ``A`` and right-hand sides ``b`` (no ridge), normalised by the total weight.
 
     Args:
@@ -55,6 +55,7 @@ def lstdq_system(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.T
         signals: ``[T, C]`` reward, then each cost (or ``[B, T, C]``, one set per replicate).
         gamma: discount factor.
         weights: None, ``[T]`` or ``[B, T]`` transition weights (``B`` replicates).
+        check: validate shapes and finiteness (a caller that validated its inputs once may skip it).
 
     Returns:
         ``A`` ``[N, d, d]`` (``[B, N, d, d]`` with ``[B, T]`` weights) and ``b`` ``[d, C]`` (``[B, 1, d, C]``).
@@ -67,9 +68,9 @@ def lstdq_system(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.T
         (tensor([[ 0.5000, -0.2500],
                 [ 0.0000,  0.5000]], dtype=torch.float64), tensor([0.5000, 1.0000], dtype=torch.float64))
     """
-    _check(phi, next_phi_bar, signals, weights)
+    if check:
+        _check(phi, next_phi_bar, signals, weights)
     T, d = phi.shape
-    N = next_phi_bar.shape[0]
     if weights is None:
         weights = torch.ones(T, dtype=phi.dtype, device=phi.device)
     weights = weights.to(phi)
@@ -77,8 +78,8 @@ def lstdq_system(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.T
     total = weights.sum(-1).reshape(*lead, 1, 1)
     wphi_t = (weights[..., :, None] * phi).transpose(-1, -2)  # [(B,) d, T]
     M = wphi_t @ phi  # [(B,) d, d], shared by every policy
-    flat = next_phi_bar.transpose(0, 1).reshape(T, N * d)  # [T, N d]: one GEMM for every policy
-    cross = (wphi_t @ flat).reshape(*lead, d, N, d).movedim(-2, -3)  # [(B,) N, d, d]
+    # one batched matmul for every policy (and replicate), the shared left factor broadcast, not copied
+    cross = wphi_t.unsqueeze(-3) @ next_phi_bar  # [(B,) N, d, d]
     A = (M.unsqueeze(-3) - gamma * cross) / total.unsqueeze(-3)
     b = (wphi_t @ signals.to(phi)) / total
     if lead:
@@ -111,11 +112,11 @@ def default_ridge(phi: torch.Tensor, gamma: float, weights: torch.Tensor | None 
 
 def lstdq(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor, gamma: float, *,
           weights: torch.Tensor | None = None, ridge: float | None = None,
-          return_system: bool = False):
+          return_system: bool = False, check: bool = True):
     """The LSTDQ weights ``w`` ``[N, d, C]`` of every policy and signal, in one batched solve.
 
     Args:
-        phi, next_phi_bar, signals, gamma, weights: as :func:`lstdq_system`.
+        phi, next_phi_bar, signals, gamma, weights, check: as :func:`lstdq_system`.
         ridge: Tikhonov term added to ``A``'s diagonal; None: :func:`default_ridge`.
         return_system: also return ``A`` (with the ridge) for :func:`lstdq_influence`.
 
@@ -131,7 +132,7 @@ def lstdq(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor, 
         >>> lstdq(phi, nxt, torch.tensor([[1.0], [2.0]], dtype=torch.float64), 0.5, ridge=0.0)[0, :, 0]
         tensor([2., 2.], dtype=torch.float64)
     """
-    A, b = lstdq_system(phi, next_phi_bar, signals, gamma, weights)
+    A, b = lstdq_system(phi, next_phi_bar, signals, gamma, weights, check=check)
     if ridge is None:
         ridge = default_ridge(phi, gamma, None if weights is None or weights.dim() > 1 else weights)
     if not float(ridge) >= 0:
