@@ -132,7 +132,7 @@ def test_terminal_next_states_do_not_bootstrap_and_truncated_ones_do():
     # V0 = (1 + g V1)/2 + g V0/2, V1 = g V0/2 + (2 + g V0)/2 = 1 + g V0  ->  V0 (1 - g/2 - g^2/2) = 1/2 + g/2
     g = 0.5
     torch.testing.assert_close(c["value"], torch.tensor([(0.5 + g / 2) / (1 - g / 2 - g * g / 2)], dtype=F64))
-    assert not c["attainable"].all() or c["value"][0] <= 2 / (1 - g)  # still within [0, max r / (1 - g)]
+    assert c["attainable"].all()  # within [0, max r / (1 - g)]
 
 
 class _Identity(StateFeatures):
