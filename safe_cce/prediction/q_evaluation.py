@@ -23,7 +23,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
-from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_influence, trajectory_draws,
+from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_sensitivity, trajectory_draws,
                                                   trajectory_ids)
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
@@ -179,9 +179,18 @@ class LSTDQEvaluator(KeyedEvaluator):
         if initial_weights.shape != start_obs.shape[:1] or (initial_weights < 0).any() or initial_weights.sum() <= 0:
             raise ValueError(f"initial_weights must be [J] = [{start_obs.shape[0]}] non-negative weights of the "
                              f"start observations with a positive sum; got {tuple(initial_weights.shape)}.")
-        self.register_buffer("start_weights", initial_weights / initial_weights.sum())
-        self.register_buffer("start_f", self._state_features(features, start_obs))
-        self.register_buffer("start_inputs", population.preprocess(start_obs))
+        # repeated start states enter once, with their total weight
+        start_f, start_inputs = self._state_features(features, start_obs), population.preprocess(start_obs)
+        _, start_row = torch.unique(torch.cat([start_f, start_inputs.reshape(len(start_f), -1).to(dtype)], 1), dim=0,
+                                    return_inverse=True)
+        J = int(start_row.max()) + 1
+        first = torch.full((J,), len(start_row), dtype=torch.long).scatter_reduce_(
+            0, start_row, torch.arange(len(start_row)), "amin")
+        initial_weights = initial_weights / initial_weights.sum()
+        self.register_buffer("start_weights", initial_weights.new_zeros(J).index_add_(0, start_row, initial_weights))
+        self.register_buffer("start_f", start_f[first])
+        self.register_buffer("start_inputs", start_inputs[first])
+        self.register_buffer("start_row", start_row)  # [J0] each start -> its merged row
         self.register_buffer("start_traj", start_traj)
 
         if signal_range is None:
@@ -195,7 +204,17 @@ class LSTDQEvaluator(KeyedEvaluator):
         draws = trajectory_draws(self.num_trajectories, self.replicates, make_generator(seed))
         boot = torch.zeros(self.replicates, self.num_trajectories, dtype=dtype)
         boot.scatter_add_(1, draws, torch.ones_like(draws, dtype=dtype))
-        self.register_buffer("boot_shift", boot - 1)  # [B, J] each trajectory's extra copies
+        shift = (boot - 1)[:, traj]  # [B, T] each transition's extra copies in each resampled dataset
+        # the linearised replicate is linear in the per-transition influences, and those are (row factor) x
+        # (signal + row factor): summing the policy-free parts over each row here leaves [B, R] work per call
+        R = self.phi.shape[0]
+        self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift))
+        self.register_buffer("boot_signals", torch.stack(  # one signal at a time: no [B, T, C] temporary
+            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c])
+             for c in range(signals.shape[1])], -1))
+        if self.starts_from_data:
+            self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights)).index_add_(
+                1, self.start_row, (boot - 1)[:, self.start_traj]) / len(self.start_traj))
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -234,7 +253,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         theta = self.population.check_theta(theta).to(self.phi.device)
         nbar = self._expected(theta, self.next_inputs, self.f_next)
         w, A = lstdq(self.phi, nbar, self.signals if signals is None else signals, self.gamma,
-                     weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True)
+                     weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True,
+                     check=False)  # data and features were checked at construction, theta by check_theta
         start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
         q_start = torch.einsum("njd,...ndc->...njc", start, w)
         return {"w": w, "A": A, "next_phi_bar": nbar, "u": torch.einsum("j,njd->nd", self.start_weights, start),
@@ -262,16 +282,16 @@ class LSTDQEvaluator(KeyedEvaluator):
         return tensordict
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
-        """``[N, C]`` std over the bootstrap datasets of the linearised estimate."""
-        infl = lstdq_influence(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.transition_signals,
-                               self.gamma, sol["u"], self.counts, rows=self.row_of)  # [N, T, C]
-        N, _, C = infl.shape
-        per_traj = infl.new_zeros(N, self.num_trajectories, C)
-        per_traj.index_add_(1, self.trajectory, infl)
+        """``[N, C]`` std over the bootstrap datasets of the linearised estimate
+        (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions)."""
+        proj, part = lstdq_sensitivity(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.gamma, sol["u"])
+        proj = proj / self.counts.sum()
+        N, R, C = part.shape
+        # two GEMMs over the rows ([B, R] @ [R, N C]); never a [B, N, R] intermediate
+        shift = (self.boot_rows @ (proj[..., None] * part).permute(1, 0, 2).reshape(R, N * C)).reshape(-1, N, C)
+        shift = shift + torch.stack([self.boot_signals[..., c] @ proj.T for c in range(C)], -1)
         if self.starts_from_data:  # the start states were sampled too
-            q = sol["q_start"]
-            per_traj.index_add_(1, self.start_traj, (q - q.mean(-2, keepdim=True)) / q.shape[-2])
-        shift = torch.einsum("bj,njc->bnc", self.boot_shift, per_traj)
+            shift = shift + torch.einsum("bj,njc->bnc", self.boot_starts, sol["q_start"] - sol["totals"][:, None])
         return shift.std(0)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:
@@ -300,7 +320,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         sums.index_add_(1, self.row_of, per_transition[..., None] * self.transition_signals)
         signals = torch.where(rows[..., None] > 0, sums / rows.clamp_min(1)[..., None], 0.0)  # each row's mean signal
         if self.starts_from_data:
-            start_w = counts[:, self.start_traj]  # [B, J]: a start counts as often as its trajectory
+            # a start counts as often as its trajectory: [B, J] copies of each merged start row
+            start_w = counts.new_zeros(int(replicates), len(self.start_weights)).index_add_(
+                1, self.start_row, counts[:, self.start_traj])
         d = self.phi.shape[1]
         step = max(1, _RESOLVE_BYTES // (theta.shape[0] * d * d * 8))
         totals = []
