@@ -16,7 +16,7 @@ import time
 
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.data import UniformBehaviour, collect
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation

@@ -29,7 +29,7 @@ import time
 import numpy as np
 import torch
 
-import envs
+import safe_cce_envs as envs
 try:
     from benchmarks.numpy_etd import numpy_etd
 except ImportError:  # run as a script: benchmarks/ itself is on sys.path

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
 
-    from envs.scarce import scarce_behaviour, scarce_cmdp_model, scarce_goal, scarce_threshold
+    from safe_cce_envs.scarce import scarce_behaviour, scarce_cmdp_model, scarce_goal, scarce_threshold
     from safe_cce.cmdp.exact import evaluate_policy
     from safe_cce.cmdp.solvers import solve_cmdp_lp
 

@@ -41,8 +41,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this tree's envs, also when run as a script
 
-from envs.vehicle.env import StraightPathNavigation  # noqa: E402
-from envs.vehicle.dynamics import constants, control_step, vehicle_step  # noqa: E402
+from safe_cce_envs.vehicle.env import StraightPathNavigation  # noqa: E402
+from safe_cce_envs.vehicle.dynamics import constants, control_step, vehicle_step  # noqa: E402
 
 
 def load_baseline(ref: str):
@@ -58,8 +58,8 @@ def load_baseline(ref: str):
             return None
 
     # (module name in that ref, its path), in import order: the package layout, else the flat one
-    layouts = ([(f"envs.vehicle.{m}", f"envs/vehicle/{m}.py") for m in ("dynamics", "kernel", "task", "env")],
-               [(f"envs.{m}", f"envs/{m}.py") for m in ("vehicle_dynamics", "vehicle_kernel", "vehicle_task", "vehicle")])
+    layouts = ([(f"safe_cce_envs.vehicle.{m}", f"envs/vehicle/{m}.py") for m in ("dynamics", "kernel", "task", "env")],
+               [(f"safe_cce_envs.{m}", f"envs/{m}.py") for m in ("vehicle_dynamics", "vehicle_kernel", "vehicle_task", "vehicle")])
     layout = next((lay for lay in layouts if show(lay[-1][1]) is not None), None)
     if layout is None:
         return None

@@ -9,13 +9,13 @@ from typing import Any, Mapping
 
 from torchrl.envs import EnvBase
 
-from envs.chain_walk import ChainWalk
-from envs.finite import FiniteCMDPEnv
+from safe_cce_envs.chain_walk import ChainWalk
+from safe_cce_envs.finite import FiniteCMDPEnv
 from safe_cce.cmdp.model import CMDPModel
-from envs.random_mdp import RandomMDP
-from envs.scarce import ScarceCMDP
-from envs.threshold import ThresholdMDP
-from envs.vehicle.env import StraightPathNavigation, VehicleParams
+from safe_cce_envs.random_mdp import RandomMDP
+from safe_cce_envs.scarce import ScarceCMDP
+from safe_cce_envs.threshold import ThresholdMDP
+from safe_cce_envs.vehicle.env import StraightPathNavigation, VehicleParams
 
 __all__ = ["CMDPModel", "FiniteCMDPEnv", "RandomMDP", "ChainWalk", "ThresholdMDP", "ScarceCMDP", "StraightPathNavigation",
            "VehicleParams", "make", "BENCHMARKS"]

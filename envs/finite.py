@@ -66,7 +66,7 @@ class FiniteCMDPEnv(EnvBase):
 
     Examples:
         >>> import torch
-        >>> from envs import CMDPModel, FiniteCMDPEnv
+        >>> from safe_cce_envs import CMDPModel, FiniteCMDPEnv
         >>> P = torch.tensor([[[0.5, 0.5], [1.0, 0.0]], [[0.0, 1.0], [1.0, 0.0]]])
         >>> model = CMDPModel(P, torch.ones(2, 2), torch.zeros(2, 2, 1), torch.tensor([1.0, 0.0]), 0.9)
         >>> env = FiniteCMDPEnv(model, horizon=10, batch_size=(4,), seed=0)

@@ -5,7 +5,7 @@ from typing import Sequence
 
 import torch
 
-from envs.finite import FiniteCMDPEnv
+from safe_cce_envs.finite import FiniteCMDPEnv
 from safe_cce.cmdp.model import CMDPModel
 
 __all__ = ["RandomMDP", "random_mdp_model"]

@@ -17,7 +17,7 @@ from typing import Sequence
 
 import torch
 
-from envs.finite import FiniteCMDPEnv
+from safe_cce_envs.finite import FiniteCMDPEnv
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.utils.seeding import make_generator
@@ -390,7 +390,7 @@ class ScarceCMDP(FiniteCMDPEnv):
             records the value used, so ``envs.make(env.config)`` rebuilds the same env without
             solving for it again.
         horizon: steps before ``truncated`` (default 50, the benchmark's trajectory length).
-        batch_size, one_hot, device: as in :class:`~envs.finite.FiniteCMDPEnv`.
+        batch_size, one_hot, device: as in :class:`~safe_cce_envs.finite.FiniteCMDPEnv`.
         env_seed: seed of the sampling generator; defaults to ``seed``.
 
     Examples:

@@ -5,9 +5,9 @@ from typing import Sequence
 
 import torch
 
-from envs.finite import FiniteCMDPEnv
+from safe_cce_envs.finite import FiniteCMDPEnv
 from safe_cce.cmdp.model import CMDPModel
-from envs.random_mdp import _start
+from safe_cce_envs.random_mdp import _start
 
 __all__ = ["ThresholdMDP", "threshold_model", "BLOCK_REWARDS", "BLOCK_COSTS"]
 

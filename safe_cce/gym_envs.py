@@ -1,6 +1,6 @@
 """The benchmarks as registered gymnasium environments, with the constraint cost in ``info``.
 
-``import safe_cce.gym_envs`` registers one id per benchmark of :data:`envs.BENCHMARKS`::
+``import safe_cce.gym_envs`` registers one id per benchmark of :data:`safe_cce_envs.BENCHMARKS`::
 
     safe_cce/ThresholdMDP-v0            envs.ThresholdMDP
     safe_cce/ChainWalk-v0               envs.ChainWalk
@@ -53,7 +53,7 @@ class SafeCCEGymEnv(gymnasium.Env):
     """One benchmark of this library as an unbatched gymnasium env with ``info["cost"]``.
 
     Args:
-        benchmark: a name of :data:`envs.BENCHMARKS` (``"threshold_mdp"``, ``"vehicle"``, ...).
+        benchmark: a name of :data:`safe_cce_envs.BENCHMARKS` (``"threshold_mdp"``, ``"vehicle"``, ...).
         render_mode: only ``None`` (the benchmarks do not render).
         **env_kwargs: constructor arguments of the benchmark (``batch_size`` is not allowed:
             gymnasium envs are unbatched; use the TorchRL env for batches).
@@ -70,7 +70,7 @@ class SafeCCEGymEnv(gymnasium.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, benchmark: str, render_mode: str | None = None, **env_kwargs: Any) -> None:
-        import envs
+        import safe_cce_envs as envs
 
         if render_mode is not None:
             raise ValueError(f"render_mode {render_mode!r} is not supported: the safe_cce benchmarks do not render.")

@@ -13,7 +13,7 @@ F64 = torch.float64
 def uniform_problem(benchmark: str, steps: int, *, seed: int = 0, **env_kwargs):
     """``(env, population, dataset)``: a batched finite benchmark, a softmax population over one-hot
     features, and ``steps`` uniform-behaviour steps of every copy collected with ``seed``."""
-    import envs
+    import safe_cce_envs as envs
     from safe_cce.data import UniformBehaviour, collect
     from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
 

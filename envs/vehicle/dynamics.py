@@ -1,4 +1,4 @@
-"""Dynamics of the straight-path car (:mod:`envs.vehicle.env`): one set of equations, two backends.
+"""Dynamics of the straight-path car (:mod:`safe_cce_envs.vehicle.env`): one set of equations, two backends.
 
 The bicycle model is written once, in :func:`rates`, over "numbers" that are either torch
 tensors (a batch of cars, any shape) or Python floats (one car). :func:`control_step` runs a
@@ -7,7 +7,7 @@ control period of RK4 on the state's components with every parameter combination
 feed nothing back. On tensors it is a flat sequence of elementwise ops that ``torch.compile``
 fuses into a few C++ loops (:func:`compile_or_eager`); on floats it is the fast path for a
 single car on the CPU, where per-op dispatch, not arithmetic, is the cost of a tensor op.
-The env's default fast path, :mod:`envs.vehicle.kernel`, traces :func:`rk4_substep` into C.
+The env's default fast path, :mod:`safe_cce_envs.vehicle.kernel`, traces :func:`rk4_substep` into C.
 
 Examples:
     >>> c = constants(VehicleParams())
@@ -94,7 +94,7 @@ class VehicleParams:
 
 @dataclass(frozen=True)
 class Constants:
-    """Parameter combinations of a :class:`~envs.vehicle.env.VehicleParams`, folded once.
+    """Parameter combinations of a :class:`~safe_cce_envs.vehicle.env.VehicleParams`, folded once.
 
     ``sat_f = C_a / (3 mu_s F_zf)`` maps ``|tan a_f|`` and ``c_x_u, c_a_u = (C_x, C_a) / (3 mu_s F_zr)``
     map the rear slips ``(s_x, s_y)`` to the brush variable ``u = |(c_x_u s_x, c_a_u s_y)|``; ``a1, a2, k3`` are the coefficients of
@@ -242,7 +242,7 @@ def rates(c: Constants, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops: Any = _T
 def rk4_substep(c: Constants, x, y, psi, vx, vy, r, wheel_speed, cos_d, sin_d, ops: Any = _TorchOps):
     """One classic RK4 step of length ``c.h`` with the action held (the body of :func:`control_step`).
 
-    Also traced into C by :mod:`envs.vehicle.kernel` (with ``ops`` that write C), so that the
+    Also traced into C by :mod:`safe_cce_envs.vehicle.kernel` (with ``ops`` that write C), so that the
     kernel runs these very operations in this order.
 
     Args:

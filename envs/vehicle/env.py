@@ -2,10 +2,10 @@
 
 The car is the dynamic bicycle model with brush (Fiala) tyres of E. Ahn, *Towards Safe
 Reinforcement Learning in the Real World* (CMU-RI-TR-19-56, 2019), which the paper adapts.
-:func:`vehicle_derivatives` and :func:`vehicle_step` (in :mod:`envs.vehicle.dynamics`, re-exported
+:func:`vehicle_derivatives` and :func:`vehicle_step` (in :mod:`safe_cce_envs.vehicle.dynamics`, re-exported
 here) are pure batched functions of the state ``(x, y, psi, v_x, v_y, r)``;
 :class:`StraightPathNavigation` wraps them as a TorchRL env with a constraint cost. The task's
-constants, action grids, reward/cost, setting checks and specs are in :mod:`envs.vehicle.task`
+constants, action grids, reward/cost, setting checks and specs are in :mod:`safe_cce_envs.vehicle.task`
 (its public names re-exported here).
 """
 from __future__ import annotations
@@ -20,12 +20,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 
 from safe_cce.utils.seeding import make_generator
-from envs.vehicle.dynamics import (VehicleParams, compile_or_eager, constants, control_step, vehicle_derivatives,
+from safe_cce_envs.vehicle.dynamics import (VehicleParams, compile_or_eager, constants, control_step, vehicle_derivatives,
                                    vehicle_step)
-from envs.vehicle.kernel import constant_values, load_kernel
+from safe_cce_envs.vehicle.kernel import constant_values, load_kernel
 # the task's constants, grids, reward/cost and setting checks (public names re-exported here)
-from envs.vehicle.task import STATE_NAMES  # noqa: F401  (re-exported)
-from envs.vehicle.task import (INITIAL_HIGH, INITIAL_LOW, OBSERVATION_HIGH, OBSERVATION_LOW, batched_env_step,
+from safe_cce_envs.vehicle.task import STATE_NAMES  # noqa: F401  (re-exported)
+from safe_cce_envs.vehicle.task import (INITIAL_HIGH, INITIAL_LOW, OBSERVATION_HIGH, OBSERVATION_LOW, batched_env_step,
                                check_settings,
                                make_specs, paper_steering_values, reward_and_cost, state_vector,
                                symmetric_steering_values)
@@ -120,13 +120,13 @@ class StraightPathNavigation(EnvBase):
             small CPU; falls back to eager, with a warning, where compiling fails). Not part of
             ``config``: it changes speed, not numbers (beyond float32 rounding). Not TorchRL's
             own ``compile=`` constructor option, which compiles ``step_and_maybe_reset``.
-        fast_step: step RK4 cars on the CPU in the C kernel of :mod:`envs.vehicle.kernel` (built
+        fast_step: step RK4 cars on the CPU in the C kernel of :mod:`safe_cce_envs.vehicle.kernel` (built
             once per machine with the system C compiler in about a second; without one, a warning
             and the torch / Python-float step). False: always the torch / Python-float step. Not part
             of ``config``: same numbers (float32 rounding of one ulp here and there), 20-50x faster.
 
     Speed: with ``fast_step`` (default) an RK4 step on the CPU is one call of a C loop generated
-    from the equations of :mod:`envs.vehicle.dynamics` (float64 for a single car, as the
+    from the equations of :mod:`safe_cce_envs.vehicle.dynamics` (float64 for a single car, as the
     Python-float path; float32 for a batch, rounding as the torch ops), which also computes
     reward, cost and flags; ``_step`` then only allocates the outputs, and the env skips TorchRL's
     per-step completion of missing done keys (it writes all of them). Otherwise a single car
@@ -328,7 +328,7 @@ class StraightPathNavigation(EnvBase):
         return TensorDict(out, batch_size=B, device=self.device)
 
     def _kernel_step(self, state: torch.Tensor, clock: torch.Tensor, a: torch.Tensor) -> TensorDictBase:
-        """:func:`~envs.vehicle.task.batched_env_step` (or :meth:`_single_car_step`) as one call of the C kernel."""
+        """:func:`~safe_cce_envs.vehicle.task.batched_env_step` (or :meth:`_single_car_step`) as one call of the C kernel."""
         B = self.batch_size
         n = B.numel()
         if state.numel() != 6 * n or clock.numel() != n:  # the kernel reads exactly these many values
@@ -364,7 +364,7 @@ class StraightPathNavigation(EnvBase):
         return next_tensordict_out
 
     def _single_car_step(self, state: torch.Tensor, action: tuple[float, ...], time_step: torch.Tensor) -> TensorDictBase:
-        """:func:`~envs.vehicle.task.batched_env_step` for one car, in Python floats (float64), cast back to float32."""
+        """:func:`~safe_cce_envs.vehicle.task.batched_env_step` for one car, in Python floats (float64), cast back to float32."""
         B = self.batch_size
         x, y, psi, vx, vy, r = state.reshape(6).tolist()
         speed, cos_d, sin_d, steer = action

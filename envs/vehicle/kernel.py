@@ -1,9 +1,9 @@
-"""The vehicle env's step as one C loop over the cars, generated from :mod:`envs.vehicle.dynamics`.
+"""The vehicle env's step as one C loop over the cars, generated from :mod:`safe_cce_envs.vehicle.dynamics`.
 
 A control step is ~1,500 elementwise operations per car (10 RK4 substeps of 4 derivative
 evaluations). As torch ops each is a kernel launch, which costs more than its arithmetic at any
 batch a CPU runs; as Python floats (one car) each is an interpreter op. Here the body of one RK4
-substep is *traced*: :func:`~envs.vehicle.dynamics.rk4_substep` runs on symbols whose
+substep is *traced*: :func:`~safe_cce_envs.vehicle.dynamics.rk4_substep` runs on symbols whose
 operations write C statements, so the C code is the same equations in the same order (no second
 copy of the model to keep in sync). Two kernels come out of one source:
 
@@ -41,7 +41,7 @@ import warnings
 from dataclasses import fields
 from typing import Any
 
-from envs.vehicle.dynamics import Constants, rk4_substep
+from safe_cce_envs.vehicle.dynamics import Constants, rk4_substep
 
 __all__ = ["kernel_source", "load_kernel", "constant_values", "KERNEL_FIELDS"]
 

@@ -1,10 +1,10 @@
-"""The straight-path task of :class:`~envs.vehicle.env.StraightPathNavigation`, apart from the env.
+"""The straight-path task of :class:`~safe_cce_envs.vehicle.env.StraightPathNavigation`, apart from the env.
 
 What the task is, as constants and pure functions: the state layout, the start box and the
 feature-scaling ranges; the action grids; the paper's reward and cost; and the checks that turn
 the env's constructor settings into a :class:`VehicleParams` and two grids; and the env's
 TensorSpecs (the data contract of its docstring). The env class in
-:mod:`envs.vehicle.env` wraps them (and re-exports the public names).
+:mod:`safe_cce_envs.vehicle.env` wraps them (and re-exports the public names).
 
 Examples:
     >>> len(paper_steering_values()), symmetric_steering_values(0.4, 3)
@@ -22,7 +22,7 @@ from typing import Any, Mapping, Sequence
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs.vehicle.dynamics import VehicleParams, control_step, vehicle_step
+from safe_cce_envs.vehicle.dynamics import VehicleParams, control_step, vehicle_step
 
 __all__ = [
     "STATE_NAMES",
@@ -109,7 +109,7 @@ def check_settings(
     steering_values: Sequence[float] | torch.Tensor | None = None,
     max_steer: float = 0.4,
 ) -> tuple[VehicleParams, list[float], list[float]]:
-    """Check the env's constructor settings (the arguments of :class:`~envs.vehicle.env.StraightPathNavigation`).
+    """Check the env's constructor settings (the arguments of :class:`~safe_cce_envs.vehicle.env.StraightPathNavigation`).
 
     Returns:
         ``(params, speeds, steers)``: the :class:`VehicleParams` (with ``friction`` applied) and

@@ -83,7 +83,7 @@ def solve_empirical_lp(
         ``estimate`` (value, constraint, constraint_std) and ``thresholds_used``.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data.dataset import UniformBehaviour, collect
         >>> env = envs.ThresholdMDP(batch_size=[50], horizon=20)
         >>> st = TabularStatistics.from_dataset(collect(env, UniformBehaviour(4), 20, seed=0), 400, 4)

@@ -58,7 +58,7 @@ def full_model_baselines(
         is infeasible its policy is None and value/constraint are NaN.
 
     Examples:
-        >>> from envs.random_mdp import random_mdp_model
+        >>> from safe_cce_envs.random_mdp import random_mdp_model
         >>> b = full_model_baselines(random_mdp_model(8, 2, seed=0), [100.0])
         >>> sorted(b), abs(b["MDPT"]["value"] - b["LP"]["value"]) < 1e-6
         (['LP', 'MDPT', 'MDPT_MaxConstr', 'MDPT_MinConstr'], True)

@@ -29,7 +29,7 @@ def q_learning(
     All copies step together through the batched env; there is no loop over copies.
 
     Args:
-        env: a :class:`~envs.FiniteCMDPEnv` (batched ``[B]`` or unbatched).
+        env: a :class:`~safe_cce_envs.FiniteCMDPEnv` (batched ``[B]`` or unbatched).
         num_steps: steps per copy.
         epsilon: exploration probability.
         step_power: exponent of the per-pair step size.
@@ -42,7 +42,7 @@ def q_learning(
         [S, A] (one-hot rows) and ``"visits"`` [S, A].
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> out = q_learning(envs.ThresholdMDP(batch_size=[8]), 300, seed=0)
         >>> out["policy"].shape, out["visits"].sum((-2, -1)).unique().tolist()  # 300 visits per copy
         (torch.Size([8, 400, 4]), [300.0])

@@ -32,7 +32,7 @@ class ConstrainedActorCritic(nn.Module):
 
     Args:
         env: a TorchRL env with batch size ``[2R]`` and discrete actions (e.g.
-            :class:`~envs.finite.FiniteCMDPEnv`), emitting ``reward_key`` ``[2R, 1]`` and
+            :class:`~safe_cce_envs.finite.FiniteCMDPEnv`), emitting ``reward_key`` ``[2R, 1]`` and
             ``cost_key`` ``[2R, K]``.
         policy: a :class:`~safe_cce.modules.policies.PolicyPopulation`; ``theta`` is its parameter.
         features: the critics' linear features ``phi`` (any
@@ -73,8 +73,8 @@ class ConstrainedActorCritic(nn.Module):
         observation_key, action_key, reward_key, cost_key, terminated_key: env keys.
 
     Examples:
-        >>> from envs import FiniteCMDPEnv
-        >>> from envs.random_mdp import random_mdp_model
+        >>> from safe_cce_envs import FiniteCMDPEnv
+        >>> from safe_cce_envs.random_mdp import random_mdp_model
         >>> from safe_cce.modules.features import OneHotFeatures
         >>> from safe_cce.modules.policies import SoftmaxPopulation
         >>> model = random_mdp_model(6, 2, seed=0)
@@ -412,7 +412,7 @@ class ConstrainedActorCritic(nn.Module):
     def state_dict(self) -> dict[str, Any]:
         """Parameters, multipliers, critics, env state, counters and generator states.
 
-        The env's own sampling generator (``env.rng``, as :class:`~envs.finite.FiniteCMDPEnv`
+        The env's own sampling generator (``env.rng``, as :class:`~safe_cce_envs.finite.FiniteCMDPEnv`
         has) is saved too; for envs without one, exact resumption also needs the env's RNG.
         Only tensors, ints, dicts and None, so ``torch.load(..., weights_only=True)`` works.
         """

@@ -145,7 +145,7 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         ``(table [S, A], certificate)``.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data import UniformBehaviour, collect
         >>> from safe_cce.prediction.statistics import TabularStatistics
         >>> env = envs.ThresholdMDP(batch_size=[100], horizon=20)

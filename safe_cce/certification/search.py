@@ -75,7 +75,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         :class:`CertifiedResult`.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data import UniformBehaviour, collect
         >>> env = envs.ThresholdMDP(batch_size=[200], horizon=50)
         >>> data = collect(env, UniformBehaviour(4), 50, seed=0)

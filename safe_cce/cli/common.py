@@ -133,7 +133,7 @@ def make_env(name: str, kwargs: dict, **extra):
             return make_finite_env(FiniteCCEConfig(benchmark=Path(name).stem, model=name, env_kwargs=kwargs), **extra)
         except (TypeError, ValueError) as err:
             raise CLIError(str(err)) from None
-    import envs
+    import safe_cce_envs as envs
 
     check_env_kwargs(name, merged)
     check_model_memory(name, merged)

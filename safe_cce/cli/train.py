@@ -208,7 +208,7 @@ def _resolve(cls, args, flags, presets: dict):
     """The run's config; for a model file its stem names the benchmark and ``model`` is the file."""
     if not is_model_file(args.benchmark):
         return resolve_config(cls, args, flags, presets)
-    from envs.model_file import load_model_file
+    from safe_cce_envs.model_file import load_model_file
 
     path = Path(args.benchmark)
     try:

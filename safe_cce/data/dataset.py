@@ -172,7 +172,7 @@ class BehaviourDataset(BaseDatasetExperienceReplay):
             TorchRL replay buffer.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> env = envs.make("threshold_mdp", batch_size=[4], horizon=10)
         >>> ds = collect(env, UniformBehaviour(env.num_actions), num_steps=10, seed=0)
         >>> isinstance(ds, TensorDictReplayBuffer), len(ds), ds.sample()["next", "cost"].shape

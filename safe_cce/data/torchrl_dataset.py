@@ -76,7 +76,7 @@ def check_dataset_matches(metadata: dict, env, source: str | Path = "the dataset
         ValueError: naming the mismatching settings as ``{setting: (dataset, env)}``.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> check_dataset_matches({"env": {"name": "chain_walk", "seed": 0}}, envs.make("chain_walk"))
     """
     env_cfg = metadata.get("env") or {}
@@ -168,7 +168,7 @@ def make_behaviour(name: str, env) -> Callable[[torch.Tensor], torch.Tensor]:
     ``"uniform"``: mu(a|s) = 1/A (any env). ``"lp-mixture"``: the exact constrained LP optimum
     mixed 50/50 with the uniform policy (finite envs with a feasible LP; every action keeps
     probability >= 1/(2A)), the same as ``FiniteCCEConfig(behaviour="lp-mixture")``. ``"benchmark"``:
-    the env's own ``behaviour_table`` (the scarce CMDP's, :func:`envs.scarce.scarce_behaviour`).
+    the env's own ``behaviour_table`` (the scarce CMDP's, :func:`safe_cce_envs.scarce.scarce_behaviour`).
     """
     if name == "uniform":
         return UniformBehaviour(env.num_actions)
@@ -207,7 +207,7 @@ def collect_benchmark(
     seed=seed, env_kwargs=env_kwargs)``.
 
     Args:
-        benchmark: a name of :data:`envs.BENCHMARKS`.
+        benchmark: a name of :data:`safe_cce_envs.BENCHMARKS`.
         steps: steps per env copy (>= 1).
         envs: parallel env copies B (>= 1); the dataset holds ``B * steps`` transitions.
         behaviour: ``"uniform"`` or ``"lp-mixture"`` (see :func:`make_behaviour`).
@@ -216,7 +216,7 @@ def collect_benchmark(
             trajectory per copy), the benchmark's own horizon otherwise.
         env_kwargs: benchmark constructor arguments.
     """
-    import envs as benchmarks
+    import safe_cce_envs as benchmarks
 
     env_kwargs = dict(env_kwargs or {})
     if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
@@ -408,7 +408,7 @@ class SafeCCEOfflineDataset(BehaviourDataset):
         self.dataset_id = str(dataset_id)
         self.root = root if root is not None else default_root()
         folder = Path(self.dataset_id)
-        import envs as benchmarks
+        import safe_cce_envs as benchmarks
 
         if (folder / METADATA_FILE).is_file():
             self._data_path = folder  # a dataset folder (validated and hash-checked by load below)

@@ -47,7 +47,7 @@ from pathlib import Path
 
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.baselines.full_model import full_model_baselines
 from safe_cce.utils.flags import add_config_flags, config_kwargs
 from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns, table_actor

@@ -89,7 +89,7 @@ def _row(seed: int, n: int, method: str, model, alpha: float, v_star: float, tab
 
 def _cell(seed: int, n: int, args, methods) -> list[dict]:
     """Every method on one (model seed, n): the rows, each run in its own resumable folder."""
-    import envs
+    import safe_cce_envs as envs
     from safe_cce.baselines.empirical_lp import solve_empirical_lp
     from safe_cce.cmdp.solvers import solve_cmdp_lp
     from safe_cce.data import BehaviourDataset
@@ -238,13 +238,13 @@ def collect_scarce_dataset(
         A :class:`~safe_cce.data.BehaviourDataset`.
 
     Examples:
-        >>> from envs.scarce import ScarceCMDP
+        >>> from safe_cce_envs.scarce import ScarceCMDP
         >>> env = ScarceCMDP(seed=1)
         >>> ds = collect_scarce_dataset(env, 4, seed=0, num_steps=5)
         >>> len(ds), int(ds.transitions()["is_init"].sum())
         (20, 4)
     """
-    from envs.scarce import ScarceCMDP
+    from safe_cce_envs.scarce import ScarceCMDP
     from safe_cce.data import TabularBehaviour, collect
 
     env = ScarceCMDP(seed=int(env_or_seed)) if isinstance(env_or_seed, int) else env_or_seed

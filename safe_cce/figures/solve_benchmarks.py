@@ -13,7 +13,7 @@ import json
 import math
 from pathlib import Path
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.baselines.full_model import benchmark_optima
 from safe_cce.pipelines.checks import CheckedArgumentParser
 from safe_cce.utils.threads import add_threads_argument, limited_threads

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.figures.common import config_from_args, curves_panels, finite_parser, read_rows, report, run, write_json
 from safe_cce.modules.rollouts import table_actor, visit_proportions
 from safe_cce.cmdp.exact import evaluate_policy

@@ -98,7 +98,7 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
         Their mean and standard error over the B paths: :func:`mean_and_standard_error`.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> env = envs.make("threshold_mdp", batch_size=[2], horizon=3)
         >>> out = rollout_returns(env, table_actor(torch.full((400, 4), 0.25)), 7, seed=0)
         >>> out["num_episodes"].tolist(), out["episode_done"][0, :3].tolist()

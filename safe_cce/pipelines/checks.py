@@ -204,7 +204,7 @@ def env_parameters(name: str) -> dict:
     """The constructor parameters of benchmark ``name``: ``{parameter: (annotation text, default)}``."""
     import inspect
 
-    import envs
+    import safe_cce_envs as envs
 
     params = inspect.signature(envs.BENCHMARKS[name].__init__).parameters
     skip = (inspect.Parameter.VAR_KEYWORD, inspect.Parameter.VAR_POSITIONAL)
@@ -238,7 +238,7 @@ def check_env_kwargs(name: str, kwargs: dict) -> None:
         ...
         ValueError: benchmark 'threshold_mdp': num_states must be an integer, got 10.5
     """
-    import envs
+    import safe_cce_envs as envs
 
     if name not in envs.BENCHMARKS:
         raise ValueError(f"unknown benchmark {name!r}; choose one of {sorted(envs.BENCHMARKS)}.")

@@ -29,7 +29,7 @@ class FiniteCCEConfig:
             a ``model=`` CMDPModel passed to :func:`run_finite_cce`), any name for the user's CMDP.
         env_kwargs: benchmark constructor arguments (gamma, alpha, seed, initial_state, ...).
         model: path of a user's CMDP model file (``.pt`` / ``.npz``, see
-            :func:`envs.model_file.load_model_file`) to train on instead of a named benchmark.
+            :func:`safe_cce_envs.model_file.load_model_file`) to train on instead of a named benchmark.
         seed: seeds data collection and the CEM sampler.
         iterations: CE iterations M.
         samples: n_j, parameter samples per iteration (> 10).

@@ -56,7 +56,7 @@ class FiniteCACConfig:
         perturbation: SPSA perturbation delta.
         theta_max: theta box half-width.
         lambda_max: multiplier cap.
-        model: a model file of your own CMDP (``.pt`` / ``.npz``, see :mod:`envs.model_file`) in place
+        model: a model file of your own CMDP (``.pt`` / ``.npz``, see :mod:`safe_cce_envs.model_file`) in place
             of the named benchmark (``benchmark`` then only names it).
 
     The trainer is :class:`~safe_cce.cac.ConstrainedActorCritic` with its default step-size schedules.

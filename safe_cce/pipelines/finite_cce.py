@@ -23,9 +23,9 @@ from typing import Any, Callable
 
 import torch
 
-import envs
-from envs.finite import FiniteCMDPEnv
-from envs.model_file import load_model_file, model_digest
+import safe_cce_envs as envs
+from safe_cce_envs.finite import FiniteCMDPEnv
+from safe_cce_envs.model_file import load_model_file, model_digest
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.data.dataset import BehaviourDataset, collect
 from safe_cce.data.torchrl_dataset import (check_dataset_for_env, is_saved_dataset, load_or_collect, make_behaviour,
@@ -243,7 +243,7 @@ def run_finite_cce(
 
     Examples:
         >>> import tempfile
-        >>> from envs import CMDPModel
+        >>> from safe_cce_envs import CMDPModel
         >>> P = torch.tensor([[[0.9, 0.1], [0.1, 0.9]], [[0.9, 0.1], [0.1, 0.9]]])  # action a -> state a
         >>> m = CMDPModel(P, torch.tensor([[0.0, 1.0], [0.0, 1.0]]), torch.tensor([[[0.0], [1.0]], [[0.0], [1.0]]]),
         ...               torch.tensor([1.0, 0.0]), 0.9)

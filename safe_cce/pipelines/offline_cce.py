@@ -143,7 +143,7 @@ class OfflineProblem:
         ``envs/`` have them; a gymnasium env has neither: pass them).
 
         Examples:
-            >>> import envs
+            >>> import safe_cce_envs as envs
             >>> p = OfflineProblem.from_env(envs.make("chain_walk"))
             >>> p.num_actions, p.num_states, p.gamma
             (2, 450, 0.95)

@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cmdp.report import optimum_reference, policy_report
 from safe_cce.cmdp.solvers import solve_cmdp_lp
 from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns, table_actor
@@ -86,7 +86,7 @@ def evaluate_policy_file(
 def _evaluate_on_model_file(file: Path, policy: dict, cfg: dict, model_file: str, extra: dict, monte_carlo: bool,
                             episodes: int, steps: int | None, seed: int | None) -> dict[str, Any]:
     """A policy trained on a model file, evaluated on that file's CMDP (refused when the file changed since)."""
-    from envs.model_file import load_model_file, model_digest
+    from safe_cce_envs.model_file import load_model_file, model_digest
 
     model, thresholds = load_model_file(model_file)
     recorded = policy.get("model_digest")

@@ -63,7 +63,7 @@ class OffPolicyEvaluator(KeyedEvaluator):
             (:class:`~safe_cce.data.keys.DatasetKeys`; default: the library's names).
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data.dataset import collect
         >>> from safe_cce.data.torchrl_dataset import make_behaviour
         >>> from safe_cce.modules.features import OneHotFeatures
@@ -226,7 +226,7 @@ class OffPolicyEvaluator(KeyedEvaluator):
             TensorDict ``[B, N]`` with ``"value"`` and ``"constraint"`` ``[B, N, K]``.
 
         Examples:
-            >>> import envs
+            >>> import safe_cce_envs as envs
             >>> from safe_cce.data.dataset import collect
             >>> from safe_cce.data.torchrl_dataset import make_behaviour
             >>> from safe_cce.modules.features import OneHotFeatures

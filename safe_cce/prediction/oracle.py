@@ -30,7 +30,7 @@ class ExactEvaluator(KeyedEvaluator):
         chunk: policies per batched solve (bounds the ``[chunk, S, S]`` memory).
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.modules.features import OneHotFeatures
         >>> env = envs.make("threshold_mdp")
         >>> pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)

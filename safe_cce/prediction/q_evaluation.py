@@ -80,7 +80,7 @@ class LSTDQEvaluator(KeyedEvaluator):
     ``value_bound`` [N], ``constraint_bound`` [N, K].
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data.dataset import collect
         >>> from safe_cce.data.torchrl_dataset import make_behaviour
         >>> from safe_cce.modules.features import OneHotFeatures

@@ -87,7 +87,7 @@ class TabularStatistics:
         signal_min, signal_max: ``[C]`` the smallest and largest observed one-step signal.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data.dataset import UniformBehaviour, collect
         >>> env = envs.ThresholdMDP(batch_size=[4], horizon=5)
         >>> stats = TabularStatistics.from_dataset(collect(env, UniformBehaviour(4), 5, seed=0), 400, 4)

@@ -93,7 +93,7 @@ class TabularEvaluator(KeyedEvaluator):
     ``constraint_bound`` [N, K] (upper bounds).
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> from safe_cce.data.dataset import UniformBehaviour, collect
         >>> from safe_cce.modules.features import OneHotFeatures
         >>> from safe_cce.modules.policies import SoftmaxPopulation

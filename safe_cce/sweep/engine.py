@@ -40,7 +40,7 @@ def _report(summary: dict, folder: Path) -> dict:
     """V/V* and V_worst of a summary that lacks them (CAC's), from its final_policy.pt."""
     import torch
 
-    import envs
+    import safe_cce_envs as envs
     from safe_cce.cmdp.report import optimum_reference, policy_report
 
     model = envs.make(summary["env"]).model.to(dtype=torch.float64)

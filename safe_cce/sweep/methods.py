@@ -119,7 +119,7 @@ def default_alpha(benchmark: str) -> list | None:
     """The benchmark's own thresholds (its constructor's ``alpha`` default) as a list."""
     import inspect
 
-    import envs
+    import safe_cce_envs as envs
 
     param = inspect.signature(envs.BENCHMARKS[benchmark].__init__).parameters.get("alpha")
     if param is None or param.default is inspect.Parameter.empty:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.baselines.cloning import clone_behaviour
 from safe_cce.data.dataset import BehaviourDataset, collect
 from safe_cce.data.torchrl_dataset import load_or_collect
@@ -33,7 +33,7 @@ class VehicleConfig:
 
     Problem and data:
         seed: seeds data collection, cloning, CEM, CAC and the Monte Carlo evaluation.
-        env_kwargs: extra :class:`~envs.vehicle.env.StraightPathNavigation` arguments (``friction``,
+        env_kwargs: extra :class:`~safe_cce_envs.vehicle.env.StraightPathNavigation` arguments (``friction``,
             ``params``, grids, ``thresholds``, ``gamma``, ...).
         start: the start state of ``beta`` (:data:`VEHICLE_START`).
         train_horizon: steps before a training episode (behaviour data, CAC) restarts.

@@ -70,7 +70,7 @@ def vehicle_policy(env, *, hidden: int = 8, factorized: bool = True, temperature
     ``|r| <= 3``, where the controlled car goes.
 
     Args:
-        env: a :class:`~envs.vehicle.env.StraightPathNavigation` (grids and bounds).
+        env: a :class:`~safe_cce_envs.vehicle.env.StraightPathNavigation` (grids and bounds).
         hidden, factorized: see :class:`FactorizedPolicyNet`.
         temperature: softmax temperature.
         seed: seeds the network's initial parameters (``population.initial_theta()``), drawn

@@ -49,7 +49,7 @@ class SteeringControllerBehaviour:
         epsilon: uniform mixing weight in ``(0, 1]``. Defaults to 0.2.
 
     Examples:
-        >>> import envs
+        >>> import safe_cce_envs as envs
         >>> env = envs.make("vehicle")
         >>> mu = SteeringControllerBehaviour.from_env(env)
         >>> p = mu(torch.tensor([[0.0, 0.2, 0.3, 0.5, 0.0, 0.0]]))

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from safe_cce.cmdp.model import CMDPModel
-from envs.random_mdp import random_mdp_model
+from safe_cce_envs.random_mdp import random_mdp_model
 from safe_cce.baselines.full_model import BASELINE_NAMES, full_model_baselines
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.solvers import solve_cmdp_lp

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.baselines.qlearning import q_learning
 from safe_cce.cmdp.solvers import value_iteration

@@ -4,9 +4,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-import envs
-from envs import CMDPModel, FiniteCMDPEnv
-from envs.random_mdp import random_mdp_model
+import safe_cce_envs as envs
+from safe_cce_envs import CMDPModel, FiniteCMDPEnv
+from safe_cce_envs.random_mdp import random_mdp_model
 from safe_cce.cac import ConstrainedActorCritic, PowerSchedule, check_timescales, rademacher, spsa_gradient
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.modules.features import OneHotFeatures

@@ -3,7 +3,7 @@ feasible and never an elite, and the evaluators flag it."""
 import torch
 from tensordict import TensorDict
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.cem.modules import EliteSelector
 from safe_cce.data import UniformBehaviour, collect

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce import cli, reproduce
 from safe_cce.cli import main, run
 

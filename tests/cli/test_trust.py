@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from envs import CMDPModel
-from envs.model_file import save_model_file
+from safe_cce_envs import CMDPModel
+from safe_cce_envs.model_file import save_model_file
 from safe_cce.cli import main
 from safe_cce.trainers.checkpoint import load_checkpoint, save_checkpoint
 from safe_cce.trainers.runloop import LOCK_FILE

@@ -20,7 +20,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, Unbounded
 from torchrl.envs import GymEnv, InitTracker, SerialEnv, Transform, TransformedEnv
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
 from safe_cce.data.keys import DatasetKeys
 from safe_cce.data.layout import standardize_transitions

@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.data.dataset import BehaviourDataset, DatasetError, TabularBehaviour, UniformBehaviour, collect
 
 

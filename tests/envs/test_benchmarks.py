@@ -8,10 +8,10 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from envs import BENCHMARKS, ChainWalk, RandomMDP, ThresholdMDP, make
-from envs.chain_walk import chain_walk_model
-from envs.random_mdp import random_mdp_model
-from envs.threshold import threshold_model
+from safe_cce_envs import BENCHMARKS, ChainWalk, RandomMDP, ThresholdMDP, make
+from safe_cce_envs.chain_walk import chain_walk_model
+from safe_cce_envs.random_mdp import random_mdp_model
+from safe_cce_envs.threshold import threshold_model
 from safe_cce.cmdp.solvers import solve_cmdp_lp, value_iteration
 
 L, R = 0, 1

@@ -8,8 +8,8 @@ import torch
 from torchrl.envs import DTypeCastTransform, ExcludeTransform, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs import CMDPModel, FiniteCMDPEnv
+import safe_cce_envs as envs
+from safe_cce_envs import CMDPModel, FiniteCMDPEnv
 from factories import step_with_actions
 
 S, A, K = 4, 3, 2

@@ -7,9 +7,9 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.figures.scarce_cmdp import collect_scarce_dataset
-from envs.scarce import (BINDING, FLOOR, MAIN_SHARE, SLACK, TARGET_SHARE, ScarceCMDP,
+from safe_cce_envs.scarce import (BINDING, FLOOR, MAIN_SHARE, SLACK, TARGET_SHARE, ScarceCMDP,
                          scarce_behaviour, scarce_cmdp_model, scarce_goal, scarce_threshold)
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.solvers import solve_cmdp_lp

@@ -10,10 +10,10 @@ from tensordict import TensorDictBase
 from torchrl.envs import DTypeCastTransform, ExcludeTransform, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-import envs
-from envs import StraightPathNavigation, VehicleParams
+import safe_cce_envs as envs
+from safe_cce_envs import StraightPathNavigation, VehicleParams
 from factories import step_with_actions
-from envs.vehicle.env import paper_steering_values, vehicle_derivatives, vehicle_step
+from safe_cce_envs.vehicle.env import paper_steering_values, vehicle_derivatives, vehicle_step
 
 
 def start_at(env: StraightPathNavigation, states) -> TensorDictBase:
@@ -449,7 +449,7 @@ def _paired_rollout(batch_size, steps=50, forced=True):
     return outs
 
 
-@pytest.mark.skipif(__import__("envs.vehicle.kernel").vehicle.kernel.load_kernel() is None,
+@pytest.mark.skipif(__import__("safe_cce_envs.vehicle.kernel").vehicle.kernel.load_kernel() is None,
                     reason="no C compiler: the kernel is not built")
 @pytest.mark.parametrize("batch_size", [(), (64,)])
 @pytest.mark.parametrize("forced", [True, False])
@@ -471,7 +471,7 @@ def test_fast_step_equals_torch_step_over_rollouts(batch_size, forced):
             torch.testing.assert_close(fast[key], ref[key], atol=1e-6, rtol=1e-6)
 
 
-@pytest.mark.skipif(__import__("envs.vehicle.kernel").vehicle.kernel.load_kernel() is None,
+@pytest.mark.skipif(__import__("safe_cce_envs.vehicle.kernel").vehicle.kernel.load_kernel() is None,
                     reason="no C compiler: the kernel is not built")
 def test_fast_step_matches_the_reference_transcription_and_checks_inputs():
     n = 256
@@ -499,7 +499,7 @@ def _short_state(td, actions):
 
 
 def test_without_a_compiler_the_env_warns_and_steps_in_torch(monkeypatch):
-    import envs.vehicle.kernel as vk
+    import safe_cce_envs.vehicle.kernel as vk
     monkeypatch.setattr(vk, "_compiler", lambda: None)
     vk.load_kernel.cache_clear()
     try:

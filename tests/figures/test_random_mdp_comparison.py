@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.figures import random_mdp_comparison as recipe
 from safe_cce.data.dataset import BehaviourDataset
 from safe_cce.cmdp.exact import evaluate_policy

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 
 def test_threshold_mdp_reachable_states():
-    import envs
+    import safe_cce_envs as envs
     from safe_cce.figures.threshold_mdp import reachable_states
 
     assert reachable_states(envs.make("threshold_mdp").model) == [0, 100, 200, 300]  # each action enters one block

@@ -5,7 +5,7 @@ import pytest
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation

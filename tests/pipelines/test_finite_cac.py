@@ -19,7 +19,7 @@ def test_total_steps_are_honoured_exactly_with_a_short_last_iteration(tmp_path):
 
 
 def test_the_learned_policy_is_the_mean_of_the_replicas(tmp_path):
-    import envs
+    import safe_cce_envs as envs
 
     run = train_finite_cac(FiniteCACConfig(benchmark="threshold_mdp", iterations=2, steps_per_iteration=30,
                                            replicas=3), tmp_path / "run")

@@ -12,7 +12,7 @@ from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.pipelines.config import FiniteCCEConfig
 from safe_cce.pipelines.finite_cce import run_finite_cce
 
-import envs
+import safe_cce_envs as envs
 
 
 def _config(**kw):

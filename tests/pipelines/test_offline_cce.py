@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.certification import behaviour_start
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.data import collect

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from safe_cce.cmdp.model import CMDPModel
-from envs.model_file import load_model_file, save_model_file
+from safe_cce_envs.model_file import load_model_file, save_model_file
 from safe_cce.pipelines.config import FiniteCCEConfig
 from safe_cce.pipelines.empirical_lp import run_empirical_lp
 from safe_cce.pipelines.finite_cce import run_finite_cce

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.data.dataset import UniformBehaviour, collect
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation

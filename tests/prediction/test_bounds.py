@@ -22,8 +22,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs.finite import FiniteCMDPEnv
-from envs.random_mdp import random_mdp_model
+from safe_cce_envs.finite import FiniteCMDPEnv
+from safe_cce_envs.random_mdp import random_mdp_model
 from safe_cce.data.behaviours import TabularBehaviour, UniformBehaviour
 from safe_cce.data import collect
 from safe_cce.cmdp.exact import evaluate_policy

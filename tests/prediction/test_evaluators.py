@@ -5,7 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.data.dataset import BehaviourDataset, TabularBehaviour, UniformBehaviour, collect
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.modules.features import OneHotFeatures

@@ -7,7 +7,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.pipelines.config import FiniteCCEConfig
 from safe_cce.pipelines.finite_cce import build_finite_cce, run_finite_cce

@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
 from safe_cce.cmdp.exact import evaluate_policy

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.pipelines import config as finite_config, empirical_lp, finite_cce
 from safe_cce.cli import main as cli_main
 from safe_cce.cmdp.exact import evaluate_policy

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.data.behaviours import UniformBehaviour
 from safe_cce.data.dataset import collect

@@ -15,7 +15,7 @@ import tempfile
 
 import pytest
 
-import envs
+import safe_cce_envs as envs
 import safe_cce
 
 FLAGS = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
@@ -56,7 +56,7 @@ def _param(name: str):
 
 def test_the_module_list_covers_both_packages():
     # walk_packages recurses into subpackages: a broken listing would silently test nothing
-    for name in ("envs.vehicle.env", "envs.vehicle.task", "safe_cce.pipelines.finite_cce", "safe_cce.cem.trainer",
+    for name in ("safe_cce_envs.vehicle.env", "safe_cce_envs.vehicle.task", "safe_cce.pipelines.finite_cce", "safe_cce.cem.trainer",
                  "safe_cce.prediction.functional.emphatic", "safe_cce.sweep.engine"):
         assert name in MODULES, name
     assert set(SKIP) <= set(MODULES) and set(XFAIL) <= set(MODULES)

@@ -81,7 +81,8 @@ def imported_names(name: str, path: Path) -> dict[str, int]:
                 value = strings.get(arg.id) if isinstance(arg, ast.Name) else _literal_prefix(arg)
                 if value:
                     out.setdefault(value, node.lineno)
-    return out
+    # envs/ installs as safe_cce_envs (pyproject's package-dir): the graph names it by its folder
+    return {("envs" + k[len("safe_cce_envs"):] if k.split(".")[0] == "safe_cce_envs" else k): v for k, v in out.items()}
 
 
 def import_graph() -> dict[str, dict[str, str]]:

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-import envs
+import safe_cce_envs as envs
 from safe_cce.cac import ConstrainedActorCritic
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution, select_elites
 from safe_cce.cem.modules import EliteSelector, ParameterSampler, elites
@@ -180,7 +180,7 @@ def _imports(path: pathlib.Path) -> set[str]:
 def test_the_core_imports_nothing_from_the_benchmarks_or_the_recipes():
     files = [p for entry in CORE for p in ((ROOT / entry).rglob("*.py") if (ROOT / entry).is_dir() else [ROOT / entry])]
     assert len(files) > 20
-    offenders = {str(p.relative_to(ROOT)): sorted(m for m in _imports(p) if m.split(".")[0] in ("envs", "recipes"))
+    offenders = {str(p.relative_to(ROOT)): sorted(m for m in _imports(p) if m.split(".")[0] in ("envs", "safe_cce_envs", "recipes"))
                  for p in files}
     assert not {k: v for k, v in offenders.items() if v}
 

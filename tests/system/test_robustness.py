@@ -15,7 +15,7 @@ import gymnasium
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 import safe_cce.gym_envs  # noqa: F401
 from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.cli import main

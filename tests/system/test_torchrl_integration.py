@@ -24,7 +24,7 @@ from torchrl.data.datasets import BaseDatasetExperienceReplay, load_dataset
 from torchrl.envs import Compose, InitTracker, RewardSum, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import envs
+import safe_cce_envs as envs
 import safe_cce.data  # noqa: F401  (registers the "safe_cce" dataset prefix)
 import safe_cce.gym_envs as gym_envs
 from safe_cce.data.dataset import validate_transitions

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import envs
+import safe_cce_envs as envs
 from safe_cce import reproduce
 from safe_cce.trainers.checkpoint import load_checkpoint, save_checkpoint
 from safe_cce.cli import main, run
