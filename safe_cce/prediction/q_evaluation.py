@@ -127,10 +127,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.population, self.gamma, self.dtype = population, float(gamma), dtype
         self.bound, self.confidence, self.maximize = bound, float(confidence), bool(maximize)
         self.replicates = int(replicates)
-        td = as_transitions(dataset, dataset_keys)
+        # LSTDQ sums over transitions: it needs no time order (its bootstrap resamples the
+        # trajectories that is_init opens), so unordered and wrapped buffers are read as they are
+        td = as_transitions(dataset, dataset_keys, ordered=False)
         if "behaviour_prob" not in td.keys():  # LSTDQ never reads it; the layout check does
             td = td.clone(False).set("behaviour_prob", torch.ones(td.batch_size))
-        validate_transitions(td, num_actions=population.num_actions)
+        validate_transitions(td, num_actions=population.num_actions, ordered=False)
         T, A = td.batch_size[0], population.num_actions
         obs, next_obs = td.get("observation"), td.get(("next", "observation"))
         terminated = td.get(("next", "terminated")).reshape(-1)

@@ -149,23 +149,32 @@ def test_local_sweep_equals_direct_runs_and_aggregates_over_seeds(tmp_path):
 
 
 # ----------------------------------------------------------------------------- failure, resume, Ray
-def test_a_failing_trial_is_recorded_and_the_others_finish(tmp_path):
-    # samples = 5 breaks Algorithm 1's n_j > 10 (the config check): those trials fail, the samples = 12 ones finish
-    spec = SweepSpec(["random_mdp"], ["cce-exact"], seeds=[0, 1], config=TINY, grid={"samples": [5, 12]})
+def test_a_failing_trial_is_recorded_and_the_others_finish(tmp_path, monkeypatch):
+    # a setting out of its range is refused before any trial (tests/cli/test_trust.py); here the
+    # trials of samples = 16 fail inside the run, those of samples = 12 finish
+    real = finite_cce.run_finite_cce
+
+    def fail_at_16(config, out, **kw):
+        if config.samples == 16:
+            raise ValueError("samples 16 fails in this test's stand-in run")
+        return real(config, out, **kw)
+
+    monkeypatch.setattr(finite_cce, "run_finite_cce", fail_at_16)
+    spec = SweepSpec(["random_mdp"], ["cce-exact"], seeds=[0, 1], config=TINY, grid={"samples": [12, 16]})
     records = run_sweep(spec, tmp_path)["records"]
-    assert [(r["samples"], r["status"]) for r in records] == [(5, "failed"), (5, "failed"), (12, "done"), (12, "done")]
-    bad = records[0]
-    assert "samples must be an integer > 10" in bad["error"] and "\n" not in bad["error"]
+    assert [(r["samples"], r["status"]) for r in records] == [(12, "done"), (12, "done"), (16, "failed"), (16, "failed")]
+    bad = records[2]
+    assert "samples 16 fails" in bad["error"] and "\n" not in bad["error"]
     folder = tmp_path / "trials" / bad["key"]
     assert "Traceback" in (folder / "error.txt").read_text() and not (folder / "summary.json").exists()
     rows = {int(r["samples"]): r for r in _csv(tmp_path / "results.csv")}
-    assert (rows[5]["seeds"], rows[5]["failed"], rows[5]["failed_seeds"]) == ("0", "2", "0 1")
+    assert (rows[16]["seeds"], rows[16]["failed"], rows[16]["failed_seeds"]) == ("0", "2", "0 1")
     assert rows[12]["seeds"] == "2" and rows[12]["failed"] == "0"
     md = (tmp_path / "results.md").read_text()
-    assert "## Failed trials" in md and f"`{bad['key']}`: ValueError: samples must be" in md
+    assert "## Failed trials" in md and f"`{bad['key']}`: ValueError: samples 16 fails" in md
     # run again: the finished ones are skipped, the failed ones retried (and fail again)
     again = run_sweep(spec, tmp_path)["records"]
-    assert [r["status"] for r in again] == ["failed", "failed", "skipped", "skipped"]
+    assert [r["status"] for r in again] == ["skipped", "skipped", "failed", "failed"]
 
 
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_trials(tmp_path, monkeypatch):
