@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import dataclasses
 from pathlib import Path
 from typing import Any, Callable
@@ -39,6 +40,9 @@ class _DeferredFlagsParser(CheckedArgumentParser):
             add(self)
 
     def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        if self.add_flags is not None and args and not args[0].startswith("-") and not {"-h", "--help"} & set(args):
+            check_benchmark(args[0])  # a mistyped name is answered before the flags import torch
         self._add_deferred_flags()
         return super().parse_known_args(args, namespace)
 

@@ -306,6 +306,7 @@ def test_too_many_monte_carlo_paths_are_refused_before_the_rollout(tmp_path, cap
 # ----------------------------------------------------------------------------- 6. quick to say no
 @pytest.mark.parametrize("argv", [["solve", "thresold_mdp"], ["collect", "thresold_mdp", "--steps", "3", "--out", "x"],
                                   ["evaluate", "run", "--benchmark", "thresold_mdp"], ["solve", "missing.npz"],
+                                  ["train", "cce", "thresold_mdp", "--out", "x"], ["train", "cac", "missing.npz", "--out", "x"],
                                   ["--help"]])
 def test_argument_errors_come_before_torch_is_imported(argv, tmp_path):
     code = ("import sys; from safe_cce.cli import main; rc = main(sys.argv[1:]); "
