@@ -22,11 +22,12 @@ import math
 import torch
 
 from safe_cce.modules.policies import PolicyPopulation
+from safe_cce.utils.registry import ANCHOR_RARE
 
 __all__ = ["behaviour_table", "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS"]
 
-# what the anchored family does with a rare pair: the behaviour's probability, or 0
-RARE_PAIRS = ("keep", "drop", "at_most")
+# what the anchored family does with a rare pair: the behaviour's probability, 0, or searched below it
+RARE_PAIRS = ANCHOR_RARE
 
 
 def default_anchor_count(num_pairs: int, num_signals: int, confidence: float) -> int:

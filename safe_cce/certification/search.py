@@ -139,8 +139,7 @@ def anchor_table(population, behaviour: torch.Tensor) -> torch.Tensor | None:
     when the family holds the behaviour as it is (no anchoring, ``rare="keep"`` or ``"at_most"``)."""
     if not isinstance(population, BehaviourAnchoredPopulation) or population.rare != "drop":
         return None
-    theta = behaviour.double().clamp_min(1e-300).log().T.reshape(1, -1)  # behaviour_start's layout, in float64
-    return population.probs_table(theta, behaviour.shape[0])[0]
+    return population.probs_table(behaviour_start(behaviour, torch.float64)[None], behaviour.shape[0])[0]
 
 
 def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float,
@@ -158,9 +157,10 @@ def num_candidates(anchor: torch.Tensor | None) -> int:
     return len(MIXTURE_WEIGHTS) + 1 + (anchor is not None)
 
 
-def behaviour_start(behaviour: torch.Tensor) -> torch.Tensor:
-    """``[A S]`` the tabular softmax parameters of a behaviour table ``[S, A]`` (theta reads as ``[A, S]``)."""
-    return behaviour.clamp_min(1e-12).log().T.reshape(-1).float()
+def behaviour_start(behaviour: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``[A S]`` the tabular softmax parameters of a behaviour table ``[S, A]`` (theta reads as ``[A, S]``),
+    in ``dtype`` (the search's float32 by default)."""
+    return behaviour.clamp_min(1e-12).log().T.reshape(-1).to(dtype)
 
 
 def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, holdout: TabularStatistics,

@@ -129,8 +129,8 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
     if not done[:, :-1].any():  # one episode per path: the plain cumulative sums (bit for bit as before)
         value_curve, constraint_curve = r.cumsum(-1), c.cumsum(-2)
     else:
-        value_curve = _segment_cumsum(r, episode)
-        constraint_curve = torch.stack([_segment_cumsum(c[..., k], episode) for k in range(c.shape[-1])], -1)
+        curves = _segment_cumsum(torch.cat([r[..., None], c], -1), episode)  # the reward and every cost at once
+        value_curve, constraint_curve = curves[..., 0], curves[..., 1:]
     K = c.shape[-1]
     ep_value = torch.zeros(B, H, dtype=torch.float64).scatter_add_(1, episode, r)
     ep_cost = torch.zeros(B, H, K, dtype=torch.float64).scatter_add_(1, episode[..., None].expand(B, H, K), c)
@@ -139,8 +139,7 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
     ended = torch.zeros(B, H, dtype=torch.long).scatter_add_(1, episode, done.long()).bool() & exists
     ep_value = torch.where(exists, ep_value, torch.nan)
     ep_cost = torch.where(exists[..., None], ep_cost, torch.nan)
-    use = ended.clone()
-    use[:, 0] |= ~ended.any(-1)  # no episode ended: the cut first episode stands for the path
+    use = _counted_episodes(ended)
     n_use = use.sum(-1).double()
     value_mean = torch.where(use, ep_value, 0.0).sum(-1) / n_use
     constraint_mean = torch.where(use[..., None], ep_cost, 0.0).sum(-2) / n_use[:, None]
@@ -159,17 +158,24 @@ def rollout_returns(env, actor, num_steps: int, *, gamma: float | None = None, s
     return out
 
 
+def _counted_episodes(ended: torch.Tensor) -> torch.Tensor:
+    """``[B, H]`` the episodes a path's mean counts: those that ended, or the cut first one when none did."""
+    use = ended.clone()
+    use[:, 0] |= ~ended.any(-1)
+    return use
+
+
 def _segment_cumsum(x: torch.Tensor, segment: torch.Tensor) -> torch.Tensor:
-    """Cumulative sums of ``x`` [B, H] along H that restart where ``segment`` (nondecreasing) changes."""
-    total = x.cumsum(-1)
+    """Cumulative sums of ``x`` [B, H, C] along H that restart where ``segment`` [B, H] (nondecreasing) changes."""
+    total = x.cumsum(1)
     # the running total just before each segment opened, carried forward over the segment
     before = torch.zeros_like(total)
     before[:, 1:] = total[:, :-1]
     opens = torch.ones_like(segment, dtype=torch.bool)
     opens[:, 1:] = segment[:, 1:] != segment[:, :-1]
-    base = torch.where(opens, before, torch.zeros_like(before))
-    idx = torch.where(opens, torch.arange(x.shape[-1]).expand_as(segment), torch.zeros_like(segment)).cummax(-1).values
-    return total - base.gather(1, idx)
+    base = torch.where(opens[..., None], before, torch.zeros_like(before))
+    idx = torch.where(opens, torch.arange(x.shape[1]).expand_as(segment), torch.zeros_like(segment)).cummax(-1).values
+    return total - base.gather(1, idx[..., None].expand_as(total))
 
 
 def episode_statistics(returns: TensorDict) -> dict[str, torch.Tensor]:
@@ -182,9 +188,7 @@ def episode_statistics(returns: TensorDict) -> dict[str, torch.Tensor]:
         many). Episodes that end early are over-represented among those that fit in a window of
         ``num_steps``; ``returns["value"]`` (the first episodes only) has no such bias.
     """
-    ended = returns.get("episode_done")
-    use = ended.clone()
-    use[:, 0] |= ~ended.any(-1)
+    use = _counted_episodes(returns.get("episode_done"))
     v = returns.get("episode_value")[use]
     g = returns.get("episode_constraint")[use]
     (value, value_sem), (constraint, constraint_sem) = mean_and_standard_error(v), mean_and_standard_error(g)

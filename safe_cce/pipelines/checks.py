@@ -26,6 +26,8 @@ import os
 from pathlib import Path
 from typing import Any, Callable
 
+from safe_cce.utils.registry import ANCHOR_RARE
+
 __all__ = ["RANGES", "CheckedArgumentParser", "check_range", "check_device", "check_output_folder",
            "check_dataset_folder", "check_resume_folder", "check_cce_config", "check_cac_config",
            "check_sample_memory", "check_transition_memory", "physical_memory_bytes", "check_env_kwargs", "env_parameters",
@@ -89,7 +91,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "smoothing": _UNIT_OPEN_LOW, "std_smoothing": _UNIT_OPEN_LOW, "margin": _margin, "bootstrap": _bootstrap,
     "confidence": _real(0.5, 1.0, high_open=True), "certify": _real(0.5, 1.0, high_open=True),
     "holdout_fraction": _real(0.0, 1.0, low_open=True, high_open=True), "anchor_count": _NONNEG_INT,
-    "anchor_rare": lambda v: None if v in ("keep", "drop", "at_most") else f"must be 'keep', 'drop' or 'at_most', got {v!r}",
+    "anchor_rare": lambda v: None if v in ANCHOR_RARE else f"must be one of {ANCHOR_RARE}, got {v!r}",
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,

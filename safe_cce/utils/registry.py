@@ -13,7 +13,7 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
+__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "ANCHOR_RARE", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
            "FINITE_NAMES", "MODEL_FILE_SUFFIXES"]
 
 # the benchmarks of envs.BENCHMARKS (tests check the two agree), kept here so that the command line
@@ -33,6 +33,8 @@ OFF_POLICY_METHODS = tuple(OWN_SETTINGS)
 TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
 # the action-value estimators without importance ratios (LSTDQEvaluator; its ridge is chosen from the data)
 Q_EVALUATORS = ("lstdq",)
+# what SPIBB's anchored family does with a rare pair (BehaviourAnchoredPopulation's ``rare``)
+ANCHOR_RARE = ("keep", "drop", "at_most")
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)
 EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, *Q_EVALUATORS, "exact")
 
