@@ -74,7 +74,8 @@ class DatasetError(ValueError):
 
 
 # --------------------------------------------------------------------------- validation
-def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, ordered: bool = True) -> None:
+def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, ordered: bool = True,
+                         needs_behaviour: bool = True) -> None:
     """Check a transitions TensorDict ``[T]`` against the dataset layout; raise :class:`DatasetError`.
 
     Checks: 1-D batch, required keys, shapes, NaN/inf in floating entries, behaviour
@@ -84,7 +85,8 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
     a trajectory or a segment (``is_init`` / ``segment_start``); False for counts-only estimators,
     which read an unordered or wrapped buffer as well. Other TorchRL forms of the same data
     (``action_log_prob``, one-hot actions, ``[*B, T]``, ...) are made canonical by
-    :func:`safe_cce.data.layout.standardize_transitions` first.
+    :func:`safe_cce.data.layout.standardize_transitions` first. ``needs_behaviour=False`` (an
+    estimator without importance ratios) lets ``behaviour_prob`` be absent.
     """
     if td.batch_dims != 1:
         raise DatasetError(f"transitions must have one batch dimension [T]; got batch_size {tuple(td.batch_size)}.")
@@ -92,7 +94,8 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
     if T == 0:
         raise DatasetError("the dataset holds no transitions.")
     keys = set(td.keys(include_nested=True, leaves_only=True))
-    missing = [k for k in REQUIRED_KEYS if k not in keys]
+    # estimators without importance ratios (LSTDQ) need no behaviour probabilities; given ones are still checked
+    missing = [k for k in REQUIRED_KEYS if k not in keys and (needs_behaviour or k != "behaviour_prob")]
     if missing:
         raise DatasetError(
             f"missing keys {missing}; a behaviour dataset needs {list(REQUIRED_KEYS)} "
@@ -108,10 +111,10 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
         raise DatasetError(f"('next', 'reward') must be [T, 1] = [{T}, 1]; got {tuple(reward.shape)}.")
     if cost.dim() != 2 or cost.shape[0] != T:
         raise DatasetError(f"('next', 'cost') must be [T, K]; got {tuple(cost.shape)}.")
-    prob = td.get("behaviour_prob")
-    if prob.shape != (T,):
+    prob = td.get("behaviour_prob", None)
+    if prob is not None and prob.shape != (T,):
         raise DatasetError(f"'behaviour_prob' must be [T] = [{T}]; got {tuple(prob.shape)}.")
-    bad = (prob <= 0) | (prob > 1 + 1e-6)
+    bad = torch.zeros(T, dtype=torch.bool) if prob is None else (prob <= 0) | (prob > 1 + 1e-6)
     if bad.any():
         t = bad.nonzero()[0].item()
         raise DatasetError(
@@ -132,7 +135,8 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
             raise DatasetError(f"'behaviour_probs' has {probs.shape[1]} actions, expected {num_actions}.")
         if (probs < 0).any() or not torch.allclose(probs.sum(-1), torch.ones_like(probs[:, 0]), atol=1e-4):
             raise DatasetError("'behaviour_probs' rows must be non-negative and sum to 1.")
-        if not torch.allclose(probs.gather(-1, action.long().clamp(0, num_actions - 1)[:, None])[:, 0], prob, atol=1e-5):
+        taken = probs.gather(-1, action.long().clamp(0, num_actions - 1)[:, None])[:, 0]
+        if prob is not None and not torch.allclose(taken, prob, atol=1e-5):
             raise DatasetError("'behaviour_prob' disagrees with 'behaviour_probs' at the taken actions.")
     if num_actions is not None and action.numel() and (action.min() < 0 or action.max() >= num_actions):
         raise DatasetError(f"actions must lie in [0, {num_actions}); got range [{action.min()}, {action.max()}].")

@@ -130,9 +130,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         # LSTDQ sums over transitions: it needs no time order (its bootstrap resamples the
         # trajectories that is_init opens), so unordered and wrapped buffers are read as they are
         td = as_transitions(dataset, dataset_keys, ordered=False)
-        if "behaviour_prob" not in td.keys():  # LSTDQ never reads it; the layout check does
-            td = td.clone(False).set("behaviour_prob", torch.ones(td.batch_size))
-        validate_transitions(td, num_actions=population.num_actions, ordered=False)
+        validate_transitions(td, num_actions=population.num_actions, ordered=False, needs_behaviour=False)
         T, A = td.batch_size[0], population.num_actions
         obs, next_obs = td.get("observation"), td.get(("next", "observation"))
         terminated = td.get(("next", "terminated")).reshape(-1)
