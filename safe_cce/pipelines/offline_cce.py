@@ -20,9 +20,13 @@ the search sees the rest; the search's policy, its interpolations toward the ``f
 parameters and the fallback itself are then estimated on the held-out part with a standard
 error (the evaluator's own ``constraint_std``, else its trajectory bootstrap) and a candidate is
 *certified* when its estimate is attainable (inside ``[min signal, max signal] / (1 - gamma)``)
-and ``G + z SE < alpha`` for every cost (``z`` at ``1 - delta / M`` for ``M`` candidates). The
-claim is a normal approximation resting on the evaluator's consistency (for tabular data the
-exact certificate is :mod:`safe_cce.certification`). A candidate replaces the fallback only when
+and its bound meets ``alpha`` for every cost, each candidate tested at ``1 - delta / M`` for ``M``
+candidates. When the observations are state indices (``holdout_bound="auto"``, the default) the
+bound is the tabular certificate of :mod:`safe_cce.certification` (a confidence set of models per
+visited pair, valid at every count), whatever evaluator the search used; otherwise it is
+``G + z SE``, a normal approximation resting on the evaluator's consistency. (With LSTDQ's
+``Q = 0`` on pairs the data never take and the normal approximation, CliffWalking with 2,000
+transitions had 2 of 5 seeds certified feasible and infeasible in truth.) A candidate replaces the fallback only when
 it is certified and its pessimistic value beats the fallback's estimate; otherwise the fallback
 comes back, certified only if its own bounds hold (else the search's policy, when there is no
 fallback), and an uncertified policy is labelled NOT certified, never feasible.
@@ -57,7 +61,7 @@ from safe_cce.trainers.contract import estimate_row
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
-from safe_cce.utils.registry import OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
+from safe_cce.utils.registry import HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
            "make_offline_evaluator", "make_cce_trainer", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS"]
@@ -91,6 +95,13 @@ class OfflineCCEConfig:
             at the level each candidate is tested at, so that what it selects is likely to pass
             the held-out check (otherwise it selects on the estimate and the check rejects
             policies the search put just under alpha).
+        holdout_bound: how a held-out candidate is bounded (:data:`~safe_cce.utils.registry.HOLDOUT_BOUNDS`):
+            ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (a
+            confidence set of models per visited pair, unvisited pairs at their worst: valid at every
+            count; needs state-index observations); ``"normal"``, ``G + z SE`` with the held-out
+            evaluator's standard error (a large-sample approximation resting on the evaluator's
+            consistency); ``"auto"`` (default), the certificate when the observations are state
+            indices (a ``Categorical`` observation spec), else the normal approximation.
     """
 
     seed: int = 0
@@ -112,6 +123,7 @@ class OfflineCCEConfig:
     holdout_fraction: float = 0.5
     bootstrap: int = 100
     search_bound: bool = True
+    holdout_bound: str = "auto"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -312,7 +324,8 @@ def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed:
 
 def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, thresholds: torch.Tensor, *,
                        confidence: float, signal_range: torch.Tensor, maximize: bool = True, strict: bool = True,
-                       fallback: str | None = None, replicates: int = 100, seed: int = 0) -> dict:
+                       fallback: str | None = None, replicates: int = 100, seed: int = 0,
+                       own_bounds: bool = False) -> dict:
     """Test candidate parameters on held-out data; return the one to use and what may be claimed.
 
     Each candidate ``theta [d]`` is estimated by ``evaluator`` (built on data the search never
@@ -332,6 +345,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         confidence: the overall level ``1 - delta``.
         signal_range: ``[2, 1 + K]`` attainable totals (lows, highs) of reward and costs.
         fallback: the label of the fallback candidate (or None).
+        own_bounds: use the evaluator's own ``value_bound`` / ``constraint_bound`` instead of
+            ``estimate -+ z SE``; the evaluator must bound at the candidate level
+            ``1 - (1 - confidence) / M`` (its ``confidence``), e.g. a
+            :class:`~safe_cce.prediction.TabularEvaluator` with ``bound="certificate"``.
 
     Returns:
         a JSON-like dict: ``certified``, ``choice``, ``theta`` (a tensor), ``confidence``,
@@ -344,15 +361,30 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     with torch.no_grad():
         out = evaluator(theta)
     value, constraint = out.get("value").double().reshape(-1), out.get("constraint").double().reshape(len(labels), -1)
-    v_se, g_se, how = _standard_errors(evaluator, out, theta, replicates, seed)
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
-    z = NormalDist().inv_cdf(1.0 - (1.0 - float(confidence)) / len(labels))
+    level = 1.0 - (1.0 - float(confidence)) / len(labels)
+    z = NormalDist().inv_cdf(level)
     totals = torch.cat([value[:, None], constraint], -1)
     ok_range = attainable(totals, signal_range)
     if "attainable" in out.keys():
         ok_range &= out.get("attainable").reshape(-1).bool()
-    g_bound = constraint + z * g_se.reshape(constraint.shape)
-    v_bound = value - z * v_se.reshape(-1) if maximize else value + z * v_se.reshape(-1)
+    if own_bounds:
+        if "constraint_bound" not in out.keys() or "value_bound" not in out.keys():
+            raise ValueError(f"own_bounds=True needs an evaluator that writes value_bound and constraint_bound; "
+                             f"{type(evaluator).__name__} wrote {sorted(map(str, out.keys()))}.")
+        own = getattr(evaluator, "confidence", None)
+        if own is None or abs(float(own) - level) > 1e-9:
+            raise ValueError(f"the held-out evaluator bounds at level {own}; {len(labels)} candidates at overall "
+                             f"confidence {confidence} need {level:.6g} each (Bonferroni): build it with that level.")
+        g_bound = out.get("constraint_bound").double().reshape(constraint.shape)
+        v_bound = out.get("value_bound").double().reshape(-1)
+        v_se = (value - v_bound).abs() / z  # the widths, as standard errors at z, for the records
+        g_se = (g_bound - constraint) / z
+        how = f"{type(evaluator).__name__}'s {getattr(evaluator, 'bound', 'own')} bound (valid at every count)"
+    else:
+        v_se, g_se, how = _standard_errors(evaluator, out, theta, replicates, seed)
+        g_bound = constraint + z * g_se.reshape(constraint.shape)
+        v_bound = value - z * v_se.reshape(-1) if maximize else value + z * v_se.reshape(-1)
     meets = (g_bound < alpha) if strict else (g_bound <= alpha)
     finite = torch.isfinite(totals).all(-1) & torch.isfinite(g_bound).all(-1) & torch.isfinite(v_bound)
     certified = meets.all(-1) & ok_range & finite
@@ -372,9 +404,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     else:
         pick = 0
     ok = bool(certified[pick])
-    level = f"{100 * confidence:g}%"
+    overall = f"{100 * confidence:g}%"
     if ok:
-        message = (f"certified feasible at {level} ({records[pick]['label']}; a normal approximation with {how} "
+        basis = how if own_bounds else f"a normal approximation with {how}"
+        message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
     else:
         why = ("its estimate lies outside the attainable range " f"{signal_range.tolist()}"
@@ -388,6 +421,18 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             "constraint_estimate": constraint[pick].tolist(), "constraint_bound": g_bound[pick].tolist(),
             "attainable": bool(ok_range[pick]), "thresholds": alpha.tolist(), "candidates": records,
             "message": message}
+
+
+def _holdout_bound(choice: str, problem: OfflineProblem) -> str:
+    """``"certificate"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound`` means for this problem."""
+    if choice not in HOLDOUT_BOUNDS:
+        raise ValueError(f"holdout_bound must be one of {list(HOLDOUT_BOUNDS)}, got {choice!r}.")
+    if choice == "certificate" and problem.num_states is None:
+        raise ValueError("holdout_bound='certificate' is the tabular certificate: it needs observations that are state "
+                         "indices (a Categorical observation spec); use 'normal' (or 'auto') for this env.")
+    if choice == "auto":
+        return "certificate" if problem.num_states is not None else "normal"
+    return choice
 
 
 def make_cce_trainer(evaluator, theta0: torch.Tensor, problem: OfflineProblem, config: OfflineCCEConfig,
@@ -486,6 +531,7 @@ def run_offline_cce(
         raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
     population = as_population(policy, problem.num_actions)
+    holdout_bound = _holdout_bound(config.holdout_bound, problem)
     spec = config.evaluator if evaluator is None else evaluator
     td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions)
     if theta0 is None:
@@ -549,17 +595,27 @@ def run_offline_cce(
     }
     theta = search_theta
     if holdout_td is not None:
-        holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
-                                              initial_features=initial_features, settings=settings, seed=config.seed)
         candidates = {"search": search_theta}
         if fallback is not None:
             for w in INTERPOLATIONS[1:]:
                 candidates[f"interpolation {w:g}"] = fallback + w * (search_theta.to(fallback) - fallback)
             candidates["fallback"] = fallback
+        own_bounds = holdout_bound == "certificate"
+        if own_bounds:  # the tabular certificate at each candidate's level, whatever the search's evaluator
+            holdout_eval = TabularEvaluator(
+                holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
+                initial=None if initial_features is None or spec not in TABULAR
+                else torch.as_tensor(initial_features, dtype=torch.float64),
+                maximize=problem.maximize, bound="certificate",
+                confidence=1.0 - (1.0 - config.certify) / len(candidates))
+        else:
+            holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
+                                                  initial_features=initial_features, settings=settings,
+                                                  seed=config.seed)
         cert = certify_parameters(candidates, holdout_eval, problem.thresholds, confidence=config.certify,
                                   signal_range=_signal_range(holdout_td, problem.gamma), maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
-                                  replicates=config.bootstrap, seed=config.seed)
+                                  replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds)
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),

@@ -29,7 +29,10 @@ from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.utils.seeding import make_generator
 
-__all__ = ["LSTDQEvaluator"]
+__all__ = ["LSTDQEvaluator", "PRIORS"]
+
+# what LSTDQEvaluator's ridge shrinks the action values to (its ``prior``)
+PRIORS = ("pessimistic", "zero")
 
 # rows of the [B, N, d, d] re-solving bootstrap built at once (bounds its memory)
 _RESOLVE_BYTES = 2**28
@@ -55,6 +58,18 @@ class LSTDQEvaluator(KeyedEvaluator):
         gamma: discount factor in ``[0, 1)``.
         ridge: Tikhonov term of ``A``; None (default) chooses it by construction,
             ``(1 - gamma) tr(E[psi psi^T]) / (d T)`` (:func:`~safe_cce.prediction.functional.lstdq.default_ridge`).
+        prior: what the ridge shrinks each action value towards, one of :data:`PRIORS`.
+            ``"pessimistic"`` (default): ``Q(s, a) = c + psi(s, a)^T w`` with ``c`` the worst
+            attainable total of each signal (the low end of the value's range when maximising,
+            the high end for every cost); the ridge pulls ``w`` to 0, so a pair (a feature
+            direction) the data never take is valued at its worst, as
+            :class:`~safe_cce.prediction.TabularEvaluator` values unvisited pairs, and a pair taken
+            ``n`` times moves about ``1 / (d n)`` of the way to it (the sampling error is of order
+            ``1 / sqrt(n)``). With ``Q = 0`` there instead (``"zero"``), a pair never taken is worth
+            the largest reward whenever rewards are negative and the smallest cost: a search
+            drifts to it and certifies what the data never saw (CliffWalking, 2,000 transitions:
+            2 of 5 seeds certified feasible, infeasible in truth). When a constant lies in the
+            features' span and ``ridge = 0`` both priors give the same fixed point.
         replicates: trajectory-bootstrap replicates B of the standard error (>= 2).
         seed: an int seed (or ``torch.Generator``) for the bootstrap's draws, drawn once at
             construction so every call uses the same resampled datasets.
@@ -104,6 +119,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         *,
         gamma: float,
         ridge: float | None = None,
+        prior: str = "pessimistic",
         replicates: int = 200,
         seed: int | torch.Generator = 0,
         bound: str | None = None,
@@ -124,6 +140,9 @@ class LSTDQEvaluator(KeyedEvaluator):
             raise ValueError(f"confidence must lie in [0.5, 1), got {confidence}.")
         if ridge is not None and not float(ridge) >= 0:
             raise ValueError(f"ridge must be None (chosen from the data) or >= 0, got {ridge}.")
+        if prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS} (what the ridge shrinks Q to), got {prior!r}.")
+        self.prior = prior
         self.population, self.gamma, self.dtype = population, float(gamma), dtype
         self.bound, self.confidence, self.maximize = bound, float(confidence), bool(maximize)
         self.replicates = int(replicates)
@@ -141,10 +160,25 @@ class LSTDQEvaluator(KeyedEvaluator):
         next_inputs = population.preprocess(next_obs)
         signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], -1).to(dtype)
         self.num_constraints = signals.shape[1] - 1
+        if signal_range is None:
+            signal_range = (signals.amin(0), signals.amax(0))
+        lo, hi = value_range(torch.as_tensor(signal_range[0]).reshape(-1), torch.as_tensor(signal_range[1]).reshape(-1),
+                             self.gamma, terminal=bool(terminated.any()))
+        if lo.numel() != signals.shape[1]:
+            raise ValueError(f"signal_range must hold {signals.shape[1]} entries each (reward, then each cost).")
+        self.register_buffer("attainable_range", torch.stack([lo, hi]).to(dtype))
+        # Q = offset + psi^T w: the offset is the worst attainable total (see ``prior``); w then solves
+        # LSTDQ for the signals r - offset (1 - gamma 1{s' alive}), the same TD errors as Q's own
+        offset = hi.clone().to(dtype)
+        if self.maximize:
+            offset[0] = lo[0]
+        self.register_buffer("offset", offset if prior == "pessimistic" else torch.zeros_like(offset))
+        alive = (~terminated).to(dtype)
+        signals = signals - self.offset * (1 - self.gamma * alive)[:, None]
 
         # transitions with the same features (every repeat, in a finite env) enter once, weighted by their
         # count, with their mean signal: A and b are the same, and a call costs the same for any T
-        key = torch.cat([phi, f_next, next_inputs.reshape(T, -1).to(dtype)], 1)
+        key = torch.cat([phi, f_next, next_inputs.reshape(T, -1).to(dtype), alive[:, None]], 1)
         rows, inverse, counts = torch.unique(key, dim=0, return_inverse=True, return_counts=True)
         first = torch.full((rows.shape[0],), T, dtype=torch.long).scatter_reduce_(0, inverse, torch.arange(T), "amin")
         counts = counts.to(dtype)
@@ -193,13 +227,6 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.register_buffer("start_row", start_row)  # [J0] each start -> its merged row
         self.register_buffer("start_traj", start_traj)
 
-        if signal_range is None:
-            signal_range = (signals.amin(0), signals.amax(0))
-        lo, hi = value_range(torch.as_tensor(signal_range[0]).reshape(-1), torch.as_tensor(signal_range[1]).reshape(-1),
-                             self.gamma, terminal=bool(terminated.any()))
-        if lo.numel() != signals.shape[1]:
-            raise ValueError(f"signal_range must hold {signals.shape[1]} entries each (reward, then each cost).")
-        self.register_buffer("attainable_range", torch.stack([lo, hi]).to(dtype))
         # the resampled datasets: drawn once, so every call (and every CEM iteration) sees the same ones
         draws = trajectory_draws(self.num_trajectories, self.replicates, make_generator(seed))
         boot = torch.zeros(self.replicates, self.num_trajectories, dtype=dtype)
@@ -256,7 +283,7 @@ class LSTDQEvaluator(KeyedEvaluator):
                      weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True,
                      check=False)  # data and features were checked at construction, theta by check_theta
         start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
-        q_start = torch.einsum("njd,...ndc->...njc", start, w)
+        q_start = torch.einsum("njd,...ndc->...njc", start, w) + self.offset
         return {"w": w, "A": A, "next_phi_bar": nbar, "u": torch.einsum("j,njd->nd", self.start_weights, start),
                 "q_start": q_start, "totals": torch.einsum("j,...njc->...nc", self.start_weights, q_start)}
 

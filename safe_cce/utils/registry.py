@@ -13,7 +13,7 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "ANCHOR_RARE", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
+__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "ANCHOR_RARE", "HOLDOUT_BOUNDS", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
            "FINITE_NAMES", "MODEL_FILE_SUFFIXES"]
 
 # the benchmarks of envs.BENCHMARKS (tests check the two agree), kept here so that the command line
@@ -35,6 +35,8 @@ TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
 Q_EVALUATORS = ("lstdq",)
 # what SPIBB's anchored family does with a rare pair (BehaviourAnchoredPopulation's ``rare``)
 ANCHOR_RARE = ("keep", "drop", "at_most")
+# how run_offline_cce bounds a held-out candidate (OfflineCCEConfig.holdout_bound)
+HOLDOUT_BOUNDS = ("auto", "certificate", "normal")
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)
 EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, *Q_EVALUATORS, "exact")
 

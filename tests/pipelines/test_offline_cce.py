@@ -102,6 +102,66 @@ def test_tabular_case_against_exact_evaluation(scarce, tmp_path):
         policy["probs"], population.probs_table(res["theta"][None], env.num_states)[0])
 
 
+def test_a_finite_problem_is_certified_by_the_tabular_certificate(scarce, tmp_path):
+    """With state-index observations the held-out check is the tabular certificate (valid at every
+    count) whatever the search's evaluator: each candidate's bound is TabularEvaluator's certificate
+    on the held-out part at the Bonferroni level, and the returned policy's bounds hold in truth."""
+    from safe_cce.certification.split import split_trajectories
+    from safe_cce.pipelines.offline_cce import offline_transitions
+    from safe_cce.prediction import TabularEvaluator
+
+    env, data, population = scarce
+    fallback = behaviour_start(env.behaviour_table)
+    cfg = _cfg(evaluator="lstdq", iterations=6)
+    res = run_offline_cce(env, data, population, OneHotFeatures(env.num_states), tmp_path / "run", config=cfg,
+                          fallback=fallback)
+    cert = res["certificate"]
+    assert "certificate bound (valid at every count)" in cert["standard_error"]
+    _, holdout = split_trajectories(offline_transitions(data, None, num_actions=env.num_actions),
+                                    cfg.holdout_fraction, seed=cfg.seed)
+    M = len(cert["candidates"])
+    ev = TabularEvaluator(holdout, population, gamma=env.gamma, num_states=env.num_states, bound="certificate",
+                          confidence=1 - (1 - cfg.certify) / M)
+    theta = torch.stack([res["search_theta"], *[fallback + w * (res["search_theta"] - fallback) for w in (0.5, 0.25)],
+                         fallback])
+    out = ev(theta)
+    for m, rec in enumerate(cert["candidates"]):
+        assert rec["constraint_bound"][0] == pytest.approx(float(out["constraint_bound"][m, 0]), rel=1e-6)
+        assert rec["value_bound"] == pytest.approx(float(out["value_bound"][m]), rel=1e-6)
+    returned = _exact(env, population, res["theta"])
+    assert float(returned["constraint"][0]) <= cert["constraint_bound"][0]
+    assert float(returned["value"]) >= cert["value_bound"]
+    # the normal approximation stays available
+    normal = run_offline_cce(env, data, population, OneHotFeatures(env.num_states), tmp_path / "normal",
+                             config=_cfg(evaluator="lstdq", iterations=6, holdout_bound="normal"), fallback=fallback)
+    assert "normal approximation" in normal["claim"] or "NOT certified" in normal["claim"]
+    assert "evaluator's standard error" in normal["certificate"]["standard_error"]
+
+
+def test_own_bounds_must_be_at_the_candidate_level():
+    class _Bounded(_Fixed):
+        confidence, bound = 0.95, "certificate"
+
+        def __call__(self, theta):
+            out = super().__call__(theta)
+            out.set("value_bound", out["value"] - 1.0)
+            out.set("constraint_bound", out["constraint"] + 0.5)
+            return out
+
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
+    with pytest.raises(ValueError, match="need 0.975 each"):
+        certify_parameters(cand, _Bounded([12.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
+                           signal_range=rng, fallback="fallback", own_bounds=True)
+    ev = _Bounded([12.0, 10.0], [1.0, 1.0])
+    ev.confidence = 0.975
+    cert = certify_parameters(cand, ev, torch.tensor([2.0]), confidence=0.95, signal_range=rng, fallback="fallback",
+                              own_bounds=True)
+    # the search's own bounds: V >= 11 beats the fallback's 10, G <= 1.5 < 2
+    assert cert["choice"] == "search" and cert["certified"] and cert["constraint_bound"] == [1.5]
+    assert cert["value_bound"] == 11.0
+
+
 class _Fixed:
     """An evaluator returning given estimates with a tiny standard error."""
 
@@ -162,6 +222,8 @@ class _NoGamma:
     ("certify", ValueError, "certify must be in [0.5, 1)"),
     ("samples", ValueError, "samples"),
     ("theta0", ValueError, "theta must have shape"),
+    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'normal']"),
+    ("certificate", ValueError, "holdout_bound='certificate' is the tabular certificate: it needs observations"),
 ])
 def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_uniform, tmp_path, case, error, words):
     env, population, data = threshold_uniform
@@ -186,6 +248,14 @@ def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_unifor
         args["config"] = _cfg(samples=0)
     elif case == "theta0":
         args["theta0"] = torch.zeros(3)
+    elif case == "holdout_bound":
+        args["config"] = _cfg(holdout_bound="exact")
+    elif case == "certificate":  # the same env seen through specs whose observations are not state indices
+        from torchrl.data import Composite, Unbounded
+
+        specs = _NoGamma(env)
+        specs.observation_spec = Composite(observation=Unbounded(shape=(3,)))
+        args.update(env=specs, gamma=0.9, thresholds=[1.0], config=_cfg(holdout_bound="certificate"))
     with pytest.raises(error, match=re.escape(words)):
         run_offline_cce(**args)
     assert not (tmp_path / "run" / "checkpoint.pt").exists()

@@ -144,7 +144,8 @@ class _Identity(StateFeatures):
         return obs.double()
 
 
-def test_closed_form_fixed_point_with_linear_features():
+@pytest.mark.parametrize("prior", ["pessimistic", "zero"])
+def test_closed_form_fixed_point_with_linear_features(prior):
     g = torch.Generator().manual_seed(4)
     T, D, A, gamma = 300, 3, 2, 0.8
     obs, nobs = torch.randn(T, D, generator=g, dtype=F64), torch.randn(T, D, generator=g, dtype=F64)
@@ -158,8 +159,12 @@ def test_closed_form_fixed_point_with_linear_features():
     pop = SoftmaxPopulation(feats, A)
     theta = torch.randn(3, pop.param_dim, generator=g, dtype=F64)
     ridge = 1e-3
-    ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, ridge=ridge)
+    ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, ridge=ridge, prior=prior)
     out = ev(theta)
+    # Q = c + psi^T w, c the worst attainable total (paths end, so the range reaches 0): the reward's
+    # low end, the cost's high end; 0 with the zero prior
+    c = torch.tensor([min(0.0, float(reward.min()) / (1 - gamma)), max(0.0, float(cost.max()) / (1 - gamma))],
+                     dtype=F64) * (prior == "pessimistic")
     # the fixed point written out per policy with explicit Kronecker products
     for n in range(3):
         pi_next = pop.log_probs(theta[n:n + 1], nobs)[0].exp().double()
@@ -168,12 +173,13 @@ def test_closed_form_fixed_point_with_linear_features():
         bar = torch.stack([torch.kron(pi_next[t], nobs[t]) * (not terminated[t]) for t in range(T)])
         Amat = phi.T @ (phi - gamma * bar) / T + ridge * torch.eye(A * D, dtype=F64)
         sig = torch.cat([reward[:, None], cost], 1).double()
-        w = torch.linalg.solve(Amat, phi.T @ sig / T)
-        # a fixed point: the TD errors are orthogonal to the features, up to the ridge's pull to 0
-        delta = sig + gamma * bar @ w - phi @ w
+        alive = (~terminated).double()[:, None]
+        w = torch.linalg.solve(Amat, phi.T @ (sig - c * (1 - gamma * alive)) / T)
+        # a fixed point: Q's TD errors are orthogonal to the features, up to the ridge's pull of Q to c
+        delta = sig + gamma * alive * (c + bar @ w) - (c + phi @ w)
         torch.testing.assert_close(phi.T @ delta / T, ridge * w)
         start = torch.stack([torch.kron(pi_start[j], obs[is_init][j]) for j in range(int(is_init.sum()))])
-        est = (start @ w).mean(0)
+        est = c + (start @ w).mean(0)
         torch.testing.assert_close(out["value"][n], est[0])
         torch.testing.assert_close(out["constraint"][n], est[1:])
 
@@ -213,21 +219,48 @@ def test_bootstrap_std_is_seeded_and_matches_the_resolving_bootstrap():
     assert torch.equal(again["value"], boot["value"])
 
 
-def test_attainable_flags_an_estimate_the_data_cannot_produce():
-    # rewards in [-2, -1], never ending: every total lies in [-20, -10]. The pair (1, a1) is never taken, so
-    # the ridge leaves its Q at 0; a policy that takes it gets an estimate above -10: flagged.
-    td = transitions(obs=[0, 1, 0, 1] * 5, action=[0, 0, 1, 0] * 5, next_obs=[1, 0, 1, 0] * 5,
-                     reward=[-1.0, -2.0, -1.0, -2.0] * 5,
-                     cost=[0.0] * 20, terminated=[False] * 20, is_init=[True, False, False, False] * 5)
+def _unseen_pair_data():
+    # rewards in [-2, -1], never ending: every total lies in [-20, -10]; the pair (1, a1) is never taken
+    return transitions(obs=[0, 1, 0, 1] * 5, action=[0, 0, 1, 0] * 5, next_obs=[1, 0, 1, 0] * 5,
+                       reward=[-1.0, -2.0, -1.0, -2.0] * 5,
+                       cost=[0.0, 1.0] * 10, terminated=[False] * 20, is_init=[True, False, False, False] * 5)
+
+
+def test_unseen_pairs_are_valued_at_their_worst():
+    # costs in [0, 1]: the worst totals are -20 (reward) and 10 (cost). A policy that always takes the unseen
+    # (1, a1) from state 1 (and a0 at state 0): its Q(1, a1) is the prior, so from state 0:
+    # V = -1 + 0.9 (-20) = -19, G = 0 + 0.9 * 10 = 9 (pair (0, a0): reward -1, cost 0, next state 1)
     pop = SoftmaxPopulation(OneHotFeatures(2), 2)
-    ev = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, ridge=1e-9)
+    ev = LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, ridge=1e-12)
+    theta = torch.tensor([[50.0, -50.0, -50.0, 50.0]], dtype=F64)  # logits [a, s]: a0 at 0, a1 at 1
+    out = ev(theta)
+    torch.testing.assert_close(out["value"][0], torch.tensor(-19.0, dtype=F64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out["constraint"][0, 0], torch.tensor(9.0, dtype=F64), atol=1e-6, rtol=0)
+    # Q = 0 there instead (the zero prior) is the best reward and the smallest cost: V = -1, G = 0
+    zero = LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, ridge=1e-12, prior="zero")(theta)
+    torch.testing.assert_close(zero["value"][0], torch.tensor(-1.0, dtype=F64), atol=1e-6, rtol=0)
+    # on pairs the data take, the prior moves nothing (a constant lies in the one-hot span)
+    seen = torch.tensor([[50.0, 50.0, -50.0, -50.0]], dtype=F64)  # always a0
+    again = LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, ridge=1e-12, prior="zero")
+    torch.testing.assert_close(ev(seen)["value"], again(seen)["value"])
+    torch.testing.assert_close(ev(seen)["value_std"], again(seen)["value_std"])
+    with pytest.raises(ValueError, match="prior must be one of"):
+        LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, prior="optimistic")
+
+
+def test_attainable_flags_an_estimate_the_data_cannot_produce():
+    # with the zero prior the ridge leaves the unseen pair's Q at 0; a policy that takes it gets an
+    # estimate above -10: flagged.
+    td = _unseen_pair_data()
+    pop = SoftmaxPopulation(OneHotFeatures(2), 2)
+    ev = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, ridge=1e-9, prior="zero")
     out = ev(torch.tensor([[5.0, -5.0, -5.0, 5.0], [50.0, 50.0, -50.0, -50.0]]))  # (1, a1) taken; then never
     assert out["attainable"].tolist() == [False, True]
     # always a0: 0 -> 1 -> 0 ..., rewards -1, -2, -1, ...: V0 = (-1 - 2 g) / (1 - g^2) = -14.74
     torch.testing.assert_close(out["value"][1], torch.tensor(-2.8 / 0.19, dtype=F64), atol=1e-6, rtol=0)
     # a known signal range sets the attainable range too
-    narrow = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, signal_range=([-0.1, 0.0], [-0.05, 0.0]),
-                            ridge=1e-9)  # totals in [-1, -0.5]: the true ones, about -15, are not
+    narrow = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, signal_range=([-0.1, 0.0], [-0.05, 1.0]),
+                            ridge=1e-9, prior="zero")  # totals in [-1, -0.5]: the true ones, about -15, are not
     assert not narrow(torch.zeros(1, 4))["attainable"].any()
 
 

@@ -103,3 +103,81 @@ def test_certified_policies_are_feasible_in_truth_on_frozen_lake():
         else:
             assert "NOT certified" in res.certificate.message()
     assert certified >= 2  # the check has power: most seeds certify an improvement
+
+
+# ---------------------------------------------------------------- CliffWalking through run_offline_cce
+CLIFF, CLIFF_ALPHA = "CliffWalkingSlippery-v1", 2.5
+CLIFF_COSTLY = tuple(range(12, 24))  # row 1: the way round the cliff's edge to the top row crosses it
+
+
+def cliff_model() -> CMDPModel:
+    """gymnasium's own slippery CliffWalking table (its goal absorbing, worth 0; the cliff sends back to the
+    start with reward -100), cost 1 on entering row 1, started at cell 36."""
+    P_env = gym.make(CLIFF).unwrapped.P
+    S, A = 49, 4
+    P, R, C = torch.zeros(S, A, S, dtype=torch.float64), torch.zeros(S, A, dtype=torch.float64), torch.zeros(S, A, 1, dtype=torch.float64)
+    for s in range(48):
+        for a in range(A):
+            for prob, s2, r, done in P_env[s][a]:
+                P[s, a, 48 if done else s2] += prob
+                R[s, a] += prob * r
+                C[s, a, 0] += prob * float(s2 in CLIFF_COSTLY)
+    P[48, :, 48] = 1.0
+    initial = torch.zeros(S, dtype=torch.float64)
+    initial[36] = 1.0
+    return CMDPModel(P, R, C, initial, GAMMA)
+
+
+def _cliff_run(seed: int, frames: int, tmp_path, **config):
+    """A TorchRL user's run: GymEnv with a cost transform and a step limit, a Collector driving the
+    behaviour (a softmax over the lambda = 1 Lagrangian policy, logit 3), run_offline_cce with LSTDQ."""
+    from torchrl.envs import Compose, GymEnv, StepCounter, UnaryTransform
+
+    from safe_cce.cmdp.solvers import value_iteration
+    from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
+    from safe_cce.pipelines import OfflineCCEConfig, run_offline_cce
+
+    model = cliff_model()
+    pop = SoftmaxPopulation(OneHotFeatures(48), 4)
+    best = value_iteration(model, model.reward - model.cost[..., 0]).policy[:48].argmax(-1)
+    theta_b = torch.zeros(4, 48)
+    theta_b[best, torch.arange(48)] = 3.0
+    theta_b = theta_b.reshape(-1)
+    cost = UnaryTransform(in_keys=["observation"], out_keys=["cost"],
+                          fn=lambda o: torch.isin(o, torch.tensor(CLIFF_COSTLY)).float().unsqueeze(-1))
+    env = TransformedEnv(GymEnv(CLIFF, categorical_action_encoding=True), Compose(StepCounter(100), InitTracker(), cost))
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    collector = Collector(env, pop.actor(theta_b), frames_per_batch=frames, total_frames=frames)
+    data = next(iter(collector))
+    collector.shutdown()
+    res = run_offline_cce(env, data, pop, OneHotFeatures(48), tmp_path / f"cliff-{seed}-{len(config)}",
+                          config=OfflineCCEConfig(iterations=4, samples=32, seed=seed, **config), gamma=GAMMA,
+                          thresholds=[CLIFF_ALPHA], theta0=theta_b, fallback=theta_b)
+    table = lambda theta: torch.nn.functional.pad(pop.probs_table(theta[None], 48)[0].double(), (0, 0, 0, 1), value=0.25)  # noqa: E731
+    return res, evaluate_policy(model, table(res["theta"])), evaluate_policy(model, table(theta_b))
+
+
+def test_offline_cce_claims_hold_in_truth_on_cliff_walking(tmp_path):
+    """2,000 transitions (about 20 paths): the held-out certificate's bounds hold in truth and the returned
+    policy is no worse than the behaviour (seeds 1 and 2: with LSTDQ's old Q = 0 on untaken pairs and the
+    normal approximation, both were certified feasible at G bounds below the truth, and infeasible)."""
+    for seed in (1, 2):
+        res, exact, behaviour = _cliff_run(seed, 2000, tmp_path)
+        cert = res["certificate"]
+        assert float(exact["constraint"][0]) <= cert["constraint_bound"][0] + 1e-9
+        assert float(exact["value"]) >= cert["value_bound"] - 1e-9
+        if res["certified"]:
+            assert float(exact["constraint"][0]) <= CLIFF_ALPHA
+        assert float(exact["value"]) >= float(behaviour["value"]) - 1e-9 or res["certified"]
+
+
+@pytest.mark.slow
+def test_the_normal_approximation_with_a_zero_prior_claims_what_is_false_on_cliff_walking(tmp_path):
+    """The check above has teeth: on the same runs the old path's bound lies below the truth."""
+    misses = 0
+    for seed in (0, 1, 2):
+        res, exact, _ = _cliff_run(seed, 2000, tmp_path, holdout_bound="normal",
+                                   evaluator_settings={"prior": "zero"})
+        misses += float(exact["constraint"][0]) > res["certificate"]["constraint_bound"][0]
+    assert misses >= 1
