@@ -33,6 +33,10 @@ __all__ = ["LSTDQEvaluator"]
 
 # rows of the [B, N, d, d] re-solving bootstrap built at once (bounds its memory)
 _RESOLVE_BYTES = 2**28
+# the largest policy-free cross factor K [R, F F] kept (else the expected next features, in chunks of policies)
+_CROSS_BYTES = 2**27
+# None: the bootstrap sums influences per trajectory or per merged row, whichever costs less; True / False force it
+_BY_TRAJECTORY = None
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -147,8 +151,13 @@ class LSTDQEvaluator(KeyedEvaluator):
         key = torch.cat([phi, f_next, next_inputs.reshape(T, -1).to(dtype)], 1)
         rows, inverse, counts = torch.unique(key, dim=0, return_inverse=True, return_counts=True)
         first = torch.full((rows.shape[0],), T, dtype=torch.long).scatter_reduce_(0, inverse, torch.arange(T), "amin")
-        counts = counts.to(dtype)
+        # rows grouped by their action: phi_r = onehot(a_r) (x) f(s_r) is then one block of columns per group
+        row_action = td.get("action").long()[first]
+        order = torch.argsort(row_action, stable=True)
+        first, inverse = first[order], torch.empty_like(order).scatter_(0, order, torch.arange(len(order)))[inverse]
+        counts = counts[order].to(dtype)
         self.register_buffer("phi", phi[first])
+        self.register_buffer("f_taken", f[first])  # [R, F] f(s_r): phi_r without its action block
         self.register_buffer("f_next", f_next[first])
         self.register_buffer("signals", signals.new_zeros(len(first), signals.shape[1]).index_add_(0, inverse, signals)
                              / counts[:, None])
@@ -156,6 +165,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.register_buffer("next_inputs", next_inputs[first])
         self.register_buffer("counts", counts)
         self.register_buffer("row_of", inverse)  # [T] transition -> merged row
+        ends = torch.bincount(row_action, minlength=A).cumsum(0).tolist()
+        self._groups = [(lo, hi) for lo, hi in zip([0] + ends[:-1], ends)]  # [lo, hi) rows of each action
+        self._factor(next_inputs[first])
         self.ridge = default_ridge(self.phi, self.gamma, self.counts) if ridge is None else float(ridge)
 
         starts = td.get("is_init").reshape(-1)
@@ -205,16 +217,30 @@ class LSTDQEvaluator(KeyedEvaluator):
         boot = torch.zeros(self.replicates, self.num_trajectories, dtype=dtype)
         boot.scatter_add_(1, draws, torch.ones_like(draws, dtype=dtype))
         shift = (boot - 1)[:, traj]  # [B, T] each transition's extra copies in each resampled dataset
-        # the linearised replicate is linear in the per-transition influences, and those are (row factor) x
-        # (signal + row factor): summing the policy-free parts over each row here leaves [B, R] work per call
-        R = self.phi.shape[0]
-        self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift))
-        self.register_buffer("boot_signals", torch.stack(  # one signal at a time: no [B, T, C] temporary
-            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c])
-             for c in range(signals.shape[1])], -1))
-        if self.starts_from_data:
-            self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights)).index_add_(
-                1, self.start_row, (boot - 1)[:, self.start_traj]) / len(self.start_traj))
+        # the linearised replicate is linear in the per-transition influences, and those are (y^T phi_r) x
+        # (signal + row factor): the signal part is y^T (a policy-free [B, C, d] sum), and the rest one
+        # [B, R] or [B, J] GEMM per call, whichever of rows and trajectories is fewer
+        R, C = self.phi.shape[0], signals.shape[1]
+        self.register_buffer("boot_signal_phi", torch.stack(  # one signal at a time: no [B, T, C] temporary
+            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]) @ self.phi
+             for c in range(C)], 1))  # [B, C, d]
+        pair, pair_count = torch.unique(traj * R + inverse, return_counts=True)  # the (trajectory, row) pairs
+        self.by_trajectory = (self.num_trajectories * self.replicates + 4 * len(pair) < R * self.replicates
+                              if _BY_TRAJECTORY is None else _BY_TRAJECTORY)
+        if self.by_trajectory:
+            self.register_buffer("boot_trajectories", boot - 1)  # [B, J]
+            if len(pair) == R:  # no row spans two trajectories (continuous states): a row -> trajectory map
+                self.register_buffer("pair_trajectory", torch.zeros(R, dtype=torch.long).scatter_(0, pair % R, pair // R))
+                self.pair_row = self.pair_count = None
+            else:
+                self.register_buffer("pair_trajectory", pair // R)
+                self.register_buffer("pair_row", pair % R)
+                self.register_buffer("pair_count", pair_count.to(dtype))
+        else:
+            self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift))
+            if self.starts_from_data:
+                self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights))
+                                     .index_add_(1, self.start_row, (boot - 1)[:, self.start_traj]))  # [B, J]
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -231,10 +257,143 @@ class LSTDQEvaluator(KeyedEvaluator):
     def num_transitions(self) -> int:
         return self.row_of.shape[0]
 
+    # ------------------------------------------------------------------ the policy-free factors
+    def _factor(self, next_inputs: torch.Tensor) -> None:
+        """Precompute what every call shares, so that a call never builds the ``[N, R, A F]`` expected
+        next features: with ``psi(s, a) = onehot(a) (x) f(s)``, block ``(a, b)`` of ``sum_r c_r phi_r
+        phi_bar_r^T`` is ``sum_{r: a_r = a} pi(b|s'_r) K_r``, ``K_r = c_r f(s_r) f(s'_r)^T``: one GEMM of
+        the ``[R, (A - 1) N]`` next-state probabilities against ``K`` (the last block from the others,
+        the probabilities summing to 1), or a gather when ``K`` is sparse (one-hot features)."""
+        R, F = self.f_taken.shape
+        A, dtype = self.population.num_actions, self.dtype
+        # the policies and the next-state values read each distinct next state once (a finite env has few)
+        uniq, index = torch.unique(torch.cat([self.f_next, next_inputs.reshape(R, -1).to(dtype)], 1), dim=0,
+                                   return_inverse=True)
+        if len(uniq) < R:
+            first = torch.full((len(uniq),), R, dtype=torch.long).scatter_reduce_(0, index, torch.arange(R), "amin")
+            self.register_buffer("next_unique", next_inputs[first])
+            self.register_buffer("next_unique_f", self.f_next[first])
+            self.register_buffer("next_index", index)  # [R] row -> its next state
+        else:
+            self.register_buffer("next_unique", next_inputs)
+            self.register_buffer("next_unique_f", self.f_next)
+            self.next_index = None
+        weighted = self.f_taken * self.counts[:, None]  # c_r f(s_r)
+        M = torch.zeros(A, F, A, F, dtype=dtype)
+        for a, (lo, hi) in enumerate(self._groups):  # phi_r phi_r^T lives in block (a_r, a_r)
+            M[a, :, a] = weighted[lo:hi].T @ self.f_taken[lo:hi]
+        self.register_buffer("second_moment", M.reshape(A * F, A * F))  # sum_r c_r phi_r phi_r^T
+        self.register_buffer("reward_moment", self.phi.T @ (self.counts[:, None] * self.signals) / self.counts.sum())
+        self.register_buffer("weighted_f", weighted)
+        nnz = int(((self.f_taken != 0).sum(1) * (self.f_next != 0).sum(1)).sum())
+        self.cross_form = "sparse" if 8 * nnz <= R * F * F else (
+            "dense" if R * F * F * 8 <= _CROSS_BYTES else "direct")
+        if self.cross_form == "direct":
+            return
+        K = (weighted[:, :, None] * self.f_next[:, None, :]).reshape(R, F * F)
+        if self.cross_form == "dense":
+            self.register_buffer("cross_rows", K)  # [R, F F]
+            self.register_buffer("cross_totals", torch.stack([K[lo:hi].sum(0) for lo, hi in self._groups]))  # [A, F F]
+        else:
+            row, col = K.nonzero(as_tuple=True)
+            action = torch.bucketize(row, torch.tensor([hi for _, hi in self._groups]), right=True)
+            self.register_buffer("cross_next", row if self.next_index is None else self.next_index[row])
+            self.register_buffer("cross_col", action * F * F + col)  # into [A F F]
+            self.register_buffer("cross_value", K[row, col])
+
+    def _probs(self, theta: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+        """``[U, A, N]`` action probabilities (the layout the GEMMs read without a copy), in ``dtype``."""
+        logits = self.population.logits_from(theta, inputs)  # [N, U, A]
+        x = torch.empty(logits.shape[1], logits.shape[2], logits.shape[0], dtype=self.dtype, device=logits.device)
+        x.copy_(logits.permute(1, 2, 0))
+        # a softmax over the small middle axis, vectorised over policies (torch's over a last axis of
+        # size 2 to 4 is several times slower)
+        x.sub_(x.amax(1, keepdim=True)).exp_()
+        return x.div_(x.sum(1, keepdim=True))
+
+    def _cross(self, pi: torch.Tensor) -> torch.Tensor:
+        """``[N, A, F, A, F]`` ``sum_r c_r phi_r phi_bar_r^T`` of each policy (a view; the caller's
+        subtraction makes it contiguous), ``pi [U, A, N]`` its probabilities at the distinct next states."""
+        _, A, N = pi.shape
+        R, F = self.f_taken.shape
+        if self.cross_form == "sparse":
+            out = pi.new_zeros(A * F * F, A, N).index_add_(0, self.cross_col, pi[self.cross_next] *
+                                                           self.cross_value[:, None, None])
+            return out.view(A, F, F, A, N).permute(4, 0, 1, 3, 2)
+        if self.next_index is not None:
+            pi = pi[self.next_index]  # [R, A, N]
+        if self.cross_form == "dense" and (A - 1) * N >= F:
+            out = pi.new_empty(A, F * F, A, N)  # (a, i j, b, n)
+            for a, (lo, hi) in enumerate(self._groups):
+                torch.mm(self.cross_rows[lo:hi].T, pi[lo:hi, :A - 1].reshape(hi - lo, (A - 1) * N),
+                         out=out[a, :, :A - 1].view(F * F, (A - 1) * N))
+                torch.sub(self.cross_totals[a][:, None], out[a, :, :A - 1].sum(1), out=out[a, :, A - 1])
+            return out.view(A, F, F, A, N).permute(4, 0, 1, 3, 2)
+        # few policies (or no room for K): the expected next features of a chunk of policies at a time
+        step = max(1, _CROSS_BYTES // (R * A * F * 8))
+        out = pi.new_empty(A, F, A, N, F)  # (a, i, b, n, j)
+        for lo_n in range(0, N, step):
+            chunk = pi[..., lo_n:lo_n + step]
+            n = chunk.shape[-1]
+            for a, (lo, hi) in enumerate(self._groups):
+                nbar = (chunk[lo:hi, :, :, None] * self.f_next[lo:hi, None, None, :]).reshape(hi - lo, A * n * F)
+                out[a, :, :, lo_n:lo_n + n] = (self.weighted_f[lo:hi].T @ nbar).view(F, A, n, F)
+        return out.permute(3, 0, 1, 2, 4)
+
+    def _fast_solve(self, theta: torch.Tensor) -> dict:
+        """The estimates and the bootstrap's per-row factors of ``theta [N, d]`` on the data, from the
+        policy-free factors (:meth:`_factor`): the same ``A``, ``w`` and influences as :meth:`solve` and
+        :func:`~safe_cce.prediction.functional.lstdq.lstdq_sensitivity`, with no ``[N, R, A F]`` tensor.
+
+        Returns:
+            dict with ``A`` ``[N, d, d]``, ``w`` ``[N, d, C]``, ``y = A^{-T} u`` ``[N, d]``, ``u``,
+            ``q_start`` ``[J, N, C]``, ``totals`` ``[N, C]``, ``proj`` ``[R, N]`` (``y^T phi_r``) and
+            ``part`` ``[R, N, C]`` (``gamma phi_bar_r^T w - phi_r^T w``).
+        """
+        theta = theta.to(self.f_taken.device)
+        N = theta.shape[0]
+        R, F = self.f_taken.shape
+        A, C = self.population.num_actions, self.signals.shape[1]
+        d = A * F
+        pi = self._probs(theta, self.next_unique)  # [U, A, N]
+        total = self.counts.sum()
+        system = (self.second_moment / total).expand(N, d, d).clone()
+        system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
+        system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
+        lu, pivots = torch.linalg.lu_factor(system)
+        w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
+        w_rows = w.view(N, A, F, C).permute(1, 2, 0, 3)  # [A, F, N, C]
+        start_pi = self._probs(theta, self.start_inputs)  # [J, A, N]
+        J = start_pi.shape[0]
+        q_start = ((self.start_f @ w_rows.permute(1, 0, 2, 3).reshape(F, A * N * C)).view(J, A, N, C)
+                   * start_pi[..., None]).sum(1)  # [J, N, C]
+        totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
+        u = ((self.start_f * self.start_weights[:, None]).T @ start_pi.reshape(J, A * N)).view(F, A, N)
+        u = u.permute(2, 1, 0).reshape(N, d)
+        y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
+        # gamma phi_bar^T w = sum_b pi(b|s') gamma f(s')^T w_b at each distinct next state: one [U, N C]
+        # GEMM per next action
+        U = pi.shape[0]
+        part = pi.new_empty(U, N * C)
+        for b in range(A):
+            nv = (self.next_unique_f @ (self.gamma * w_rows[b].reshape(F, N * C))).view(U, N, C)
+            if b == 0:
+                torch.mul(nv, pi[:, 0, :, None], out=part.view(U, N, C))
+            else:
+                part.view(U, N, C).addcmul_(nv, pi[:, b, :, None])
+        if self.next_index is not None:
+            part = part[self.next_index]  # [R, N C]
+        proj = pi.new_empty(R, N)
+        for a, (lo, hi) in enumerate(self._groups):  # phi_r^T w = f(s_r)^T w_{a_r}
+            part[lo:hi].addmm_(self.f_taken[lo:hi], w_rows[a].reshape(F, N * C), alpha=-1.0)
+            torch.mm(self.f_taken[lo:hi], y[:, a * F:(a + 1) * F].T, out=proj[lo:hi])
+        return {"A": system, "w": w, "y": y, "u": u, "q_start": q_start, "totals": totals, "proj": proj,
+                "part": part.view(R, N, C)}
+
     # ------------------------------------------------------------------ the solve
     def _expected(self, theta: torch.Tensor, inputs: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """``[N, R, A F]``: ``sum_a pi(a|s) onehot(a) (x) f(s)`` for each policy and row."""
-        pi = self.population.log_probs_from(theta, inputs).exp().to(self.dtype)  # [N, R, A]
+        pi = self._probs(theta, inputs).permute(2, 0, 1)  # [N, R, A]
         return (pi[..., :, None] * f[None, :, None, :]).flatten(-2)
 
     def solve(self, theta: torch.Tensor, weights: torch.Tensor | None = None,
@@ -269,7 +428,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         tensordict, theta = self._read_theta(tensordict)
         home = theta.device
         with torch.no_grad():
-            sol = self.solve(theta)
+            sol = self._fast_solve(theta)
             totals = sol["totals"]
             std = self._bootstrap_std(sol)
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
@@ -284,14 +443,25 @@ class LSTDQEvaluator(KeyedEvaluator):
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate
         (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions)."""
-        proj, part = lstdq_sensitivity(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.gamma, sol["u"])
-        proj = proj / self.counts.sum()
-        N, R, C = part.shape
-        # two GEMMs over the rows ([B, R] @ [R, N C]); never a [B, N, R] intermediate
-        shift = (self.boot_rows @ (proj[..., None] * part).permute(1, 0, 2).reshape(R, N * C)).reshape(-1, N, C)
-        shift = shift + torch.stack([self.boot_signals[..., c] @ proj.T for c in range(C)], -1)
-        if self.starts_from_data:  # the start states were sampled too
-            shift = shift + torch.einsum("bj,njc->bnc", self.boot_starts, sol["q_start"] - sol["totals"][:, None])
+        total = self.counts.sum()
+        # [R, N, C] influence per unit weight, less its signal part (the solve's part, overwritten)
+        q = sol["part"].mul_(sol["proj"][..., None] / total)
+        R, N, C = q.shape
+        start = (sol["q_start"] - sol["totals"]) / len(self.start_row) if self.starts_from_data else None
+        if self.by_trajectory:  # one [B, J] GEMM of the per-trajectory sums
+            if self.pair_row is None:  # each row in one trajectory: no gather
+                per = q.new_zeros(self.num_trajectories, N * C).index_add_(0, self.pair_trajectory, q.view(R, N * C))
+            else:
+                per = q.new_zeros(self.num_trajectories, N * C).index_add_(
+                    0, self.pair_trajectory, q.view(R, N * C)[self.pair_row] * self.pair_count[:, None])
+            if start is not None:  # a start weighs as much as its trajectory
+                per.index_add_(0, self.start_traj, start[self.start_row].reshape(-1, N * C))
+            shift = self.boot_trajectories @ per
+        else:
+            shift = self.boot_rows @ q.reshape(R, N * C)
+            if start is not None:
+                shift = shift + self.boot_starts @ start.reshape(-1, N * C)
+        shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, sol["y"]) / total
         return shift.std(0)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:

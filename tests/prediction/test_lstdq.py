@@ -10,7 +10,7 @@ from safe_cce.data.dataset import DatasetError
 from safe_cce.modules.features import OneHotFeatures, PolynomialFeatures, StateFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction import LSTDQEvaluator, TabularEvaluator
-from safe_cce.prediction.functional.lstdq import lstdq, trajectory_ids
+from safe_cce.prediction.functional.lstdq import lstdq, trajectory_draws, trajectory_ids
 
 F64 = torch.float64
 
@@ -292,3 +292,66 @@ def test_trajectory_ids_and_known_start_distribution():
                         initial_observations=torch.tensor([0, 1]), initial_weights=torch.tensor([0.0, 1.0]))
     # start in s1 under the uniform policy: V1 = 1 + g V0 / 2 = 1.2
     torch.testing.assert_close(ev(torch.zeros(1, 4))["value"], torch.tensor([1.2], dtype=F64))
+
+
+def naive_lstdq(td, pop, feats, theta, gamma, ridge, replicates, seed):
+    """Per policy, per transition (nothing merged, nothing factored): A, b, w with the explicit expected next
+    features [T, d], the start estimate, and the std over the trajectory bootstrap of its linearisation."""
+    A = pop.num_actions
+    obs, nobs, act = td["observation"], td[("next", "observation")], td["action"].long()
+    alive = (~td[("next", "terminated")].reshape(-1)).double()
+    init = td["is_init"].reshape(-1)
+    T = len(act)
+    sig = torch.cat([td[("next", "reward")], td[("next", "cost")]], -1).double()
+    f, f_next = feats.features(obs).double(), feats.features(nobs).double()
+    probs = lambda x: torch.softmax(pop.logits_from(theta, pop.preprocess(x)).double(), -1)  # noqa: E731
+    pi_next, pi_start = probs(nobs), probs(obs[init])
+    traj = trajectory_ids(init)
+    J = int(traj[-1]) + 1
+    draws = trajectory_draws(J, replicates, torch.Generator().manual_seed(seed))
+    counts = torch.zeros(replicates, J, dtype=F64).scatter_add_(1, draws, torch.ones(replicates, J, dtype=F64))
+    phi = torch.stack([torch.kron(torch.eye(A, dtype=F64)[act[t]], f[t]) for t in range(T)])
+    out = []
+    for n in range(theta.shape[0]):
+        bar = torch.stack([torch.kron(pi_next[n, t], f_next[t]) * alive[t] for t in range(T)])
+        Amat = phi.T @ (phi - gamma * bar) / T + ridge * torch.eye(phi.shape[1], dtype=F64)
+        b = phi.T @ sig / T
+        w = torch.linalg.solve(Amat, b)
+        start = torch.stack([torch.kron(pi_start[n, k], f[init][k]) for k in range(int(init.sum()))])
+        u, v = start.mean(0), (start @ w).mean(0)
+        y = torch.linalg.solve(Amat.T, u)
+        # d v / d (weight of t) = (y^T phi_t) delta_t / T; a start k moves the mean start value by (u_k^T w - v) / J
+        per_t = (phi @ y)[:, None] * (sig + gamma * bar @ w - phi @ w) / T
+        per_start = (start @ w - v) / len(start)
+        per = torch.zeros(J, sig.shape[1], dtype=F64).index_add_(0, traj, per_t).index_add_(0, traj[init], per_start)
+        out.append({"A": Amat, "b": b, "w": w, "v": v, "std": ((counts - 1) @ per).std(0)})
+    return out
+
+
+@pytest.mark.parametrize("kind", ["one-hot", "polynomial", "polynomial-no-cache"])
+@pytest.mark.parametrize("by_trajectory", [True, False])
+def test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, monkeypatch):
+    import safe_cce.prediction.q_evaluation as q_evaluation
+
+    # every way the evaluator can take: the sparse (one-hot), GEMM and expected-feature cross terms, few and
+    # many policies, influences summed per merged row or per trajectory
+    monkeypatch.setattr(q_evaluation, "_BY_TRAJECTORY", by_trajectory)
+    if kind == "polynomial-no-cache":
+        monkeypatch.setattr(q_evaluation, "_CROSS_BYTES", 0)
+    td = random_cmdp_data(5, 3, episodes=40, seed=7)
+    feats = OneHotFeatures(5) if kind == "one-hot" else PolynomialFeatures(2, low=[0.0], high=[4.0])
+    pop = SoftmaxPopulation(PolynomialFeatures(1, low=[0.0], high=[4.0]), 3)
+    gamma, B = 0.9, 30
+    ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, replicates=B, seed=4)
+    assert ev.cross_form == {"one-hot": "sparse", "polynomial": "dense", "polynomial-no-cache": "direct"}[kind]
+    assert ev.by_trajectory == by_trajectory
+    theta = torch.randn(12, pop.param_dim, generator=torch.Generator().manual_seed(3), dtype=F64)
+    ref = naive_lstdq(td, pop, feats, theta, gamma, ev.ridge, B, 4)
+    for rows in (slice(0, 12), slice(5, 6)):  # 12 policies (the cross term's GEMM), and one
+        sol, out = ev._fast_solve(theta[rows]), ev(theta[rows])
+        for k, n in enumerate(range(12)[rows]):
+            close = lambda x, y: torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10 * float(y.abs().max()))  # noqa: E731
+            close(sol["A"][k], ref[n]["A"])
+            close(sol["w"][k], ref[n]["w"])
+            close(torch.cat([out["value"][k:k + 1], out["constraint"][k]]), ref[n]["v"])
+            close(torch.cat([out["value_std"][k:k + 1], out["constraint_std"][k]]), ref[n]["std"])
