@@ -37,6 +37,8 @@ _RESOLVE_BYTES = 2**28
 _CROSS_BYTES = 2**27
 # None: the bootstrap sums influences per trajectory or per merged row, whichever costs less; True / False force it
 _BY_TRAJECTORY = None
+# entries of the [N C, rows] tiles the bootstrap's influences are built in (512 KB: they stay in cache)
+_TILE = 2**16
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -224,20 +226,22 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.register_buffer("boot_signal_phi", torch.stack(  # one signal at a time: no [B, T, C] temporary
             [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]) @ self.phi
              for c in range(C)], 1))  # [B, C, d]
-        pair, pair_count = torch.unique(traj * R + inverse, return_counts=True)  # the (trajectory, row) pairs
+        # the (row, trajectory) pairs, by row: a chunk of rows is a range of pairs
+        pair, pair_count = torch.unique(inverse * self.num_trajectories + traj, return_counts=True)
         self.by_trajectory = (self.num_trajectories * self.replicates + 4 * len(pair) < R * self.replicates
                               if _BY_TRAJECTORY is None else _BY_TRAJECTORY)
         if self.by_trajectory:
-            self.register_buffer("boot_trajectories", boot - 1)  # [B, J]
-            if len(pair) == R:  # no row spans two trajectories (continuous states): a row -> trajectory map
-                self.register_buffer("pair_trajectory", torch.zeros(R, dtype=torch.long).scatter_(0, pair % R, pair // R))
-                self.pair_row = self.pair_count = None
+            self.register_buffer("boot_trajectories", (boot - 1).T.contiguous())  # [J, B]
+            self.register_buffer("pair_trajectory", pair % self.num_trajectories)
+            if len(pair) == R:  # no row spans two trajectories (continuous states): pair r is row r
+                self.pair_row = self.pair_count = self.pair_start = None
             else:
-                self.register_buffer("pair_trajectory", pair // R)
-                self.register_buffer("pair_row", pair % R)
+                self.register_buffer("pair_row", pair // self.num_trajectories)
                 self.register_buffer("pair_count", pair_count.to(dtype))
+                self.register_buffer("pair_start", torch.searchsorted(self.pair_row, torch.arange(R + 1)))  # [R + 1]
         else:
-            self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift))
+            self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T
+                                 .contiguous())  # [R, B]
             if self.starts_from_data:
                 self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights))
                                      .index_add_(1, self.start_row, (boot - 1)[:, self.start_traj]))  # [B, J]
@@ -262,8 +266,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         """Precompute what every call shares, so that a call never builds the ``[N, R, A F]`` expected
         next features: with ``psi(s, a) = onehot(a) (x) f(s)``, block ``(a, b)`` of ``sum_r c_r phi_r
         phi_bar_r^T`` is ``sum_{r: a_r = a} pi(b|s'_r) K_r``, ``K_r = c_r f(s_r) f(s'_r)^T``: one GEMM of
-        the ``[R, (A - 1) N]`` next-state probabilities against ``K`` (the last block from the others,
-        the probabilities summing to 1), or a gather when ``K`` is sparse (one-hot features)."""
+        the ``[(A - 1) N, R]`` next-state probabilities against ``K`` (the last block from the others,
+        the probabilities summing to 1), or a gather when ``K`` is sparse (one-hot features). Per-row
+        quantities of a call are policy-major (``[N, C, R]``): the GEMMs then have the long axis last."""
         R, F = self.f_taken.shape
         A, dtype = self.population.num_actions, self.dtype
         # the policies and the next-state values read each distinct next state once (a finite env has few)
@@ -272,12 +277,13 @@ class LSTDQEvaluator(KeyedEvaluator):
         if len(uniq) < R:
             first = torch.full((len(uniq),), R, dtype=torch.long).scatter_reduce_(0, index, torch.arange(R), "amin")
             self.register_buffer("next_unique", next_inputs[first])
-            self.register_buffer("next_unique_f", self.f_next[first])
+            self.register_buffer("next_unique_ft", self.f_next[first].T.contiguous())  # [F, U]
             self.register_buffer("next_index", index)  # [R] row -> its next state
         else:
             self.register_buffer("next_unique", next_inputs)
-            self.register_buffer("next_unique_f", self.f_next)
+            self.register_buffer("next_unique_ft", self.f_next.T.contiguous())
             self.next_index = None
+        self.register_buffer("f_taken_t", self.f_taken.T.contiguous())  # [F, R]
         weighted = self.f_taken * self.counts[:, None]  # c_r f(s_r)
         M = torch.zeros(A, F, A, F, dtype=dtype)
         for a, (lo, hi) in enumerate(self._groups):  # phi_r phi_r^T lives in block (a_r, a_r)
@@ -302,98 +308,87 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("cross_value", K[row, col])
 
     def _probs(self, theta: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-        """``[U, A, N]`` action probabilities (the layout the GEMMs read without a copy), in ``dtype``."""
+        """``[A, N, U]`` action probabilities in ``dtype`` (the layout the GEMMs read without a copy)."""
         logits = self.population.logits_from(theta, inputs)  # [N, U, A]
-        x = torch.empty(logits.shape[1], logits.shape[2], logits.shape[0], dtype=self.dtype, device=logits.device)
-        x.copy_(logits.permute(1, 2, 0))
-        # a softmax over the small middle axis, vectorised over policies (torch's over a last axis of
-        # size 2 to 4 is several times slower)
-        x.sub_(x.amax(1, keepdim=True)).exp_()
-        return x.div_(x.sum(1, keepdim=True))
+        x = torch.empty(logits.shape[2], logits.shape[0], logits.shape[1], dtype=self.dtype, device=logits.device)
+        if x.shape[0] == 2:  # two actions: a sigmoid of the logit difference each, 4 passes instead of 10
+            diff = torch.sub(logits[..., 0], logits[..., 1], out=x[1])
+            torch.sigmoid(diff, out=x[0])
+            torch.sigmoid(diff.neg_(), out=x[1])
+            return x
+        x.copy_(logits.permute(2, 0, 1))
+        # a softmax over the leading (action) axis, elementwise over [N, U] slices (torch's over a last
+        # axis of size 2 to 4 is several times slower)
+        x.sub_(x.amax(0)).exp_()
+        return x.div_(x.sum(0))
 
     def _cross(self, pi: torch.Tensor) -> torch.Tensor:
         """``[N, A, F, A, F]`` ``sum_r c_r phi_r phi_bar_r^T`` of each policy (a view; the caller's
-        subtraction makes it contiguous), ``pi [U, A, N]`` its probabilities at the distinct next states."""
-        _, A, N = pi.shape
+        subtraction makes it contiguous), ``pi [A, N, U]`` its probabilities at the distinct next states."""
+        A, N, _ = pi.shape
         R, F = self.f_taken.shape
         if self.cross_form == "sparse":
-            out = pi.new_zeros(A * F * F, A, N).index_add_(0, self.cross_col, pi[self.cross_next] *
-                                                           self.cross_value[:, None, None])
-            return out.view(A, F, F, A, N).permute(4, 0, 1, 3, 2)
+            out = pi.new_zeros(A, N, A * F * F).index_add_(2, self.cross_col, pi[:, :, self.cross_next] *
+                                                           self.cross_value)
+            return out.view(A, N, A, F, F).permute(1, 2, 3, 0, 4)
         if self.next_index is not None:
-            pi = pi[self.next_index]  # [R, A, N]
+            pi = pi[:, :, self.next_index]  # [A, N, R]
         if self.cross_form == "dense" and (A - 1) * N >= F:
-            out = pi.new_empty(A, F * F, A, N)  # (a, i j, b, n)
+            out = pi.new_empty(A, A, N, F * F)  # (a, b, n, i j)
             for a, (lo, hi) in enumerate(self._groups):
-                torch.mm(self.cross_rows[lo:hi].T, pi[lo:hi, :A - 1].reshape(hi - lo, (A - 1) * N),
-                         out=out[a, :, :A - 1].view(F * F, (A - 1) * N))
-                torch.sub(self.cross_totals[a][:, None], out[a, :, :A - 1].sum(1), out=out[a, :, A - 1])
-            return out.view(A, F, F, A, N).permute(4, 0, 1, 3, 2)
+                torch.mm(pi[:A - 1, :, lo:hi].reshape((A - 1) * N, hi - lo), self.cross_rows[lo:hi],
+                         out=out[a, :A - 1].view((A - 1) * N, F * F))
+                torch.sub(self.cross_totals[a], out[a, :A - 1].sum(0), out=out[a, A - 1])
+            return out.view(A, A, N, F, F).permute(2, 0, 3, 1, 4)
         # few policies (or no room for K): the expected next features of a chunk of policies at a time
         step = max(1, _CROSS_BYTES // (R * A * F * 8))
-        out = pi.new_empty(A, F, A, N, F)  # (a, i, b, n, j)
+        out = pi.new_empty(A, A, N, F, F)  # (a, b, n, j, i)
         for lo_n in range(0, N, step):
-            chunk = pi[..., lo_n:lo_n + step]
-            n = chunk.shape[-1]
+            chunk = pi[:, lo_n:lo_n + step]
+            n = chunk.shape[1]
             for a, (lo, hi) in enumerate(self._groups):
-                nbar = (chunk[lo:hi, :, :, None] * self.f_next[lo:hi, None, None, :]).reshape(hi - lo, A * n * F)
-                out[a, :, :, lo_n:lo_n + n] = (self.weighted_f[lo:hi].T @ nbar).view(F, A, n, F)
-        return out.permute(3, 0, 1, 2, 4)
+                nbar = (chunk[:, :, None, lo:hi] * self.f_next[lo:hi].T).reshape(A * n * F, hi - lo)
+                out[a, :, lo_n:lo_n + n] = (nbar @ self.weighted_f[lo:hi]).view(A, n, F, F)
+        return out.permute(2, 0, 4, 1, 3)
 
     def _fast_solve(self, theta: torch.Tensor) -> dict:
-        """The estimates and the bootstrap's per-row factors of ``theta [N, d]`` on the data, from the
-        policy-free factors (:meth:`_factor`): the same ``A``, ``w`` and influences as :meth:`solve` and
-        :func:`~safe_cce.prediction.functional.lstdq.lstdq_sensitivity`, with no ``[N, R, A F]`` tensor.
+        """The estimates of ``theta [N, d]`` on the data from the policy-free factors (:meth:`_factor`):
+        the same ``A``, ``w`` as :meth:`solve`, with no ``[N, R, A F]`` tensor.
 
         Returns:
-            dict with ``A`` ``[N, d, d]``, ``w`` ``[N, d, C]``, ``y = A^{-T} u`` ``[N, d]``, ``u``,
-            ``q_start`` ``[J, N, C]``, ``totals`` ``[N, C]``, ``proj`` ``[R, N]`` (``y^T phi_r``) and
-            ``part`` ``[R, N, C]`` (``gamma phi_bar_r^T w - phi_r^T w``).
+            dict with ``A`` ``[N, d, d]``, ``w`` ``[N, d, C]`` (and ``w_t``, its ``[A, N C, F]``
+            blocks), ``y = A^{-T} u`` ``[N, d]``, ``u`` (the mean start feature), ``q_start``
+            ``[J, N, C]``, ``totals`` ``[N, C]`` and ``pi`` ``[A, N, U]`` (at the distinct next states).
         """
         theta = theta.to(self.f_taken.device)
         N = theta.shape[0]
         R, F = self.f_taken.shape
         A, C = self.population.num_actions, self.signals.shape[1]
         d = A * F
-        pi = self._probs(theta, self.next_unique)  # [U, A, N]
+        pi = self._probs(theta, self.next_unique)  # [A, N, U]
         total = self.counts.sum()
         system = (self.second_moment / total).expand(N, d, d).clone()
         system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
         system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
         lu, pivots = torch.linalg.lu_factor(system)
         w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
-        w_rows = w.view(N, A, F, C).permute(1, 2, 0, 3)  # [A, F, N, C]
-        start_pi = self._probs(theta, self.start_inputs)  # [J, A, N]
-        J = start_pi.shape[0]
-        q_start = ((self.start_f @ w_rows.permute(1, 0, 2, 3).reshape(F, A * N * C)).view(J, A, N, C)
-                   * start_pi[..., None]).sum(1)  # [J, N, C]
+        # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
+        # fresh output): w_t[a] @ f(s) = f(s)^T w_a
+        w_t = w.view(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
+        start_pi = self._probs(theta, self.start_inputs)  # [A, N, J]
+        J = start_pi.shape[-1]
+        q_start = ((w_t @ self.start_f.T).view(A, N, C, J) * start_pi[:, :, None]).sum(0)
+        q_start = q_start.permute(2, 0, 1)  # [J, N, C]
         totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
-        u = ((self.start_f * self.start_weights[:, None]).T @ start_pi.reshape(J, A * N)).view(F, A, N)
-        u = u.permute(2, 1, 0).reshape(N, d)
+        u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
+        u = u.transpose(0, 1).reshape(N, d)
         y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
-        # gamma phi_bar^T w = sum_b pi(b|s') gamma f(s')^T w_b at each distinct next state: one [U, N C]
-        # GEMM per next action
-        U = pi.shape[0]
-        part = pi.new_empty(U, N * C)
-        for b in range(A):
-            nv = (self.next_unique_f @ (self.gamma * w_rows[b].reshape(F, N * C))).view(U, N, C)
-            if b == 0:
-                torch.mul(nv, pi[:, 0, :, None], out=part.view(U, N, C))
-            else:
-                part.view(U, N, C).addcmul_(nv, pi[:, b, :, None])
-        if self.next_index is not None:
-            part = part[self.next_index]  # [R, N C]
-        proj = pi.new_empty(R, N)
-        for a, (lo, hi) in enumerate(self._groups):  # phi_r^T w = f(s_r)^T w_{a_r}
-            part[lo:hi].addmm_(self.f_taken[lo:hi], w_rows[a].reshape(F, N * C), alpha=-1.0)
-            torch.mm(self.f_taken[lo:hi], y[:, a * F:(a + 1) * F].T, out=proj[lo:hi])
-        return {"A": system, "w": w, "y": y, "u": u, "q_start": q_start, "totals": totals, "proj": proj,
-                "part": part.view(R, N, C)}
+        return {"A": system, "w": w, "w_t": w_t, "y": y, "u": u, "q_start": q_start, "totals": totals, "pi": pi}
 
     # ------------------------------------------------------------------ the solve
     def _expected(self, theta: torch.Tensor, inputs: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """``[N, R, A F]``: ``sum_a pi(a|s) onehot(a) (x) f(s)`` for each policy and row."""
-        pi = self._probs(theta, inputs).permute(2, 0, 1)  # [N, R, A]
+        pi = self._probs(theta, inputs).permute(1, 2, 0)  # [N, R, A]
         return (pi[..., :, None] * f[None, :, None, :]).flatten(-2)
 
     def solve(self, theta: torch.Tensor, weights: torch.Tensor | None = None,
@@ -442,26 +437,61 @@ class LSTDQEvaluator(KeyedEvaluator):
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate
-        (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions)."""
-        total = self.counts.sum()
-        # [R, N, C] influence per unit weight, less its signal part (the solve's part, overwritten)
-        q = sol["part"].mul_(sol["proj"][..., None] / total)
-        R, N, C = q.shape
-        start = (sol["q_start"] - sol["totals"]) / len(self.start_row) if self.starts_from_data else None
-        if self.by_trajectory:  # one [B, J] GEMM of the per-trajectory sums
-            if self.pair_row is None:  # each row in one trajectory: no gather
-                per = q.new_zeros(self.num_trajectories, N * C).index_add_(0, self.pair_trajectory, q.view(R, N * C))
-            else:
-                per = q.new_zeros(self.num_trajectories, N * C).index_add_(
-                    0, self.pair_trajectory, q.view(R, N * C)[self.pair_row] * self.pair_count[:, None])
-            if start is not None:  # a start weighs as much as its trajectory
-                per.index_add_(0, self.start_traj, start[self.start_row].reshape(-1, N * C))
-            shift = self.boot_trajectories @ per
+        (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions).
+
+        Row ``r``'s influence per unit weight is ``(y^T phi_r / W) (signal_r + gamma phi_bar_r^T w - phi_r^T
+        w)``; its signal part is ``y^T`` of a policy-free sum, the rest is built in chunks of rows small
+        enough to stay in cache and summed per trajectory (or per replicate) at once.
+        """
+        w_t, y, pi = sol["w_t"], sol["y"] / self.counts.sum(), sol["pi"]
+        A, NC, F = w_t.shape
+        N = y.shape[0]
+        C = NC // N
+        # gamma phi_bar^T w = gamma f(s')^T (w_last + sum_{b < last} pi(b|s') (w_b - w_last)), the
+        # probabilities summing to 1
+        g_last = self.gamma * w_t[A - 1]
+        g_diff = [(self.gamma * (w_t[b] - w_t[A - 1])).T.contiguous().T for b in range(A - 1)]
+
+        def next_value(cols):  # [N C, len] at the distinct next states cols
+            out = g_last @ self.next_unique_ft[:, cols]
+            for b in range(A - 1):
+                out.view(N, C, -1).addcmul_((g_diff[b] @ self.next_unique_ft[:, cols]).view(N, C, -1),
+                                            pi[b, :, None, cols])
+            return out
+
+        if self.next_index is not None:  # few distinct next states: their values once, gathered per chunk
+            values = next_value(slice(None))
+        if self.by_trajectory:
+            acc = y.new_zeros(NC, self.num_trajectories)
         else:
-            shift = self.boot_rows @ q.reshape(R, N * C)
+            acc = y.new_zeros(NC, self.replicates)
+        step = max(8, _TILE // NC)  # a [N C, step] tile
+        for a, (lo, hi) in enumerate(self._groups):
+            for c0 in range(lo, hi, step):
+                c1 = min(c0 + step, hi)
+                part = values[:, self.next_index[c0:c1]] if self.next_index is not None else next_value(slice(c0, c1))
+                part.addmm_(w_t[a], self.f_taken_t[:, c0:c1], alpha=-1.0)  # - phi_r^T w = - f(s_r)^T w_{a_r}
+                part.view(N, C, -1).mul_((y[:, a * F:(a + 1) * F] @ self.f_taken_t[:, c0:c1])[:, None])
+                if not self.by_trajectory:
+                    acc.addmm_(part, self.boot_rows[c0:c1])
+                elif self.pair_row is None:
+                    acc.index_add_(1, self.pair_trajectory[c0:c1], part)
+                else:
+                    p0, p1 = int(self.pair_start[c0]), int(self.pair_start[c1])
+                    acc.index_add_(1, self.pair_trajectory[p0:p1],
+                                   part[:, self.pair_row[p0:p1] - c0] * self.pair_count[p0:p1])
+        start = None
+        if self.starts_from_data:  # a start moves the mean start value by (q_start - v) / J0
+            start = ((sol["q_start"] - sol["totals"]) / len(self.start_row)).reshape(-1, NC)
+        if self.by_trajectory:
+            if start is not None:  # ... and weighs as much as its trajectory
+                acc.index_add_(1, self.start_traj, start[self.start_row].T)
+            shift = (acc @ self.boot_trajectories).T
+        else:
+            shift = acc.T
             if start is not None:
-                shift = shift + self.boot_starts @ start.reshape(-1, N * C)
-        shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, sol["y"]) / total
+                shift = shift + self.boot_starts @ start
+        shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
         return shift.std(0)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:

@@ -328,30 +328,49 @@ def naive_lstdq(td, pop, feats, theta, gamma, ridge, replicates, seed):
     return out
 
 
-@pytest.mark.parametrize("kind", ["one-hot", "polynomial", "polynomial-no-cache"])
+@pytest.mark.parametrize("kind", ["one-hot", "polynomial", "polynomial-no-cache", "continuous"])
 @pytest.mark.parametrize("by_trajectory", [True, False])
-def test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, monkeypatch):
+@pytest.mark.parametrize("tile", [None, 0])
+def test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, tile, monkeypatch):
     import safe_cce.prediction.q_evaluation as q_evaluation
 
     # every way the evaluator can take: the sparse (one-hot), GEMM and expected-feature cross terms, few and
-    # many policies, influences summed per merged row or per trajectory
+    # many policies, influences summed per merged row or per trajectory, in one tile or in tiles of 8 rows
     monkeypatch.setattr(q_evaluation, "_BY_TRAJECTORY", by_trajectory)
+    if tile is not None:
+        monkeypatch.setattr(q_evaluation, "_TILE", tile)
     if kind == "polynomial-no-cache":
         monkeypatch.setattr(q_evaluation, "_CROSS_BYTES", 0)
-    td = random_cmdp_data(5, 3, episodes=40, seed=7)
-    feats = OneHotFeatures(5) if kind == "one-hot" else PolynomialFeatures(2, low=[0.0], high=[4.0])
-    pop = SoftmaxPopulation(PolynomialFeatures(1, low=[0.0], high=[4.0]), 3)
+    if kind == "continuous":  # distinct states: no row merges, each row lies in one trajectory
+        g = torch.Generator().manual_seed(5)
+        T = 150
+        obs, nobs = torch.rand(T, 2, generator=g, dtype=F64), torch.rand(T, 2, generator=g, dtype=F64)
+        is_init = torch.rand(T, generator=g) < 0.15
+        is_init[0] = True
+        td = transitions(obs, torch.randint(3, (T,), generator=g), nobs, torch.rand(T, generator=g),
+                         torch.rand(T, 2, generator=g), torch.rand(T, generator=g) < 0.1, is_init)
+        feats = PolynomialFeatures(2, low=[0.0, 0.0], high=[1.0, 1.0])
+        policy_features = PolynomialFeatures(1, low=[0.0, 0.0], high=[1.0, 1.0])
+    else:
+        td = random_cmdp_data(5, 3, episodes=40, seed=7)
+        feats = OneHotFeatures(5) if kind == "one-hot" else PolynomialFeatures(2, low=[0.0], high=[4.0])
+        policy_features = PolynomialFeatures(1, low=[0.0], high=[4.0])
+    pop = SoftmaxPopulation(policy_features, 3)
     gamma, B = 0.9, 30
     ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, replicates=B, seed=4)
-    assert ev.cross_form == {"one-hot": "sparse", "polynomial": "dense", "polynomial-no-cache": "direct"}[kind]
+    assert ev.cross_form == {"one-hot": "sparse", "polynomial": "dense", "polynomial-no-cache": "direct",
+                             "continuous": "dense"}[kind]
     assert ev.by_trajectory == by_trajectory
+    if by_trajectory:  # the continuous data's rows each lie in one trajectory, the finite data's do not
+        assert (ev.pair_row is None) == (kind == "continuous")
     theta = torch.randn(12, pop.param_dim, generator=torch.Generator().manual_seed(3), dtype=F64)
-    ref = naive_lstdq(td, pop, feats, theta, gamma, ev.ridge, B, 4)
     for rows in (slice(0, 12), slice(5, 6)):  # 12 policies (the cross term's GEMM), and one
+        # (the reference reads the same float32 logits: their rounding depends on the batch)
+        ref = naive_lstdq(td, pop, feats, theta[rows], gamma, ev.ridge, B, 4)
         sol, out = ev._fast_solve(theta[rows]), ev(theta[rows])
-        for k, n in enumerate(range(12)[rows]):
+        for k in range(len(ref)):
             close = lambda x, y: torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10 * float(y.abs().max()))  # noqa: E731
-            close(sol["A"][k], ref[n]["A"])
-            close(sol["w"][k], ref[n]["w"])
-            close(torch.cat([out["value"][k:k + 1], out["constraint"][k]]), ref[n]["v"])
-            close(torch.cat([out["value_std"][k:k + 1], out["constraint_std"][k]]), ref[n]["std"])
+            close(sol["A"][k], ref[k]["A"])
+            close(sol["w"][k], ref[k]["w"])
+            close(torch.cat([out["value"][k:k + 1], out["constraint"][k]]), ref[k]["v"])
+            close(torch.cat([out["value_std"][k:k + 1], out["constraint_std"][k]]), ref[k]["std"])
