@@ -12,6 +12,12 @@ exactly). The standard error is a trajectory bootstrap of the linearised estimat
 (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence`): whole trajectories are redrawn
 with replacement, batched over replicates and policies, without a re-solve; :meth:`bootstrap`
 re-solves (for checks and the pipelines' summaries).
+
+A call is batched over the population without any ``[N, T, d]`` tensor: the policy-free parts of
+``A`` (``K_t = f(s_t) f(s'_t)^T`` per action block, sparse for one-hot features), of ``b`` and of the
+bootstrap are summed once at construction, so a call costs one GEMM of the next-state probabilities
+against ``K``, ``N`` small solves, and per-row TD parts summed per trajectory (or per merged row,
+whichever is fewer) against the resampled counts (``python -m benchmarks.lstdq_speed`` times it).
 """
 from __future__ import annotations
 
@@ -23,8 +29,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
-from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_sensitivity, trajectory_draws,
-                                                  trajectory_ids)
+from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.utils.seeding import make_generator
@@ -37,8 +42,9 @@ _RESOLVE_BYTES = 2**28
 _CROSS_BYTES = 2**27
 # None: the bootstrap sums influences per trajectory or per merged row, whichever costs less; True / False force it
 _BY_TRAJECTORY = None
-# entries of the [N C, rows] tiles the bootstrap's influences are built in (512 KB: they stay in cache)
-_TILE = 2**16
+# entries of the [N C, rows] tiles the bootstrap's influences are built in (32 MB: bounds their memory; smaller
+# tiles that stay in cache measured slower, their per-op overhead outweighing it)
+_TILE = 2**22
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -328,9 +334,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         A, N, _ = pi.shape
         R, F = self.f_taken.shape
         if self.cross_form == "sparse":
-            out = pi.new_zeros(A, N, A * F * F).index_add_(2, self.cross_col, pi[:, :, self.cross_next] *
-                                                           self.cross_value)
-            return out.view(A, N, A, F, F).permute(1, 2, 3, 0, 4)
+            rows = pi.permute(2, 0, 1).contiguous()[self.cross_next] * self.cross_value[:, None, None]  # [nnz, A, N]
+            out = pi.new_zeros(A * F * F, A, N).index_add_(0, self.cross_col, rows)  # (a i j, b, n)
+            return out.view(A, F, F, A, N).permute(4, 0, 1, 3, 2)
         if self.next_index is not None:
             pi = pi[:, :, self.next_index]  # [A, N, R]
         if self.cross_form == "dense" and (A - 1) * N >= F:
@@ -440,8 +446,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions).
 
         Row ``r``'s influence per unit weight is ``(y^T phi_r / W) (signal_r + gamma phi_bar_r^T w - phi_r^T
-        w)``; its signal part is ``y^T`` of a policy-free sum, the rest is built in chunks of rows small
-        enough to stay in cache and summed per trajectory (or per replicate) at once.
+        w)``; its signal part is ``y^T`` of a policy-free sum, the rest is built in tiles of rows (that bound
+        its memory) and summed per trajectory, or per resampled dataset, at once.
         """
         w_t, y, pi = sol["w_t"], sol["y"] / self.counts.sum(), sol["pi"]
         A, NC, F = w_t.shape
