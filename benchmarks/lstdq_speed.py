@@ -2,6 +2,7 @@
 
     python -m benchmarks.lstdq_speed                 # both settings, 1 and default threads
     python -m benchmarks.lstdq_speed --repeats 5
+    python -m benchmarks.lstdq_speed --profile       # also torch.profiler's top operators per call
 
 Two settings, each with seeded synthetic data of uniform-behaviour episodes (10% end per step):
 
@@ -74,6 +75,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--policies", type=int, default=64, help="N (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed calls per setting (default: %(default)s)")
     p.add_argument("--settings", nargs="+", default=["tabular", "continuous"], choices=("tabular", "continuous"))
+    p.add_argument("--profile", action="store_true",
+                   help="also print the top operators (self CPU time, 1 thread) of one batched and one one-policy call")
     args = p.parse_args(argv)
     default_threads = torch.get_num_threads()
     print(f"LSTDQEvaluator, N = {args.policies}: one batched call vs a loop of one-policy calls; threads 1 and "
@@ -95,6 +98,14 @@ def main(argv: list[str] | None = None) -> None:
             b, lp = statistics.median(times["batched"]), statistics.median(times["loop"])
             print(f"  {kind:10s} T = {T}, rows after merging {ev.phi.shape[0]}, d = {ev.phi.shape[1]}, "
                   f"{threads} thread(s): batched {b * 1e3:8.1f} ms, loop {lp * 1e3:8.1f} ms, ratio {lp / b:5.1f}x")
+        if args.profile:
+            torch.set_num_threads(1)
+            for label, fn in (("batched", batched), ("one policy", lambda: ev(theta[:1]))):
+                fn()
+                with torch.profiler.profile() as prof:
+                    fn()
+                print(f"  {kind} {label} call, 1 thread, top operators by self CPU time:")
+                print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
         torch.set_num_threads(default_threads)
 
 
