@@ -411,7 +411,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         start_pi = self._probs(theta, self.start_inputs)  # [A, N, J]
         J = start_pi.shape[-1]
         q_start = ((w_t @ self.start_f.T).view(A, N, C, J) * start_pi[:, :, None]).sum(0)
-        q_start = q_start.permute(2, 0, 1)  # [J, N, C]
+        q_start = q_start.permute(2, 0, 1) + self.offset  # [J, N, C]; Q = offset + psi^T w (``prior``)
         totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
         u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
         u = u.transpose(0, 1).reshape(N, d)

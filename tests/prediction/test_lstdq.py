@@ -327,15 +327,28 @@ def test_trajectory_ids_and_known_start_distribution():
     torch.testing.assert_close(ev(torch.zeros(1, 4))["value"], torch.tensor([1.2], dtype=F64))
 
 
+def worst_totals(td, gamma):
+    """The pessimistic prior by hand: the lowest total reward and the highest total cost the data allow
+    (one-step extremes over 1 - gamma; a path that can end may also total 0)."""
+    sig = torch.cat([td[("next", "reward")], td[("next", "cost")]], -1).double()
+    lo, hi = sig.amin(0) / (1 - gamma), sig.amax(0) / (1 - gamma)
+    if td[("next", "terminated")].any():
+        lo, hi = lo.clamp_max(0), hi.clamp_min(0)
+    return torch.cat([lo[:1], hi[1:]])
+
+
 def naive_lstdq(td, pop, feats, theta, gamma, ridge, replicates, seed):
     """Per policy, per transition (nothing merged, nothing factored): A, b, w with the explicit expected next
-    features [T, d], the start estimate, and the std over the trajectory bootstrap of its linearisation."""
+    features [T, d], the start estimate, and the std over the trajectory bootstrap of its linearisation
+    (the action value is Q = c + psi^T w, c the pessimistic prior :func:`worst_totals`)."""
     A = pop.num_actions
     obs, nobs, act = td["observation"], td[("next", "observation")], td["action"].long()
     alive = (~td[("next", "terminated")].reshape(-1)).double()
     init = td["is_init"].reshape(-1)
     T = len(act)
-    sig = torch.cat([td[("next", "reward")], td[("next", "cost")]], -1).double()
+    c = worst_totals(td, gamma)
+    # Q's Bellman equation for the correction w: the signals less c (1 - gamma 1{alive})
+    sig = torch.cat([td[("next", "reward")], td[("next", "cost")]], -1).double() - c * (1 - gamma * alive)[:, None]
     f, f_next = feats.features(obs).double(), feats.features(nobs).double()
     probs = lambda x: torch.softmax(pop.logits_from(theta, pop.preprocess(x)).double(), -1)  # noqa: E731
     pi_next, pi_start = probs(nobs), probs(obs[init])
@@ -357,7 +370,7 @@ def naive_lstdq(td, pop, feats, theta, gamma, ridge, replicates, seed):
         per_t = (phi @ y)[:, None] * (sig + gamma * bar @ w - phi @ w) / T
         per_start = (start @ w - v) / len(start)
         per = torch.zeros(J, sig.shape[1], dtype=F64).index_add_(0, traj, per_t).index_add_(0, traj[init], per_start)
-        out.append({"A": Amat, "b": b, "w": w, "v": v, "std": ((counts - 1) @ per).std(0)})
+        out.append({"A": Amat, "b": b, "w": w, "v": c + v, "std": ((counts - 1) @ per).std(0)})
     return out
 
 
