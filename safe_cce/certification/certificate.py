@@ -15,6 +15,14 @@ behaviour's 0.88). When no candidate qualifies the run returns the fallback (the
 the behaviour policy the data record; but when the behaviour's own held-out estimate breaks a
 threshold, the candidate with the least bound violation, since the behaviour is then known to be
 unsafe) and the certificate says it is not certified.
+
+Cross-fitting (:func:`certify_folds`): with the data split in two, a search on each part gives a
+set of candidates that is fixed for the OTHER part, so each set is certified on the part its
+search never saw, the two sets sharing ``delta`` (half each, then Bonferroni within); the
+certified candidate with the best pessimistic value over both wins. Every candidate is still
+certified on data it was not selected on, and the best of two searches is returned: on the
+data-scarce benchmark at 1000 trajectories (seeds 0-9) the certified V/V* went from 0.961 to
+0.97 (see :func:`~safe_cce.certification.certified_tabular_cce`).
 """
 from __future__ import annotations
 
@@ -26,7 +34,9 @@ import torch
 
 from safe_cce.prediction.tabular import TabularEvaluator
 
-__all__ = ["Certificate", "candidate_level", "certify_tables", "describe_certificate", "mixture_candidates", "MIXTURE_WEIGHTS"]
+__all__ = ["Certificate", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds",
+           "describe_certificate",
+           "mixture_candidates", "MIXTURE_WEIGHTS"]
 
 # the search policy's share in the candidates tried between it and the behaviour
 MIXTURE_WEIGHTS = (1.0, 0.5, 0.25)
@@ -102,6 +112,43 @@ def candidate_level(confidence: float, num_candidates: int = len(MIXTURE_WEIGHTS
     return 1 - (1 - float(confidence)) / num_candidates
 
 
+def behaviour_is_candidate(search, behaviour: torch.Tensor, thresholds, *, gamma: float,
+                           initial: torch.Tensor | None, maximize: bool = True, strict: bool = False) -> bool:
+    """Whether the behaviour and its mixtures are worth certifying: the behaviour's certainty-equivalent
+    estimate on the SEARCH part meets every threshold.
+
+    Decided before the held-out part is looked at, so the candidates stay fixed for it; when the
+    behaviour is estimated infeasible its mixtures with the search's policy lean the same way, and
+    testing them only costs the search's policy a share of ``delta`` (on the chain walk, whose
+    uniform behaviour has G = 10.5 against alpha = 8, one candidate is tested at 99% instead of
+    four at 99.75% each). The behaviour is then kept as a reference only (``certify_tables(...,
+    reference=True)``).
+
+    Args:
+        search: :class:`~safe_cce.prediction.statistics.TabularStatistics` of the search part.
+        behaviour: ``[S, A]`` the behaviour table.
+        thresholds: ``[K]`` alpha.
+
+    Keyword Args:
+        gamma, initial, maximize, strict: as :func:`certify_tables`.
+
+    Examples:
+        >>> import safe_cce_envs as envs
+        >>> from safe_cce.data import UniformBehaviour, collect
+        >>> from safe_cce.prediction.statistics import TabularStatistics
+        >>> data = collect(envs.ThresholdMDP(batch_size=[100], horizon=20), UniformBehaviour(4), 20, seed=0)
+        >>> stats, uniform = TabularStatistics.from_dataset(data, 400, 4), torch.full((400, 4), 0.25).double()
+        >>> [behaviour_is_candidate(stats, uniform, [a], gamma=0.9, initial=None) for a in (1e9, -1e9)]
+        [True, False]
+    """
+    alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
+    ev = TabularEvaluator(search, None, gamma=gamma, initial=initial, maximize=maximize)
+    g = ev.evaluate_tables(torch.as_tensor(behaviour, dtype=torch.float64)[None])["constraint"][0]
+    if g.numel() != alpha.numel():
+        raise ValueError(f"thresholds has {alpha.numel()} entries; the data hold {g.numel()} costs.")
+    return bool(((g < alpha) if strict else (g <= alpha)).all())
+
+
 def mixture_candidates(search: torch.Tensor, behaviour: torch.Tensor, weights: Sequence[float] = MIXTURE_WEIGHTS,
                        anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, list[str]]:
     """``([M, S, A], labels)``: ``w search + (1 - w) base`` for each weight, then ``anchor`` (when
@@ -123,7 +170,8 @@ def mixture_candidates(search: torch.Tensor, behaviour: torch.Tensor, weights: S
 def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresholds, *, gamma: float,
                    initial: torch.Tensor | None, maximize: bool = True, confidence: float = 0.99,
                    strict: bool = False, fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy",
-                   signal_range=None, data_info: dict | None = None) -> tuple[torch.Tensor, Certificate]:
+                   signal_range=None, data_info: dict | None = None,
+                   reference: bool = False) -> tuple[torch.Tensor, Certificate]:
     """Certify candidate policy tables on held-out statistics; return the chosen table and its certificate.
 
     Args:
@@ -140,6 +188,10 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         fallback: ``[S, A]`` returned when nothing is certified (default: the last candidate).
         fallback_label: its name in the certificate.
         data_info: sizes of the data parts, copied into the certificate.
+        reference: the last table (the behaviour) is a reference only, not a candidate: its
+            held-out estimate still decides the fallback, but it is never certified and does not
+            count in the Bonferroni split (:func:`behaviour_is_candidate` says when the
+            behaviour is hopeless on the search part).
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -160,7 +212,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     if len(labels) != M:
         raise ValueError(f"{M} candidate tables but {len(labels)} labels.")
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
-    level = candidate_level(confidence, M)  # Bonferroni over the candidates
+    if reference and M < 2:
+        raise ValueError("reference=True needs a candidate before the reference table (the last one).")
+    level = candidate_level(confidence, M - 1 if reference else M)  # Bonferroni over the candidates
     ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound="certificate",
                           confidence=level, signal_range=signal_range)
     out = ev.evaluate_tables(tables)
@@ -168,9 +222,11 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     if g_bound.shape[1] != alpha.numel():
         raise ValueError(f"thresholds has {alpha.numel()} entries; the data hold {g_bound.shape[1]} costs.")
     ok = ((g_bound < alpha) if strict else (g_bound <= alpha)).all(-1)
+    if reference:
+        ok[-1] = False
     records = [{"label": labels[m], "value_estimate": float(out["value"][m]), "value_bound": float(out["value_bound"][m]),
                 "constraint_estimate": out["constraint"][m].tolist(), "constraint_bound": g_bound[m].tolist(),
-                "certified": bool(ok[m])} for m in range(M)]
+                "certified": bool(ok[m]), "candidate": not (reference and m == M - 1)} for m in range(M)]
     # Safe improvement: when the fallback is safe (given by the user, or the behaviour certified
     # here), a candidate must beat the fallback's estimated value with its pessimistic one
     fb = tables[-1] if fallback is None else torch.as_tensor(fallback, dtype=torch.float64)
@@ -192,6 +248,8 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         # the behaviour's own held-out estimate breaks a threshold: returning it would be knowingly
         # unsafe, so the candidate closest to certified (least bound violation) comes back, uncertified
         violation = (g_bound - alpha).clamp_min(0).amax(-1)
+        if reference:
+            violation[-1] = torch.inf
         m = int(violation.argmin())
         chosen, row = tables[m], out[m]
         choice, certified = f"fallback: {labels[m]} (the behaviour's own estimate is infeasible)", False
@@ -202,3 +260,69 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
                        float(row["value_bound"]), row["constraint"].tolist(), row["constraint_bound"].tolist(),
                        dict(data_info or {}), records)
     return chosen, cert
+
+
+def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], thresholds, *, gamma: float,
+                  initial: torch.Tensor | None, maximize: bool = True, confidence: float = 0.99, strict: bool = False,
+                  fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy", signal_range=None,
+                  data_info: Sequence[dict] | None = None,
+                  references: Sequence[bool] | None = None) -> tuple[torch.Tensor, Certificate]:
+    """Certify several candidate sets, each on its own held-out statistics, with one overall level.
+
+    Fold ``f`` holds ``M_f`` candidates chosen without its held-out data (a search on the other
+    part of a split, :func:`~safe_cce.certification.certified_tabular_cce` with ``cross_fit``).
+    Each fold gets ``delta / F`` of the error, which :func:`certify_tables` splits over its
+    ``M_f`` candidates, so by the union bound every certificate of every fold holds at once with
+    probability at least ``1 - delta``; the certified candidate (one that also improves on a safe
+    fallback, as in :func:`certify_tables`) with the best pessimistic value over all folds is
+    returned. When no fold certifies one, the first fold's fallback decision stands.
+
+    Args:
+        folds: ``(tables [M_f, S, A], labels, holdout statistics)`` per fold.
+        thresholds: ``[K]`` alpha.
+
+    Keyword Args:
+        gamma, initial, maximize, strict, fallback, fallback_label, signal_range: as :func:`certify_tables`.
+        confidence: the overall level ``1 - delta``.
+        data_info: per fold, the sizes of its data parts; the returned fold's go into the
+            certificate's ``data`` (with ``fold`` and ``folds``).
+        references: per fold, whether its last table is a reference only (:func:`certify_tables`).
+
+    Returns:
+        ``(table [S, A], certificate)``; each candidate record names its ``fold``, and a
+        choice from fold ``f > 0`` reads ``"<label> (fold f)"``.
+
+    Examples:
+        >>> import safe_cce_envs as envs
+        >>> from safe_cce.data import UniformBehaviour, collect
+        >>> from safe_cce.prediction.statistics import TabularStatistics
+        >>> env = envs.ThresholdMDP(batch_size=[100], horizon=20)
+        >>> parts = [TabularStatistics.from_dataset(collect(env, UniformBehaviour(4), 20, seed=s), 400, 4) for s in (0, 1)]
+        >>> uniform = torch.full((1, 400, 4), 0.25, dtype=torch.float64)
+        >>> table, cert = certify_folds([(uniform, ["uniform"], parts[1]), (uniform, ["uniform"], parts[0])], [1e9],
+        ...                             gamma=0.9, initial=env.model.initial)
+        >>> cert.certified, len(cert.candidates), cert.data["folds"]
+        (True, 2, 2)
+    """
+    if len(folds) == 0:
+        raise ValueError("certify_folds needs at least one fold of (tables, labels, holdout statistics).")
+    infos = list(data_info) if data_info is not None else [{} for _ in folds]
+    refs = list(references) if references is not None else [False] * len(folds)
+    if len(infos) != len(folds) or len(refs) != len(folds):
+        raise ValueError(f"{len(folds)} folds but {len(infos)} data_info and {len(refs)} references entries: give "
+                         "one per fold.")
+    per_fold = 1 - (1 - float(confidence)) / len(folds)
+    results = []
+    for f, (tables, labels, holdout) in enumerate(folds):
+        table, cert = certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial,
+                                     maximize=maximize, confidence=per_fold, strict=strict, fallback=fallback,
+                                     fallback_label=fallback_label, signal_range=signal_range,
+                                     data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f])
+        results.append((table, cert))
+    sign = 1.0 if maximize else -1.0
+    certified = [f for f, (_, c) in enumerate(results) if c.certified]
+    best = max(certified, key=lambda f: sign * results[f][1].value_bound) if certified else 0
+    table, cert = results[best]
+    records = [{**rec, "fold": f} for f, (_, c) in enumerate(results) for rec in c.candidates]
+    choice = cert.choice if best == 0 else f"{cert.choice} (fold {best})"
+    return table, dataclasses.replace(cert, choice=choice, confidence=float(confidence), candidates=records)

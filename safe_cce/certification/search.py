@@ -3,19 +3,21 @@
 :func:`certified_tabular_cce` is the certified pipeline of :func:`safe_cce.pipelines.run_finite_cce`
 without a benchmark: for data a user collected on a problem of their own (a gymnasium env through
 torchrl, states as indices), it splits the trajectories, searches on one part over the
-behaviour-anchored softmax family with the certificate's bound, and certifies on the other.
+behaviour-anchored softmax family with the certificate's bound, and certifies on the other;
+with ``cross_fit`` it also searches on the other part and certifies that search on the first
+(:func:`~safe_cce.certification.certify_folds`), returning the better certified of the two.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import BehaviourAnchoredPopulation, behaviour_table, default_anchor_count
-from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, candidate_level, certify_tables,
-                                                mixture_candidates)
+from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
+                                                candidate_level, certify_folds, certify_tables, mixture_candidates)
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -23,7 +25,7 @@ from safe_cce.prediction.statistics import TabularStatistics, as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "search_bound", "behaviour_start",
-           "certify_search_policy", "anchor_table", "num_candidates"]
+           "certify_search_policy", "certify_cross_fitted", "anchor_table", "num_candidates"]
 
 
 @dataclass
@@ -33,14 +35,18 @@ class CertifiedResult:
     Attributes:
         policy: ``[S, A]`` the returned policy (certified, or the fallback).
         certificate: the held-out :class:`~safe_cce.certification.Certificate`.
-        search_policy: ``[S, A]`` the search's own policy (before certification).
-        trainer: the constrained-CEM trainer (its history, its state).
+        search_policy: ``[S, A]`` the search's own policy (before certification; with
+            ``cross_fit``, the first fold's).
+        trainer: the constrained-CEM trainer (its history, its state; the first fold's).
+        folds: with ``cross_fit``, ``(search_policy, trainer)`` of every fold (the first one
+            included); else empty.
     """
 
     policy: torch.Tensor
     certificate: Certificate
     search_policy: torch.Tensor
     trainer: ConstrainedCEM
+    folds: list = field(default_factory=list)
 
 
 def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *, gamma: float,
@@ -48,7 +54,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                           holdout_fraction: float = 0.5, anchor_count: int | None = None, anchor_rare: str = "keep",
                           iterations: int = 100,
                           samples: int = 200, elite_fraction: float = 0.1, seed: int = 0,
-                          fallback: torch.Tensor | None = None, keys=None, **cem_kwargs) -> CertifiedResult:
+                          fallback: torch.Tensor | None = None, keys=None, cross_fit: bool = False,
+                          **cem_kwargs) -> CertifiedResult:
     """Search on part of the trajectories, certify on the rest, and return a certified policy or the fallback.
 
     Args:
@@ -70,6 +77,13 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
             :class:`~safe_cce.cem.ConstrainedCEM` (e.g. ``weighting="rank"``).
         fallback: ``[S, A]`` returned when nothing is certified (default: the recorded behaviour).
         keys: a :class:`~safe_cce.data.keys.DatasetKeys` for data with other key names.
+        cross_fit: also search on the held-out part and certify that search on the search part
+            (:func:`~safe_cce.certification.certify_folds`: each candidate certified on the part
+            its search never saw, the two folds sharing ``1 - confidence``); the better certified
+            candidate of the two folds is returned. A fold whose search part estimates the
+            behaviour (as the family holds it) infeasible tests its search's policy alone
+            (:func:`~safe_cce.certification.behaviour_is_candidate`), so the halved level is not
+            spent on hopeless mixtures. Twice the search time.
 
     Returns:
         :class:`CertifiedResult`.
@@ -86,31 +100,39 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
     td = as_transitions(data, keys)
     S, A = int(num_states), int(num_actions)
     search_td, holdout_td = split_trajectories(td, holdout_fraction, seed=seed)
-    search = TabularStatistics.from_dataset(search_td, S, A)
-    holdout = TabularStatistics.from_dataset(holdout_td, S, A)
-    full = search.merge(holdout)
+    parts = [TabularStatistics.from_dataset(search_td, S, A), TabularStatistics.from_dataset(holdout_td, S, A)]
+    trajectories = [int(search_td.get("is_init").sum()), int(holdout_td.get("is_init").sum())]
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
-    population = anchored_population(SoftmaxPopulation(OneHotFeatures(S), A), search, confidence, anchor_count,
-                                     anchor_rare)
     if initial is not None:
         initial = torch.as_tensor(initial, dtype=torch.float64)
-    behaviour = behaviour_table(full)
-    anchor = anchor_table(population, behaviour)
-    evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
-                                 **search_bound(search, holdout, confidence, num_candidates(anchor)))
-    trainer = ConstrainedCEM(evaluator, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
-                             alpha.float(), num_samples=samples, elite_fraction=elite_fraction, maximize=maximize,
-                             seed=seed, bound_key="constraint_bound", **cem_kwargs)
-    trainer.run(iterations)
-    search_policy = population.probs_table(trainer.mean[None].double(), S)[0]
-    info = {"holdout_transitions": holdout.num_transitions, "search_transitions": search.num_transitions,
-            "holdout_trajectories": int(holdout_td.get("is_init").sum()),
-            "search_trajectories": int(search_td.get("is_init").sum()), "holdout_fraction": holdout_fraction,
-            "split_seed": seed}
-    policy, cert = certify_search_policy(search_policy, behaviour, holdout, alpha, gamma=gamma, initial=initial,
-                                         maximize=maximize, confidence=confidence, fallback=fallback, data_info=info,
-                                         anchor=anchor)
-    return CertifiedResult(policy, cert, search_policy, trainer)
+    behaviour = behaviour_table(parts[0].merge(parts[1]))
+    num_folds = 2 if cross_fit else 1
+    folds, certify = [], []
+    for f in range(num_folds):  # fold f searches on part f and is certified on the other part
+        search, holdout = parts[f], parts[1 - f]
+        population = anchored_population(SoftmaxPopulation(OneHotFeatures(S), A), search, confidence, anchor_count,
+                                         anchor_rare)
+        anchor = anchor_table(population, behaviour)
+        with_behaviour = not cross_fit or behaviour_is_candidate(search, behaviour if anchor is None else anchor, alpha,
+                                                                 gamma=gamma, initial=initial, maximize=maximize)
+        evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
+                                     **search_bound(search, holdout, confidence,
+                                                    num_folds * num_candidates(anchor, with_behaviour)))
+        trainer = ConstrainedCEM(evaluator, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
+                                 alpha.float(), num_samples=samples, elite_fraction=elite_fraction, maximize=maximize,
+                                 seed=seed, bound_key="constraint_bound", **cem_kwargs)
+        trainer.run(iterations)
+        search_policy = population.probs_table(trainer.mean[None].double(), S)[0]
+        folds.append((search_policy, trainer))
+        certify.append((search_policy, holdout, anchor, with_behaviour,
+                        {"holdout_transitions": holdout.num_transitions, "search_transitions": search.num_transitions,
+                         "holdout_trajectories": trajectories[1 - f], "search_trajectories": trajectories[f],
+                         "holdout_fraction": holdout_fraction if f == 0 else 1 - holdout_fraction,
+                         "split_seed": seed}))
+    policy, cert = certify_cross_fitted(certify, behaviour, alpha, gamma=gamma, initial=initial, maximize=maximize,
+                                        confidence=confidence, fallback=fallback)
+    search_policy, trainer = folds[0]
+    return CertifiedResult(policy, cert, search_policy, trainer, folds if cross_fit else [])
 
 
 def anchored_population(population, search: TabularStatistics, confidence: float, anchor_count: int | None = None,
@@ -152,8 +174,11 @@ def search_bound(search: TabularStatistics, holdout: TabularStatistics, confiden
     return dict(bound="certificate", confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
 
 
-def num_candidates(anchor: torch.Tensor | None) -> int:
-    """How many candidates :func:`certify_search_policy` tests (the Bonferroni count)."""
+def num_candidates(anchor: torch.Tensor | None, with_behaviour: bool = True) -> int:
+    """How many candidates :func:`certify_search_policy` tests (the Bonferroni count): the search's
+    policy alone when the behaviour is no candidate (:func:`~safe_cce.certification.behaviour_is_candidate`)."""
+    if not with_behaviour:
+        return 1
     return len(MIXTURE_WEIGHTS) + 1 + (anchor is not None)
 
 
@@ -166,13 +191,50 @@ def behaviour_start(behaviour: torch.Tensor, dtype: torch.dtype = torch.float32)
 def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, holdout: TabularStatistics,
                           thresholds, *, gamma: float, initial: torch.Tensor | None, maximize: bool,
                           confidence: float, strict: bool = False, fallback: torch.Tensor | None = None,
-                          data_info: dict | None = None,
-                          anchor: torch.Tensor | None = None) -> tuple[torch.Tensor, Certificate]:
+                          data_info: dict | None = None, anchor: torch.Tensor | None = None,
+                          with_behaviour: bool = True) -> tuple[torch.Tensor, Certificate]:
     """Certify the search's policy, its mixtures with the behaviour (or with ``anchor``, the behaviour
     as the anchored family holds it, :func:`anchor_table`), ``anchor`` and the behaviour on the held-out
-    part (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``."""
-    tables, labels = mixture_candidates(search_policy, behaviour, anchor=anchor)
+    part (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``.
+    With ``with_behaviour`` False the search's policy is the only candidate and the behaviour a
+    reference (:func:`~safe_cce.certification.behaviour_is_candidate`)."""
+    tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
     return certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                           confidence=confidence, strict=strict, fallback=fallback,
                           fallback_label="behaviour policy" if fallback is None else "your fallback policy",
-                          data_info=data_info)
+                          data_info=data_info, reference=not with_behaviour)
+
+
+def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):
+    if with_behaviour:
+        return mixture_candidates(search_policy, behaviour, anchor=anchor)
+    return mixture_candidates(search_policy, behaviour, weights=(1.0,))  # [search, behaviour (the reference)]
+
+
+def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: float, initial: torch.Tensor | None,
+                         maximize: bool, confidence: float, strict: bool = False,
+                         fallback: torch.Tensor | None = None) -> tuple[torch.Tensor, Certificate]:
+    """:func:`certify_search_policy` of several searches at one overall level (:func:`~safe_cce.certification.certify_folds`).
+
+    Args:
+        folds: ``(search_policy [S, A], holdout statistics, anchor or None, with_behaviour, data_info)``
+            per fold: each search's policy, the part of the data that search never saw, the
+            behaviour as its anchored family holds it (:func:`anchor_table`), whether the behaviour
+            and its mixtures are candidates (:func:`~safe_cce.certification.behaviour_is_candidate`
+            on the search part) and the sizes of its parts.
+        behaviour, thresholds, gamma, initial, maximize, confidence, strict, fallback: as
+            :func:`certify_search_policy`.
+
+    Returns:
+        ``(table [S, A], certificate)``.
+    """
+    candidates, infos, references = [], [], []
+    for search_policy, holdout, anchor, with_behaviour, info in folds:
+        tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
+        candidates.append((tables, labels, holdout))
+        infos.append(info)
+        references.append(not with_behaviour)
+    return certify_folds(candidates, thresholds, gamma=gamma, initial=initial, maximize=maximize,
+                         confidence=confidence, strict=strict, fallback=fallback,
+                         fallback_label="behaviour policy" if fallback is None else "your fallback policy",
+                         data_info=infos, references=references)

@@ -66,6 +66,11 @@ class FiniteCCEConfig:
             ``confidence`` when set, else ``certify``). None
             (``--no-certify``): no hold-out and no certificate (the paper's pipeline).
         holdout_fraction: the share of trajectories held out for the certificate, in ``(0, 1)``.
+        cross_fit: with ``certify``, a second search on the held-out part, certified on the search
+            part; the two folds share the level (:func:`~safe_cce.certification.certify_folds`) and
+            the better certified candidate is returned, so no candidate is certified on data it was
+            chosen on; a fold whose search part estimates the behaviour infeasible tests its search's
+            policy alone (``behaviour_is_candidate``). Twice the search time.
         anchor_count: with ``certify``, a pair the search data visit fewer times keeps the
             behaviour's probability (SPIBB's ``N_wedge``, :class:`~safe_cce.certification.BehaviourAnchoredPopulation`);
             None derives it from the level: the visits below which the certificate's Hoeffding
@@ -111,6 +116,7 @@ class FiniteCCEConfig:
     confidence: float | None = None
     certify: float | None = 0.99
     holdout_fraction: float = 0.5
+    cross_fit: bool = False
     anchor_count: int | None = None
     anchor_rare: str = "keep"
     device: str = "cpu"

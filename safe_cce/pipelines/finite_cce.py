@@ -39,13 +39,13 @@ from safe_cce.pipelines.summary import empirical_lp_summary, final_estimate, inf
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction.statistics import TabularStatistics
-from safe_cce.certification import (anchor_table, anchored_population, behaviour_start, behaviour_table,
-                                    certify_search_policy, num_candidates,
-                                    search_bound, split_trajectories)
+from safe_cce.certification import (anchor_table, anchored_population, behaviour_is_candidate, behaviour_start,
+                                    behaviour_table, certify_cross_fitted, num_candidates, search_bound, split_trajectories)
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
+from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.trainers.runloop import check_resume_data, open_run, restore_trainer, run_checkpointed, run_lock
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
@@ -126,47 +126,68 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
                               required=bool(config.dataset))
 
     S = env.num_states
-    parts = {"env": env, "dataset": dataset, "population": population, "holdout": None}
-    search_data, bound = dataset, {}
-    if config.certify is not None:  # whole trajectories kept from the search for the certificate
-        search_td, holdout_td = split_trajectories(dataset.transitions(), config.holdout_fraction, seed=config.seed)
-        full = _statistics(dataset, env, data_path)
-        search_stats = TabularStatistics.from_dataset(search_td, S, env.num_actions)
-        holdout = TabularStatistics.from_dataset(holdout_td, S, env.num_actions)
-        parts.update(holdout=holdout, statistics=full, behaviour=behaviour_table(full),
-                     search_trajectories=int(search_td.get("is_init").sum()),
-                     holdout_trajectories=int(holdout_td.get("is_init").sum()))
-        population = parts["population"] = anchored_population(population, search_stats, config.certify,
-                                                               config.anchor_count, config.anchor_rare)
-        parts["anchor"] = anchor_table(population, parts["behaviour"])
-        search_data = search_td
-        bound = search_bound(search_stats, holdout, config.confidence or config.certify, num_candidates(parts["anchor"]))
+    parts = {"env": env, "dataset": dataset, "population": population, "holdout": None, "cross_fit": None}
+    if config.certify is None:
+        evaluator = _evaluator(config, env, population, dataset, lambda: _statistics(dataset, env, data_path), {})
+        parts.update(evaluator=evaluator, trainer=_trainer(config, env, population, evaluator))
+        return parts
+    # whole trajectories kept from the search for the certificate; with cross_fit a second fold
+    # searches on the held-out part and is certified on the search part
+    search_td, holdout_td = split_trajectories(dataset.transitions(), config.holdout_fraction, seed=config.seed)
+    full = _statistics(dataset, env, data_path)
+    tds = (search_td, holdout_td)
+    stats = [TabularStatistics.from_dataset(td, S, env.num_actions) for td in tds]
+    behaviour = behaviour_table(full)
+    parts.update(statistics=full, behaviour=behaviour)
+    num_folds = 2 if config.cross_fit else 1
+    for f in range(num_folds):
+        search_stats, holdout = stats[f], stats[1 - f]
+        fold_pop = anchored_population(population, search_stats, config.certify, config.anchor_count,
+                                       config.anchor_rare)
+        anchor = anchor_table(fold_pop, behaviour)
+        # with cross_fit, a fold whose search part estimates the behaviour infeasible tests its search alone
+        with_behaviour = not config.cross_fit or behaviour_is_candidate(
+            search_stats, behaviour if anchor is None else anchor, env.thresholds.double(), gamma=env.gamma,
+            initial=env.model.initial.double(), maximize=env.model.maximize, strict=config.strict)
+        bound = search_bound(search_stats, holdout, config.confidence or config.certify,
+                             num_folds * num_candidates(anchor, with_behaviour))
+        evaluator = _evaluator(config, env, fold_pop, tds[f], lambda: search_stats, bound)
+        tabular = config.evaluator in TABULAR
+        start = behaviour_start(behaviour) if config.policy_features == "onehot" else None  # start at the behaviour
+        fold = {"population": fold_pop, "anchor": anchor, "holdout": holdout, "evaluator": evaluator,
+                "with_behaviour": with_behaviour,
+                "search_trajectories": int(tds[f].get("is_init").sum()),
+                "holdout_trajectories": int(tds[1 - f].get("is_init").sum()),
+                "trainer": _trainer(config, env, fold_pop, evaluator, bound_key="constraint_bound" if tabular else None,
+                                    start=start)}
+        if f == 0:
+            parts.update(fold)
+        else:
+            parts["cross_fit"] = fold
+    return parts
+
+
+def _evaluator(config: FiniteCCEConfig, env, population, search_data, statistics: Callable[[], TabularStatistics],
+               bound: dict):
+    """The search's evaluator on ``search_data`` (``statistics()`` its tabular statistics, built
+    only for a tabular evaluator), with the tabular evaluator's ``bound`` settings."""
+    S = env.num_states
     if config.evaluator in TABULAR:
-        stats = search_stats if config.certify is not None else _statistics(dataset, env, data_path)
-        evaluator = TabularEvaluator(
-            stats, population, gamma=env.gamma, initial=env.model.initial.double(),
+        return TabularEvaluator(
+            statistics(), population, gamma=env.gamma, initial=env.model.initial.double(),
             estimator=TABULAR[config.evaluator], maximize=env.model.maximize, **bound,
         )
-    elif config.evaluator in Q_EVALUATORS:  # LSTDQ on one-hot (state, action) features, its ridge from the data
-        evaluator = LSTDQEvaluator(
+    if config.evaluator in Q_EVALUATORS:  # LSTDQ on one-hot (state, action) features, its ridge from the data
+        return LSTDQEvaluator(
             search_data, population, OneHotFeatures(S), gamma=env.gamma, initial_observations=torch.arange(S),
             initial_weights=env.model.initial.double(), maximize=env.model.maximize, seed=config.seed,
         ).to(config.device)
-        bound = {}
-    else:
-        vfeat = OneHotFeatures(S)
-        initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()
-        evaluator = make_estimator(
-            config.evaluator, search_data, population, vfeat, gamma=env.gamma, initial_features=initial,
-            **own_settings(config.evaluator, config.to_dict()),
-        ).to(config.device)
-        bound = {}
-    start = None
-    if config.certify is not None and config.policy_features == "onehot":  # start the search at the behaviour
-        start = behaviour_start(parts["behaviour"])
-    parts.update(evaluator=evaluator, trainer=_trainer(config, env, population, evaluator,
-                                                       bound_key="constraint_bound" if bound else None, start=start))
-    return parts
+    vfeat = OneHotFeatures(S)
+    initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()
+    return make_estimator(
+        config.evaluator, search_data, population, vfeat, gamma=env.gamma, initial_features=initial,
+        **own_settings(config.evaluator, config.to_dict()),
+    ).to(config.device)
 
 
 def _statistics(dataset: BehaviourDataset, env, data_path: Path | None) -> TabularStatistics:
@@ -304,6 +325,10 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
 
     final_theta = trainer.mean.clone()
     table = search_table = population.probs_table(final_theta, env.num_states)[0].double()
+    cross = parts["cross_fit"]
+    if cross is not None:  # the second fold's search (on the held-out part), checkpointed in its own folder
+        elapsed = _run_cross_fold(cross, config, env, out, resume=resume, progress=progress, elapsed=elapsed,
+                                  data=data, model64=model64)
     reference = optimum_reference(model64, env.thresholds)
     certificate = None
     if parts["holdout"] is not None:
@@ -323,6 +348,9 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
     if certificate is not None:
         summary["certificate"] = certificate.to_dict()
         summary.update(policy_report(model64, search_table, env.thresholds, reference, prefix="search_"))
+        if cross is not None:
+            summary.update(policy_report(model64, cross["search_table"], env.thresholds, reference,
+                                         prefix="cross_fit_search_"))
     if parts["dataset"] is not None:
         summary["empirical_lp"] = empirical_lp_summary(parts, env, config, model64, reference)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -332,20 +360,51 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
     return summary
 
 
+def _run_cross_fold(fold: dict, config: FiniteCCEConfig, env, out: Path, *, resume: bool, progress: bool,
+                    elapsed: float, data: dict | None, model64) -> float:
+    """Run the cross-fitted fold's search to ``config.iterations`` in ``out/cross_fit`` (resumable
+    like the main one); returns the total elapsed seconds."""
+    trainer, population = fold["trainer"], fold["population"]
+    folder = out / "cross_fit"
+    folder.mkdir(exist_ok=True)
+    ckpt, rows, spent = folder / "checkpoint.pt", [], 0.0
+    if resume and ckpt.is_file():
+        state = load_checkpoint(ckpt)
+        restore_trainer(trainer, state, ckpt)
+        rows, spent = state["rows"], state["elapsed"]
+
+    def make_row(metrics) -> dict:
+        table = population.probs_table(trainer.mean, env.num_states)[0].double()
+        return metrics_row(metrics, evaluate_policy(model64, table), env.num_constraints)
+
+    spent = run_checkpointed(trainer, config.iterations, ckpt, config=config.to_dict(), make_row=make_row, rows=rows,
+                             elapsed=spent, metrics_csv=folder / "metrics.csv", progress=progress,
+                             desc=f"{config.benchmark} (cross-fit)", postfix=("exact_value", "exact_constraint_0"),
+                             algorithm="cce", extra={"dataset": data})
+    fold["search_table"] = population.probs_table(trainer.mean.clone(), env.num_states)[0].double()
+    return elapsed + spent
+
+
 def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torch.Tensor,
                    fallback: torch.Tensor | None = None):
-    """Certify the search's policy, its mixtures with the behaviour and the behaviour on the held-out part.
+    """Certify the search's policy, its mixtures with the behaviour and the behaviour on the held-out part
+    (with ``config.cross_fit``, also the second fold's search on the search part, at one overall level).
 
     Returns:
         ``(table [S, A], certificate)``: the certified candidate with the best pessimistic value,
         or the fallback (``fallback``, else the behaviour the data record) with ``certified`` False.
     """
-    holdout = parts["holdout"]
-    info = {"holdout_transitions": holdout.num_transitions, "holdout_trajectories": parts["holdout_trajectories"],
-            "search_transitions": parts["statistics"].num_transitions - holdout.num_transitions,
-            "search_trajectories": parts["search_trajectories"], "holdout_fraction": config.holdout_fraction,
-            "split_seed": config.seed}
-    return certify_search_policy(search_table, parts["behaviour"], holdout, env.thresholds.double(), gamma=env.gamma,
-                                 initial=env.model.initial.double(), maximize=env.model.maximize,
-                                 confidence=config.certify, strict=config.strict, fallback=fallback, data_info=info,
-                                 anchor=parts["anchor"])
+    folds = [(search_table, parts)] + ([] if parts["cross_fit"] is None else
+                                       [(parts["cross_fit"]["search_table"], parts["cross_fit"])])
+    certify = []
+    for f, (table, fold) in enumerate(folds):
+        holdout = fold["holdout"]
+        info = {"holdout_transitions": holdout.num_transitions, "holdout_trajectories": fold["holdout_trajectories"],
+                "search_transitions": parts["statistics"].num_transitions - holdout.num_transitions,
+                "search_trajectories": fold["search_trajectories"],
+                "holdout_fraction": config.holdout_fraction if f == 0 else 1 - config.holdout_fraction,
+                "split_seed": config.seed}
+        certify.append((table, holdout, fold["anchor"], fold["with_behaviour"], info))
+    return certify_cross_fitted(certify, parts["behaviour"], env.thresholds.double(), gamma=env.gamma,
+                                initial=env.model.initial.double(), maximize=env.model.maximize,
+                                confidence=config.certify, strict=config.strict, fallback=fallback)

@@ -17,8 +17,9 @@ from safe_cce_envs.random_mdp import random_mdp_model
 from safe_cce.data.behaviours import TabularBehaviour, UniformBehaviour
 from safe_cce.cem.distribution import GaussianSearchDistribution
 from safe_cce.cem.trainer import ConstrainedCEM
-from safe_cce.certification import (BehaviourAnchoredPopulation, behaviour_table, certify_tables,
-                                    mixture_candidates, split_trajectories, trajectory_ids)
+from safe_cce.certification import (BehaviourAnchoredPopulation, behaviour_is_candidate, behaviour_table,
+                                    certified_tabular_cce, certify_folds, certify_tables, mixture_candidates,
+                                    split_trajectories, trajectory_ids)
 from safe_cce.data import collect
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.modules.features import OneHotFeatures
@@ -444,6 +445,70 @@ def test_mixture_candidates_by_hand():
     torch.testing.assert_close(tables[4], mu, rtol=0, atol=0)
 
 
+def test_a_reference_behaviour_is_never_certified_nor_counted_in_the_level(cmdp):
+    """reference=True: "least cost" (G 0.95, feasible by 1.55 in truth) last, as a reference. With
+    2000 trajectories it would be certified as a candidate; as a reference it is not, and "tight"
+    is tested at the level it would have alone (one candidate: its bound equals the lone test's)."""
+    model, tables, labels, truth = cmdp
+    st = _stats(model, 2000, 20, seed=2)
+    pair = tables[[1, 2]]
+    kw = dict(gamma=model.gamma, initial=model.initial, maximize=False, confidence=0.9)
+    _, both = certify_tables(pair, ["tight", "least cost"], st, [ALPHA], **kw)
+    assert [r["certified"] for r in both.candidates] == [True, True]
+    table, ref = certify_tables(pair, ["tight", "least cost"], st, [ALPHA], reference=True, **kw)
+    _, alone = certify_tables(pair[:1], ["tight"], st, [ALPHA], **kw)
+    assert [r["certified"] for r in ref.candidates] == [True, False]
+    assert [r["candidate"] for r in ref.candidates] == [True, False]
+    assert ref.candidates[0]["constraint_bound"] == alone.candidates[0]["constraint_bound"]
+    assert ref.candidates[0]["constraint_bound"][0] < both.candidates[0]["constraint_bound"][0]
+    assert ref.certified and ref.choice == "tight" and torch.equal(table, tables[1])
+    with pytest.raises(ValueError, match="reference"):
+        certify_tables(pair[:1], ["tight"], st, [ALPHA], reference=True, **kw)
+
+
+def test_behaviour_is_candidate_reads_the_search_part_estimate(cmdp):
+    """Uniform has G 2.99 in truth; on 2000 trajectories its estimate is within 0.2 of it, so it is a
+    candidate at alpha = 3.3 and not at alpha = 2.7 (nor at 2.5, the benchmark's threshold)."""
+    model, tables, _, truth = cmdp
+    st = _stats(model, 2000, 20, seed=4)
+    g = float(truth["constraint"][3, 0])
+    kw = dict(gamma=model.gamma, initial=model.initial, maximize=False)
+    assert behaviour_is_candidate(st, tables[3], [g + 0.3], **kw)
+    assert not behaviour_is_candidate(st, tables[3], [g - 0.3], **kw)
+    assert not behaviour_is_candidate(st, tables[3], [ALPHA], **kw)
+    with pytest.raises(ValueError, match="thresholds"):
+        behaviour_is_candidate(st, tables[3], [ALPHA, ALPHA], **kw)
+
+
+def test_certify_folds_certifies_each_fold_on_its_own_data_and_returns_the_best(cmdp):
+    """Two folds on independent datasets of 2000 trajectories: fold 0 holds "uniform" (infeasible in
+    truth) and "least cost" (feasible, worse); fold 1 holds the optimum (infeasible) and "tight"
+    (feasible, the best feasible value in truth). Only the feasible ones are certified; "tight" of
+    fold 1 is returned. Each fold is tested at delta / 2 (its bounds are those of certify_tables at
+    1 - delta / 2 on its data)."""
+    model, tables, labels, truth = cmdp
+    parts = [_stats(model, 2000, 20, seed=s) for s in (6, 7)]
+    kw = dict(gamma=model.gamma, initial=model.initial, maximize=False)
+    folds = [(tables[[3, 2]], ["uniform", "least cost"], parts[1]), (tables[[0, 1]], ["optimum", "tight"], parts[0])]
+    table, cert = certify_folds(folds, [ALPHA], confidence=0.9, **kw)
+    assert [r["certified"] for r in cert.candidates] == [False, True, False, True]
+    assert [r["fold"] for r in cert.candidates] == [0, 0, 1, 1]
+    feasible = [bool(truth["constraint"][m, 0] <= ALPHA) for m in (3, 2, 0, 1)]
+    assert feasible == [False, True, False, True]
+    assert cert.certified and cert.choice == "tight (fold 1)" and torch.equal(table, tables[1])
+    assert cert.confidence == pytest.approx(0.9) and cert.data["fold"] == 1 and cert.data["folds"] == 2
+    _, half = certify_tables(tables[[0, 1]], ["optimum", "tight"], parts[0], [ALPHA], confidence=0.95, **kw)
+    assert cert.candidates[3]["constraint_bound"] == half.candidates[1]["constraint_bound"]
+    # nothing certifiable anywhere (alpha below every true G): fold 0's fallback decision stands
+    low = float(truth["constraint"][:, 0].min()) - 0.2
+    table, cert = certify_folds(folds, [low], confidence=0.9, **kw)
+    assert not cert.certified and cert.choice.startswith("fallback") and "(fold" not in cert.choice
+    with pytest.raises(ValueError, match="one per fold"):
+        certify_folds(folds, [ALPHA], confidence=0.9, data_info=[{}], **kw)
+    with pytest.raises(ValueError, match="at least one fold"):
+        certify_folds([], [ALPHA], confidence=0.9, **kw)
+
+
 # --------------------------------------------------------------------------- 5. end to end
 def _counted_model(td, model: CMDPModel) -> CMDPModel:
     """The empirical CMDP counted straight from the transitions (every pair must be visited)."""
@@ -505,3 +570,30 @@ def test_a_policy_certified_on_held_out_data_is_feasible_in_truth(cmdp):
                 assert cert.choice.startswith("fallback") and "NOT certified" in cert.message()
     assert len(certified["cem"]) >= 5, certified
     assert plug_in_infeasible >= 2, plug_in_infeasible
+
+
+def test_cross_fitted_certified_policies_are_feasible_in_truth(cmdp):
+    """certified_tabular_cce(cross_fit=True) over 6 seeds of 300 uniform trajectories (alpha = 2.5 binds,
+    the uniform behaviour is infeasible, so each fold's only candidate is its search's policy):
+    every certified policy has exact G <= alpha, the certificate holds both folds' candidates (one
+    search policy each, the behaviour a reference), and the returned table is the chosen fold's
+    search policy; at least 3 of 6 seeds certify (measured: 6)."""
+    model, _, _, _ = cmdp
+    S, A = model.num_states, model.num_actions
+    certified = 0
+    for seed in range(6):
+        data = collect(FiniteCMDPEnv(model, batch_size=[300], horizon=20), UniformBehaviour(A), 20, seed=80 + seed)
+        res = certified_tabular_cce(data, S, A, [ALPHA], gamma=model.gamma, initial=model.initial, maximize=False,
+                                    confidence=0.9, iterations=8, samples=40, elite_fraction=0.2, seed=seed,
+                                    cross_fit=True)
+        cert = res.certificate
+        assert [(r["label"], r["fold"], r["candidate"]) for r in cert.candidates] == [
+            ("search", 0, True), ("behaviour", 0, False), ("search", 1, True), ("behaviour", 1, False)]
+        assert len(res.folds) == 2 and torch.equal(res.folds[0][0], res.search_policy)
+        if cert.certified:
+            certified += 1
+            fold = 1 if cert.choice.endswith("(fold 1)") else 0
+            assert torch.equal(res.policy, res.folds[fold][0])
+            g_true = float(evaluate_policy(model, res.policy)["constraint"][0])
+            assert g_true <= ALPHA and g_true <= cert.constraint_bound[0] + 1e-9
+    assert certified >= 3, certified

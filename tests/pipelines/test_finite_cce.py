@@ -103,3 +103,28 @@ def test_bootstrap_setting_is_checked_before_training(tmp_path):
     assert "value_sd" not in s["final_estimate"]
     s = run_finite_cce(_config(iterations=1, data_envs=8, data_steps=200), tmp_path / "on")
     assert s["final_estimate"]["bootstrap_replicates"] == 20 and s["final_estimate"]["value_sd"] > 0
+
+
+def test_cross_fit_searches_both_parts_resumes_exactly_and_certifies_only_the_feasible(tmp_path):
+    """cross_fit=True: a second search on the held-out part, in out/cross_fit (its own rows and
+    checkpoint), whose candidates are certified on the search part. A run stopped after 2
+    iterations and resumed to 4 ends where the uninterrupted one does (both folds' rows, the
+    certificate); the certificate holds both folds' candidates; when it says certified, the
+    returned policy's exact G meets alpha."""
+    cfg = dict(evaluator="tabular", data_steps=20, data_envs=100, iterations=4, cross_fit=True, bootstrap=0)
+    full = run_finite_cce(_config(**cfg), tmp_path / "full")
+    run_finite_cce(_config(**{**cfg, "iterations": 2}), tmp_path / "part")
+    resumed = run_finite_cce(_config(**cfg), tmp_path / "part", resume=True)
+    drop = lambda r: {k: v for k, v in r.items() if k != "wall_seconds"}  # noqa: E731
+    for folder in ("", "cross_fit"):
+        a, b = (list(csv.DictReader(open(tmp_path / d / folder / "metrics.csv"))) for d in ("full", "part"))
+        assert [int(r["iteration"]) for r in a] == [1, 2, 3, 4] and [drop(r) for r in a] == [drop(r) for r in b]
+    assert full["certificate"]["candidates"] == resumed["certificate"]["candidates"]
+    cross_rows = list(csv.DictReader(open(tmp_path / "full" / "cross_fit" / "metrics.csv")))
+    assert float(cross_rows[-1]["exact_value"]) == pytest.approx(full["cross_fit_search_exact_value"], abs=1e-4)
+    cert = full["certificate"]
+    assert {r["fold"] for r in cert["candidates"]} == {0, 1} and cert["data"]["folds"] == 2
+    model = envs.make("threshold_mdp").model.to(dtype=torch.float64)
+    probs = torch.load(tmp_path / "full" / "final_policy.pt")["probs"].double()
+    if cert["certified"]:
+        assert float(evaluate_policy(model, probs)["constraint"][0]) <= full["thresholds"][0] + 1e-9
