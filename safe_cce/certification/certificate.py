@@ -20,9 +20,10 @@ Cross-fitting (:func:`certify_folds`): with the data split in two, a search on e
 set of candidates that is fixed for the OTHER part, so each set is certified on the part its
 search never saw, the two sets sharing ``delta`` (half each, then Bonferroni within); the
 certified candidate with the best pessimistic value over both wins. Every candidate is still
-certified on data it was not selected on, and the best of two searches is returned: on the
+certified on data it was not selected on, and the better of two searches is returned: on the
 data-scarce benchmark at 1000 trajectories (seeds 0-9) the certified V/V* went from 0.961 to
-0.97 (see :func:`~safe_cce.certification.certified_tabular_cce`).
+0.974, none infeasible in truth; a single search whose own policy misses the held-out test falls
+to a coarse mixture with the behaviour, the other fold's search often passes.
 """
 from __future__ import annotations
 
@@ -119,10 +120,10 @@ def behaviour_is_candidate(search, behaviour: torch.Tensor, thresholds, *, gamma
 
     Decided before the held-out part is looked at, so the candidates stay fixed for it; when the
     behaviour is estimated infeasible its mixtures with the search's policy lean the same way, and
-    testing them only costs the search's policy a share of ``delta`` (on the chain walk, whose
-    uniform behaviour has G = 10.5 against alpha = 8, one candidate is tested at 99% instead of
-    four at 99.75% each). The behaviour is then kept as a reference only (``certify_tables(...,
-    reference=True)``).
+    testing them only costs the search's policy a share of ``delta`` (the chain walk's uniform
+    behaviour has G = 10.5 against alpha = 8: its search's policy is then tested alone, at
+    ``1 - delta`` of its fold instead of ``1 - delta / 4``). The behaviour is then kept as a
+    reference only (``certify_tables(..., reference=True)``).
 
     Args:
         search: :class:`~safe_cce.prediction.statistics.TabularStatistics` of the search part.

@@ -13,7 +13,8 @@ every method trains on the same data and is judged by exact evaluation:
 * ``cce``: Off-Pol-CCE with the tabular evaluator and the ``z std`` bound on all the data (the
   pipeline before certification, ``certify=None``);
 * ``cce-certified``: the certified pipeline (``certify`` = ``--confidence``): search on half
-  of the trajectories, certify on the other half, or return the behaviour and say so.
+  of the trajectories, certify on the other half, and (the preset's ``cross_fit``) search on
+  the other half and certify on the first; the better certified policy, or the behaviour, said so.
 
 Writes ``results.csv`` (one row per seed, n and method: exact V, G, share of V*, violated,
 certified), ``summary.json`` (per n and method: violations, mean and worst share, certified

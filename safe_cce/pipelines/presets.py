@@ -24,9 +24,11 @@ CCE_PRESETS: dict[str, dict] = {
     # values at the worst cost forever; dropping them (SPIBB's rare pairs at 0) raised the certified
     # V/V* at 1000 trajectories from 0.924 to 0.959 (seeds 0-4), none infeasible. On FrozenLake's
     # near-uniform behaviour it certified fewer seeds (1 of 3 against 2 of 3), so it is not the default.
+    # cross_fit=True: a second search on the held-out half, certified on the first, both at one level:
+    # V/V* at 1000 trajectories 0.961 -> 0.974 (seeds 0-9), none infeasible; twice the search time.
     "scarce_cmdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=100, data_steps=50,
                         behaviour="benchmark", weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.99,
-                        margin=0.0, infeasible_rank="violation", anchor_rare="drop"),
+                        margin=0.0, infeasible_rank="violation", anchor_rare="drop", cross_fit=True),
 }
 
 
