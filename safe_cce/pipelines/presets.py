@@ -25,7 +25,8 @@ CCE_PRESETS: dict[str, dict] = {
     # V/V* at 1000 trajectories from 0.924 to 0.959 (seeds 0-4), none infeasible. On FrozenLake's
     # near-uniform behaviour it certified fewer seeds (1 of 3 against 2 of 3), so it is not the default.
     # cross_fit=True: a second search on the held-out half, certified on the first, both at one level:
-    # V/V* at 1000 trajectories 0.961 -> 0.974 (seeds 0-9), none infeasible; twice the search time.
+    # V/V* (seeds 0-9) at 100 trajectories 0.924 -> 0.933 (certified 6 -> 8 of 10), 500 0.956 -> 0.962,
+    # 1000 0.961 -> 0.974, 2000 0.963 -> 0.971 (certified 9 -> 10), none infeasible; twice the search time.
     "scarce_cmdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=100, data_steps=50,
                         behaviour="benchmark", weighting="rank", smoothing=1.0, std_smoothing=0.2, confidence=0.99,
                         margin=0.0, infeasible_rank="violation", anchor_rare="drop", cross_fit=True),
