@@ -305,18 +305,18 @@ def seed_problem(args, seed: int):
     return {"data": data, "pop": pop, "theta": theta, "truth": truth, "truth_se": truth_se}
 
 
-def evaluate(args, prob: dict, seed: int, features_name: str) -> dict:
+def evaluate(args, prob: dict, seed: int, features_name: str, correction: str) -> dict:
     pop, theta, truth, truth_se = prob["pop"], prob["theta"], prob["truth"], prob["truth_se"]
     vfeat = OneHotFeatures(16) if args.problem == "frozenlake" else cart_features(features_name, prob["data"])
     t0 = time.perf_counter()
-    out = LSTDQEvaluator(prob["data"], pop, vfeat, gamma=GAMMA, seed=seed)(theta)
+    out = LSTDQEvaluator(prob["data"], pop, vfeat, gamma=GAMMA, seed=seed, correction=None if correction == "none" else correction)(theta)
     t_eval = time.perf_counter() - t0
     est = torch.cat([out["value"][:, None], out["constraint"]], 1).numpy()
     std = torch.cat([out["value_std"][:, None], out["constraint_std"]], 1).numpy()
     err = est - truth
     rel = np.abs(err) / np.abs(truth)
     covered = np.abs(err) <= 1.96 * np.sqrt(std**2 + truth_se**2)
-    print(f"  seed {seed}, features {features_name} (d = {pop.num_actions * vfeat.dim}): LSTDQ {t_eval:.2f} s "
+    print(f"  seed {seed}, features {features_name}, correction {correction} (d = {pop.num_actions * vfeat.dim}): LSTDQ {t_eval:.2f} s "
           f"for {args.policies} policies")
     if args.problem == "frozenlake":  # the certainty-equivalent estimate and its delta-method std, for reference
         tab = TabularEvaluator(prob["data"], pop, gamma=GAMMA, num_states=16)(theta)
@@ -353,6 +353,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--spread", type=float, default=0.3, help="std of the target policies' parameter noise")
     p.add_argument("--mc-episodes", type=int, default=None,
                    help="Monte Carlo episodes per policy (default: 20,000 FrozenLake check, 4,000 CartPole)")
+    p.add_argument("--correction", nargs="+", default=["none"], choices=("none", "doubly_robust"),
+                   help="LSTDQEvaluator's corrections to run: none (LSTDQ itself), doubly_robust")
     p.add_argument("--no-mc-check", dest="mc_check", action="store_false", help="FrozenLake: skip the MC check")
     args = p.parse_args(argv)
     args.frames = args.frames or (50_000 if args.problem == "frozenlake" else 20_000)
@@ -360,18 +362,19 @@ def main(argv: list[str] | None = None) -> None:
     names = args.features if args.problem == "cartpole" else ["onehot"]
     print(f"== {args.problem}, gamma {GAMMA}, {args.frames} transitions, {args.policies} policies "
           f"(behaviour + N(0, {args.spread}^2)), features {names}")
-    rows = {name: [] for name in names}
+    runs = [(name, corr) for name in names for corr in args.correction]
+    rows = {run: [] for run in runs}
     for seed in args.seeds:
         prob = seed_problem(args, seed)
-        for name in names:
-            rows[name].append(evaluate(args, prob, seed, name))
-    for name in names:
-        print(f"== summary, features {name}, seeds {args.seeds}")
+        for name, corr in runs:
+            rows[name, corr].append(evaluate(args, prob, seed, name, corr))
+    for name, corr in runs:
+        print(f"== summary, features {name}, correction {corr}, seeds {args.seeds}")
         for key in ("within_V", "within_G", "cov_V", "cov_G"):
-            vals = [r[key] for r in rows[name]]
+            vals = [r[key] for r in rows[name, corr]]
             print(f"  {key}: per seed {vals}, mean {statistics.mean(vals):.1f}, worst {min(vals)}")
         for key in ("mean_rel_V", "mean_rel_G", "max_rel_V", "max_rel_G"):
-            vals = [r[key] for r in rows[name]]
+            vals = [r[key] for r in rows[name, corr]]
             print(f"  {key}: per seed {[f'{v:.1%}' for v in vals]}, worst {max(vals):.1%}")
 
 

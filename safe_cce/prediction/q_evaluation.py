@@ -12,6 +12,13 @@ exactly). The standard error is a trajectory bootstrap of the linearised estimat
 (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence`): whole trajectories are redrawn
 with replacement, batched over replicates and policies, without a re-solve; :meth:`bootstrap`
 re-solves (for checks and the pipelines' summaries).
+
+With ``correction="doubly_robust"`` the fitted action value is used as the control variate of
+a per-decision importance-weighted estimate instead
+(:func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns`): unbiased whatever
+the features (the fit's bias, e.g. of a cost that turns on sharply, is corrected by the
+behaviour's recorded probabilities), at the price of the ratios' variance, with the standard
+error of a mean of independent trajectories.
 """
 from __future__ import annotations
 
@@ -22,7 +29,9 @@ from safe_cce.data.dataset import validate_transitions
 from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
+from safe_cce.data.layout import SEGMENT_START
 from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
+from safe_cce.prediction.functional.doubly_robust import doubly_robust, doubly_robust_returns, observed_trajectories
 from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_sensitivity, trajectory_draws,
                                                   trajectory_ids)
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
@@ -73,6 +82,10 @@ class LSTDQEvaluator(KeyedEvaluator):
         dtype: computation dtype (float64 default).
         dataset_keys: where a dataset with other key names keeps each entry
             (:class:`~safe_cce.data.keys.DatasetKeys`).
+        correction: None (the LSTDQ estimate), or ``"doubly_robust"``: the per-decision doubly
+            robust estimate with the LSTDQ fit as its control variate, unbiased for any features;
+            needs ``behaviour_prob``, time-ordered trajectories and the data's own starts (no
+            ``initial_observations``); ``*_std`` is then its standard error over trajectories.
 
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N], ``constraint_std`` [N, K], ``attainable`` [N] (every estimate within
@@ -114,6 +127,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         signal_range: tuple[torch.Tensor, torch.Tensor] | None = None,
         dtype: torch.dtype = torch.float64,
         dataset_keys: DatasetKeys | None = None,
+        correction: str | None = None,
     ) -> None:
         super().__init__()
         if not 0.0 <= float(gamma) < 1.0:
@@ -127,10 +141,17 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.population, self.gamma, self.dtype = population, float(gamma), dtype
         self.bound, self.confidence, self.maximize = bound, float(confidence), bool(maximize)
         self.replicates = int(replicates)
+        if correction not in (None, "doubly_robust"):
+            raise ValueError(f"correction must be None or 'doubly_robust', got {correction!r}.")
+        if correction is not None and initial_observations is not None:
+            raise ValueError("correction='doubly_robust' averages over the data's own trajectories from their starts; "
+                             "drop initial_observations (or use correction=None).")
+        self.correction = correction
+        ordered = correction is not None  # the doubly robust weights are products along each trajectory
         # LSTDQ sums over transitions: it needs no time order (its bootstrap resamples the
         # trajectories that is_init opens), so unordered and wrapped buffers are read as they are
-        td = as_transitions(dataset, dataset_keys, ordered=False)
-        validate_transitions(td, num_actions=population.num_actions, ordered=False, needs_behaviour=False)
+        td = as_transitions(dataset, dataset_keys, ordered=ordered)
+        validate_transitions(td, num_actions=population.num_actions, ordered=ordered, needs_behaviour=ordered)
         T, A = td.batch_size[0], population.num_actions
         obs, next_obs = td.get("observation"), td.get(("next", "observation"))
         terminated = td.get(("next", "terminated")).reshape(-1)
@@ -215,6 +236,13 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.starts_from_data:
             self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights)).index_add_(
                 1, self.start_row, (boot - 1)[:, self.start_traj]) / len(self.start_traj))
+        if correction is not None:
+            dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
+            self.register_buffer("dr_trajectory", dr_traj)
+            self.register_buffer("dr_step", dr_step)
+            self.register_buffer("dr_inputs", population.preprocess(obs))
+            self.register_buffer("dr_action", td.get("action").long().reshape(-1))
+            self.register_buffer("dr_log_mu", td.get("behaviour_prob").reshape(-1).to(dtype).log())
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -270,8 +298,10 @@ class LSTDQEvaluator(KeyedEvaluator):
         home = theta.device
         with torch.no_grad():
             sol = self.solve(theta)
-            totals = sol["totals"]
-            std = self._bootstrap_std(sol)
+            if self.correction is None:
+                totals, std = sol["totals"], self._bootstrap_std(sol)
+            else:
+                totals, std = doubly_robust(self._doubly_robust_returns(theta, sol))
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
                "constraint_std": std[:, 1:], "attainable": attainable(totals, self.attainable_range)}
         if self.bound is not None:
@@ -280,6 +310,16 @@ class LSTDQEvaluator(KeyedEvaluator):
         for name, value in out.items():
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
         return tensordict
+
+    def _doubly_robust_returns(self, theta: torch.Tensor, sol: dict) -> torch.Tensor:
+        """``[N, J, C]`` each trajectory's doubly robust return with the LSTDQ fit as control variate."""
+        w = sol["w"]
+        q_taken = torch.einsum("rd,ndc->nrc", self.phi, w)[:, self.row_of]
+        v_next = torch.einsum("nrd,ndc->nrc", sol["next_phi_bar"], w)[:, self.row_of]  # 0 after termination
+        log_pi = self.population.log_probs_from(theta, self.dr_inputs).to(self.dtype)  # [N, T, A]
+        log_ratio = log_pi.gather(-1, self.dr_action.expand(theta.shape[0], -1)[..., None])[..., 0] - self.dr_log_mu
+        return doubly_robust_returns(sol["q_start"][:, self.start_row], q_taken, v_next, self.transition_signals,
+                                     log_ratio, self.dr_trajectory, self.dr_step, self.gamma)
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate

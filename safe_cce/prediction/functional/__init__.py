@@ -2,7 +2,8 @@
 
 :mod:`~safe_cce.prediction.functional.emphatic` (ETD(lambda) and its closed form) and
 :mod:`~safe_cce.prediction.functional.perturbed` (perturbed TD and its closed form) and
-:mod:`~safe_cce.prediction.functional.lstdq` (LSTDQ, no importance ratios), batched over
+:mod:`~safe_cce.prediction.functional.lstdq` (LSTDQ, no importance ratios) and
+:mod:`~safe_cce.prediction.functional.doubly_robust` (the per-decision doubly robust correction of a fit), batched over
 policies and signals; the private helpers ``_scan`` (the statistics and their solve), ``_sparse``
 (sparse features), ``_incremental`` (the step-size loops) and ``_policy_solve`` (the tabular
 policy systems) serve them and :class:`~safe_cce.prediction.TabularEvaluator`.
@@ -18,4 +19,5 @@ __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "safe_cce.prediction.functional.perturbed": ["perturbed_td", "perturbed_lstd", "perturbed_statistics"],
     "safe_cce.prediction.functional.lstdq": ["lstdq", "lstdq_system", "lstdq_influence", "default_ridge",
                                              "trajectory_draws", "trajectory_ids"],
+    "safe_cce.prediction.functional.doubly_robust": ["doubly_robust_returns", "doubly_robust", "observed_trajectories"],
 })

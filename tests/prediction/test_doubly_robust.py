@@ -1,0 +1,140 @@
+"""The doubly robust correction (functional/doubly_robust.py, LSTDQEvaluator(correction="doubly_robust"))
+against independent truth: the backward recursion of the doubly robust return, and the exact values
+of a random CMDP over many independent datasets with features too poor for LSTDQ alone."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from safe_cce.data.dataset import DatasetError
+from safe_cce.modules.features import OneHotFeatures, StateFeatures
+from safe_cce.modules.policies import SoftmaxPopulation
+from safe_cce.prediction import LSTDQEvaluator
+from safe_cce.prediction.functional.doubly_robust import doubly_robust, doubly_robust_returns, observed_trajectories
+
+F64 = torch.float64
+
+
+def test_returns_equal_the_backward_recursion():
+    # DR_t = V(s_t) + rho_t (r_t + gamma DR_{t+1} - Q(s_t, a_t)), DR after the last row = V(s_last'), V(s_t) for
+    # t >= 1 the fit's next value of row t - 1; rows of a segment opened at a cut do not enter
+    g = torch.Generator().manual_seed(0)
+    is_init = torch.tensor([1, 0, 0, 0, 1, 0, 0, 0, 1, 0], dtype=torch.bool)
+    cut = torch.tensor([0, 0, 1, 0, 0, 0, 0, 0, 0, 0], dtype=torch.bool)
+    traj, step = observed_trajectories(is_init, cut)
+    assert traj.tolist() == [0, 0, -1, -1, 1, 1, 1, 1, 2, 2] and step.tolist() == [0, 1, 0, 1, 0, 1, 2, 3, 0, 1]
+    N, T, C, gamma = 2, 10, 3, 0.8
+    q, v, r = (torch.randn(N, T, C, generator=g, dtype=F64), torch.randn(N, T, C, generator=g, dtype=F64),
+               torch.randn(T, C, generator=g, dtype=F64))
+    v_start = torch.randn(N, 3, C, generator=g, dtype=F64)
+    log_ratio = 0.5 * torch.randn(N, T, generator=g, dtype=F64)
+    got = doubly_robust_returns(v_start, q, v, r, log_ratio, traj, step, gamma)
+    rho = log_ratio.exp()
+    for j, rows in enumerate([[0, 1], [4, 5, 6, 7], [8, 9]]):
+        dr = v[:, rows[-1]]
+        for t in reversed(rows):
+            head = v_start[:, j] if t == rows[0] else v[:, t - 1]
+            dr = head + rho[:, t, None] * (r[t] + gamma * dr - q[:, t])
+        torch.testing.assert_close(got[:, j], dr)
+    est, se = doubly_robust(got)
+    torch.testing.assert_close(est, got.mean(1))
+    torch.testing.assert_close(se, got.std(1) / 3**0.5)
+
+
+class Constant(StateFeatures):
+    """One constant feature: Q(s, a) = w_a, far too poor for the random CMDP's values."""
+
+    dim = 1
+
+    def features(self, obs):
+        return torch.ones(obs.shape[0], 1)
+
+
+def random_cmdp(S=5, A=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    P = torch.rand(S, A, S, generator=g, dtype=F64) ** 3
+    return {"P": P / P.sum(-1, keepdim=True), "r": 3 * torch.rand(S, A, generator=g, dtype=F64),
+            "c": (torch.rand(S, A, generator=g, dtype=F64) > 0.6).to(F64), "p_end": 0.1}
+
+
+def exact_values(m, pi, gamma):
+    """V and G of policy tables pi [N, S, A] from state 0 (end with probability p_end after a step)."""
+    S = pi.shape[1]
+    P_pi = torch.einsum("nsa,sat->nst", pi, m["P"]) * (1 - m["p_end"])
+    sig = torch.stack([torch.einsum("nsa,sa->ns", pi, m["r"]), torch.einsum("nsa,sa->ns", pi, m["c"])], -1)
+    return torch.linalg.solve(torch.eye(S, dtype=F64) - gamma * P_pi, sig)[:, 0]
+
+
+def simulate(m, mu, episodes, g, horizon=40):
+    """Behaviour episodes ``mu [S, A]`` in the dataset layout (rewards with noise), trajectory after trajectory."""
+    S, A = mu.shape
+    s = torch.zeros(episodes, dtype=torch.long)  # every episode starts in state 0
+    alive = torch.ones(episodes, dtype=torch.bool)
+    steps = []
+    for t in range(horizon):
+        a = torch.multinomial(mu[s], 1, generator=g)[:, 0]
+        s2 = torch.multinomial(m["P"][s, a], 1, generator=g)[:, 0]
+        end = torch.rand(episodes, generator=g, dtype=F64) < m["p_end"]
+        r = m["r"][s, a] + 0.5 * torch.randn(episodes, generator=g, dtype=F64)
+        steps.append((alive.clone(), s, a, s2, r, m["c"][s, a], end, t))
+        alive &= ~end
+        s = s2
+    keep = torch.stack([x[0] for x in steps], 1)  # [E, H] trajectory-major after flattening
+    col = lambda k: torch.stack([x[k] for x in steps], 1)[keep]  # noqa: E731
+    t = torch.tensor([x[7] for x in steps]).expand(episodes, -1)[keep]
+    end = col(6)
+    trunc = (t == horizon - 1) & ~end
+    n = int(keep.sum())
+    return TensorDict({
+        "observation": col(1), "action": col(2), "is_init": t == 0, "behaviour_prob": mu[col(1), col(2)].float(),
+        "next": {"observation": col(3), "reward": col(4).float()[:, None], "cost": col(5).float()[:, None],
+                 "terminated": end[:, None], "truncated": trunc[:, None], "done": (end | trunc)[:, None]},
+    }, batch_size=[n])
+
+
+def test_unbiased_and_its_std_right_over_independent_datasets_where_lstdq_is_biased():
+    # 40 datasets of 300 episodes; a constant feature (LSTDQ alone is off by many std); 3 policies near uniform
+    S, A, gamma = 5, 2, 0.9
+    m = random_cmdp(S, A)
+    pop = SoftmaxPopulation(OneHotFeatures(S), A)
+    theta = 0.4 * torch.randn(3, pop.param_dim, generator=torch.Generator().manual_seed(1))
+    truth = exact_values(m, pop.log_probs(theta, torch.arange(S)).exp().to(F64), gamma)  # [N, 2]
+    mu = torch.full((S, A), 1.0 / A, dtype=F64)
+    g = torch.Generator().manual_seed(2)
+    dr, dr_std, plain, plain_std = [], [], [], []
+    for _ in range(40):
+        data = simulate(m, mu, 300, g)
+        for corr, est, std in ((("doubly_robust"), dr, dr_std), (None, plain, plain_std)):
+            out = LSTDQEvaluator(data, pop, Constant(), gamma=gamma, correction=corr)(theta)
+            est.append(torch.cat([out["value"][:, None], out["constraint"]], 1))
+            std.append(torch.cat([out["value_std"][:, None], out["constraint_std"]], 1))
+    dr, dr_std, plain, plain_std = (torch.stack(x) for x in (dr, dr_std, plain, plain_std))  # [40, N, 2]
+    spread = dr.std(0)
+    # unbiased: the mean over 40 datasets within 3 standard errors of that mean
+    assert ((dr.mean(0) - truth).abs() <= 3 * spread / 40**0.5).all(), (dr.mean(0), truth, spread)
+    # its std is the spread over datasets (40 datasets: the spread itself is ~11% noisy)
+    ratio = dr_std.mean(0) / spread
+    assert ((ratio > 0.75) & (ratio < 1.3)).all(), ratio
+    covered = ((dr - truth).abs() <= 1.96 * dr_std).to(F64).mean()
+    assert covered >= 0.88, covered
+    # and the same features without the correction are off by several of their own std (the test can fail)
+    assert ((plain.mean(0) - truth).abs() > 3 * plain_std.mean(0)).any()
+
+
+def test_bad_inputs_say_what_is_wrong():
+    m = random_cmdp()
+    data = simulate(m, torch.full((5, 2), 0.5, dtype=F64), 20, torch.Generator().manual_seed(0))
+    pop = SoftmaxPopulation(OneHotFeatures(5), 2)
+    with pytest.raises(ValueError, match="correction must be None or 'doubly_robust'"):
+        LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="dr")
+    with pytest.raises(ValueError, match="drop initial_observations"):
+        LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust",
+                       initial_observations=torch.arange(5))
+    with pytest.raises(DatasetError, match="behaviour_prob"):
+        LSTDQEvaluator(data.exclude("behaviour_prob"), pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust")
+    shuffled = data[torch.randperm(data.shape[0], generator=torch.Generator().manual_seed(0))]
+    with pytest.raises(DatasetError, match="not in trajectory order"):
+        LSTDQEvaluator(shuffled, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust")
+    with pytest.raises(ValueError, match="at least 2 trajectories"):
+        doubly_robust(torch.zeros(1, 1, 2))
