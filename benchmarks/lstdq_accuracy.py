@@ -1,7 +1,9 @@
 """LSTDQ's estimates against the truth on two gymnasium problems the library did not write.
 
-    python benchmarks/lstdq_accuracy.py --problem frozenlake --seeds 0 1 2 3 4
-    python benchmarks/lstdq_accuracy.py --problem cartpole --features rbf3 --seeds 0 1 2 3 4
+    python -m benchmarks.lstdq_accuracy --problem frozenlake --seeds 0 1 2 3 4
+    python -m benchmarks.lstdq_accuracy --problem cartpole --features rbf3q --correction none doubly_robust
+
+(``python -m`` from the repository root, so the checkout's ``safe_cce`` is the one imported.)
 
 Each seed collects behaviour data the way a TorchRL user would: ``GymEnv`` with a cost written by
 a ``Transform`` (``CostFromObservation``), ``InitTracker`` for the trajectory starts, a softmax
@@ -21,6 +23,11 @@ behaviour (its parameters plus N(0, --spread^2) noise), estimates their V and G 
   coordinate), ``cheb3`` (Chebyshev up to 3 per coordinate), ``poly2x`` (all monomials of degree
   <= 2, cross terms included); or over the data's own range (1st to 99th percentile of each
   coordinate): ``rbf3q``, ``rbf4q``, ``rbf5x3q`` (5 centres on x, 3 on the others), ``poly2xq``.
+
+``--correction`` runs :class:`~safe_cce.prediction.LSTDQEvaluator` as it is (``none``) and/or
+with ``correction="doubly_robust"`` (the LSTDQ fit as the control variate of a per-decision
+importance-weighted estimate, unbiased whatever the features; its std is that of a mean over
+trajectories). ``--cache DIR`` keeps each seed's collected data (keyed by problem, frames and seed).
 
 Per policy it prints the estimate, the truth (with its standard error), the relative error and
 whether ``1.96 std`` (the evaluator's bootstrap std) covers the error; per seed the share within

@@ -86,6 +86,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--policy-seed", type=int, default=0, help="lstdq_accuracy's seed whose target policies to use")
     p.add_argument("--seed", type=int, default=0, help="seed of the datasets' draws")
     p.add_argument("--correction", default=None, choices=(None, "doubly_robust"))
+    p.add_argument("--resolve", type=int, default=0,
+                   help="also the std of the re-solving bootstrap (LSTDQEvaluator.bootstrap) with this many replicates")
     args = p.parse_args(argv)
     pop = SoftmaxPopulation(OneHotFeatures(16), 4)
     theta_b = behaviour_theta("frozenlake", pop)
@@ -94,12 +96,16 @@ def main(argv: list[str] | None = None) -> None:
     truth, _ = frozenlake_truth(pop.log_probs(theta, torch.arange(16)).exp())
     mu = pop.log_probs(theta_b[None], torch.arange(16)).exp()[0].double().numpy()
     rng = np.random.default_rng(args.seed)
-    est, std = [], []
+    est, std, resolved = [], [], []
     for k in range(args.datasets):
         data = simulate(mu, args.frames, rng)
-        out = LSTDQEvaluator(data, pop, OneHotFeatures(16), gamma=GAMMA, seed=k, correction=args.correction)(theta)
+        ev = LSTDQEvaluator(data, pop, OneHotFeatures(16), gamma=GAMMA, seed=k, correction=args.correction)
+        out = ev(theta)
         est.append(torch.cat([out["value"][:, None], out["constraint"]], 1).numpy())
         std.append(torch.cat([out["value_std"][:, None], out["constraint_std"]], 1).numpy())
+        if args.resolve:
+            boot = ev.bootstrap(theta, replicates=args.resolve, seed=k)
+            resolved.append(torch.cat([boot["value"][..., None], boot["constraint"]], -1).std(0).numpy())
     est, std = np.stack(est), np.stack(std)  # [K, N, 2]
     err = est - truth
     covered = (np.abs(err) <= 1.96 * std).mean(0)
@@ -117,6 +123,13 @@ def main(argv: list[str] | None = None) -> None:
           f"G {(both[..., 1].sum(1) >= 18).mean():.1%}")
     print(f"  median std / spread: V {np.median(std[..., 0].mean(0) / spread[:, 0]):.2f}, "
           f"G {np.median(std[..., 1].mean(0) / spread[:, 1]):.2f}")
+    if resolved:
+        resolved = np.stack(resolved)
+        hit = np.abs(err) <= 1.96 * resolved
+        print(f"  re-solving bootstrap ({args.resolve} replicates): median std / spread V "
+              f"{np.median(resolved[..., 0].mean(0) / spread[:, 0]):.2f}, G "
+              f"{np.median(resolved[..., 1].mean(0) / spread[:, 1]):.2f}; coverage V {hit[..., 0].mean():.1%}, "
+              f"G {hit[..., 1].mean():.1%}")
 
 
 if __name__ == "__main__":

@@ -85,7 +85,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         correction: None (the LSTDQ estimate), or ``"doubly_robust"``: the per-decision doubly
             robust estimate with the LSTDQ fit as its control variate, unbiased for any features;
             needs ``behaviour_prob``, time-ordered trajectories and the data's own starts (no
-            ``initial_observations``); ``*_std`` is then its standard error over trajectories.
+            ``initial_observations``); ``*_std`` is then its standard error over trajectories
+            (:meth:`bootstrap` still re-solves the uncorrected LSTDQ estimate).
 
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N], ``constraint_std`` [N, K], ``attainable`` [N] (every estimate within

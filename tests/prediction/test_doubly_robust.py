@@ -106,7 +106,7 @@ def test_unbiased_and_its_std_right_over_independent_datasets_where_lstdq_is_bia
     for _ in range(40):
         data = simulate(m, mu, 300, g)
         for corr, est, std in ((("doubly_robust"), dr, dr_std), (None, plain, plain_std)):
-            out = LSTDQEvaluator(data, pop, Constant(), gamma=gamma, correction=corr)(theta)
+            out = LSTDQEvaluator(data, pop, Constant(), gamma=gamma, correction=corr, replicates=50)(theta)
             est.append(torch.cat([out["value"][:, None], out["constraint"]], 1))
             std.append(torch.cat([out["value_std"][:, None], out["constraint_std"]], 1))
     dr, dr_std, plain, plain_std = (torch.stack(x) for x in (dr, dr_std, plain, plain_std))  # [40, N, 2]
