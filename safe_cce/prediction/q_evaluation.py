@@ -19,6 +19,12 @@ a per-decision importance-weighted estimate instead
 the features (the fit's bias, e.g. of a cost that turns on sharply, is corrected by the
 behaviour's recorded probabilities), at the price of the ratios' variance, with the standard
 error of a mean of independent trajectories.
+
+A call is batched over the population without any ``[N, T, d]`` tensor: the policy-free parts of
+``A`` (``K_t = f(s_t) f(s'_t)^T`` per action block, sparse for one-hot features), of ``b`` and of the
+bootstrap are summed once at construction, so a call costs one GEMM of the next-state probabilities
+against ``K``, ``N`` small solves, and per-row TD parts summed per trajectory (or per merged row,
+whichever is fewer) against the resampled counts (``python -m benchmarks.lstdq_speed`` times it).
 """
 from __future__ import annotations
 
@@ -32,16 +38,25 @@ from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
 from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
 from safe_cce.prediction.functional.doubly_robust import doubly_robust, doubly_robust_returns, observed_trajectories
-from safe_cce.prediction.functional.lstdq import (default_ridge, lstdq, lstdq_sensitivity, trajectory_draws,
-                                                  trajectory_ids)
+from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.utils.seeding import make_generator
 
-__all__ = ["LSTDQEvaluator"]
+__all__ = ["LSTDQEvaluator", "PRIORS"]
+
+# what LSTDQEvaluator's ridge shrinks the action values to (its ``prior``)
+PRIORS = ("pessimistic", "zero")
 
 # rows of the [B, N, d, d] re-solving bootstrap built at once (bounds its memory)
 _RESOLVE_BYTES = 2**28
+# the largest policy-free cross factor K [R, F F] kept (else the expected next features, in chunks of policies)
+_CROSS_BYTES = 2**27
+# None: the bootstrap sums influences per trajectory or per merged row, whichever costs less; True / False force it
+_BY_TRAJECTORY = None
+# entries of the [N C, rows] tiles the bootstrap's influences are built in (32 MB: bounds their memory; smaller
+# tiles that stay in cache measured slower, their per-op overhead outweighing it)
+_TILE = 2**22
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -64,6 +79,18 @@ class LSTDQEvaluator(KeyedEvaluator):
         gamma: discount factor in ``[0, 1)``.
         ridge: Tikhonov term of ``A``; None (default) chooses it by construction,
             ``(1 - gamma) tr(E[psi psi^T]) / (d T)`` (:func:`~safe_cce.prediction.functional.lstdq.default_ridge`).
+        prior: what the ridge shrinks each action value towards, one of :data:`PRIORS`.
+            ``"pessimistic"`` (default): ``Q(s, a) = c + psi(s, a)^T w`` with ``c`` the worst
+            attainable total of each signal (the low end of the value's range when maximising,
+            the high end for every cost); the ridge pulls ``w`` to 0, so a pair (a feature
+            direction) the data never take is valued at its worst, as
+            :class:`~safe_cce.prediction.TabularEvaluator` values unvisited pairs, and a pair taken
+            ``n`` times moves about ``1 / (d n)`` of the way to it (the sampling error is of order
+            ``1 / sqrt(n)``). With ``Q = 0`` there instead (``"zero"``), a pair never taken is worth
+            the largest reward whenever rewards are negative and the smallest cost: a search
+            drifts to it and certifies what the data never saw (CliffWalking, 2,000 transitions:
+            2 of 5 seeds certified feasible, infeasible in truth). When a constant lies in the
+            features' span and ``ridge = 0`` both priors give the same fixed point.
         replicates: trajectory-bootstrap replicates B of the standard error (>= 2).
         seed: an int seed (or ``torch.Generator``) for the bootstrap's draws, drawn once at
             construction so every call uses the same resampled datasets.
@@ -118,6 +145,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         *,
         gamma: float,
         ridge: float | None = None,
+        prior: str = "pessimistic",
         replicates: int = 200,
         seed: int | torch.Generator = 0,
         bound: str | None = None,
@@ -139,6 +167,9 @@ class LSTDQEvaluator(KeyedEvaluator):
             raise ValueError(f"confidence must lie in [0.5, 1), got {confidence}.")
         if ridge is not None and not float(ridge) >= 0:
             raise ValueError(f"ridge must be None (chosen from the data) or >= 0, got {ridge}.")
+        if prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS} (what the ridge shrinks Q to), got {prior!r}.")
+        self.prior = prior
         self.population, self.gamma, self.dtype = population, float(gamma), dtype
         self.bound, self.confidence, self.maximize = bound, float(confidence), bool(maximize)
         self.replicates = int(replicates)
@@ -163,14 +194,34 @@ class LSTDQEvaluator(KeyedEvaluator):
         next_inputs = population.preprocess(next_obs)
         signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], -1).to(dtype)
         self.num_constraints = signals.shape[1] - 1
+        if signal_range is None:
+            signal_range = (signals.amin(0), signals.amax(0))
+        lo, hi = value_range(torch.as_tensor(signal_range[0]).reshape(-1), torch.as_tensor(signal_range[1]).reshape(-1),
+                             self.gamma, terminal=bool(terminated.any()))
+        if lo.numel() != signals.shape[1]:
+            raise ValueError(f"signal_range must hold {signals.shape[1]} entries each (reward, then each cost).")
+        self.register_buffer("attainable_range", torch.stack([lo, hi]).to(dtype))
+        # Q = offset + psi^T w: the offset is the worst attainable total (see ``prior``); w then solves
+        # LSTDQ for the signals r - offset (1 - gamma 1{s' alive}), the same TD errors as Q's own
+        offset = hi.clone().to(dtype)
+        if self.maximize:
+            offset[0] = lo[0]
+        self.register_buffer("offset", offset if prior == "pessimistic" else torch.zeros_like(offset))
+        alive = (~terminated).to(dtype)
+        signals = signals - self.offset * (1 - self.gamma * alive)[:, None]
 
         # transitions with the same features (every repeat, in a finite env) enter once, weighted by their
         # count, with their mean signal: A and b are the same, and a call costs the same for any T
-        key = torch.cat([phi, f_next, next_inputs.reshape(T, -1).to(dtype)], 1)
+        key = torch.cat([phi, f_next, next_inputs.reshape(T, -1).to(dtype), alive[:, None]], 1)
         rows, inverse, counts = torch.unique(key, dim=0, return_inverse=True, return_counts=True)
         first = torch.full((rows.shape[0],), T, dtype=torch.long).scatter_reduce_(0, inverse, torch.arange(T), "amin")
-        counts = counts.to(dtype)
+        # rows grouped by their action: phi_r = onehot(a_r) (x) f(s_r) is then one block of columns per group
+        row_action = td.get("action").long()[first]
+        order = torch.argsort(row_action, stable=True)
+        first, inverse = first[order], torch.empty_like(order).scatter_(0, order, torch.arange(len(order)))[inverse]
+        counts = counts[order].to(dtype)
         self.register_buffer("phi", phi[first])
+        self.register_buffer("f_taken", f[first])  # [R, F] f(s_r): phi_r without its action block
         self.register_buffer("f_next", f_next[first])
         self.register_buffer("signals", signals.new_zeros(len(first), signals.shape[1]).index_add_(0, inverse, signals)
                              / counts[:, None])
@@ -178,6 +229,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.register_buffer("next_inputs", next_inputs[first])
         self.register_buffer("counts", counts)
         self.register_buffer("row_of", inverse)  # [T] transition -> merged row
+        ends = torch.bincount(row_action, minlength=A).cumsum(0).tolist()
+        self._groups = [(lo, hi) for lo, hi in zip([0] + ends[:-1], ends)]  # [lo, hi) rows of each action
+        self._factor(next_inputs[first])
         self.ridge = default_ridge(self.phi, self.gamma, self.counts) if ridge is None else float(ridge)
 
         starts = td.get("is_init").reshape(-1)
@@ -215,28 +269,37 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.register_buffer("start_row", start_row)  # [J0] each start -> its merged row
         self.register_buffer("start_traj", start_traj)
 
-        if signal_range is None:
-            signal_range = (signals.amin(0), signals.amax(0))
-        lo, hi = value_range(torch.as_tensor(signal_range[0]).reshape(-1), torch.as_tensor(signal_range[1]).reshape(-1),
-                             self.gamma, terminal=bool(terminated.any()))
-        if lo.numel() != signals.shape[1]:
-            raise ValueError(f"signal_range must hold {signals.shape[1]} entries each (reward, then each cost).")
-        self.register_buffer("attainable_range", torch.stack([lo, hi]).to(dtype))
         # the resampled datasets: drawn once, so every call (and every CEM iteration) sees the same ones
         draws = trajectory_draws(self.num_trajectories, self.replicates, make_generator(seed))
         boot = torch.zeros(self.replicates, self.num_trajectories, dtype=dtype)
         boot.scatter_add_(1, draws, torch.ones_like(draws, dtype=dtype))
         shift = (boot - 1)[:, traj]  # [B, T] each transition's extra copies in each resampled dataset
-        # the linearised replicate is linear in the per-transition influences, and those are (row factor) x
-        # (signal + row factor): summing the policy-free parts over each row here leaves [B, R] work per call
-        R = self.phi.shape[0]
-        self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift))
-        self.register_buffer("boot_signals", torch.stack(  # one signal at a time: no [B, T, C] temporary
-            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c])
-             for c in range(signals.shape[1])], -1))
-        if self.starts_from_data:
-            self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights)).index_add_(
-                1, self.start_row, (boot - 1)[:, self.start_traj]) / len(self.start_traj))
+        # the linearised replicate is linear in the per-transition influences, and those are (y^T phi_r) x
+        # (signal + row factor): the signal part is y^T (a policy-free [B, C, d] sum), and the rest one
+        # [B, R] or [B, J] GEMM per call, whichever of rows and trajectories is fewer
+        R, C = self.phi.shape[0], signals.shape[1]
+        self.register_buffer("boot_signal_phi", torch.stack(  # one signal at a time: no [B, T, C] temporary
+            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]) @ self.phi
+             for c in range(C)], 1))  # [B, C, d]
+        # the (row, trajectory) pairs, by row: a chunk of rows is a range of pairs
+        pair, pair_count = torch.unique(inverse * self.num_trajectories + traj, return_counts=True)
+        self.by_trajectory = (self.num_trajectories * self.replicates + 4 * len(pair) < R * self.replicates
+                              if _BY_TRAJECTORY is None else _BY_TRAJECTORY)
+        if self.by_trajectory:
+            self.register_buffer("boot_trajectories", (boot - 1).T.contiguous())  # [J, B]
+            self.register_buffer("pair_trajectory", pair % self.num_trajectories)
+            if len(pair) == R:  # no row spans two trajectories (continuous states): pair r is row r
+                self.pair_row = self.pair_count = self.pair_start = None
+            else:
+                self.register_buffer("pair_row", pair // self.num_trajectories)
+                self.register_buffer("pair_count", pair_count.to(dtype))
+                self.register_buffer("pair_start", torch.searchsorted(self.pair_row, torch.arange(R + 1)))  # [R + 1]
+        else:
+            self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T
+                                 .contiguous())  # [R, B]
+            if self.starts_from_data:
+                self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights))
+                                     .index_add_(1, self.start_row, (boot - 1)[:, self.start_traj]))  # [B, J]
         if correction is not None:
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
@@ -260,10 +323,134 @@ class LSTDQEvaluator(KeyedEvaluator):
     def num_transitions(self) -> int:
         return self.row_of.shape[0]
 
+    # ------------------------------------------------------------------ the policy-free factors
+    def _factor(self, next_inputs: torch.Tensor) -> None:
+        """Precompute what every call shares, so that a call never builds the ``[N, R, A F]`` expected
+        next features: with ``psi(s, a) = onehot(a) (x) f(s)``, block ``(a, b)`` of ``sum_r c_r phi_r
+        phi_bar_r^T`` is ``sum_{r: a_r = a} pi(b|s'_r) K_r``, ``K_r = c_r f(s_r) f(s'_r)^T``: one GEMM of
+        the ``[(A - 1) N, R]`` next-state probabilities against ``K`` (the last block from the others,
+        the probabilities summing to 1), or a gather when ``K`` is sparse (one-hot features). Per-row
+        quantities of a call are policy-major (``[N, C, R]``): the GEMMs then have the long axis last."""
+        R, F = self.f_taken.shape
+        A, dtype = self.population.num_actions, self.dtype
+        # the policies and the next-state values read each distinct next state once (a finite env has few)
+        uniq, index = torch.unique(torch.cat([self.f_next, next_inputs.reshape(R, -1).to(dtype)], 1), dim=0,
+                                   return_inverse=True)
+        if len(uniq) < R:
+            first = torch.full((len(uniq),), R, dtype=torch.long).scatter_reduce_(0, index, torch.arange(R), "amin")
+            self.register_buffer("next_unique", next_inputs[first])
+            self.register_buffer("next_unique_ft", self.f_next[first].T.contiguous())  # [F, U]
+            self.register_buffer("next_index", index)  # [R] row -> its next state
+        else:
+            self.register_buffer("next_unique", next_inputs)
+            self.register_buffer("next_unique_ft", self.f_next.T.contiguous())
+            self.next_index = None
+        self.register_buffer("f_taken_t", self.f_taken.T.contiguous())  # [F, R]
+        weighted = self.f_taken * self.counts[:, None]  # c_r f(s_r)
+        M = torch.zeros(A, F, A, F, dtype=dtype)
+        for a, (lo, hi) in enumerate(self._groups):  # phi_r phi_r^T lives in block (a_r, a_r)
+            M[a, :, a] = weighted[lo:hi].T @ self.f_taken[lo:hi]
+        self.register_buffer("second_moment", M.reshape(A * F, A * F))  # sum_r c_r phi_r phi_r^T
+        self.register_buffer("reward_moment", self.phi.T @ (self.counts[:, None] * self.signals) / self.counts.sum())
+        self.register_buffer("weighted_f", weighted)
+        nnz = int(((self.f_taken != 0).sum(1) * (self.f_next != 0).sum(1)).sum())
+        self.cross_form = "sparse" if 8 * nnz <= R * F * F else (
+            "dense" if R * F * F * 8 <= _CROSS_BYTES else "direct")
+        if self.cross_form == "direct":
+            return
+        K = (weighted[:, :, None] * self.f_next[:, None, :]).reshape(R, F * F)
+        if self.cross_form == "dense":
+            self.register_buffer("cross_rows", K)  # [R, F F]
+            self.register_buffer("cross_totals", torch.stack([K[lo:hi].sum(0) for lo, hi in self._groups]))  # [A, F F]
+        else:
+            row, col = K.nonzero(as_tuple=True)
+            action = torch.bucketize(row, torch.tensor([hi for _, hi in self._groups]), right=True)
+            self.register_buffer("cross_next", row if self.next_index is None else self.next_index[row])
+            self.register_buffer("cross_col", action * F * F + col)  # into [A F F]
+            self.register_buffer("cross_value", K[row, col])
+
+    def _probs(self, theta: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+        """``[A, N, U]`` action probabilities in ``dtype`` (the layout the GEMMs read without a copy)."""
+        logits = self.population.logits_from(theta, inputs)  # [N, U, A]
+        x = torch.empty(logits.shape[2], logits.shape[0], logits.shape[1], dtype=self.dtype, device=logits.device)
+        if x.shape[0] == 2:  # two actions: a sigmoid of the logit difference each, 4 passes instead of 10
+            diff = torch.sub(logits[..., 0], logits[..., 1], out=x[1])
+            torch.sigmoid(diff, out=x[0])
+            torch.sigmoid(diff.neg_(), out=x[1])
+            return x
+        x.copy_(logits.permute(2, 0, 1))
+        # a softmax over the leading (action) axis, elementwise over [N, U] slices (torch's over a last
+        # axis of size 2 to 4 is several times slower)
+        x.sub_(x.amax(0)).exp_()
+        return x.div_(x.sum(0))
+
+    def _cross(self, pi: torch.Tensor) -> torch.Tensor:
+        """``[N, A, F, A, F]`` ``sum_r c_r phi_r phi_bar_r^T`` of each policy (a view; the caller's
+        subtraction makes it contiguous), ``pi [A, N, U]`` its probabilities at the distinct next states."""
+        A, N, _ = pi.shape
+        R, F = self.f_taken.shape
+        if self.cross_form == "sparse":
+            rows = pi.permute(2, 0, 1).contiguous()[self.cross_next] * self.cross_value[:, None, None]  # [nnz, A, N]
+            out = pi.new_zeros(A * F * F, A, N).index_add_(0, self.cross_col, rows)  # (a i j, b, n)
+            return out.view(A, F, F, A, N).permute(4, 0, 1, 3, 2)
+        if self.next_index is not None:
+            pi = pi[:, :, self.next_index]  # [A, N, R]
+        if self.cross_form == "dense" and (A - 1) * N >= F:
+            out = pi.new_empty(A, A, N, F * F)  # (a, b, n, i j)
+            for a, (lo, hi) in enumerate(self._groups):
+                torch.mm(pi[:A - 1, :, lo:hi].reshape((A - 1) * N, hi - lo), self.cross_rows[lo:hi],
+                         out=out[a, :A - 1].view((A - 1) * N, F * F))
+                torch.sub(self.cross_totals[a], out[a, :A - 1].sum(0), out=out[a, A - 1])
+            return out.view(A, A, N, F, F).permute(2, 0, 3, 1, 4)
+        # few policies (or no room for K): the expected next features of a chunk of policies at a time
+        step = max(1, _CROSS_BYTES // (R * A * F * 8))
+        out = pi.new_empty(A, A, N, F, F)  # (a, b, n, j, i)
+        for lo_n in range(0, N, step):
+            chunk = pi[:, lo_n:lo_n + step]
+            n = chunk.shape[1]
+            for a, (lo, hi) in enumerate(self._groups):
+                nbar = (chunk[:, :, None, lo:hi] * self.f_next[lo:hi].T).reshape(A * n * F, hi - lo)
+                out[a, :, lo_n:lo_n + n] = (nbar @ self.weighted_f[lo:hi]).view(A, n, F, F)
+        return out.permute(2, 0, 4, 1, 3)
+
+    def _fast_solve(self, theta: torch.Tensor) -> dict:
+        """The estimates of ``theta [N, d]`` on the data from the policy-free factors (:meth:`_factor`):
+        the same ``A``, ``w`` as :meth:`solve`, with no ``[N, R, A F]`` tensor.
+
+        Returns:
+            dict with ``A`` ``[N, d, d]``, ``w`` ``[N, d, C]`` (and ``w_t``, its ``[A, N C, F]``
+            blocks), ``y = A^{-T} u`` ``[N, d]``, ``u`` (the mean start feature), ``q_start``
+            ``[J, N, C]``, ``totals`` ``[N, C]`` and ``pi`` ``[A, N, U]`` (at the distinct next states).
+        """
+        theta = theta.to(self.f_taken.device)
+        N = theta.shape[0]
+        R, F = self.f_taken.shape
+        A, C = self.population.num_actions, self.signals.shape[1]
+        d = A * F
+        pi = self._probs(theta, self.next_unique)  # [A, N, U]
+        total = self.counts.sum()
+        system = (self.second_moment / total).expand(N, d, d).clone()
+        system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
+        system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
+        lu, pivots = torch.linalg.lu_factor(system)
+        w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
+        # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
+        # fresh output): w_t[a] @ f(s) = f(s)^T w_a
+        w_t = w.view(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
+        start_pi = self._probs(theta, self.start_inputs)  # [A, N, J]
+        J = start_pi.shape[-1]
+        q_start = ((w_t @ self.start_f.T).view(A, N, C, J) * start_pi[:, :, None]).sum(0)
+        q_start = q_start.permute(2, 0, 1) + self.offset  # [J, N, C]; Q = offset + psi^T w (``prior``)
+        totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
+        u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
+        u = u.transpose(0, 1).reshape(N, d)
+        y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
+        return {"A": system, "w": w, "w_t": w_t, "y": y, "u": u, "q_start": q_start, "totals": totals, "pi": pi}
+
     # ------------------------------------------------------------------ the solve
     def _expected(self, theta: torch.Tensor, inputs: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
         """``[N, R, A F]``: ``sum_a pi(a|s) onehot(a) (x) f(s)`` for each policy and row."""
-        pi = self.population.log_probs_from(theta, inputs).exp().to(self.dtype)  # [N, R, A]
+        pi = self._probs(theta, inputs).permute(1, 2, 0)  # [N, R, A]
         return (pi[..., :, None] * f[None, :, None, :]).flatten(-2)
 
     def solve(self, theta: torch.Tensor, weights: torch.Tensor | None = None,
@@ -285,7 +472,7 @@ class LSTDQEvaluator(KeyedEvaluator):
                      weights=self.counts if weights is None else weights, ridge=self.ridge, return_system=True,
                      check=False)  # data and features were checked at construction, theta by check_theta
         start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
-        q_start = torch.einsum("njd,...ndc->...njc", start, w)
+        q_start = torch.einsum("njd,...ndc->...njc", start, w) + self.offset
         return {"w": w, "A": A, "next_phi_bar": nbar, "u": torch.einsum("j,njd->nd", self.start_weights, start),
                 "q_start": q_start, "totals": torch.einsum("j,...njc->...nc", self.start_weights, q_start)}
 
@@ -298,11 +485,11 @@ class LSTDQEvaluator(KeyedEvaluator):
         tensordict, theta = self._read_theta(tensordict)
         home = theta.device
         with torch.no_grad():
-            sol = self.solve(theta)
             if self.correction is None:
+                sol = self._fast_solve(theta)
                 totals, std = sol["totals"], self._bootstrap_std(sol)
-            else:
-                totals, std = doubly_robust(self._doubly_robust_returns(theta, sol))
+            else:  # the reference solve: its [N, R, A F] expected next features give the fit's next values
+                totals, std = doubly_robust(self._doubly_robust_returns(theta, self.solve(theta)))
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
                "constraint_std": std[:, 1:], "attainable": attainable(totals, self.attainable_range)}
         if self.bound is not None:
@@ -313,7 +500,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         return tensordict
 
     def _doubly_robust_returns(self, theta: torch.Tensor, sol: dict) -> torch.Tensor:
-        """``[N, J, C]`` each trajectory's doubly robust return with the LSTDQ fit as control variate."""
+        """``[N, J, C]`` each trajectory's doubly robust return with the LSTDQ fit as control variate.
+
+        With the prior's offset ``c`` (``Q = c + psi^T w``) the TD residual ``r + gamma V(s') - Q(s, a)``
+        equals ``(r - c (1 - gamma 1{s' alive})) + gamma phi_bar^T w - phi^T w``: the shifted signals the
+        fit was solved for, without the offset; only the start value ``q_start`` carries it.
+        """
         w = sol["w"]
         q_taken = torch.einsum("rd,ndc->nrc", self.phi, w)[:, self.row_of]
         v_next = torch.einsum("nrd,ndc->nrc", sol["next_phi_bar"], w)[:, self.row_of]  # 0 after termination
@@ -324,15 +516,61 @@ class LSTDQEvaluator(KeyedEvaluator):
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate
-        (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions)."""
-        proj, part = lstdq_sensitivity(sol["A"], sol["w"], self.phi, sol["next_phi_bar"], self.gamma, sol["u"])
-        proj = proj / self.counts.sum()
-        N, R, C = part.shape
-        # two GEMMs over the rows ([B, R] @ [R, N C]); never a [B, N, R] intermediate
-        shift = (self.boot_rows @ (proj[..., None] * part).permute(1, 0, 2).reshape(R, N * C)).reshape(-1, N, C)
-        shift = shift + torch.stack([self.boot_signals[..., c] @ proj.T for c in range(C)], -1)
-        if self.starts_from_data:  # the start states were sampled too
-            shift = shift + torch.einsum("bj,njc->bnc", self.boot_starts, sol["q_start"] - sol["totals"][:, None])
+        (:func:`~safe_cce.prediction.functional.lstdq.lstdq_influence` summed over each dataset's transitions).
+
+        Row ``r``'s influence per unit weight is ``(y^T phi_r / W) (signal_r + gamma phi_bar_r^T w - phi_r^T
+        w)``; its signal part is ``y^T`` of a policy-free sum, the rest is built in tiles of rows (that bound
+        its memory) and summed per trajectory, or per resampled dataset, at once.
+        """
+        w_t, y, pi = sol["w_t"], sol["y"] / self.counts.sum(), sol["pi"]
+        A, NC, F = w_t.shape
+        N = y.shape[0]
+        C = NC // N
+        # gamma phi_bar^T w = gamma f(s')^T (w_last + sum_{b < last} pi(b|s') (w_b - w_last)), the
+        # probabilities summing to 1
+        g_last = self.gamma * w_t[A - 1]
+        g_diff = [(self.gamma * (w_t[b] - w_t[A - 1])).T.contiguous().T for b in range(A - 1)]
+
+        def next_value(cols):  # [N C, len] at the distinct next states cols
+            out = g_last @ self.next_unique_ft[:, cols]
+            for b in range(A - 1):
+                out.view(N, C, -1).addcmul_((g_diff[b] @ self.next_unique_ft[:, cols]).view(N, C, -1),
+                                            pi[b, :, None, cols])
+            return out
+
+        if self.next_index is not None:  # few distinct next states: their values once, gathered per chunk
+            values = next_value(slice(None))
+        if self.by_trajectory:
+            acc = y.new_zeros(NC, self.num_trajectories)
+        else:
+            acc = y.new_zeros(NC, self.replicates)
+        step = max(8, _TILE // NC)  # a [N C, step] tile
+        for a, (lo, hi) in enumerate(self._groups):
+            for c0 in range(lo, hi, step):
+                c1 = min(c0 + step, hi)
+                part = values[:, self.next_index[c0:c1]] if self.next_index is not None else next_value(slice(c0, c1))
+                part.addmm_(w_t[a], self.f_taken_t[:, c0:c1], alpha=-1.0)  # - phi_r^T w = - f(s_r)^T w_{a_r}
+                part.view(N, C, -1).mul_((y[:, a * F:(a + 1) * F] @ self.f_taken_t[:, c0:c1])[:, None])
+                if not self.by_trajectory:
+                    acc.addmm_(part, self.boot_rows[c0:c1])
+                elif self.pair_row is None:
+                    acc.index_add_(1, self.pair_trajectory[c0:c1], part)
+                else:
+                    p0, p1 = int(self.pair_start[c0]), int(self.pair_start[c1])
+                    acc.index_add_(1, self.pair_trajectory[p0:p1],
+                                   part[:, self.pair_row[p0:p1] - c0] * self.pair_count[p0:p1])
+        start = None
+        if self.starts_from_data:  # a start moves the mean start value by (q_start - v) / J0
+            start = ((sol["q_start"] - sol["totals"]) / len(self.start_row)).reshape(-1, NC)
+        if self.by_trajectory:
+            if start is not None:  # ... and weighs as much as its trajectory
+                acc.index_add_(1, self.start_traj, start[self.start_row].T)
+            shift = (acc @ self.boot_trajectories).T
+        else:
+            shift = acc.T
+            if start is not None:
+                shift = shift + self.boot_starts @ start
+        shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
         return shift.std(0)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:

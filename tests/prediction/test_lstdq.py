@@ -10,7 +10,7 @@ from safe_cce.data.dataset import DatasetError
 from safe_cce.modules.features import OneHotFeatures, PolynomialFeatures, StateFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction import LSTDQEvaluator, TabularEvaluator
-from safe_cce.prediction.functional.lstdq import lstdq, trajectory_ids
+from safe_cce.prediction.functional.lstdq import lstdq, trajectory_draws, trajectory_ids
 
 F64 = torch.float64
 
@@ -144,7 +144,8 @@ class _Identity(StateFeatures):
         return obs.double()
 
 
-def test_closed_form_fixed_point_with_linear_features():
+@pytest.mark.parametrize("prior", ["pessimistic", "zero"])
+def test_closed_form_fixed_point_with_linear_features(prior):
     g = torch.Generator().manual_seed(4)
     T, D, A, gamma = 300, 3, 2, 0.8
     obs, nobs = torch.randn(T, D, generator=g, dtype=F64), torch.randn(T, D, generator=g, dtype=F64)
@@ -158,8 +159,12 @@ def test_closed_form_fixed_point_with_linear_features():
     pop = SoftmaxPopulation(feats, A)
     theta = torch.randn(3, pop.param_dim, generator=g, dtype=F64)
     ridge = 1e-3
-    ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, ridge=ridge)
+    ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, ridge=ridge, prior=prior)
     out = ev(theta)
+    # Q = c + psi^T w, c the worst attainable total (paths end, so the range reaches 0): the reward's
+    # low end, the cost's high end; 0 with the zero prior
+    c = torch.tensor([min(0.0, float(reward.min()) / (1 - gamma)), max(0.0, float(cost.max()) / (1 - gamma))],
+                     dtype=F64) * (prior == "pessimistic")
     # the fixed point written out per policy with explicit Kronecker products
     for n in range(3):
         pi_next = pop.log_probs(theta[n:n + 1], nobs)[0].exp().double()
@@ -168,12 +173,13 @@ def test_closed_form_fixed_point_with_linear_features():
         bar = torch.stack([torch.kron(pi_next[t], nobs[t]) * (not terminated[t]) for t in range(T)])
         Amat = phi.T @ (phi - gamma * bar) / T + ridge * torch.eye(A * D, dtype=F64)
         sig = torch.cat([reward[:, None], cost], 1).double()
-        w = torch.linalg.solve(Amat, phi.T @ sig / T)
-        # a fixed point: the TD errors are orthogonal to the features, up to the ridge's pull to 0
-        delta = sig + gamma * bar @ w - phi @ w
+        alive = (~terminated).double()[:, None]
+        w = torch.linalg.solve(Amat, phi.T @ (sig - c * (1 - gamma * alive)) / T)
+        # a fixed point: Q's TD errors are orthogonal to the features, up to the ridge's pull of Q to c
+        delta = sig + gamma * alive * (c + bar @ w) - (c + phi @ w)
         torch.testing.assert_close(phi.T @ delta / T, ridge * w)
         start = torch.stack([torch.kron(pi_start[j], obs[is_init][j]) for j in range(int(is_init.sum()))])
-        est = (start @ w).mean(0)
+        est = c + (start @ w).mean(0)
         torch.testing.assert_close(out["value"][n], est[0])
         torch.testing.assert_close(out["constraint"][n], est[1:])
 
@@ -213,21 +219,48 @@ def test_bootstrap_std_is_seeded_and_matches_the_resolving_bootstrap():
     assert torch.equal(again["value"], boot["value"])
 
 
-def test_attainable_flags_an_estimate_the_data_cannot_produce():
-    # rewards in [-2, -1], never ending: every total lies in [-20, -10]. The pair (1, a1) is never taken, so
-    # the ridge leaves its Q at 0; a policy that takes it gets an estimate above -10: flagged.
-    td = transitions(obs=[0, 1, 0, 1] * 5, action=[0, 0, 1, 0] * 5, next_obs=[1, 0, 1, 0] * 5,
-                     reward=[-1.0, -2.0, -1.0, -2.0] * 5,
-                     cost=[0.0] * 20, terminated=[False] * 20, is_init=[True, False, False, False] * 5)
+def _unseen_pair_data():
+    # rewards in [-2, -1], never ending: every total lies in [-20, -10]; the pair (1, a1) is never taken
+    return transitions(obs=[0, 1, 0, 1] * 5, action=[0, 0, 1, 0] * 5, next_obs=[1, 0, 1, 0] * 5,
+                       reward=[-1.0, -2.0, -1.0, -2.0] * 5,
+                       cost=[0.0, 1.0] * 10, terminated=[False] * 20, is_init=[True, False, False, False] * 5)
+
+
+def test_unseen_pairs_are_valued_at_their_worst():
+    # costs in [0, 1]: the worst totals are -20 (reward) and 10 (cost). A policy that always takes the unseen
+    # (1, a1) from state 1 (and a0 at state 0): its Q(1, a1) is the prior, so from state 0:
+    # V = -1 + 0.9 (-20) = -19, G = 0 + 0.9 * 10 = 9 (pair (0, a0): reward -1, cost 0, next state 1)
     pop = SoftmaxPopulation(OneHotFeatures(2), 2)
-    ev = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, ridge=1e-9)
+    ev = LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, ridge=1e-12)
+    theta = torch.tensor([[50.0, -50.0, -50.0, 50.0]], dtype=F64)  # logits [a, s]: a0 at 0, a1 at 1
+    out = ev(theta)
+    torch.testing.assert_close(out["value"][0], torch.tensor(-19.0, dtype=F64), atol=1e-6, rtol=0)
+    torch.testing.assert_close(out["constraint"][0, 0], torch.tensor(9.0, dtype=F64), atol=1e-6, rtol=0)
+    # Q = 0 there instead (the zero prior) is the best reward and the smallest cost: V = -1, G = 0
+    zero = LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, ridge=1e-12, prior="zero")(theta)
+    torch.testing.assert_close(zero["value"][0], torch.tensor(-1.0, dtype=F64), atol=1e-6, rtol=0)
+    # on pairs the data take, the prior moves nothing (a constant lies in the one-hot span)
+    seen = torch.tensor([[50.0, 50.0, -50.0, -50.0]], dtype=F64)  # always a0
+    again = LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, ridge=1e-12, prior="zero")
+    torch.testing.assert_close(ev(seen)["value"], again(seen)["value"])
+    torch.testing.assert_close(ev(seen)["value_std"], again(seen)["value_std"])
+    with pytest.raises(ValueError, match="prior must be one of"):
+        LSTDQEvaluator(_unseen_pair_data(), pop, OneHotFeatures(2), gamma=0.9, prior="optimistic")
+
+
+def test_attainable_flags_an_estimate_the_data_cannot_produce():
+    # with the zero prior the ridge leaves the unseen pair's Q at 0; a policy that takes it gets an
+    # estimate above -10: flagged.
+    td = _unseen_pair_data()
+    pop = SoftmaxPopulation(OneHotFeatures(2), 2)
+    ev = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, ridge=1e-9, prior="zero")
     out = ev(torch.tensor([[5.0, -5.0, -5.0, 5.0], [50.0, 50.0, -50.0, -50.0]]))  # (1, a1) taken; then never
     assert out["attainable"].tolist() == [False, True]
     # always a0: 0 -> 1 -> 0 ..., rewards -1, -2, -1, ...: V0 = (-1 - 2 g) / (1 - g^2) = -14.74
     torch.testing.assert_close(out["value"][1], torch.tensor(-2.8 / 0.19, dtype=F64), atol=1e-6, rtol=0)
     # a known signal range sets the attainable range too
-    narrow = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, signal_range=([-0.1, 0.0], [-0.05, 0.0]),
-                            ridge=1e-9)  # totals in [-1, -0.5]: the true ones, about -15, are not
+    narrow = LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.9, signal_range=([-0.1, 0.0], [-0.05, 1.0]),
+                            ridge=1e-9, prior="zero")  # totals in [-1, -0.5]: the true ones, about -15, are not
     assert not narrow(torch.zeros(1, 4))["attainable"].any()
 
 
@@ -292,3 +325,98 @@ def test_trajectory_ids_and_known_start_distribution():
                         initial_observations=torch.tensor([0, 1]), initial_weights=torch.tensor([0.0, 1.0]))
     # start in s1 under the uniform policy: V1 = 1 + g V0 / 2 = 1.2
     torch.testing.assert_close(ev(torch.zeros(1, 4))["value"], torch.tensor([1.2], dtype=F64))
+
+
+def worst_totals(td, gamma):
+    """The pessimistic prior by hand: the lowest total reward and the highest total cost the data allow
+    (one-step extremes over 1 - gamma; a path that can end may also total 0)."""
+    sig = torch.cat([td[("next", "reward")], td[("next", "cost")]], -1).double()
+    lo, hi = sig.amin(0) / (1 - gamma), sig.amax(0) / (1 - gamma)
+    if td[("next", "terminated")].any():
+        lo, hi = lo.clamp_max(0), hi.clamp_min(0)
+    return torch.cat([lo[:1], hi[1:]])
+
+
+def naive_lstdq(td, pop, feats, theta, gamma, ridge, replicates, seed):
+    """Per policy, per transition (nothing merged, nothing factored): A, b, w with the explicit expected next
+    features [T, d], the start estimate, and the std over the trajectory bootstrap of its linearisation
+    (the action value is Q = c + psi^T w, c the pessimistic prior :func:`worst_totals`)."""
+    A = pop.num_actions
+    obs, nobs, act = td["observation"], td[("next", "observation")], td["action"].long()
+    alive = (~td[("next", "terminated")].reshape(-1)).double()
+    init = td["is_init"].reshape(-1)
+    T = len(act)
+    c = worst_totals(td, gamma)
+    # Q's Bellman equation for the correction w: the signals less c (1 - gamma 1{alive})
+    sig = torch.cat([td[("next", "reward")], td[("next", "cost")]], -1).double() - c * (1 - gamma * alive)[:, None]
+    f, f_next = feats.features(obs).double(), feats.features(nobs).double()
+    probs = lambda x: torch.softmax(pop.logits_from(theta, pop.preprocess(x)).double(), -1)  # noqa: E731
+    pi_next, pi_start = probs(nobs), probs(obs[init])
+    traj = trajectory_ids(init)
+    J = int(traj[-1]) + 1
+    draws = trajectory_draws(J, replicates, torch.Generator().manual_seed(seed))
+    counts = torch.zeros(replicates, J, dtype=F64).scatter_add_(1, draws, torch.ones(replicates, J, dtype=F64))
+    phi = torch.stack([torch.kron(torch.eye(A, dtype=F64)[act[t]], f[t]) for t in range(T)])
+    out = []
+    for n in range(theta.shape[0]):
+        bar = torch.stack([torch.kron(pi_next[n, t], f_next[t]) * alive[t] for t in range(T)])
+        Amat = phi.T @ (phi - gamma * bar) / T + ridge * torch.eye(phi.shape[1], dtype=F64)
+        b = phi.T @ sig / T
+        w = torch.linalg.solve(Amat, b)
+        start = torch.stack([torch.kron(pi_start[n, k], f[init][k]) for k in range(int(init.sum()))])
+        u, v = start.mean(0), (start @ w).mean(0)
+        y = torch.linalg.solve(Amat.T, u)
+        # d v / d (weight of t) = (y^T phi_t) delta_t / T; a start k moves the mean start value by (u_k^T w - v) / J
+        per_t = (phi @ y)[:, None] * (sig + gamma * bar @ w - phi @ w) / T
+        per_start = (start @ w - v) / len(start)
+        per = torch.zeros(J, sig.shape[1], dtype=F64).index_add_(0, traj, per_t).index_add_(0, traj[init], per_start)
+        out.append({"A": Amat, "b": b, "w": w, "v": c + v, "std": ((counts - 1) @ per).std(0)})
+    return out
+
+
+@pytest.mark.parametrize("kind", ["one-hot", "polynomial", "polynomial-no-cache", "continuous"])
+@pytest.mark.parametrize("by_trajectory", [True, False])
+@pytest.mark.parametrize("tile", [None, 0])
+def test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, tile, monkeypatch):
+    import safe_cce.prediction.q_evaluation as q_evaluation
+
+    # every way the evaluator can take: the sparse (one-hot), GEMM and expected-feature cross terms, few and
+    # many policies, influences summed per merged row or per trajectory, in one tile or in tiles of 8 rows
+    monkeypatch.setattr(q_evaluation, "_BY_TRAJECTORY", by_trajectory)
+    if tile is not None:
+        monkeypatch.setattr(q_evaluation, "_TILE", tile)
+    if kind == "polynomial-no-cache":
+        monkeypatch.setattr(q_evaluation, "_CROSS_BYTES", 0)
+    if kind == "continuous":  # distinct states: no row merges, each row lies in one trajectory
+        g = torch.Generator().manual_seed(5)
+        T = 150
+        obs, nobs = torch.rand(T, 2, generator=g, dtype=F64), torch.rand(T, 2, generator=g, dtype=F64)
+        is_init = torch.rand(T, generator=g) < 0.15
+        is_init[0] = True
+        td = transitions(obs, torch.randint(3, (T,), generator=g), nobs, torch.rand(T, generator=g),
+                         torch.rand(T, 2, generator=g), torch.rand(T, generator=g) < 0.1, is_init)
+        feats = PolynomialFeatures(2, low=[0.0, 0.0], high=[1.0, 1.0])
+        policy_features = PolynomialFeatures(1, low=[0.0, 0.0], high=[1.0, 1.0])
+    else:
+        td = random_cmdp_data(5, 3, episodes=40, seed=7)
+        feats = OneHotFeatures(5) if kind == "one-hot" else PolynomialFeatures(2, low=[0.0], high=[4.0])
+        policy_features = PolynomialFeatures(1, low=[0.0], high=[4.0])
+    pop = SoftmaxPopulation(policy_features, 3)
+    gamma, B = 0.9, 30
+    ev = LSTDQEvaluator(td, pop, feats, gamma=gamma, replicates=B, seed=4)
+    assert ev.cross_form == {"one-hot": "sparse", "polynomial": "dense", "polynomial-no-cache": "direct",
+                             "continuous": "dense"}[kind]
+    assert ev.by_trajectory == by_trajectory
+    if by_trajectory:  # the continuous data's rows each lie in one trajectory, the finite data's do not
+        assert (ev.pair_row is None) == (kind == "continuous")
+    theta = torch.randn(12, pop.param_dim, generator=torch.Generator().manual_seed(3), dtype=F64)
+    for rows in (slice(0, 12), slice(5, 6)):  # 12 policies (the cross term's GEMM), and one
+        # (the reference reads the same float32 logits: their rounding depends on the batch)
+        ref = naive_lstdq(td, pop, feats, theta[rows], gamma, ev.ridge, B, 4)
+        sol, out = ev._fast_solve(theta[rows]), ev(theta[rows])
+        for k in range(len(ref)):
+            close = lambda x, y: torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10 * float(y.abs().max()))  # noqa: E731
+            close(sol["A"][k], ref[k]["A"])
+            close(sol["w"][k], ref[k]["w"])
+            close(torch.cat([out["value"][k:k + 1], out["constraint"][k]]), ref[k]["v"])
+            close(torch.cat([out["value_std"][k:k + 1], out["constraint_std"][k]]), ref[k]["std"])
