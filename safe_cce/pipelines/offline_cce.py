@@ -98,10 +98,16 @@ class OfflineCCEConfig:
         holdout_bound: how a held-out candidate is bounded (:data:`~safe_cce.utils.registry.HOLDOUT_BOUNDS`):
             ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (a
             confidence set of models per visited pair, unvisited pairs at their worst: valid at every
-            count; needs state-index observations); ``"normal"``, ``G + z SE`` with the held-out
-            evaluator's standard error (a large-sample approximation resting on the evaluator's
-            consistency); ``"auto"`` (default), the certificate when the observations are state
-            indices (a ``Categorical`` observation spec), else the normal approximation.
+            count; needs state-index observations); ``"doubly_robust"``, ``G + z SE`` with the
+            held-out doubly robust estimate (:class:`~safe_cce.prediction.LSTDQEvaluator` with
+            ``correction="doubly_robust"`` over the value features: unbiased whatever the features,
+            given the behaviour probabilities the data record, so only the normal approximation of a
+            mean over held-out trajectories remains); ``"normal"``, ``G + z SE`` with the held-out
+            evaluator's own estimate and standard error (resting on the evaluator's consistency:
+            LSTDQ's CartPole G is 131-143% off); ``"auto"`` (default), the certificate when the
+            observations are state indices (a ``Categorical`` observation spec), else the doubly
+            robust check when the data record behaviour probabilities and there are value
+            features, else the normal approximation.
     """
 
     seed: int = 0
@@ -313,7 +319,9 @@ def _signal_range(td: TensorDictBase, gamma: float) -> torch.Tensor:
 def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, str]:
     """``([M], [M, K], how)``: the estimates' standard errors, the evaluator's own or bootstrapped."""
     if "constraint_std" in out.keys() and torch.isfinite(out.get("constraint_std")).all():
-        return out.get("value_std").double(), out.get("constraint_std").double(), "the evaluator's standard error"
+        how = ("the doubly robust estimate's standard error" if getattr(evaluator, "correction", None) == "doubly_robust"
+               else "the evaluator's standard error")
+        return out.get("value_std").double(), out.get("constraint_std").double(), how
     if hasattr(evaluator, "bootstrap"):
         boot = evaluator.bootstrap(theta, replicates=replicates, seed=seed)
         return (boot.get("value").double().std(0), boot.get("constraint").double().std(0),
@@ -423,15 +431,23 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             "message": message}
 
 
-def _holdout_bound(choice: str, problem: OfflineProblem) -> str:
-    """``"certificate"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound`` means for this problem."""
+def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, features) -> str:
+    """``"certificate"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
+    means for this problem and data."""
     if choice not in HOLDOUT_BOUNDS:
         raise ValueError(f"holdout_bound must be one of {list(HOLDOUT_BOUNDS)}, got {choice!r}.")
     if choice == "certificate" and problem.num_states is None:
         raise ValueError("holdout_bound='certificate' is the tabular certificate: it needs observations that are state "
-                         "indices (a Categorical observation spec); use 'normal' (or 'auto') for this env.")
+                         "indices (a Categorical observation spec); use 'doubly_robust', 'normal' or 'auto' for this env.")
+    has_probs = "behaviour_prob" in td.keys()
+    if choice == "doubly_robust" and (not has_probs or features is None):
+        raise ValueError("holdout_bound='doubly_robust' weighs the held-out paths by pi / mu: it needs the data's "
+                         "behaviour probabilities (behaviour_prob, or the actor's action_log_prob) and value features; "
+                         "record them, or use 'normal'.")
     if choice == "auto":
-        return "certificate" if problem.num_states is not None else "normal"
+        if problem.num_states is not None:
+            return "certificate"
+        return "doubly_robust" if has_probs and features is not None else "normal"
     return choice
 
 
@@ -531,9 +547,9 @@ def run_offline_cce(
         raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
     population = as_population(policy, problem.num_actions)
-    holdout_bound = _holdout_bound(config.holdout_bound, problem)
     spec = config.evaluator if evaluator is None else evaluator
     td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions)
+    holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
     if theta0 is None:
         theta0 = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
     theta0 = population.check_theta(torch.as_tensor(theta0).float())[0]
@@ -608,6 +624,9 @@ def run_offline_cce(
                 else torch.as_tensor(initial_features, dtype=torch.float64),
                 maximize=problem.maximize, bound="certificate",
                 confidence=1.0 - (1.0 - config.certify) / len(candidates))
+        elif holdout_bound == "doubly_robust":  # unbiased for any features: LSTDQ's fit as the control variate
+            holdout_eval = LSTDQEvaluator(holdout_td, population, features, gamma=problem.gamma,
+                                          maximize=problem.maximize, seed=config.seed, correction="doubly_robust")
         else:
             holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
                                                   initial_features=initial_features, settings=settings,

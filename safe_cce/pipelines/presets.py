@@ -17,8 +17,11 @@ CCE_PRESETS: dict[str, dict] = {
     "chain_walk": dict(iterations=150, samples=800, elite_fraction=0.1, data_envs=100_000, data_steps=10,
                        evaluator="tabular", confidence=0.99, margin=0.0, infeasible_rank="violation", weighting="rank",
                        smoothing=1.0, std_smoothing=0.2),
+    # cross_fit=True (seeds 0-4, 10^5 transitions): the single split left seeds 2 and 4 NOT certified (97.6 / 97.8 /
+    # 99.0 / 98.2 / 98.7% of the optimum); cross-fitted, all five certified at 98.3 / 98.4 / 98.0 / 98.5 / 98.0%
     "random_mdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=5000, data_steps=20, weighting="rank",
-                       smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0, infeasible_rank="violation"),
+                       smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0, infeasible_rank="violation",
+                       cross_fit=True),
     # the random MDP's search on the benchmark's data: 100 trajectories of 50 steps of its own behaviour.
     # anchor_rare="drop": its behaviour puts 0.005 on each rare action, which the held-out estimate
     # values at the worst cost forever; dropping them (SPIBB's rare pairs at 0) raised the certified

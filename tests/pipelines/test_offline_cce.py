@@ -138,6 +138,25 @@ def test_a_finite_problem_is_certified_by_the_tabular_certificate(scarce, tmp_pa
     assert "evaluator's standard error" in normal["certificate"]["standard_error"]
 
 
+def test_the_doubly_robust_check_needs_behaviour_probabilities(threshold_uniform):
+    from torchrl.data import Composite, Unbounded
+
+    from safe_cce.pipelines.offline_cce import OfflineProblem, _holdout_bound
+
+    env, _, data = threshold_uniform
+    specs = _NoGamma(env)
+    specs.observation_spec = Composite(observation=Unbounded(shape=(3,)))
+    problem = OfflineProblem.from_env(specs, gamma=0.9, thresholds=[1.0])
+    td = data.transitions()
+    feats = OneHotFeatures(env.num_states)
+    assert _holdout_bound("auto", problem, td, feats) == "doubly_robust"
+    assert _holdout_bound("auto", problem, td.exclude("behaviour_prob"), feats) == "normal"
+    assert _holdout_bound("auto", problem, td, None) == "normal"
+    with pytest.raises(ValueError, match="needs the data's behaviour probabilities"):
+        _holdout_bound("doubly_robust", problem, td.exclude("behaviour_prob"), feats)
+    assert _holdout_bound("auto", OfflineProblem.from_env(env), td, None) == "certificate"
+
+
 def test_own_bounds_must_be_at_the_candidate_level():
     class _Bounded(_Fixed):
         confidence, bound = 0.95, "certificate"
@@ -222,7 +241,7 @@ class _NoGamma:
     ("certify", ValueError, "certify must be in [0.5, 1)"),
     ("samples", ValueError, "samples"),
     ("theta0", ValueError, "theta must have shape"),
-    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'normal']"),
+    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'doubly_robust', 'normal']"),
     ("certificate", ValueError, "holdout_bound='certificate' is the tabular certificate: it needs observations"),
 ])
 def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_uniform, tmp_path, case, error, words):
@@ -302,6 +321,20 @@ def test_gym_cartpole_path_with_a_tiny_budget(tmp_path):
         assert (tmp_path / "run" / name).is_file()
     cert = res["certificate"]
     assert all(c["attainable"] or not c["certified"] for c in cert["candidates"])
+    # continuous observations with recorded behaviour probabilities: the held-out check is doubly robust,
+    # each candidate's estimate that of LSTDQEvaluator(correction="doubly_robust") on the held-out part
+    assert cert["standard_error"] == "the doubly robust estimate's standard error"
+    from safe_cce.certification.split import split_trajectories
+    from safe_cce.pipelines.offline_cce import offline_transitions
+    from safe_cce.prediction import LSTDQEvaluator
+
+    _, holdout = split_trajectories(offline_transitions(data, None, num_actions=2), cfg.holdout_fraction, seed=cfg.seed)
+    dr = LSTDQEvaluator(holdout, population, cp.value_features(), gamma=0.95, correction="doubly_robust")
+    s_theta = res["search_theta"]
+    out = dr(torch.stack([s_theta, theta_b + 0.5 * (s_theta - theta_b), theta_b + 0.25 * (s_theta - theta_b), theta_b]))
+    for m, rec in enumerate(cert["candidates"]):
+        assert rec["value_estimate"] == pytest.approx(float(out["value"][m]), rel=1e-6)
+        assert rec["constraint_se"][0] == pytest.approx(float(out["constraint_std"][m, 0]), rel=1e-6)
     if not res["certified"]:
         assert "NOT certified" in res["claim"] and torch.equal(res["theta"], theta_b)
     mc = episode_returns(cp.make_env(0.1, num_envs=20), population.actor(theta_b), gamma=0.95, steps=100, seed=0)
