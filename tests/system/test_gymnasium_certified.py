@@ -36,21 +36,28 @@ class CellCost(Transform):
         return observation_spec
 
 
-def frozen_lake_model() -> CMDPModel:
-    """gymnasium's own transition table, terminal cells leading to an absorbing state 16 worth 0."""
-    P_env = gym.make("FrozenLake-v1", is_slippery=True).unwrapped.P
-    S, A = 17, 4
+def gym_table_model(name: str, costly, start: int, **kwargs) -> CMDPModel:
+    """A gymnasium toy-text env's own transition table (``env.unwrapped.P``) as a CMDP: terminal steps lead
+    to an absorbing state worth 0 (the last index), cost 1 on entering a cell of ``costly``, started at ``start``."""
+    P_env = gym.make(name, **kwargs).unwrapped.P
+    n, A = len(P_env), len(P_env[0])
+    S = n + 1
     P, R, C = torch.zeros(S, A, S, dtype=torch.float64), torch.zeros(S, A, dtype=torch.float64), torch.zeros(S, A, 1, dtype=torch.float64)
-    for s in range(16):
+    for s in range(n):
         for a in range(A):
             for prob, s2, r, done in P_env[s][a]:
-                P[s, a, 16 if done else s2] += prob
+                P[s, a, n if done else s2] += prob
                 R[s, a] += prob * r
-                C[s, a, 0] += prob * float(s2 in COSTLY)
-    P[16, :, 16] = 1.0
+                C[s, a, 0] += prob * float(s2 in costly)
+    P[n, :, n] = 1.0
     initial = torch.zeros(S, dtype=torch.float64)
-    initial[0] = 1.0
+    initial[start] = 1.0
     return CMDPModel(P, R, C, initial, GAMMA)
+
+
+def frozen_lake_model() -> CMDPModel:
+    """gymnasium's own transition table, terminal cells leading to an absorbing state 16 worth 0."""
+    return gym_table_model("FrozenLake-v1", COSTLY, 0, is_slippery=True)
 
 
 def _behaviour_table(model: CMDPModel) -> torch.Tensor:
@@ -113,19 +120,7 @@ CLIFF_COSTLY = tuple(range(12, 24))  # row 1: the way round the cliff's edge to 
 def cliff_model() -> CMDPModel:
     """gymnasium's own slippery CliffWalking table (its goal absorbing, worth 0; the cliff sends back to the
     start with reward -100), cost 1 on entering row 1, started at cell 36."""
-    P_env = gym.make(CLIFF).unwrapped.P
-    S, A = 49, 4
-    P, R, C = torch.zeros(S, A, S, dtype=torch.float64), torch.zeros(S, A, dtype=torch.float64), torch.zeros(S, A, 1, dtype=torch.float64)
-    for s in range(48):
-        for a in range(A):
-            for prob, s2, r, done in P_env[s][a]:
-                P[s, a, 48 if done else s2] += prob
-                R[s, a] += prob * r
-                C[s, a, 0] += prob * float(s2 in CLIFF_COSTLY)
-    P[48, :, 48] = 1.0
-    initial = torch.zeros(S, dtype=torch.float64)
-    initial[36] = 1.0
-    return CMDPModel(P, R, C, initial, GAMMA)
+    return gym_table_model(CLIFF, CLIFF_COSTLY, 36)
 
 
 def _cliff_run(seed: int, frames: int, tmp_path, **config):
