@@ -113,7 +113,7 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     if config.evaluator == "exact":  # an oracle: no data, so nothing to hold out or certify
         evaluator = ExactEvaluator(env.model, population)
         return {"env": env, "dataset": None, "population": population, "evaluator": evaluator, "holdout": None,
-                "trainer": _trainer(config, env, population, evaluator)}
+                "cross_fit": None, "trainer": _trainer(config, env, population, evaluator)}
     data_path = Path(config.dataset) if config.dataset else (out / "dataset" if out is not None else None)
 
     def collect_data() -> BehaviourDataset:

@@ -41,6 +41,7 @@ from safe_cce.prediction.functional.doubly_robust import doubly_robust, doubly_r
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
+from safe_cce.utils.linalg import cpu_lapack_guard
 from safe_cce.utils.seeding import make_generator
 
 __all__ = ["LSTDQEvaluator", "PRIORS"]
@@ -432,8 +433,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         system = (self.second_moment / total).expand(N, d, d).clone()
         system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
         system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
-        lu, pivots = torch.linalg.lu_factor(system)
-        w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
+        with cpu_lapack_guard(system):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
+            lu, pivots = torch.linalg.lu_factor(system)
+            w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
         # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
         # fresh output): w_t[a] @ f(s) = f(s)^T w_a
         w_t = w.view(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
@@ -444,7 +446,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
         u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
         u = u.transpose(0, 1).reshape(N, d)
-        y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
+        with cpu_lapack_guard(lu):
+            y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
         return {"A": system, "w": w, "w_t": w_t, "y": y, "u": u, "q_start": q_start, "totals": totals, "pi": pi}
 
     # ------------------------------------------------------------------ the solve

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import torch
 
+from safe_cce.utils.linalg import cpu_lapack_guard
+
 __all__ = ["lstdq_system", "lstdq", "default_ridge", "lstdq_influence", "lstdq_sensitivity", "trajectory_draws",
            "trajectory_ids"]
 
@@ -139,7 +141,8 @@ def lstdq(phi: torch.Tensor, next_phi_bar: torch.Tensor, signals: torch.Tensor, 
         raise ValueError(f"ridge must be >= 0, got {ridge}.")
     if ridge:
         A = A + float(ridge) * torch.eye(A.shape[-1], dtype=A.dtype, device=A.device)
-    w = torch.linalg.solve(A, b.expand(*A.shape[:-1], b.shape[-1]))
+    with cpu_lapack_guard(A):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
+        w = torch.linalg.solve(A, b.expand(*A.shape[:-1], b.shape[-1]))
     return (w, A) if return_system else w
 
 
@@ -187,7 +190,8 @@ def lstdq_sensitivity(A: torch.Tensor, w: torch.Tensor, phi: torch.Tensor, next_
                       gamma: float, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The two factors of :func:`lstdq_influence` per feature row: ``y^T phi_t`` ``[N, T]`` and the
     feature part ``gamma phi_bar_t^T w - phi_t^T w`` ``[N, T, C]`` of the TD error (add the signal)."""
-    y = torch.linalg.solve(A.transpose(-1, -2), u.to(A).unsqueeze(-1)).squeeze(-1)  # [N, d]
+    with cpu_lapack_guard(A):
+        y = torch.linalg.solve(A.transpose(-1, -2), u.to(A).unsqueeze(-1)).squeeze(-1)  # [N, d]
     part = gamma * torch.einsum("ntd,ndc->ntc", next_phi_bar, w) - torch.einsum("td,ndc->ntc", phi, w)
     return torch.einsum("td,nd->nt", phi, y), part
 
