@@ -65,13 +65,14 @@ def overrides(benchmark: str, method: str, args) -> dict:
 
     The data-efficiency search: rank-weighted elites moving the mean all the way, a slowly shrinking
     std, no bootstrap; the tabular evaluator and the LP test the one-sided ``--confidence`` bound,
-    ETD (no standard error) the estimate itself with margin 0.
+    ETD (no standard error) the estimate itself with margin 0. One split (``cross_fit=False``, which
+    the random MDP's preset turns on): the study's figures were measured so, and it runs many trials.
     """
     spec = BENCHMARKS[benchmark]
     return dict(iterations=args.iterations, samples=args.samples, data_steps=spec["data_steps"],
                 confidence=None if method == "cce-etd-lstd" else args.confidence,
                 infeasible_rank=spec["infeasible_rank"], weighting="rank", smoothing=1.0, std_smoothing=0.2,
-                bootstrap=0)
+                bootstrap=0, cross_fit=False)
 
 
 def data_envs(benchmark: str, size: int) -> int:
