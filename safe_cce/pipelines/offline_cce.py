@@ -47,6 +47,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
+from safe_cce.certification.certificate import candidate_level
 from safe_cce.certification.split import split_trajectories
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
@@ -370,7 +371,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         out = evaluator(theta)
     value, constraint = out.get("value").double().reshape(-1), out.get("constraint").double().reshape(len(labels), -1)
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
-    level = 1.0 - (1.0 - float(confidence)) / len(labels)
+    level = candidate_level(confidence, len(labels))
     z = NormalDist().inv_cdf(level)
     totals = torch.cat([value[:, None], constraint], -1)
     ok_range = attainable(totals, signal_range)
@@ -573,7 +574,7 @@ def run_offline_cce(
     search_settings, bound_key = settings, None
     if config.certify is not None and config.search_bound and spec in ("tabular", *Q_EVALUATORS):
         # the level each held-out candidate is tested at (Bonferroni over the candidates)
-        level = 1.0 - (1.0 - config.certify) / (len(INTERPOLATIONS) + 1 if fallback is not None else 1)
+        level = candidate_level(config.certify, len(INTERPOLATIONS) + 1 if fallback is not None else 1)
         search_settings, bound_key = {**settings, "bound": "delta", "confidence": level}, "constraint_bound"
     search_eval = make_offline_evaluator(spec, search_td, population, features, problem,
                                          initial_features=initial_features, settings=search_settings, seed=config.seed)
@@ -623,7 +624,7 @@ def run_offline_cce(
                 initial=None if initial_features is None or spec not in TABULAR
                 else torch.as_tensor(initial_features, dtype=torch.float64),
                 maximize=problem.maximize, bound="certificate",
-                confidence=1.0 - (1.0 - config.certify) / len(candidates))
+                confidence=candidate_level(config.certify, len(candidates)))
         elif holdout_bound == "doubly_robust":  # unbiased for any features: LSTDQ's fit as the control variate
             holdout_eval = LSTDQEvaluator(holdout_td, population, features, gamma=problem.gamma,
                                           maximize=problem.maximize, seed=config.seed, correction="doubly_robust")
