@@ -80,10 +80,10 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         cross_fit: also search on the held-out part and certify that search on the search part
             (:func:`~safe_cce.certification.certify_folds`: each candidate certified on the part
             its search never saw, the two folds sharing ``1 - confidence``); the better certified
-            candidate of the two folds is returned. A fold whose search part estimates the
-            behaviour (as the family holds it) infeasible tests its search's policy alone
-            (:func:`~safe_cce.certification.behaviour_is_candidate`), so the halved level is not
-            spent on hopeless mixtures. Twice the search time.
+            candidate of the two folds is returned. Twice the search time. With or without it, a
+            fold whose search part estimates the behaviour (as the family holds it) infeasible
+            tests its search's policy alone (:func:`~safe_cce.certification.behaviour_is_candidate`),
+            so the level is not spent on hopeless mixtures.
 
     Returns:
         :class:`CertifiedResult`.
@@ -113,8 +113,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         population = anchored_population(SoftmaxPopulation(OneHotFeatures(S), A), search, confidence, anchor_count,
                                          anchor_rare)
         anchor = anchor_table(population, behaviour)
-        with_behaviour = not cross_fit or behaviour_is_candidate(search, behaviour if anchor is None else anchor, alpha,
-                                                                 gamma=gamma, initial=initial, maximize=maximize)
+        with_behaviour = behaviour_is_candidate(search, behaviour if anchor is None else anchor, alpha,
+                                                gamma=gamma, initial=initial, maximize=maximize)
         evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
                                      **search_bound(search, holdout, confidence,
                                                     num_folds * num_candidates(anchor, with_behaviour)))

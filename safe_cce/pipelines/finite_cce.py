@@ -145,8 +145,9 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         fold_pop = anchored_population(population, search_stats, config.certify, config.anchor_count,
                                        config.anchor_rare)
         anchor = anchor_table(fold_pop, behaviour)
-        # with cross_fit, a fold whose search part estimates the behaviour infeasible tests its search alone
-        with_behaviour = not config.cross_fit or behaviour_is_candidate(
+        # a fold whose search part estimates the behaviour infeasible tests its search alone (at the whole
+        # level: the chain walk's uniform behaviour, G 10.5 against 8, and its mixtures were hopeless)
+        with_behaviour = behaviour_is_candidate(
             search_stats, behaviour if anchor is None else anchor, env.thresholds.double(), gamma=env.gamma,
             initial=env.model.initial.double(), maximize=env.model.maximize, strict=config.strict)
         bound = search_bound(search_stats, holdout, config.confidence or config.certify,
@@ -178,9 +179,13 @@ def _evaluator(config: FiniteCCEConfig, env, population, search_data, statistics
             estimator=TABULAR[config.evaluator], maximize=env.model.maximize, **bound,
         )
     if config.evaluator in Q_EVALUATORS:  # LSTDQ on one-hot (state, action) features, its ridge from the data
+        correction = Q_EVALUATORS[config.evaluator]
+        # the doubly robust estimate averages over the data's own trajectories from their starts
+        start = {} if correction else dict(initial_observations=torch.arange(S),
+                                           initial_weights=env.model.initial.double())
         return LSTDQEvaluator(
-            search_data, population, OneHotFeatures(S), gamma=env.gamma, initial_observations=torch.arange(S),
-            initial_weights=env.model.initial.double(), maximize=env.model.maximize, seed=config.seed,
+            search_data, population, OneHotFeatures(S), gamma=env.gamma, maximize=env.model.maximize,
+            seed=config.seed, correction=correction, **start,
         ).to(config.device)
     vfeat = OneHotFeatures(S)
     initial = env.model.initial.double() @ vfeat.features(torch.arange(S)).double()

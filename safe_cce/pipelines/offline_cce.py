@@ -86,13 +86,15 @@ class OfflineCCEConfig:
         evaluator: a name of :data:`OFFLINE_EVALUATORS` (a factory passed to
             :func:`run_offline_cce` replaces it); default ``"lstdq"``, the action-value
             evaluator without importance products (:class:`~safe_cce.prediction.LSTDQEvaluator`);
+            ``"lstdq-dr"``, its fit as the control variate of the doubly robust estimate
+            (``correction="doubly_robust"``: unbiased whatever the features, at the ratios' variance);
             evaluator_settings: its own settings (e.g. ``{"lam": 0.1, "ridge": 1e-3}`` for ETD).
         certify: the level of the held-out check (None: no hold-out, nothing certified).
         holdout_fraction: the share of trajectories held out, in ``(0, 1)``.
         bootstrap: trajectory-bootstrap replicates of the held-out standard error when the
             evaluator gives none (>= 2).
         search_bound: with ``certify`` and an evaluator with a standard error of its own
-            (``"tabular"``, ``"lstdq"``), the search tests feasibility on its ``G + z std`` bound
+            (``"tabular"``, ``"lstdq"``, ``"lstdq-dr"``), the search tests feasibility on its ``G + z std`` bound
             at the level each candidate is tested at, so that what it selects is likely to pass
             the held-out check (otherwise it selects on the estimate and the check rejects
             policies the search put just under alpha).
@@ -265,7 +267,7 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
 
     Args:
         evaluator: a name of :data:`OFFLINE_EVALUATORS` (a TabularEvaluator for the tabular names,
-            needing state indices; LSTDQ for ``"lstdq"``; the paper's ETD / PTD for the others) or a factory
+            needing state indices; LSTDQ for ``"lstdq"``, doubly robust for ``"lstdq-dr"``; the paper's ETD / PTD for the others) or a factory
             ``(data, population, features, *, gamma, initial_features) -> evaluator`` (the
             extension point: any callable ``theta [N, d] -> TensorDict`` with ``value`` and
             ``constraint``, e.g. a :class:`~safe_cce.prediction.reliable.ReliableEvaluator`).
@@ -292,7 +294,7 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
                              "(the data's trajectory starts are used), or pass evaluator_settings / a factory "
                              "with LSTDQEvaluator's initial_observations and initial_weights.")
         return LSTDQEvaluator(data, population, features, gamma=problem.gamma, maximize=problem.maximize,
-                              **{"seed": seed, **settings})
+                              **{"seed": seed, "correction": Q_EVALUATORS[evaluator], **settings})
     if evaluator in OFF_POLICY_METHODS:
         if features is None:
             raise ValueError(f"the {evaluator!r} evaluator needs value features phi(s) (a StateFeatures).")

@@ -7,7 +7,7 @@ pipelines' config (:mod:`safe_cce.pipelines.config`), the CLI choices and help
 
 Examples:
     >>> EVALUATORS
-    ('tabular', 'tabular-td0', 'etd', 'etd-lstd', 'ptd', 'ptd-lstd', 'lstdq', 'exact')
+    ('tabular', 'tabular-td0', 'etd', 'etd-lstd', 'ptd', 'ptd-lstd', 'lstdq', 'lstdq-dr', 'exact')
     >>> has_standard_error("tabular"), has_standard_error("lstdq"), sorted(OWN_SETTINGS["etd-lstd"])
     (True, True, ['chunk_size', 'lam', 'ridge'])
 """
@@ -31,8 +31,10 @@ OWN_SETTINGS: dict[str, frozenset[str]] = {
 OFF_POLICY_METHODS = tuple(OWN_SETTINGS)
 # the tabular sufficient-statistics estimators (TabularEvaluator), by pipeline name
 TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
-# the action-value estimators without importance ratios (LSTDQEvaluator; its ridge is chosen from the data)
-Q_EVALUATORS = ("lstdq",)
+# the action-value estimators (LSTDQEvaluator, its ridge chosen from the data), by pipeline name: its
+# ``correction`` (None: LSTDQ alone, no importance ratios; "doubly_robust": LSTDQ's fit as the control
+# variate of the per-decision importance-weighted estimate, unbiased whatever the features)
+Q_EVALUATORS = {"lstdq": None, "lstdq-dr": "doubly_robust"}
 # what SPIBB's anchored family does with a rare pair (BehaviourAnchoredPopulation's ``rare``)
 ANCHOR_RARE = ("keep", "drop", "at_most")
 # how run_offline_cce bounds a held-out candidate (OfflineCCEConfig.holdout_bound)

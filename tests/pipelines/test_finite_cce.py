@@ -128,3 +128,23 @@ def test_cross_fit_searches_both_parts_resumes_exactly_and_certifies_only_the_fe
     probs = torch.load(tmp_path / "full" / "final_policy.pt")["probs"].double()
     if cert["certified"]:
         assert float(evaluate_policy(model, probs)["constraint"][0]) <= full["thresholds"][0] + 1e-9
+
+
+@pytest.mark.parametrize("name", ["lstdq", "lstdq-dr"])
+def test_lstdq_evaluators_estimate_the_exact_values_of_a_fixed_policy(name):
+    """`--evaluator lstdq-dr` builds LSTDQ's doubly robust correction (from the data's own starts),
+    `lstdq` LSTDQ alone: both within 4 of their standard errors of the exact V and G of a fixed policy."""
+    from safe_cce.pipelines.finite_cce import build_finite_cce
+
+    cfg = FiniteCCEConfig(benchmark="scarce_cmdp", evaluator=name, certify=None, confidence=None, iterations=1,
+                          samples=12, data_envs=200, data_steps=50, seed=1)
+    parts = build_finite_cce(cfg)
+    ev, env = parts["evaluator"], parts["env"]
+    assert ev.correction == {"lstdq": None, "lstdq-dr": "doubly_robust"}[name]
+    theta = 0.3 * torch.randn(3, parts["population"].param_dim, generator=torch.Generator().manual_seed(0))
+    out = ev(theta)
+    tables = parts["population"].probs_table(theta.double(), env.num_states)
+    exact = evaluate_policy(env.model, tables)
+    for est, std, truth in ((out["value"], out["value_std"], exact["value"]),
+                            (out["constraint"][:, 0], out["constraint_std"][:, 0], exact["constraint"][:, 0])):
+        assert ((est.double() - truth).abs() <= 4 * std.double() + 1e-6).all(), (name, est, truth, std)
