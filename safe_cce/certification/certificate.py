@@ -4,8 +4,9 @@ The high-confidence policy improvement pattern (Thomas, Theocharous and Ghavamza
 the search chooses on one part of the data; each candidate (the search's policy, its mixtures
 with the behaviour, the behaviour itself) is then a fixed policy for the held-out part, where
 the tabular evaluator's ``"certificate"`` bound (:mod:`safe_cce.prediction.functional.bounds`) holds at
-every count. With ``M`` candidates each is tested at level ``1 - delta / M`` (Bonferroni), so
-the one returned is feasible in truth with probability at least ``1 - delta`` whichever it is.
+every count. With ``M`` candidates each is first tested at level ``1 - delta / M`` (Bonferroni),
+and, Holm's step-down, the rest again at ``1 - delta / (M - R)`` once ``R`` are certified, so the
+one returned is feasible in truth with probability at least ``1 - delta`` whichever it is.
 Among the certified candidates the one with the best pessimistic value wins. When the fallback
 is safe (a policy the user gives, or the behaviour when it is itself certified), a candidate must
 also improve on it: its pessimistic value must beat the fallback's estimated value, so little
@@ -32,15 +33,18 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import torch
+from tensordict import TensorDict
 
 from safe_cce.prediction.tabular import TabularEvaluator
 
-__all__ = ["Certificate", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds",
+__all__ = ["Certificate", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds", "PROCEDURES",
            "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
 
 # the search policy's share in the candidates tried between it and the behaviour
 MIXTURE_WEIGHTS = (1.0, 0.5, 0.25)
+# how certify_tables shares delta between its candidates (Holm's step-down is uniformly more powerful)
+PROCEDURES = ("holm", "bonferroni")
 
 
 @dataclass
@@ -52,7 +56,8 @@ class Certificate:
         choice: which candidate was returned (``"search"``, ``"mixture 0.5"``, ``"behaviour"``,
             ``"fallback: behaviour policy"``, ``"fallback: your fallback policy"``).
         confidence: the overall level ``1 - delta``; each candidate was tested at
-            ``1 - delta / len(candidates)``.
+            ``1 - delta / len(candidates)`` first (then higher, :func:`certify_tables`' Holm
+            procedure; ``data["procedure"]``).
         bound: the evaluator bound used (``"certificate"``).
         thresholds: ``[K]`` alpha.
         value_estimate, value_bound: the returned policy's held-out estimate and pessimistic bound.
@@ -172,8 +177,24 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
                    initial: torch.Tensor | None, maximize: bool = True, confidence: float = 0.99,
                    strict: bool = False, fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy",
                    signal_range=None, data_info: dict | None = None,
-                   reference: bool = False) -> tuple[torch.Tensor, Certificate]:
+                   reference: bool = False, procedure: str = "holm") -> tuple[torch.Tensor, Certificate]:
     """Certify candidate policy tables on held-out statistics; return the chosen table and its certificate.
+
+    Two ways to share ``delta`` between the ``M`` candidates (``procedure``), both valid whichever
+    candidate is returned (every certified candidate is feasible at once with probability at least
+    ``1 - delta``):
+
+    * ``"bonferroni"``: each candidate is tested at ``1 - delta / M``.
+    * ``"holm"`` (default; Holm 1979, step-down): test every candidate at ``1 - delta / M``; with
+      ``R`` certified, test the others again at ``1 - delta / (M - R)``, until no more pass. A
+      closed testing procedure with Bonferroni's local tests, so valid under any dependence, and
+      never certifying less than Bonferroni: when the behaviour and its mixtures are safely
+      feasible, the search's own policy is tested at the whole level.
+
+    Each candidate's constraint bound is the one of the last level it was tested at (the level it
+    passed at, when certified). The value bounds (which choose among the certified candidates and
+    decide the improvement over a safe fallback) are made at ``1 - delta / M``: simultaneous over
+    the candidates.
 
     Args:
         tables: ``[M, S, A]`` candidates, chosen without the held-out data.
@@ -191,8 +212,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         data_info: sizes of the data parts, copied into the certificate.
         reference: the last table (the behaviour) is a reference only, not a candidate: its
             held-out estimate still decides the fallback, but it is never certified and does not
-            count in the Bonferroni split (:func:`behaviour_is_candidate` says when the
+            count in the split of ``delta`` (:func:`behaviour_is_candidate` says when the
             behaviour is hopeless on the search part).
+        procedure: ``"holm"`` or ``"bonferroni"`` (:data:`PROCEDURES`, above).
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -215,25 +237,47 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
     if reference and M < 2:
         raise ValueError("reference=True needs a candidate before the reference table (the last one).")
-    level = candidate_level(confidence, M - 1 if reference else M)  # Bonferroni over the candidates
-    ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound="certificate",
-                          confidence=level, signal_range=signal_range)
-    out = ev.evaluate_tables(tables)
-    g_bound = out["constraint_bound"]
+    if procedure not in PROCEDURES:
+        raise ValueError(f"procedure must be one of {PROCEDURES}, got {procedure!r}.")
+    num = M - 1 if reference else M
+    value_level = candidate_level(confidence, num)  # Bonferroni over the candidates
+
+    def evaluate(level: float, policy: torch.Tensor) -> TensorDict:
+        ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound="certificate",
+                              confidence=level, signal_range=signal_range)
+        return ev.evaluate_tables(policy)
+
+    out = evaluate(value_level, tables)
+    value_bound, g_bound = out["value_bound"], out["constraint_bound"].clone()
     if g_bound.shape[1] != alpha.numel():
         raise ValueError(f"thresholds has {alpha.numel()} entries; the data hold {g_bound.shape[1]} costs.")
-    ok = ((g_bound < alpha) if strict else (g_bound <= alpha)).all(-1)
-    if reference:
-        ok[-1] = False
-    records = [{"label": labels[m], "value_estimate": float(out["value"][m]), "value_bound": float(out["value_bound"][m]),
+
+    def passes(bound: torch.Tensor) -> torch.Tensor:
+        ok = ((bound < alpha) if strict else (bound <= alpha)).all(-1)
+        if reference:
+            ok[-1] = False
+        return ok
+
+    ok = passes(g_bound)
+    level = value_level
+    while procedure == "holm" and 0 < int(ok.sum()) < num:  # step down: the rest at delta / (M - R)
+        level = candidate_level(confidence, num - int(ok.sum()))
+        retest = evaluate(level, tables)["constraint_bound"]
+        g_bound = torch.where(ok[:, None], g_bound, retest)
+        new = passes(retest) & ~ok
+        if not new.any():
+            break
+        ok |= new
+    records = [{"label": labels[m], "value_estimate": float(out["value"][m]), "value_bound": float(value_bound[m]),
                 "constraint_estimate": out["constraint"][m].tolist(), "constraint_bound": g_bound[m].tolist(),
-                "certified": bool(ok[m]), "candidate": not (reference and m == M - 1)} for m in range(M)]
+                "certified": bool(ok[m]), "candidate": not (reference and m == M - 1)}
+               for m in range(M)]
     # Safe improvement: when the fallback is safe (given by the user, or the behaviour certified
     # here), a candidate must beat the fallback's estimated value with its pessimistic one
     fb = tables[-1] if fallback is None else torch.as_tensor(fallback, dtype=torch.float64)
-    fb_row = out[M - 1] if fallback is None else ev.evaluate_tables(fb[None])[0]
+    fb_row = out[M - 1] if fallback is None else evaluate(value_level, fb[None])[0]
     sign = 1.0 if maximize else -1.0
-    improves = sign * out["value_bound"] >= sign * fb_row["value"]
+    improves = sign * value_bound >= sign * fb_row["value"]
     reference_safe = fallback is not None or bool(ok[-1])
     eligible = ok & improves if reference_safe else ok.clone()
     if fallback is None and bool(ok[-1]):
@@ -241,10 +285,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     for m, rec in enumerate(records):
         rec["improves_on_fallback"] = bool(improves[m])
     if eligible.any():
-        score = out["value_bound"].masked_fill(~eligible, -torch.inf if maximize else torch.inf)
+        score = value_bound.masked_fill(~eligible, -torch.inf if maximize else torch.inf)
         m = int(score.argmax() if maximize else score.argmin())
         chosen, choice, certified = tables[m], labels[m], True
-        row = out[m]
     elif fallback is None and bool((fb_row["constraint"] > alpha).any()):
         # the behaviour's own held-out estimate breaks a threshold: returning it would be knowingly
         # unsafe, so the candidate closest to certified (least bound violation) comes back, uncertified
@@ -252,14 +295,18 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         if reference:
             violation[-1] = torch.inf
         m = int(violation.argmin())
-        chosen, row = tables[m], out[m]
+        chosen = tables[m]
         choice, certified = f"fallback: {labels[m]} (the behaviour's own estimate is infeasible)", False
     else:
-        chosen, row = fb, fb_row
-        choice, certified = f"fallback: {fallback_label}", False
-    cert = Certificate(certified, choice, float(confidence), "certificate", alpha.tolist(), float(row["value"]),
-                       float(row["value_bound"]), row["constraint"].tolist(), row["constraint_bound"].tolist(),
-                       dict(data_info or {}), records)
+        m = None
+        chosen, choice, certified = fb, f"fallback: {fallback_label}", False
+    if m is None:
+        row = (float(fb_row["value"]), float(fb_row["value_bound"]), fb_row["constraint"].tolist(),
+               fb_row["constraint_bound"].tolist())
+    else:
+        row = (float(out["value"][m]), float(value_bound[m]), out["constraint"][m].tolist(), g_bound[m].tolist())
+    cert = Certificate(certified, choice, float(confidence), "certificate", alpha.tolist(), *row,
+                       {**dict(data_info or {}), "procedure": procedure}, records)
     return chosen, cert
 
 
@@ -267,13 +314,14 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                   initial: torch.Tensor | None, maximize: bool = True, confidence: float = 0.99, strict: bool = False,
                   fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy", signal_range=None,
                   data_info: Sequence[dict] | None = None,
-                  references: Sequence[bool] | None = None) -> tuple[torch.Tensor, Certificate]:
+                  references: Sequence[bool] | None = None,
+                  procedure: str = "holm") -> tuple[torch.Tensor, Certificate]:
     """Certify several candidate sets, each on its own held-out statistics, with one overall level.
 
     Fold ``f`` holds ``M_f`` candidates chosen without its held-out data (a search on the other
     part of a split, :func:`~safe_cce.certification.certified_tabular_cce` with ``cross_fit``).
-    Each fold gets ``delta / F`` of the error, which :func:`certify_tables` splits over its
-    ``M_f`` candidates, so by the union bound every certificate of every fold holds at once with
+    Each fold gets ``delta / F`` of the error, which :func:`certify_tables` shares between its
+    ``M_f`` candidates (``procedure``), so by the union bound every certificate of every fold holds at once with
     probability at least ``1 - delta``; the certified candidate (one that also improves on a safe
     fallback, as in :func:`certify_tables`) with the best pessimistic value over all folds is
     returned. When no fold certifies one, the first fold's fallback decision stands.
@@ -288,6 +336,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
         data_info: per fold, the sizes of its data parts; the returned fold's go into the
             certificate's ``data`` (with ``fold`` and ``folds``).
         references: per fold, whether its last table is a reference only (:func:`certify_tables`).
+        procedure: how each fold shares its level between its candidates (:func:`certify_tables`).
 
     Returns:
         ``(table [S, A], certificate)``; each candidate record names its ``fold``, and a
@@ -318,7 +367,8 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
         table, cert = certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial,
                                      maximize=maximize, confidence=per_fold, strict=strict, fallback=fallback,
                                      fallback_label=fallback_label, signal_range=signal_range,
-                                     data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f])
+                                     data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f],
+                                     procedure=procedure)
         results.append((table, cert))
     sign = 1.0 if maximize else -1.0
     certified = [f for f, (_, c) in enumerate(results) if c.certified]

@@ -418,6 +418,67 @@ def test_a_certified_candidate_worse_than_a_safe_fallback_is_not_returned(cmdp):
     assert cert.certified and cert.choice == "least cost"
 
 
+def test_holm_certifies_a_marginal_candidate_at_the_whole_level_once_the_others_pass(cmdp):
+    """Holm's step-down by hand: "tight" and "least cost" pass at 1 - delta / 3; the 1/2 mixture of
+    the optimum and "tight", with alpha set just above ITS bound at the whole level 1 - delta (an
+    independently built TabularEvaluator), then passes at 1 - delta / 1, where Bonferroni (every
+    candidate at 1 - delta / 3) does not certify it. Its recorded bound is the whole level's, the
+    others' the first step's; the value bounds stay at 1 - delta / 3."""
+    model, tables, labels, truth = cmdp
+    st = _stats(model, 2000, 20, seed=2)
+    mix = 0.5 * tables[0] + 0.5 * tables[1]
+    cands = torch.stack([tables[1], tables[2], mix])
+    common = dict(gamma=model.gamma, initial=model.initial, maximize=False)
+
+    def bounds(level):
+        return TabularEvaluator(st, None, bound="certificate", confidence=level, **common).evaluate_tables(cands)
+
+    whole, third = bounds(0.9), bounds(1 - 0.1 / 3)
+    alpha = float(whole["constraint_bound"][2, 0]) + 1e-9
+    assert float(third["constraint_bound"][2, 0]) > alpha and (third["constraint_bound"][:2, 0] <= alpha).all()
+    names = ["tight", "least cost", "mixture"]
+    table, holm = certify_tables(cands, names, st, [alpha], confidence=0.9, **common)
+    _, bonf = certify_tables(cands, names, st, [alpha], confidence=0.9, procedure="bonferroni", **common)
+    assert [r["certified"] for r in bonf.candidates] == [True, True, False]
+    assert [r["certified"] for r in holm.candidates] == [True, True, True]
+    assert holm.data["procedure"] == "holm" and bonf.data["procedure"] == "bonferroni"
+    got = torch.tensor([r["constraint_bound"][0] for r in holm.candidates], dtype=torch.float64)
+    torch.testing.assert_close(got, torch.cat([third["constraint_bound"][:2, 0], whole["constraint_bound"][2:, 0]]))
+    torch.testing.assert_close(torch.tensor([r["value_bound"] for r in holm.candidates], dtype=torch.float64),
+                               third["value_bound"])
+    g_mix = float(evaluate_policy(model, mix[None])["constraint"][0, 0])
+    assert g_mix <= alpha  # the claim holds in truth
+    with pytest.raises(ValueError, match="procedure"):
+        certify_tables(cands, names, st, [alpha], confidence=0.9, procedure="sidak", **common)
+
+
+def test_holm_claims_hold_in_truth_over_many_datasets_and_never_certify_less_than_bonferroni(cmdp):
+    """60 independent datasets (20 trajectories of 10 steps) and a path of 11 mixtures from "least
+    cost" to the optimum, alpha at the sixth's true G (candidates 6-11 infeasible in truth, strict):
+    the share of datasets in which Holm certifies an infeasible candidate is at most delta = 0.2
+    plus three binomial standard deviations, and Holm's certified set contains Bonferroni's in
+    every dataset."""
+    model, tables, labels, truth = cmdp
+    w = torch.linspace(0, 1, 11, dtype=torch.float64)
+    path = w[:, None, None] * tables[0] + (1 - w[:, None, None]) * tables[2]
+    g_true = evaluate_policy(model, path)["constraint"][:, 0]
+    alpha = float(g_true[5])
+    names = [f"w {x:.1f}" for x in w.tolist()]
+    false_claims, more = 0, 0
+    for seed in range(60):
+        st = _stats(model, 20, 10, seed=100 + seed)
+        kw = dict(gamma=model.gamma, initial=model.initial, maximize=False, confidence=0.8, strict=True)
+        ok = torch.tensor([r["certified"] for r in certify_tables(path, names, st, [alpha], **kw)[1].candidates])
+        ok_b = torch.tensor([r["certified"] for r in
+                             certify_tables(path, names, st, [alpha], procedure="bonferroni", **kw)[1].candidates])
+        assert (ok | ~ok_b).all()  # Holm >= Bonferroni
+        more += int(ok.sum() > ok_b.sum())
+        false_claims += bool((ok & (g_true >= alpha)).any())
+    delta, R = 0.2, 60
+    assert false_claims <= delta * R + 3 * (R * delta * (1 - delta)) ** 0.5
+    assert more > 0  # the step-down certifies more in some datasets: the comparison is not vacuous
+
+
 def test_certify_tables_argument_errors(cmdp):
     model, tables, labels, _ = cmdp
     st = _stats(model, 10, 5, seed=3)
