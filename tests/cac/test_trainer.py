@@ -155,7 +155,11 @@ def test_converges_to_lp_optimum_maximize():
     print(out)
 
 
+@pytest.mark.slow
 def test_converges_to_lp_optimum_minimize():
+    """A second model, minimising (80 s). The default suite keeps the maximising run above, and
+    test_minimize_is_the_sign_flip shows that minimising -r runs exactly the same algorithm (equal
+    parameters, multipliers and sign-flipped estimates), so it converges where maximising does."""
     # Random MDP (cost-to-go, maximize=False); vertex policy optimal for lambda in [0.8, 2.0]
     model = random_mdp_model(S, A, seed=0, initial_state=None, gamma=0.8, dtype=torch.float64)
     assert not model.maximize

@@ -1,7 +1,7 @@
 """Every code block of README.md runs here, so the README cannot drift from the code.
 
-Python blocks run as written (the tour's 50 CE iterations become 2 in the default suite; the slow
-test runs it verbatim). The `safe-cce` block runs command by command through ``main`` (train with
+Python blocks run as written (the tour runs on 50 of its 200 paths with 15 of its 50 CE iterations
+in the default suite; the slow test runs it verbatim). The `safe-cce` block runs command by command through ``main`` (train with
 2 iterations and reproduce with ``--quick --only solve_benchmarks`` in the default suite; verbatim
 in the slow test). The `make` block is checked with ``make -n`` (a dry run: the targets exist and
 run what the README says).
@@ -40,15 +40,20 @@ def _exec(code: str, tmp_path, monkeypatch, capsys) -> str:
 
 
 def _shorter_tour(code: str) -> str:
-    assert "cem.run(50)" in code
-    return code.replace("cem.run(50)", "cem.run(2)")
+    assert "cem.run(50)" in code and "batch_size=[200]" in code
+    return code.replace("cem.run(50)", "cem.run(15)").replace("batch_size=[200]", "batch_size=[50]")
 
 
 def test_tour(tmp_path, monkeypatch, capsys):
+    """The tour on a quarter of its data (50 paths) with 15 of its 50 CE iterations (seconds, not minutes)."""
     tour = next(c for c in PYTHON if "ConstrainedCEM" in c)
     out = _exec(_shorter_tour(tour), tmp_path, monkeypatch, capsys)
     assert re.search(r"off-policy estimates of 3 random policies: V = \[.*\] G = \[.*\]", out), out
-    assert re.search(r"learned policy: exact V = [-\d.]+, G = [-\d.]+ \(alpha 0\); LP optimum V\* = 50.00", out), out
+    m = re.search(r"learned policy: exact V = ([-\d.]+), G = ([-\d.]+) \(alpha 0\); LP optimum V\* = 50.00", out)
+    assert m, out
+    # ETD-LSTD estimates alone steer CEM to a feasible policy within 15 % of the LP optimum
+    # (measured V = 45.5 at G = -1.24; the start, the uniform policy, has V = 32.5 at G = -13)
+    assert float(m.group(1)) > 42.5 and float(m.group(2)) <= 0.0, out
 
 
 @pytest.mark.slow
@@ -80,7 +85,12 @@ def test_offline_cce_block(tmp_path, monkeypatch, capsys):
         assert g <= 2.5 + 3 * se, out
 
 
+@pytest.mark.slow
 def test_tour_verbatim(tmp_path, monkeypatch, capsys):
+    """The tour as written (50 CE iterations over 20,000 transitions, minutes). The default suite runs
+    the same code on less data with fewer iterations (test_tour); the learning quality of CEM on the threshold MDP
+    against the LP optimum is checked fast in tests/system/test_learning.py (tabular) and
+    test_tour (ETD-LSTD, 50 paths, 15 iterations)."""
     tour = next(c for c in PYTHON if "ConstrainedCEM" in c)
     out = _exec(tour, tmp_path, monkeypatch, capsys)
     v = float(re.search(r"exact V = ([-\d.]+)", out).group(1))
