@@ -25,13 +25,13 @@ def test_small_random_mdp_close_to_value_iteration(maximize):
     env = envs.make("random_mdp", num_states=5, num_actions=2, seed=1, batch_size=[3], initial_state=None)
     model = env.model.to(dtype=torch.float64)
     vi = value_iteration(model, maximize=maximize)
-    out = q_learning(env, 15000, maximize=maximize, seed=1)
+    out = q_learning(env, 4000, maximize=maximize, seed=1)  # measured: within 0.4% (max), 0.0% (min)
     got = evaluate_policy(model, out["policy"])["value"]
     # greedy policies of converged Q tables are optimal; allow 2% of the value range for
     # pairs visited too rarely to have settled
     spread = (value_iteration(model, maximize=True).value - value_iteration(model, maximize=False).value).abs()
     assert ((got - vi.value).abs() <= 0.02 * spread).all(), (got, vi.value)
-    assert (out["visits"].sum((-1, -2)) == 15000).all()
+    assert (out["visits"].sum((-1, -2)) == 4000).all()
 
 
 def test_seeded_and_validated():

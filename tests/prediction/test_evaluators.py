@@ -41,18 +41,26 @@ def _rel_err(out, truth):
 
 def test_closed_form_etd_converges_to_exact_values():
     errs = {}
-    for steps in (500, 20_000):
-        env, ds, pop, feats, init = _setup(steps)
+    # 5,000 transitions (10 paths of 500 steps) and 200,000 (200 paths of 1,000 steps: the same count as
+    # 10 x 20,000, collected in a twentieth of the env steps)
+    for steps, paths in ((500, 10), (1000, 200)):
+        env, ds, pop, feats, init = _setup(steps, envs_=paths)
         ev = OffPolicyEvaluator(ds, pop, feats, gamma=env.gamma, initial_features=init, method="etd-lstd")
-        errs[steps] = _rel_err(ev(THETA), _truth(env, pop, THETA))
+        errs[steps * paths] = _rel_err(ev(THETA), _truth(env, pop, THETA))
     # tabular ETD is consistent: at 200k transitions the error is a few percent of each
-    # quantity's scale (observed: 1.5% for V, 4% for G), and it shrinks with T
-    assert errs[20_000] < 0.05, errs
-    assert errs[20_000] < errs[500] / 2, errs
+    # quantity's scale (observed: 3.6% here, 30% at 5k), and it shrinks with T
+    assert errs[200_000] < 0.05, errs
+    assert errs[200_000] < errs[5_000] / 2, errs
 
 
-def test_incremental_etd_approaches_closed_form():
-    env, ds, pop, feats, init = _setup(5000)
+@pytest.fixture(scope="module")
+def setup_5000():
+    """``_setup(5000)``: 10 paths of 5,000 steps, shared by the incremental-recursion tests."""
+    return _setup(5000)
+
+
+def test_incremental_etd_approaches_closed_form(setup_5000):
+    env, ds, pop, feats, init = setup_5000
     lstd = OffPolicyEvaluator(ds, pop, feats, gamma=env.gamma, initial_features=init, method="etd-lstd")(THETA)
     from safe_cce.prediction import decaying_step_size
 
@@ -64,8 +72,8 @@ def test_incremental_etd_approaches_closed_form():
     assert (inc["value"] - lstd["value"]).abs().max() < 0.15 * scale
 
 
-def test_ptd_incremental_approaches_its_fixed_point():
-    env, ds, pop, feats, init = _setup(5000)
+def test_ptd_incremental_approaches_its_fixed_point(setup_5000):
+    env, ds, pop, feats, init = setup_5000
     fixed = OffPolicyEvaluator(ds, pop, feats, gamma=env.gamma, initial_features=init, method="ptd-lstd", pt=0.2)(THETA)
     inc = OffPolicyEvaluator(ds, pop, feats, gamma=env.gamma, initial_features=init, method="ptd", pt=0.2,
                              step_size=0.02)(THETA)
@@ -74,7 +82,7 @@ def test_ptd_incremental_approaches_its_fixed_point():
 
 
 def test_batched_equals_per_policy_and_td_input():
-    env, ds, pop, feats, init = _setup(2000)
+    env, ds, pop, feats, init = _setup(100, envs_=200)  # 20,000 transitions in 100 env steps
     for method in ("etd-lstd", "ptd-lstd", "etd"):
         ev = OffPolicyEvaluator(ds, pop, feats, gamma=env.gamma, initial_features=init, method=method)
         batched = ev(THETA)
