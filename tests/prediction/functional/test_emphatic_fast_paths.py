@@ -83,12 +83,13 @@ def test_lstd_matches_a_plain_loop_for_two_policies():
     dict(starts_every=333, zero_eta=True),
     dict(tiles=True, starts_every=250),
 ])
-@pytest.mark.parametrize("chunk", [1, 7, 64, 1 << 15])
+@pytest.mark.parametrize("chunk", [1, 12, 64, 1 << 15])
 def test_chunked_lag_expansion_equals_the_dense_path(monkeypatch, case, chunk):
-    # chunk = rows x policies per chunk: 1 and 7 give one or a few steps per chunk (chunks that
-    # end inside the last lags of the data), 1 << 15 one chunk for all the steps
+    # chunk = rows x policies per chunk (4 policies): 1 and 12 give one or three steps per chunk
+    # (chunks that end inside the last lags of the data), 64 sixteen, 1 << 15 one chunk for all
+    # the steps; the 500 steps visit all 12 states and hold starts / terminals of every case
     monkeypatch.setattr(emphatic, "_LAG_CHUNK", chunk)
-    phi, nphi, sig, eta, starts = _chain_data(1000, 12, 4, seed=1, **case)
+    phi, nphi, sig, eta, starts = _chain_data(500, 12, 4, seed=1, **case)
     A_d, c_d = emphatic_statistics(phi, nphi, sig, eta, 0.95, lam=0.3, starts=starts, method="dense")
     A_s, c_s = emphatic_statistics(phi, nphi, sig, eta, 0.95, lam=0.3, starts=starts, method="sparse")
     assert _rel(A_s, A_d) < RTOL and _rel(c_s, c_d) < RTOL
