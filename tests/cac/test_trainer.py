@@ -286,7 +286,7 @@ def test_divergence_is_named_and_the_default_critic_step_fits_the_features():
     phi = feats.features(torch.arange(10)).double()
     assert new.feature_scale == pytest.approx(float((phi ** 2).sum(-1).mean()))
     assert new.critic_step(0) == pytest.approx(0.2 / new.feature_scale)
-    new.run(2000)
+    new.run(1200)  # twice the ~600 iterations after which the old step diverged
     assert torch.isfinite(new.critic).all() and torch.isfinite(new.theta).all()
     tabular = ConstrainedActorCritic(env, pop, OneHotFeatures(10))
     assert tabular.feature_scale == 1.0 and tabular.critic_step(7) == PowerSchedule(0.2, 0.55, 1e4)(7)

@@ -227,8 +227,8 @@ def frozen_lake_exact(policy: np.ndarray, gamma: float):
 def test_collector_batches_in_a_replay_buffer_match_exact_evaluation():
     """Per-batch transitions_from_rollout into a TensorDictReplayBuffer: the starts are the true ones
     (no batch cut counted), and certainty equivalence matches the exact values within its std."""
-    batches = collector_batches(frozen_lake, 500, 8000)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(8000))
+    batches = collector_batches(frozen_lake, 500, 4000)  # 8 batches; the std tolerance scales with the size
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(4000))
     for batch in batches:
         rb.extend(transitions_from_rollout(batch))
     data = rb[:]

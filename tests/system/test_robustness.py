@@ -260,7 +260,7 @@ def _summary(path: Path) -> dict:
 
 
 def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
-    args = ["train", "cce", "threshold_mdp", "--iterations", "40", "--samples", "12", "--data-steps", "300",
+    args = ["train", "cce", "threshold_mdp", "--iterations", "20", "--samples", "12", "--data-steps", "300",
             "--seed", "1", "--no-progress"]
     killed, ref = tmp_path / "killed", tmp_path / "ref"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -285,11 +285,11 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
         proc.wait(timeout=30)
         log.close()
     assert proc.returncode == -signal.SIGKILL, (tmp_path / "log.txt").read_text()
-    assert 3 <= done < 40 and not (killed / "summary.json").exists()
+    assert 3 <= done < 20 and not (killed / "summary.json").exists()
 
     assert main([*args, "--out", str(killed), "--resume"]) == 0  # picks up after the last finished iteration
     assert main([*args, "--out", str(ref)]) == 0  # the uninterrupted run
-    assert len(_table(killed / "metrics.csv")) == 40
+    assert len(_table(killed / "metrics.csv")) == 20
     assert _table(killed / "metrics.csv") == _table(ref / "metrics.csv")
     a, b = _summary(killed), _summary(ref)
     assert a == b

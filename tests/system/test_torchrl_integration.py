@@ -66,10 +66,10 @@ def _rel_err(out, truth) -> float:
 
 
 def test_collector_batch_feeds_the_offpolicy_evaluator():
-    S, A, B = 8, 3, 10
+    S, A, B = 8, 3, 40
     base = envs.make("random_mdp", num_states=S, num_actions=A, seed=4, initial_state=None, batch_size=[B], env_seed=0)
-    # InitTracker marks trajectory starts (is_init); StepCounter cuts trajectories at 500 steps
-    env = TransformedEnv(base, Compose(StepCounter(max_steps=500), InitTracker()))
+    # InitTracker marks trajectory starts (is_init); StepCounter cuts trajectories at 125 steps
+    env = TransformedEnv(base, Compose(StepCounter(max_steps=125), InitTracker()))
     pop = SoftmaxPopulation(OneHotFeatures(S), A)
     behaviour = pop.actor(torch.zeros(pop.param_dim))  # a softmax population member (uniform here)
     model = base.model.to(dtype=torch.float64)
@@ -77,18 +77,18 @@ def test_collector_batch_feeds_the_offpolicy_evaluator():
     truth = evaluate_policy(model, pop.probs_table(targets, S).double())
     errs = {}
     torch.manual_seed(0)
-    for steps in (200, 2000):
+    for steps in (50, 500):
         collector = Collector(env, behaviour, frames_per_batch=B * steps, total_frames=B * steps)
         batch = next(iter(collector))
         collector.shutdown()
         assert batch.batch_size == (B, steps) and "action_log_prob" in batch.keys()
         data = transitions_from_rollout(batch)  # [B * steps], trajectory-major, dataset keys
-        assert data["is_init"].sum() == B * math.ceil(steps / 500)  # every StepCounter cut opens one
+        assert data["is_init"].sum() == B * math.ceil(steps / 125)  # every StepCounter cut opens one
         ev = OffPolicyEvaluator(data, pop, OneHotFeatures(S), gamma=model.gamma, initial_features=model.initial)
         errs[steps] = _rel_err(ev(targets), truth)
-    # ETD is consistent: at 20k transitions within 15 % of each quantity's scale (observed 9 %),
-    # and the error shrinks with the data
-    assert errs[2000] < 0.15 and errs[2000] < errs[200] / 2, errs
+    # ETD is consistent: at 20k transitions within 15 % of each quantity's scale (observed 7 %;
+    # 38 % at 2k), and the error shrinks with the data
+    assert errs[500] < 0.15 and errs[500] < errs[50] / 2, errs
 
 
 def test_env_rollout_data_through_the_same_path():
