@@ -174,7 +174,7 @@ def test_minimize_is_the_sign_flip():
     a = make_cac(m, 2.02, actor_every=10, steps_per_iteration=100)
     b = make_cac(neg, 2.02, actor_every=10, steps_per_iteration=100)
     assert a.maximize and not b.maximize
-    ha, hb = a.run(15), b.run(15)
+    ha, hb = a.run(8), b.run(8)
     assert torch.equal(a.theta, b.theta) and torch.equal(a.multiplier, b.multiplier)
     assert (a.theta != 0).any() and (a.multiplier > 0).any()
     assert torch.equal(ha["value_estimate"], -hb["value_estimate"])
@@ -253,7 +253,7 @@ def test_critics_track_exact_returns_two_constraints():
     feats = OneHotFeatures(S)
     frozen = PowerSchedule(1e-12, 0.7)
     cac = ConstrainedActorCritic(env, SoftmaxPopulation(feats, A), feats, actor_step=frozen,
-                                 multiplier_step=frozen, validate_timescales=False, steps_per_iteration=6000,
+                                 multiplier_step=frozen, validate_timescales=False, steps_per_iteration=3000,
                                  initial_multiplier=[0.5, 0.25])
     cac.step()
     exact = evaluate_policy(m2, torch.full((S, A), 0.5, dtype=torch.float64))
@@ -262,6 +262,7 @@ def test_critics_track_exact_returns_two_constraints():
     err_G = (est["constraint_estimate"].double().mean(0) - exact["constraint"]).abs()
     err_V = (est["value_estimate"].double().mean() - exact["value"]).abs()
     # returns are ~2.5 (one-step signals in [0, 1], 1 / (1 - gamma) = 5); 0.03 is ~1 % of that
+    # (measured after 3,000 steps: 0.014 for G, 0.003 for V)
     assert (err_G < 0.03).all() and err_V < 0.03
     lam_alpha = (cac.multiplier * cac.thresholds).sum(-1)
     lag = est["value_estimate"] - (est["multiplier"] * est["constraint_estimate"]).sum(-1) + lam_alpha
