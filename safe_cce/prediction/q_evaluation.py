@@ -58,6 +58,12 @@ _BY_TRAJECTORY = None
 # entries of the [N C, rows] tiles the bootstrap's influences are built in (32 MB: bounds their memory; smaller
 # tiles that stay in cache measured slower, their per-op overhead outweighing it)
 _TILE = 2**22
+# None: a call solves through the [U, U] state-level system (Woodbury) when sum_r c_r phi_r phi_r^T is diagonal
+# (one-hot pair features) and the data have U <= d / 2 distinct live next states; False: always the [d, d] LU
+_WOODBURY = None
+# None: the bootstrap sums influences per (taken pair, next state) when those are no more than the rows (a finite
+# env); False: never (per merged row or per trajectory, as _BY_TRAJECTORY says)
+_PAIR_FORM = None
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -234,6 +240,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         self._groups = [(lo, hi) for lo, hi in zip([0] + ends[:-1], ends)]  # [lo, hi) rows of each action
         self._factor(next_inputs[first])
         self.ridge = default_ridge(self.phi, self.gamma, self.counts) if ridge is None else float(ridge)
+        self._factor_woodbury()
 
         starts = td.get("is_init").reshape(-1)
         traj = trajectory_ids(starts)
@@ -295,12 +302,34 @@ class LSTDQEvaluator(KeyedEvaluator):
                 self.register_buffer("pair_row", pair // self.num_trajectories)
                 self.register_buffer("pair_count", pair_count.to(dtype))
                 self.register_buffer("pair_start", torch.searchsorted(self.pair_row, torch.arange(R + 1)))  # [R + 1]
-        else:
-            self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T
-                                 .contiguous())  # [R, B]
+        # a finite env: rows are (taken pair p, next state u, ...) and V(u) is one value per next state, so
+        # sum_r M_rb (y^T phi_r)(V(u_r) - phi_r^T w) = sum_{p, u} (y^T phi_p) M_pub V(u) - sum_p (y^T phi_p)(phi_p^T w) M_pb
+        # with the policy-free [P, U, B] and [P, B] sums of M: one [N, P] x [P, U B] GEMM, no per-row tile
+        self.pair_form = False
+        if _PAIR_FORM is not False and self.next_index is not None:
+            taken, taken_of = torch.unique(torch.cat([row_action[order, None].to(dtype), self.f_taken], 1), dim=0,
+                                           return_inverse=True)
+            live = self.next_unique_ft.abs().sum(0) > 0  # V = 0 after termination (f = 0): those rows drop out
+            self.pair_form = len(taken) * int(live.sum()) <= R
+        if not self.by_trajectory or self.pair_form:
+            boot_rows = shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T.contiguous()  # [R, B]
             if self.starts_from_data:
                 self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights))
                                      .index_add_(1, self.start_row, (boot - 1)[:, self.start_traj]))  # [B, J]
+        if self.pair_form:
+            first = torch.full((len(taken),), R, dtype=torch.long).scatter_reduce_(0, taken_of, torch.arange(R), "amin")
+            self.register_buffer("taken_phi_t", self.phi[first].T.contiguous())  # [d, P]
+            self.register_buffer("boot_taken", boot_rows.new_zeros(len(taken), self.replicates)
+                                 .index_add_(0, taken_of, boot_rows))  # [P, B]
+            U = int(live.sum())
+            position = torch.cumsum(live, 0) - 1  # each live next state's place among them
+            keep = live[self.next_index]
+            cell = taken_of[keep] * U + position[self.next_index[keep]]
+            self.register_buffer("boot_taken_next", boot_rows.new_zeros(len(taken) * U, self.replicates)
+                                 .index_add_(0, cell, boot_rows[keep]).view(len(taken), U * self.replicates))
+            self.register_buffer("boot_live_next", live.nonzero()[:, 0])
+        elif not self.by_trajectory:
+            self.register_buffer("boot_rows", boot_rows)
         if correction is not None:
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
@@ -370,6 +399,53 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("cross_col", action * F * F + col)  # into [A F F]
             self.register_buffer("cross_value", K[row, col])
 
+    def _factor_woodbury(self) -> None:
+        """The policy-free factors of the state-level solve, when it applies (``self.woodbury``).
+
+        With every distinct live next state ``u`` (``U`` of them), ``A = D - gamma L Pbar``: ``L [d, U]`` the
+        weighted taken features ``sum_{r -> u} c_r phi_r / W`` leading to ``u``, ``Pbar [U, d]`` the policy's
+        ``pi(.|u) (x) f(u)``, and ``D`` the rest, ``sum_r c_r phi_r phi_r^T / W + ridge I``. When ``D`` is diagonal
+        (each taken feature has one non-zero entry, as one-hot pair features do: checked exactly) Woodbury's
+        identity gives ``A^{-1} = D^{-1} + gamma E K^{-1} Pbar D^{-1}``, ``E = D^{-1} L``, ``K = I_U - gamma Pbar E``:
+        a ``[U, U]`` LU per policy instead of a ``[d, d]`` one, and no ``[N, d, d]`` system at all. A diagonal
+        ``D`` is inverted entry by entry, so nothing is lost to its conditioning; ``K`` is ``I - gamma`` times a
+        sub-stochastic-like matrix for one-hot features (the empirical model's next-state kernel, shrunk by the
+        ridge), as well conditioned as ``A``."""
+        self.woodbury = False
+        if _WOODBURY is False or self.next_index is None:
+            return
+        d = self.phi.shape[1]
+        live = self.next_unique_ft.abs().sum(0) > 0  # terminal next states have f = 0: no bootstrap from them
+        U = int(live.sum())
+        M = self.second_moment
+        D = M.diagonal() / self.counts.sum() + self.ridge
+        if not (1 <= U and 2 * U <= d and torch.count_nonzero(M - torch.diag(M.diagonal())) == 0 and (D > 0).all()):
+            return
+        self.woodbury = True
+        self.register_buffer("live_next", live.nonzero()[:, 0])  # [U] into the distinct next states
+        self.register_buffer("live_f", self.next_unique_ft[:, live].T.contiguous())  # [U, F]
+        L = self.phi.new_zeros(d, live.numel()).index_add_(1, self.next_index, (self.phi * self.counts[:, None]).T)
+        self.register_buffer("woodbury_D", D)
+        self.register_buffer("woodbury_E", L[:, live] / self.counts.sum() / D[:, None])  # [d, U]
+        self.register_buffer("woodbury_z", self.reward_moment / D[:, None])  # [d, C] D^{-1} b
+
+    def _woodbury_solve(self, pi: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``w = A^{-1} b`` ``[N, d, C]`` and ``y = A^{-T} u`` ``[N, d]`` through the ``[N, U, U]`` system
+        (:meth:`_factor_woodbury`), ``pi [A, N, U']`` the probabilities at the distinct next states."""
+        A, N, _ = pi.shape
+        U, F = self.live_f.shape
+        d = A * F
+        pbar = (pi[:, :, self.live_next].permute(1, 2, 0)[..., None] * self.live_f[:, None, :]).reshape(N, U, d)
+        K = (pbar.reshape(N * U, d) @ self.woodbury_E).view(N, U, U).mul_(-self.gamma)
+        K.diagonal(dim1=-2, dim2=-1).add_(1.0)
+        with cpu_lapack_guard(K):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
+            lu, pivots = torch.linalg.lu_factor(K)
+            x = torch.linalg.lu_solve(lu, pivots, pbar @ self.woodbury_z)  # [N, U, C]
+            v = torch.linalg.lu_solve(lu, pivots, (u @ self.woodbury_E)[..., None], adjoint=True)  # [N, U, 1]
+        w = torch.baddbmm(self.woodbury_z.expand(N, d, -1), self.woodbury_E.expand(N, d, U), x, alpha=self.gamma)
+        y = torch.baddbmm(u[..., None], pbar.transpose(1, 2), v, alpha=self.gamma)[..., 0].div_(self.woodbury_D)
+        return w, y
+
     def _probs(self, theta: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """``[A, N, U]`` action probabilities in ``dtype`` (the layout the GEMMs read without a copy)."""
         logits = self.population.logits_from(theta, inputs)  # [N, U, A]
@@ -414,13 +490,18 @@ class LSTDQEvaluator(KeyedEvaluator):
                 out[a, :, lo_n:lo_n + n] = (nbar @ self.weighted_f[lo:hi]).view(A, n, F, F)
         return out.permute(2, 0, 4, 1, 3)
 
-    def _fast_solve(self, theta: torch.Tensor) -> dict:
+    def _fast_solve(self, theta: torch.Tensor, return_system: bool = True) -> dict:
         """The estimates of ``theta [N, d]`` on the data from the policy-free factors (:meth:`_factor`):
         the same ``A``, ``w`` as :meth:`solve`, with no ``[N, R, A F]`` tensor.
 
+        Args:
+            theta: ``[N, d]`` policies.
+            return_system: also build the ``[N, d, d]`` systems ``A`` (for checks); without it the state-level
+                solve (:meth:`_factor_woodbury`, when it applies) never forms them.
+
         Returns:
-            dict with ``A`` ``[N, d, d]``, ``w`` ``[N, d, C]`` (and ``w_t``, its ``[A, N C, F]``
-            blocks), ``y = A^{-T} u`` ``[N, d]``, ``u`` (the mean start feature), ``q_start``
+            dict with ``A`` ``[N, d, d]`` (None when not built), ``w`` ``[N, d, C]`` (and ``w_t``, its
+            ``[A, N C, F]`` blocks), ``y = A^{-T} u`` ``[N, d]``, ``u`` (the mean start feature), ``q_start``
             ``[J, N, C]``, ``totals`` ``[N, C]`` and ``pi`` ``[A, N, U]`` (at the distinct next states).
         """
         theta = theta.to(self.f_taken.device)
@@ -429,25 +510,29 @@ class LSTDQEvaluator(KeyedEvaluator):
         A, C = self.population.num_actions, self.signals.shape[1]
         d = A * F
         pi = self._probs(theta, self.next_unique)  # [A, N, U]
-        total = self.counts.sum()
-        system = (self.second_moment / total).expand(N, d, d).clone()
-        system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
-        system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
-        with cpu_lapack_guard(system):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
-            lu, pivots = torch.linalg.lu_factor(system)
-            w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
-        # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
-        # fresh output): w_t[a] @ f(s) = f(s)^T w_a
-        w_t = w.view(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
         start_pi = self._probs(theta, self.start_inputs)  # [A, N, J]
         J = start_pi.shape[-1]
+        u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
+        u = u.transpose(0, 1).reshape(N, d)
+        system = None
+        if return_system or not self.woodbury:
+            total = self.counts.sum()
+            system = (self.second_moment / total).expand(N, d, d).clone()
+            system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
+            system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
+        if self.woodbury:
+            w, y = self._woodbury_solve(pi, u)
+        else:
+            with cpu_lapack_guard(system):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
+                lu, pivots = torch.linalg.lu_factor(system)
+                w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
+                y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
+        # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
+        # fresh output): w_t[a] @ f(s) = f(s)^T w_a
+        w_t = w.reshape(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
         q_start = ((w_t @ self.start_f.T).view(A, N, C, J) * start_pi[:, :, None]).sum(0)
         q_start = q_start.permute(2, 0, 1) + self.offset  # [J, N, C]; Q = offset + psi^T w (``prior``)
         totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
-        u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
-        u = u.transpose(0, 1).reshape(N, d)
-        with cpu_lapack_guard(lu):
-            y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
         return {"A": system, "w": w, "w_t": w_t, "y": y, "u": u, "q_start": q_start, "totals": totals, "pi": pi}
 
     # ------------------------------------------------------------------ the solve
@@ -489,7 +574,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         home = theta.device
         with torch.no_grad():
             if self.correction is None:
-                sol = self._fast_solve(theta)
+                sol = self._fast_solve(theta, return_system=False)
                 totals, std = sol["totals"], self._bootstrap_std(sol)
             else:  # the reference solve: its [N, R, A F] expected next features give the fit's next values
                 totals, std = doubly_robust(self._doubly_robust_returns(theta, self.solve(theta)))
@@ -543,6 +628,8 @@ class LSTDQEvaluator(KeyedEvaluator):
 
         if self.next_index is not None:  # few distinct next states: their values once, gathered per chunk
             values = next_value(slice(None))
+        if self.pair_form:
+            return self._pair_form_std(sol, values, y)
         if self.by_trajectory:
             acc = y.new_zeros(NC, self.num_trajectories)
         else:
@@ -562,9 +649,7 @@ class LSTDQEvaluator(KeyedEvaluator):
                     p0, p1 = int(self.pair_start[c0]), int(self.pair_start[c1])
                     acc.index_add_(1, self.pair_trajectory[p0:p1],
                                    part[:, self.pair_row[p0:p1] - c0] * self.pair_count[p0:p1])
-        start = None
-        if self.starts_from_data:  # a start moves the mean start value by (q_start - v) / J0
-            start = ((sol["q_start"] - sol["totals"]) / len(self.start_row)).reshape(-1, NC)
+        start = self._start_shift(sol)
         if self.by_trajectory:
             if start is not None:  # ... and weighs as much as its trajectory
                 acc.index_add_(1, self.start_traj, start[self.start_row].T)
@@ -573,6 +658,31 @@ class LSTDQEvaluator(KeyedEvaluator):
             shift = acc.T
             if start is not None:
                 shift = shift + self.boot_starts @ start
+        shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
+        return shift.std(0)
+
+    def _start_shift(self, sol: dict) -> torch.Tensor | None:
+        """``[J0, N C]``: a start moves the mean start value by ``(q_start - v) / J0`` (None: known starts)."""
+        if not self.starts_from_data:
+            return None
+        return ((sol["q_start"] - sol["totals"]) / len(self.start_row)).reshape(len(self.start_weights), -1)
+
+    def _pair_form_std(self, sol: dict, values: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """:meth:`_bootstrap_std` summed per (taken pair, live next state) (a finite env, ``self.pair_form``):
+        ``values [N C, U']`` the ``gamma phi_bar^T w`` of each distinct next state, ``y [N, d]`` scaled by ``1 / W``."""
+        w = sol["w"]
+        N, d, C = w.shape
+        B = self.replicates
+        P = self.taken_phi_t.shape[1]
+        taken_y = y @ self.taken_phi_t  # [N, P] y^T phi_p
+        taken_w = w.transpose(1, 2) @ self.taken_phi_t  # [N, C, P] phi_p^T w
+        acc = (taken_y[:, None] * taken_w).view(N * C, P) @ self.boot_taken  # [N C, B]
+        per_next = (taken_y @ self.boot_taken_next).view(N, -1, B)  # [N, U, B]
+        live = values[:, self.boot_live_next].view(N, C, -1)  # [N, C, U]
+        shift = torch.baddbmm(acc.view(N, C, B), live, per_next, alpha=1.0, beta=-1.0).view(N * C, B).T
+        start = self._start_shift(sol)
+        if start is not None:
+            shift = shift + self.boot_starts @ start
         shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
         return shift.std(0)
 

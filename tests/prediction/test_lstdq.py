@@ -420,3 +420,63 @@ def test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, tile, 
             close(sol["w"][k], ref[k]["w"])
             close(torch.cat([out["value"][k:k + 1], out["constraint"][k]]), ref[k]["v"])
             close(torch.cat([out["value_std"][k:k + 1], out["constraint_std"][k]]), ref[k]["std"])
+
+
+class _Aggregated(StateFeatures):
+    """One-hot features of state pairs ``s // 2`` (scaled by 2: a diagonal, not unit, second moment): the policy
+    still sees ``s``, so two next states share ``f(s')`` and differ in ``pi(.|s')``."""
+
+    def __init__(self, num_states):
+        super().__init__()
+        self.dim = (num_states + 1) // 2
+
+    def features(self, obs):
+        return 2.0 * torch.nn.functional.one_hot(obs.long() // 2, self.dim).double()
+
+
+@pytest.mark.parametrize("setting", ["one-hot", "aggregated", "one-hot-no-ridge"])
+def test_state_level_solve_and_pair_bootstrap_equal_the_naive_formula(setting):
+    # the Woodbury [U, U] solve and the bootstrap summed per (taken pair, next state) against the per-transition
+    # dense solve and bootstrap; the aggregated features make pi(.|s') differ between next states with one f(s')
+    S, A = (6, 4) if setting == "aggregated" else (5, 3)
+    td = random_cmdp_data(S, A, episodes=60, seed=8)
+    feats = _Aggregated(S) if setting == "aggregated" else OneHotFeatures(S)
+    pop = SoftmaxPopulation(OneHotFeatures(S), A)
+    ridge = 0.0 if setting == "one-hot-no-ridge" else None
+    ev = LSTDQEvaluator(td, pop, feats, gamma=0.9, replicates=30, seed=4, ridge=ridge)
+    assert ev.woodbury and ev.pair_form
+    assert ev.live_next.numel() == S  # every state is some transition's live next state
+    theta = torch.randn(7, pop.param_dim, generator=torch.Generator().manual_seed(3), dtype=F64)
+    for rows in (slice(0, 7), slice(2, 3)):
+        ref = naive_lstdq(td, pop, feats, theta[rows], 0.9, ev.ridge, 30, 4)
+        sol, out = ev._fast_solve(theta[rows], return_system=False), ev(theta[rows])
+        assert sol["A"] is None  # the state-level solve never builds the [N, d, d] systems
+        for k in range(len(ref)):
+            close = lambda x, y: torch.testing.assert_close(x, y, rtol=1e-10, atol=1e-10 * float(y.abs().max()))  # noqa: E731
+            close(sol["w"][k], ref[k]["w"])
+            close(sol["y"][k], torch.linalg.solve(ref[k]["A"].T, sol["u"][k]))
+            close(torch.cat([out["value"][k:k + 1], out["constraint"][k]]), ref[k]["v"])
+            close(torch.cat([out["value_std"][k:k + 1], out["constraint_std"][k]]), ref[k]["std"])
+
+
+def test_state_level_solve_only_where_it_is_exact():
+    td = random_cmdp_data(5, 3, episodes=40, seed=7)
+    pop = SoftmaxPopulation(OneHotFeatures(5), 3)
+    # polynomial features: sum_r c_r phi_r phi_r^T is not diagonal, so the [d, d] LU
+    assert not LSTDQEvaluator(td, pop, PolynomialFeatures(2, low=[0.0], high=[4.0]), gamma=0.9).woodbury
+    # a pair the data never take, no ridge: D has a zero, A is singular, the LU path reports it as before
+    unseen = _unseen_pair_data()
+    ev = LSTDQEvaluator(unseen, SoftmaxPopulation(OneHotFeatures(2), 2), OneHotFeatures(2), gamma=0.9, ridge=0.0)
+    assert not ev.woodbury
+    assert LSTDQEvaluator(unseen, SoftmaxPopulation(OneHotFeatures(2), 2), OneHotFeatures(2), gamma=0.9).woodbury
+
+
+@pytest.mark.parametrize("kind", ["one-hot", "polynomial"])
+@pytest.mark.parametrize("by_trajectory", [True, False])
+def test_finite_env_paths_without_the_state_level_forms(kind, by_trajectory, monkeypatch):
+    import safe_cce.prediction.q_evaluation as q_evaluation
+
+    # the [d, d] LU and the per-row / per-trajectory bootstrap stay right where the faster forms are switched off
+    monkeypatch.setattr(q_evaluation, "_WOODBURY", False)
+    monkeypatch.setattr(q_evaluation, "_PAIR_FORM", False)
+    test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, None, monkeypatch)
