@@ -64,6 +64,9 @@ _WOODBURY = None
 # None: the bootstrap sums influences per (taken pair, next state) when those are no more than the rows (a finite
 # env); False: never (per merged row or per trajectory, as _BY_TRAJECTORY says)
 _PAIR_FORM = None
+# None: the bootstrap's -phi_r^T w and gamma f(s'_r)^T w_last parts (policy-free but for w and y) come from
+# policy-free [B, A, F, F] sums when those and their build fit _CROSS_BYTES; False: per row, like the rest
+_MOMENT_FORM = None
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -330,6 +333,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("boot_live_next", live.nonzero()[:, 0])
         elif not self.by_trajectory:
             self.register_buffer("boot_rows", boot_rows)
+        self._factor_moments(boot, boot_rows if not self.by_trajectory else None)
         if correction is not None:
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
@@ -390,7 +394,9 @@ class LSTDQEvaluator(KeyedEvaluator):
             return
         K = (weighted[:, :, None] * self.f_next[:, None, :]).reshape(R, F * F)
         if self.cross_form == "dense":
-            self.register_buffer("cross_rows", K)  # [R, F F]
+            # [F F, R]: read transposed (column-major), MKL's GEMM of the row-major [(A - 1) N, R] probabilities
+            # against it runs 1.3-1.6x faster than against a row-major [R, F F]
+            self.register_buffer("cross_rows_t", K.T.contiguous())
             self.register_buffer("cross_totals", torch.stack([K[lo:hi].sum(0) for lo, hi in self._groups]))  # [A, F F]
         else:
             row, col = K.nonzero(as_tuple=True)
@@ -450,10 +456,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         """``[A, N, U]`` action probabilities in ``dtype`` (the layout the GEMMs read without a copy)."""
         logits = self.population.logits_from(theta, inputs)  # [N, U, A]
         x = torch.empty(logits.shape[2], logits.shape[0], logits.shape[1], dtype=self.dtype, device=logits.device)
-        if x.shape[0] == 2:  # two actions: a sigmoid of the logit difference each, 4 passes instead of 10
+        if x.shape[0] == 2:  # two actions: a sigmoid of the logit difference, 3 passes instead of 10
             diff = torch.sub(logits[..., 0], logits[..., 1], out=x[1])
             torch.sigmoid(diff, out=x[0])
-            torch.sigmoid(diff.neg_(), out=x[1])
+            # 1 - pi(0|s) rather than a second sigmoid (the costliest pass): the same to an absolute rounding
+            # error, and the factored solve and bootstrap read pi(1|s) only beside pi(0|s) (as its complement)
+            torch.sub(x.new_ones(()), x[0], out=x[1])
             return x
         x.copy_(logits.permute(2, 0, 1))
         # a softmax over the leading (action) axis, elementwise over [N, U] slices (torch's over a last
@@ -475,7 +483,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.cross_form == "dense" and (A - 1) * N >= F:
             out = pi.new_empty(A, A, N, F * F)  # (a, b, n, i j)
             for a, (lo, hi) in enumerate(self._groups):
-                torch.mm(pi[:A - 1, :, lo:hi].reshape((A - 1) * N, hi - lo), self.cross_rows[lo:hi],
+                torch.mm(pi[:A - 1, :, lo:hi].reshape((A - 1) * N, hi - lo), self.cross_rows_t[:, lo:hi].T,
                          out=out[a, :A - 1].view((A - 1) * N, F * F))
                 torch.sub(self.cross_totals[a], out[a, :A - 1].sum(0), out=out[a, A - 1])
             return out.view(A, A, N, F, F).permute(2, 0, 3, 1, 4)
@@ -626,8 +634,23 @@ class LSTDQEvaluator(KeyedEvaluator):
                                             pi[b, :, None, cols])
             return out
 
+        moments = self.boot_moments is not None
+
+        def diff_value(cols, scale=None):  # [N C, len] gamma sum_{b < last} pi(b|s') f(s')^T (w_b - w_last)
+            if A == 1:  # times scale [N, len] (its product with the probabilities first, two actions)
+                return y.new_zeros(NC, self.next_unique_ft[:, cols].shape[1])
+            out = g_diff[0] @ self.next_unique_ft[:, cols]
+            first = pi[0, :, cols] if scale is None or A > 2 else pi[0, :, cols] * scale
+            out.view(N, C, -1).mul_(first[:, None])
+            for b in range(1, A - 1):
+                out.view(N, C, -1).addcmul_((g_diff[b] @ self.next_unique_ft[:, cols]).view(N, C, -1),
+                                            pi[b, :, None, cols])
+            if scale is not None and A > 2:
+                out.view(N, C, -1).mul_(scale[:, None])
+            return out
+
         if self.next_index is not None:  # few distinct next states: their values once, gathered per chunk
-            values = next_value(slice(None))
+            values = (diff_value if moments and not self.pair_form else next_value)(slice(None))
         if self.pair_form:
             return self._pair_form_std(sol, values, y)
         if self.by_trajectory:
@@ -638,9 +661,15 @@ class LSTDQEvaluator(KeyedEvaluator):
         for a, (lo, hi) in enumerate(self._groups):
             for c0 in range(lo, hi, step):
                 c1 = min(c0 + step, hi)
-                part = values[:, self.next_index[c0:c1]] if self.next_index is not None else next_value(slice(c0, c1))
-                part.addmm_(w_t[a], self.f_taken_t[:, c0:c1], alpha=-1.0)  # - phi_r^T w = - f(s_r)^T w_{a_r}
-                part.view(N, C, -1).mul_((y[:, a * F:(a + 1) * F] @ self.f_taken_t[:, c0:c1])[:, None])
+                y_phi = y[:, a * F:(a + 1) * F] @ self.f_taken_t[:, c0:c1]  # [N, len] y^T phi_r
+                if moments and self.next_index is None:
+                    part = diff_value(slice(c0, c1), y_phi)
+                else:
+                    part = values[:, self.next_index[c0:c1]] if self.next_index is not None else next_value(
+                        slice(c0, c1))
+                    if not moments:
+                        part.addmm_(w_t[a], self.f_taken_t[:, c0:c1], alpha=-1.0)  # - phi_r^T w = - f(s_r)^T w_{a_r}
+                    part.view(N, C, -1).mul_(y_phi[:, None])
                 if not self.by_trajectory:
                     acc.addmm_(part, self.boot_rows[c0:c1])
                 elif self.pair_row is None:
@@ -659,7 +688,62 @@ class LSTDQEvaluator(KeyedEvaluator):
             if start is not None:
                 shift = shift + self.boot_starts @ start
         shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
+        if moments:
+            shift = shift + self._moment_shift(sol["w"], y)
         return shift.std(0)
+
+    def _factor_moments(self, boot: torch.Tensor, boot_rows: torch.Tensor | None) -> None:
+        """``boot_moments [A, 2, F, B, F]``: per action block ``a`` and replicate ``b``, ``sum_{r: a_r = a} M_rb
+        f(s_r) f(s_r)^T`` and ``sum_{r: a_r = a} M_rb f(s_r) f(s'_r)^T`` (``M_rb`` row ``r``'s extra copies in
+        replicate ``b``), None where the pair form applies or they do not fit ``_CROSS_BYTES``.
+
+        Row ``r``'s influence ``(y^T phi_r)(gamma phi_bar_r^T w - phi_r^T w)`` is, the probabilities summing to
+        1, ``(y^T phi_r)(gamma f(s'_r)^T w_last - f(s_r)^T w_{a_r}) + (y^T phi_r) gamma sum_{b < last}
+        pi(b|s'_r) f(s'_r)^T (w_b - w_last)``: the first part summed with ``M`` is ``y_a^T (gamma H_b w_last - G_b
+        w_a)``, so only the second (``A - 1`` GEMMs against the rows instead of ``A + 1``) is built per row."""
+        self.register_buffer("boot_moments", None)
+        if self.pair_form or _MOMENT_FORM is False:
+            return
+        R, F = self.f_taken.shape
+        A, B = self.population.num_actions, self.replicates
+        J = self.num_trajectories
+        if A * 2 * F * F * (B + (J if self.by_trajectory else 0)) * 8 > _CROSS_BYTES:
+            return
+        moments = self.f_taken.new_zeros(A, B, 2 * F * F)
+        step = max(1, _CROSS_BYTES // (2 * F * F * 8 * 4))  # rows of the [rows, 2 F F] products at a time
+        for a, (lo, hi) in enumerate(self._groups):
+            per_traj = self.f_taken.new_zeros(J, 2 * F * F) if self.by_trajectory else None
+            for c0 in range(lo, hi, step):
+                c1 = min(c0 + step, hi)
+                f, f_next = self.f_taken[c0:c1], self.f_next[c0:c1]
+                x = torch.cat([(f[:, :, None] * f[:, None, :]).reshape(c1 - c0, F * F),
+                               (f[:, :, None] * f_next[:, None, :]).reshape(c1 - c0, F * F)], 1)
+                if not self.by_trajectory:
+                    moments[a].addmm_(boot_rows[c0:c1].T, x)
+                elif self.pair_row is None:
+                    per_traj.index_add_(0, self.pair_trajectory[c0:c1], x)
+                else:
+                    p0, p1 = int(self.pair_start[c0]), int(self.pair_start[c1])
+                    per_traj.index_add_(0, self.pair_trajectory[p0:p1],
+                                        x[self.pair_row[p0:p1] - c0] * self.pair_count[p0:p1, None])
+            if self.by_trajectory:
+                moments[a] = (boot - 1) @ per_traj
+        # [d (y's index), B, (A + 1) F (w's)]: the G_b blocks on the diagonal, then H_b against w_last, so that one
+        # GEMM with y and one batched product with [-w, gamma w_last] give every replicate
+        moments = moments.view(A, B, 2, F, F)
+        big = moments.new_zeros(A, F, B, A + 1, F)
+        for a in range(A):
+            big[a, :, :, a] = moments[a, :, 0].transpose(0, 1)
+            big[a, :, :, A] = moments[a, :, 1].transpose(0, 1)
+        self.boot_moments = big.view(A * F, B * (A + 1) * F)
+
+    def _moment_shift(self, w: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``[B, N, C]`` ``sum_a y_a^T (gamma H_b w_last - G_b w_a)`` (:meth:`_factor_moments`), ``y`` scaled by
+        ``1 / W``."""
+        N, d, C = w.shape
+        F = d // self.population.num_actions
+        z = (y @ self.boot_moments).view(N, self.replicates, -1)  # [N, B, (A + 1) F]
+        return torch.bmm(z, torch.cat([-w, self.gamma * w[:, d - F:]], 1)).transpose(0, 1)
 
     def _start_shift(self, sol: dict) -> torch.Tensor | None:
         """``[J0, N C]``: a start moves the mean start value by ``(q_start - v) / J0`` (None: known starts)."""

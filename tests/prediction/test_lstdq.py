@@ -480,3 +480,20 @@ def test_finite_env_paths_without_the_state_level_forms(kind, by_trajectory, mon
     monkeypatch.setattr(q_evaluation, "_WOODBURY", False)
     monkeypatch.setattr(q_evaluation, "_PAIR_FORM", False)
     test_factored_fast_path_equals_the_naive_formula(kind, by_trajectory, None, monkeypatch)
+
+
+@pytest.mark.parametrize("kind", ["continuous", "polynomial"])
+@pytest.mark.parametrize("moments", [True, False])
+def test_bootstrap_moment_form_and_per_row_form_agree_with_the_naive_formula(kind, moments, monkeypatch):
+    import safe_cce.prediction.q_evaluation as q_evaluation
+
+    # the -phi^T w and gamma f(s')^T w_last parts of the influences from the policy-free [B, A, F, F] sums, or
+    # per row as every other part (both summed per trajectory here; per merged row in the test above)
+    monkeypatch.setattr(q_evaluation, "_MOMENT_FORM", None if moments else False)
+    monkeypatch.setattr(q_evaluation, "_PAIR_FORM", False)
+    built = []
+    original = q_evaluation.LSTDQEvaluator._factor_moments
+    monkeypatch.setattr(q_evaluation.LSTDQEvaluator, "_factor_moments",
+                        lambda self, *a: (original(self, *a), built.append(self.boot_moments is not None)))
+    test_factored_fast_path_equals_the_naive_formula(kind, True, None, monkeypatch)
+    assert built and all(b == moments for b in built)
