@@ -328,9 +328,16 @@ class LSTDQEvaluator(KeyedEvaluator):
             position = torch.cumsum(live, 0) - 1  # each live next state's place among them
             keep = live[self.next_index]
             cell = taken_of[keep] * U + position[self.next_index[keep]]
-            self.register_buffer("boot_taken_next", boot_rows.new_zeros(len(taken) * U, self.replicates)
-                                 .index_add_(0, cell, boot_rows[keep]).view(len(taken), U * self.replicates))
+            per_next = boot_rows.new_zeros(len(taken) * U, self.replicates).index_add_(0, cell, boot_rows[keep])
+            # ... and, beside them, the signal part y^T boot_signal_phi: the [P, C, B] signal sums of each pair
+            per_signal = [boot_rows.new_zeros(len(taken), self.replicates).index_add_(
+                0, taken_of, shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]).T)
+                for c in range(C)]
+            self.register_buffer("boot_taken_next", torch.cat([per_next.view(len(taken), U * self.replicates)]
+                                                              + per_signal, 1))  # [P, (U + C) B]
             self.register_buffer("boot_live_next", live.nonzero()[:, 0])
+            if self.starts_from_data:
+                self.register_buffer("boot_starts_t", self.boot_starts.T.contiguous())  # [J, B]
         elif not self.by_trajectory:
             self.register_buffer("boot_rows", boot_rows)
         self._factor_moments(boot, boot_rows if not self.by_trajectory else None)
@@ -753,7 +760,9 @@ class LSTDQEvaluator(KeyedEvaluator):
 
     def _pair_form_std(self, sol: dict, values: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """:meth:`_bootstrap_std` summed per (taken pair, live next state) (a finite env, ``self.pair_form``):
-        ``values [N C, U']`` the ``gamma phi_bar^T w`` of each distinct next state, ``y [N, d]`` scaled by ``1 / W``."""
+        ``values [N C, U']`` the ``gamma phi_bar^T w`` of each distinct next state, ``y [N, d]`` scaled by ``1 / W``.
+        Every replicate is built ``[N, C, B]`` (the std over the last axis): the signal part rides in the same
+        GEMM as the next-state part, as ``C`` more "next states" of value 1."""
         w = sol["w"]
         N, d, C = w.shape
         B = self.replicates
@@ -761,14 +770,15 @@ class LSTDQEvaluator(KeyedEvaluator):
         taken_y = y @ self.taken_phi_t  # [N, P] y^T phi_p
         taken_w = w.transpose(1, 2) @ self.taken_phi_t  # [N, C, P] phi_p^T w
         acc = (taken_y[:, None] * taken_w).view(N * C, P) @ self.boot_taken  # [N C, B]
-        per_next = (taken_y @ self.boot_taken_next).view(N, -1, B)  # [N, U, B]
-        live = values[:, self.boot_live_next].view(N, C, -1)  # [N, C, U]
-        shift = torch.baddbmm(acc.view(N, C, B), live, per_next, alpha=1.0, beta=-1.0).view(N * C, B).T
         start = self._start_shift(sol)
         if start is not None:
-            shift = shift + self.boot_starts @ start
-        shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
-        return shift.std(0)
+            acc.sub_(start.T @ self.boot_starts_t)
+        per_next = (taken_y @ self.boot_taken_next).view(N, -1, B)  # [N, U + C, B]
+        U = self.boot_live_next.numel()
+        coef = values.new_empty(N, C, U + C)
+        coef[:, :, :U] = values[:, self.boot_live_next].view(N, C, U)
+        coef[:, :, U:] = torch.eye(C, dtype=values.dtype, device=values.device)
+        return torch.baddbmm(acc.view(N, C, B), coef, per_next, beta=-1.0).std(-1)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:
         """Re-solving trajectory bootstrap: each replicate redraws whole trajectories and solves again.
