@@ -65,7 +65,8 @@ _WOODBURY = None
 # env); False: never (per merged row or per trajectory, as _BY_TRAJECTORY says)
 _PAIR_FORM = None
 # None: the bootstrap's -phi_r^T w and gamma f(s'_r)^T w_last parts (policy-free but for w and y) come from
-# policy-free [B, A, F, F] sums when those and their build fit _CROSS_BYTES; False: per row, like the rest
+# policy-free [B, A, F, F] sums when those and their build fit _CROSS_BYTES and cost less than per row; True:
+# whenever they fit; False: per row, like the rest
 _MOMENT_FORM = None
 
 
@@ -714,7 +715,11 @@ class LSTDQEvaluator(KeyedEvaluator):
         R, F = self.f_taken.shape
         A, B = self.population.num_actions, self.replicates
         J = self.num_trajectories
-        if A * 2 * F * F * (B + (J if self.by_trajectory else 0)) * 8 > _CROSS_BYTES:
+        build = A * 2 * F * F * (B + (J if self.by_trajectory else 0))  # entries while summing them
+        # the [A F, B (A + 1) F] factor (block-diagonal: A + 1 times the entries it needs) must fit, and its GEMM
+        # with y cost no more than the two per-row GEMMs [N C, F] x [F, R] it replaces
+        if 8 * max(build, A * (A + 1) * F * F * B) > _CROSS_BYTES or (
+                _MOMENT_FORM is None and A * (A + 1) * F * B > 2 * self.signals.shape[1] * R):
             return
         moments = self.f_taken.new_zeros(A, B, 2 * F * F)
         step = max(1, _CROSS_BYTES // (2 * F * F * 8 * 4))  # rows of the [rows, 2 F F] products at a time

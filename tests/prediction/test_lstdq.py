@@ -489,7 +489,7 @@ def test_bootstrap_moment_form_and_per_row_form_agree_with_the_naive_formula(kin
 
     # the -phi^T w and gamma f(s')^T w_last parts of the influences from the policy-free [B, A, F, F] sums, or
     # per row as every other part (both summed per trajectory here; per merged row in the test above)
-    monkeypatch.setattr(q_evaluation, "_MOMENT_FORM", None if moments else False)
+    monkeypatch.setattr(q_evaluation, "_MOMENT_FORM", moments)
     monkeypatch.setattr(q_evaluation, "_PAIR_FORM", False)
     built = []
     original = q_evaluation.LSTDQEvaluator._factor_moments
