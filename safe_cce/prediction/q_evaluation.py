@@ -689,12 +689,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         start = self._start_shift(sol)
         if self.by_trajectory:
             if start is not None:  # ... and weighs as much as its trajectory
-                acc.index_add_(1, self.start_traj, start[self.start_row].T)
+                acc.index_add_(1, self.start_traj, start[:, self.start_row])
             shift = (acc @ self.boot_trajectories).T
         else:
             shift = acc.T
             if start is not None:
-                shift = shift + self.boot_starts @ start
+                shift = shift + self.boot_starts @ start.T
         shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
         if moments:
             shift = shift + self._moment_shift(sol["w"], y)
@@ -758,10 +758,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         return torch.bmm(z, torch.cat([-w, self.gamma * w[:, d - F:]], 1)).transpose(0, 1)
 
     def _start_shift(self, sol: dict) -> torch.Tensor | None:
-        """``[J0, N C]``: a start moves the mean start value by ``(q_start - v) / J0`` (None: known starts)."""
+        """``[N C, J]``: a start moves the mean start value by ``(q_start - v) / J0`` (None: known starts); built
+        from ``q_start``'s own ``[N, C, J]`` memory, so that the per-trajectory sums read whole rows."""
         if not self.starts_from_data:
             return None
-        return ((sol["q_start"] - sol["totals"]) / len(self.start_row)).reshape(len(self.start_weights), -1)
+        q = sol["q_start"].permute(1, 2, 0)  # [N, C, J], contiguous as _fast_solve builds it
+        return ((q - sol["totals"][..., None]) / len(self.start_row)).reshape(-1, q.shape[-1])
 
     def _pair_form_std(self, sol: dict, values: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """:meth:`_bootstrap_std` summed per (taken pair, live next state) (a finite env, ``self.pair_form``):
@@ -777,7 +779,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         acc = (taken_y[:, None] * taken_w).view(N * C, P) @ self.boot_taken  # [N C, B]
         start = self._start_shift(sol)
         if start is not None:
-            acc.sub_(start.T @ self.boot_starts_t)
+            acc.sub_(start @ self.boot_starts_t)
         per_next = (taken_y @ self.boot_taken_next).view(N, -1, B)  # [N, U + C, B]
         U = self.boot_live_next.numel()
         coef = values.new_empty(N, C, U + C)
