@@ -64,6 +64,19 @@ def synthetic(kind: str, T: int, seed: int = 0) -> tuple[TensorDict, SoftmaxPopu
     return td, pop, feats
 
 
+def describe(ev: LSTDQEvaluator) -> str:
+    """Which of the evaluator's exact forms a call takes (they differ in cost, not in result)."""
+    d = ev.phi.shape[1]
+    solve = (f"state-level (Woodbury) {ev.live_next.numel()} x {ev.live_next.numel()} LU per policy" if ev.woodbury
+             else f"{d} x {d} LU per policy, cross term {ev.cross_form}")
+    if ev.pair_form:
+        boot = "per (taken pair, next state)"
+    else:
+        boot = ("per trajectory" if ev.by_trajectory else "per merged row") + (
+            ", -phi^T w and w_last parts from [B, A, F, F] moments" if ev.boot_moments is not None else "")
+    return f"{solve}; bootstrap {boot}"
+
+
 def timed(fn) -> float:
     start = time.perf_counter()
     fn()
@@ -86,6 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         td, pop, feats = synthetic(kind, T)
         ev = LSTDQEvaluator(td, pop, feats, gamma=0.95)
         theta = torch.randn(args.policies, pop.param_dim, generator=torch.Generator().manual_seed(1))
+        print(f"  {kind:10s} solve: {describe(ev)}")
         batched = lambda: ev(theta)  # noqa: E731
         loop = lambda: [ev(theta[n:n + 1]) for n in range(args.policies)]  # noqa: E731
         for threads in (1, default_threads):

@@ -24,7 +24,12 @@ A call is batched over the population without any ``[N, T, d]`` tensor: the poli
 ``A`` (``K_t = f(s_t) f(s'_t)^T`` per action block, sparse for one-hot features), of ``b`` and of the
 bootstrap are summed once at construction, so a call costs one GEMM of the next-state probabilities
 against ``K``, ``N`` small solves, and per-row TD parts summed per trajectory (or per merged row,
-whichever is fewer) against the resampled counts (``python -m benchmarks.lstdq_speed`` times it).
+whichever is fewer) against the resampled counts. Where the structure allows, exact rearrangements
+cost less per policy: with one-hot pair features (a diagonal ``sum_r c_r phi_r phi_r^T``) and few
+distinct next states, Woodbury's identity solves a ``[U, U]`` state-level system instead of the
+``[d, d]`` one; in a finite env the bootstrap sums per (taken pair, next state) instead of per row;
+elsewhere the influences' parts that are linear in ``w`` alone come from policy-free ``[B, A, F, F]``
+sums (``python -m benchmarks.lstdq_speed`` times it and names the forms it takes).
 """
 from __future__ import annotations
 
@@ -422,9 +427,9 @@ class LSTDQEvaluator(KeyedEvaluator):
         (each taken feature has one non-zero entry, as one-hot pair features do: checked exactly) Woodbury's
         identity gives ``A^{-1} = D^{-1} + gamma E K^{-1} Pbar D^{-1}``, ``E = D^{-1} L``, ``K = I_U - gamma Pbar E``:
         a ``[U, U]`` LU per policy instead of a ``[d, d]`` one, and no ``[N, d, d]`` system at all. A diagonal
-        ``D`` is inverted entry by entry, so nothing is lost to its conditioning; ``K`` is ``I - gamma`` times a
-        sub-stochastic-like matrix for one-hot features (the empirical model's next-state kernel, shrunk by the
-        ridge), as well conditioned as ``A``."""
+        ``D`` is inverted entry by entry, so nothing is lost to its conditioning; with one-hot features ``Pbar E``
+        is the empirical model's next-state kernel under the policy, shrunk by the ridge (rows summing to at
+        most 1), so ``K``'s condition number (infinity norm) is at most ``(1 + gamma) / (1 - gamma)``."""
         self.woodbury = False
         if _WOODBURY is False or self.next_index is None:
             return
@@ -701,9 +706,10 @@ class LSTDQEvaluator(KeyedEvaluator):
         return shift.std(0)
 
     def _factor_moments(self, boot: torch.Tensor, boot_rows: torch.Tensor | None) -> None:
-        """``boot_moments [A, 2, F, B, F]``: per action block ``a`` and replicate ``b``, ``sum_{r: a_r = a} M_rb
-        f(s_r) f(s_r)^T`` and ``sum_{r: a_r = a} M_rb f(s_r) f(s'_r)^T`` (``M_rb`` row ``r``'s extra copies in
-        replicate ``b``), None where the pair form applies or they do not fit ``_CROSS_BYTES``.
+        """``boot_moments [A F, B (A + 1) F]``: per action block ``a`` and replicate ``b``, ``G_b = sum_{r: a_r = a}
+        M_rb f(s_r) f(s_r)^T`` and ``H_b = sum_{r: a_r = a} M_rb f(s_r) f(s'_r)^T`` (``M_rb`` row ``r``'s extra
+        copies in replicate ``b``); None where the pair form applies, they do not fit ``_CROSS_BYTES`` or cost
+        more than the per-row parts they replace.
 
         Row ``r``'s influence ``(y^T phi_r)(gamma phi_bar_r^T w - phi_r^T w)`` is, the probabilities summing to
         1, ``(y^T phi_r)(gamma f(s'_r)^T w_last - f(s_r)^T w_{a_r}) + (y^T phi_r) gamma sum_{b < last}
