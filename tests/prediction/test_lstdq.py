@@ -447,6 +447,10 @@ def test_state_level_solve_and_pair_bootstrap_equal_the_naive_formula(setting):
     assert ev.woodbury and ev.pair_form
     assert ev.live_next.numel() == S  # every state is some transition's live next state
     theta = torch.randn(7, pop.param_dim, generator=torch.Generator().manual_seed(3), dtype=F64)
+    # the state-level kernel Pbar E is the empirical model's under each policy: rows of |Pbar E| sum to <= 1
+    pi = ev._probs(theta, ev.next_unique)[:, :, ev.live_next]  # [A, N, U]
+    pbar = (pi.permute(1, 2, 0)[..., None] * ev.live_f[:, None, :]).reshape(7, ev.live_f.shape[0], -1)
+    assert ((pbar @ ev.woodbury_E).abs().sum(-1) <= 1 + 1e-12).all()
     for rows in (slice(0, 7), slice(2, 3)):
         ref = naive_lstdq(td, pop, feats, theta[rows], 0.9, ev.ridge, 30, 4)
         sol, out = ev._fast_solve(theta[rows], return_system=False), ev(theta[rows])
