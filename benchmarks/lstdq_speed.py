@@ -13,7 +13,9 @@ Two settings, each with seeded synthetic data of uniform-behaviour episodes (10%
 
 Each call returns the estimates, their bootstrap std and the attainable flag. The batched call and
 the loop alternate (A B A B), at 1 thread and at torch's default, and the medians of
-``--repeats`` calls are printed with their ratio.
+``--repeats`` calls are printed with their ratio, after the exact form each setting's calls take
+(the tabular one solves a 16 x 16 state-level system per policy and sums its bootstrap per
+(pair, next state); the continuous one a 30 x 30 LU, its bootstrap per trajectory).
 """
 from __future__ import annotations
 
