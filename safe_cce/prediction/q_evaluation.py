@@ -295,9 +295,23 @@ class LSTDQEvaluator(KeyedEvaluator):
         # (signal + row factor): the signal part is y^T (a policy-free [B, C, d] sum), and the rest one
         # [B, R] or [B, J] GEMM per call, whichever of rows and trajectories is fewer
         R, C = self.phi.shape[0], signals.shape[1]
-        self.register_buffer("boot_signal_phi", torch.stack(  # one signal at a time: no [B, T, C] temporary
-            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]) @ self.phi
-             for c in range(C)], 1))  # [B, C, d]
+        # a finite env: rows are (taken pair p, next state u, ...) and V(u) is one value per next state, so
+        # sum_r M_rb (y^T phi_r)(V(u_r) - phi_r^T w) = sum_{p, u} (y^T phi_p) M_pub V(u) - sum_p (y^T phi_p)(phi_p^T w) M_pb
+        # with the policy-free [P, U, B] and [P, B] sums of M: one [N, P] x [P, U B] GEMM, no per-row tile
+        self.pair_form = False
+        if _PAIR_FORM is not False and self.next_index is not None:
+            taken, taken_of = torch.unique(torch.cat([row_action[order, None].to(dtype), self.f_taken], 1), dim=0,
+                                           return_inverse=True)
+            live = self.next_unique_ft.abs().sum(0) > 0  # V = 0 after termination (f = 0): those rows drop out
+            self.pair_form = len(taken) * int(live.sum()) <= R
+        row_signal = []  # the pair form's per-row [B, R] signal sums (kept only there: R is small then)
+        signal_phi = []  # one signal at a time: no [B, T, C] temporary
+        for c in range(C):
+            rows_c = shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c])
+            signal_phi.append(rows_c @ self.phi)
+            if self.pair_form:
+                row_signal.append(rows_c)
+        self.register_buffer("boot_signal_phi", torch.stack(signal_phi, 1))  # [B, C, d]
         # the (row, trajectory) pairs, by row: a chunk of rows is a range of pairs
         pair, pair_count = torch.unique(inverse * self.num_trajectories + traj, return_counts=True)
         self.by_trajectory = (self.num_trajectories * self.replicates + 4 * len(pair) < R * self.replicates
@@ -311,15 +325,6 @@ class LSTDQEvaluator(KeyedEvaluator):
                 self.register_buffer("pair_row", pair // self.num_trajectories)
                 self.register_buffer("pair_count", pair_count.to(dtype))
                 self.register_buffer("pair_start", torch.searchsorted(self.pair_row, torch.arange(R + 1)))  # [R + 1]
-        # a finite env: rows are (taken pair p, next state u, ...) and V(u) is one value per next state, so
-        # sum_r M_rb (y^T phi_r)(V(u_r) - phi_r^T w) = sum_{p, u} (y^T phi_p) M_pub V(u) - sum_p (y^T phi_p)(phi_p^T w) M_pb
-        # with the policy-free [P, U, B] and [P, B] sums of M: one [N, P] x [P, U B] GEMM, no per-row tile
-        self.pair_form = False
-        if _PAIR_FORM is not False and self.next_index is not None:
-            taken, taken_of = torch.unique(torch.cat([row_action[order, None].to(dtype), self.f_taken], 1), dim=0,
-                                           return_inverse=True)
-            live = self.next_unique_ft.abs().sum(0) > 0  # V = 0 after termination (f = 0): those rows drop out
-            self.pair_form = len(taken) * int(live.sum()) <= R
         if not self.by_trajectory or self.pair_form:
             boot_rows = shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T.contiguous()  # [R, B]
             if self.starts_from_data:
@@ -336,9 +341,8 @@ class LSTDQEvaluator(KeyedEvaluator):
             cell = taken_of[keep] * U + position[self.next_index[keep]]
             per_next = boot_rows.new_zeros(len(taken) * U, self.replicates).index_add_(0, cell, boot_rows[keep])
             # ... and, beside them, the signal part y^T boot_signal_phi: the [P, C, B] signal sums of each pair
-            per_signal = [boot_rows.new_zeros(len(taken), self.replicates).index_add_(
-                0, taken_of, shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]).T)
-                for c in range(C)]
+            per_signal = [boot_rows.new_zeros(len(taken), self.replicates).index_add_(0, taken_of, rows_c.T)
+                          for rows_c in row_signal]
             self.register_buffer("boot_taken_next", torch.cat([per_next.view(len(taken), U * self.replicates)]
                                                               + per_signal, 1))  # [P, (U + C) B]
             self.register_buffer("boot_live_next", live.nonzero()[:, 0])
