@@ -24,7 +24,12 @@ A call is batched over the population without any ``[N, T, d]`` tensor: the poli
 ``A`` (``K_t = f(s_t) f(s'_t)^T`` per action block, sparse for one-hot features), of ``b`` and of the
 bootstrap are summed once at construction, so a call costs one GEMM of the next-state probabilities
 against ``K``, ``N`` small solves, and per-row TD parts summed per trajectory (or per merged row,
-whichever is fewer) against the resampled counts (``python -m benchmarks.lstdq_speed`` times it).
+whichever is fewer) against the resampled counts. Where the structure allows, exact rearrangements
+cost less per policy: with one-hot pair features (a diagonal ``sum_r c_r phi_r phi_r^T``) and few
+distinct next states, Woodbury's identity solves a ``[U, U]`` state-level system instead of the
+``[d, d]`` one; in a finite env the bootstrap sums per (taken pair, next state) instead of per row;
+elsewhere the influences' parts that are linear in ``w`` alone come from policy-free ``[B, A, F, F]``
+sums (``python -m benchmarks.lstdq_speed`` times it and names the forms it takes).
 """
 from __future__ import annotations
 
@@ -58,6 +63,16 @@ _BY_TRAJECTORY = None
 # entries of the [N C, rows] tiles the bootstrap's influences are built in (32 MB: bounds their memory; smaller
 # tiles that stay in cache measured slower, their per-op overhead outweighing it)
 _TILE = 2**22
+# None: a call solves through the [U, U] state-level system (Woodbury) when sum_r c_r phi_r phi_r^T is diagonal
+# (one-hot pair features) and the data have U <= d / 2 distinct live next states; False: always the [d, d] LU
+_WOODBURY = None
+# None: the bootstrap sums influences per (taken pair, next state) when those are no more than the rows (a finite
+# env); False: never (per merged row or per trajectory, as _BY_TRAJECTORY says)
+_PAIR_FORM = None
+# None: the bootstrap's -phi_r^T w and gamma f(s'_r)^T w_last parts (policy-free but for w and y) come from
+# policy-free [B, A, F, F] sums when those and their build fit _CROSS_BYTES and cost less than per row; True:
+# whenever they fit; False: per row, like the rest
+_MOMENT_FORM = None
 
 
 class LSTDQEvaluator(KeyedEvaluator):
@@ -234,6 +249,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         self._groups = [(lo, hi) for lo, hi in zip([0] + ends[:-1], ends)]  # [lo, hi) rows of each action
         self._factor(next_inputs[first])
         self.ridge = default_ridge(self.phi, self.gamma, self.counts) if ridge is None else float(ridge)
+        self._factor_woodbury()
 
         starts = td.get("is_init").reshape(-1)
         traj = trajectory_ids(starts)
@@ -279,9 +295,23 @@ class LSTDQEvaluator(KeyedEvaluator):
         # (signal + row factor): the signal part is y^T (a policy-free [B, C, d] sum), and the rest one
         # [B, R] or [B, J] GEMM per call, whichever of rows and trajectories is fewer
         R, C = self.phi.shape[0], signals.shape[1]
-        self.register_buffer("boot_signal_phi", torch.stack(  # one signal at a time: no [B, T, C] temporary
-            [shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c]) @ self.phi
-             for c in range(C)], 1))  # [B, C, d]
+        # a finite env: rows are (taken pair p, next state u, ...) and V(u) is one value per next state, so
+        # sum_r M_rb (y^T phi_r)(V(u_r) - phi_r^T w) = sum_{p, u} (y^T phi_p) M_pub V(u) - sum_p (y^T phi_p)(phi_p^T w) M_pb
+        # with the policy-free [P, U, B] and [P, B] sums of M: one [N, P] x [P, U B] GEMM, no per-row tile
+        self.pair_form = False
+        if _PAIR_FORM is not False and self.next_index is not None:
+            taken, taken_of = torch.unique(torch.cat([row_action[order, None].to(dtype), self.f_taken], 1), dim=0,
+                                           return_inverse=True)
+            live = self.next_unique_ft.abs().sum(0) > 0  # V = 0 after termination (f = 0): those rows drop out
+            self.pair_form = len(taken) * int(live.sum()) <= R
+        row_signal = []  # the pair form's per-row [B, R] signal sums (kept only there: R is small then)
+        signal_phi = []  # one signal at a time: no [B, T, C] temporary
+        for c in range(C):
+            rows_c = shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift * signals[:, c])
+            signal_phi.append(rows_c @ self.phi)
+            if self.pair_form:
+                row_signal.append(rows_c)
+        self.register_buffer("boot_signal_phi", torch.stack(signal_phi, 1))  # [B, C, d]
         # the (row, trajectory) pairs, by row: a chunk of rows is a range of pairs
         pair, pair_count = torch.unique(inverse * self.num_trajectories + traj, return_counts=True)
         self.by_trajectory = (self.num_trajectories * self.replicates + 4 * len(pair) < R * self.replicates
@@ -295,12 +325,32 @@ class LSTDQEvaluator(KeyedEvaluator):
                 self.register_buffer("pair_row", pair // self.num_trajectories)
                 self.register_buffer("pair_count", pair_count.to(dtype))
                 self.register_buffer("pair_start", torch.searchsorted(self.pair_row, torch.arange(R + 1)))  # [R + 1]
-        else:
-            self.register_buffer("boot_rows", shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T
-                                 .contiguous())  # [R, B]
+        if not self.by_trajectory or self.pair_form:
+            boot_rows = shift.new_zeros(self.replicates, R).index_add_(1, inverse, shift).T.contiguous()  # [R, B]
             if self.starts_from_data:
                 self.register_buffer("boot_starts", shift.new_zeros(self.replicates, len(self.start_weights))
                                      .index_add_(1, self.start_row, (boot - 1)[:, self.start_traj]))  # [B, J]
+        if self.pair_form:
+            first = torch.full((len(taken),), R, dtype=torch.long).scatter_reduce_(0, taken_of, torch.arange(R), "amin")
+            self.register_buffer("taken_phi_t", self.phi[first].T.contiguous())  # [d, P]
+            self.register_buffer("boot_taken", boot_rows.new_zeros(len(taken), self.replicates)
+                                 .index_add_(0, taken_of, boot_rows))  # [P, B]
+            U = int(live.sum())
+            position = torch.cumsum(live, 0) - 1  # each live next state's place among them
+            keep = live[self.next_index]
+            cell = taken_of[keep] * U + position[self.next_index[keep]]
+            per_next = boot_rows.new_zeros(len(taken) * U, self.replicates).index_add_(0, cell, boot_rows[keep])
+            # ... and, beside them, the signal part y^T boot_signal_phi: the [P, C, B] signal sums of each pair
+            per_signal = [boot_rows.new_zeros(len(taken), self.replicates).index_add_(0, taken_of, rows_c.T)
+                          for rows_c in row_signal]
+            self.register_buffer("boot_taken_next", torch.cat([per_next.view(len(taken), U * self.replicates)]
+                                                              + per_signal, 1))  # [P, (U + C) B]
+            self.register_buffer("boot_live_next", live.nonzero()[:, 0])
+            if self.starts_from_data:
+                self.register_buffer("boot_starts_t", self.boot_starts.T.contiguous())  # [J, B]
+        elif not self.by_trajectory:
+            self.register_buffer("boot_rows", boot_rows)
+        self._factor_moments(boot, boot_rows if not self.by_trajectory else None)
         if correction is not None:
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
@@ -361,7 +411,9 @@ class LSTDQEvaluator(KeyedEvaluator):
             return
         K = (weighted[:, :, None] * self.f_next[:, None, :]).reshape(R, F * F)
         if self.cross_form == "dense":
-            self.register_buffer("cross_rows", K)  # [R, F F]
+            # [F F, R]: read transposed (column-major), MKL's GEMM of the row-major [(A - 1) N, R] probabilities
+            # against it runs 1.3-1.6x faster than against a row-major [R, F F]
+            self.register_buffer("cross_rows_t", K.T.contiguous())
             self.register_buffer("cross_totals", torch.stack([K[lo:hi].sum(0) for lo, hi in self._groups]))  # [A, F F]
         else:
             row, col = K.nonzero(as_tuple=True)
@@ -370,14 +422,63 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("cross_col", action * F * F + col)  # into [A F F]
             self.register_buffer("cross_value", K[row, col])
 
+    def _factor_woodbury(self) -> None:
+        """The policy-free factors of the state-level solve, when it applies (``self.woodbury``).
+
+        With every distinct live next state ``u`` (``U`` of them), ``A = D - gamma L Pbar``: ``L [d, U]`` the
+        weighted taken features ``sum_{r -> u} c_r phi_r / W`` leading to ``u``, ``Pbar [U, d]`` the policy's
+        ``pi(.|u) (x) f(u)``, and ``D`` the rest, ``sum_r c_r phi_r phi_r^T / W + ridge I``. When ``D`` is diagonal
+        (each taken feature has one non-zero entry, as one-hot pair features do: checked exactly) Woodbury's
+        identity gives ``A^{-1} = D^{-1} + gamma E K^{-1} Pbar D^{-1}``, ``E = D^{-1} L``, ``K = I_U - gamma Pbar E``:
+        a ``[U, U]`` LU per policy instead of a ``[d, d]`` one, and no ``[N, d, d]`` system at all. A diagonal
+        ``D`` is inverted entry by entry, so nothing is lost to its conditioning; with one-hot features ``Pbar E``
+        is the empirical model's next-state kernel under the policy, shrunk by the ridge (rows summing to at
+        most 1), so ``K``'s condition number (infinity norm) is at most ``(1 + gamma) / (1 - gamma)``."""
+        self.woodbury = False
+        if _WOODBURY is False or self.next_index is None:
+            return
+        d = self.phi.shape[1]
+        live = self.next_unique_ft.abs().sum(0) > 0  # terminal next states have f = 0: no bootstrap from them
+        U = int(live.sum())
+        M = self.second_moment
+        D = M.diagonal() / self.counts.sum() + self.ridge
+        if not (1 <= U and 2 * U <= d and torch.count_nonzero(M - torch.diag(M.diagonal())) == 0 and (D > 0).all()):
+            return
+        self.woodbury = True
+        self.register_buffer("live_next", live.nonzero()[:, 0])  # [U] into the distinct next states
+        self.register_buffer("live_f", self.next_unique_ft[:, live].T.contiguous())  # [U, F]
+        L = self.phi.new_zeros(d, live.numel()).index_add_(1, self.next_index, (self.phi * self.counts[:, None]).T)
+        self.register_buffer("woodbury_D", D)
+        self.register_buffer("woodbury_E", L[:, live] / self.counts.sum() / D[:, None])  # [d, U]
+        self.register_buffer("woodbury_z", self.reward_moment / D[:, None])  # [d, C] D^{-1} b
+
+    def _woodbury_solve(self, pi: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``w = A^{-1} b`` ``[N, d, C]`` and ``y = A^{-T} u`` ``[N, d]`` through the ``[N, U, U]`` system
+        (:meth:`_factor_woodbury`), ``pi [A, N, U']`` the probabilities at the distinct next states."""
+        A, N, _ = pi.shape
+        U, F = self.live_f.shape
+        d = A * F
+        pbar = (pi[:, :, self.live_next].permute(1, 2, 0)[..., None] * self.live_f[:, None, :]).reshape(N, U, d)
+        K = (pbar.reshape(N * U, d) @ self.woodbury_E).view(N, U, U).mul_(-self.gamma)
+        K.diagonal(dim1=-2, dim2=-1).add_(1.0)
+        with cpu_lapack_guard(K):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
+            lu, pivots = torch.linalg.lu_factor(K)
+            x = torch.linalg.lu_solve(lu, pivots, pbar @ self.woodbury_z)  # [N, U, C]
+            v = torch.linalg.lu_solve(lu, pivots, (u @ self.woodbury_E)[..., None], adjoint=True)  # [N, U, 1]
+        w = torch.baddbmm(self.woodbury_z.expand(N, d, -1), self.woodbury_E.expand(N, d, U), x, alpha=self.gamma)
+        y = torch.baddbmm(u[..., None], pbar.transpose(1, 2), v, alpha=self.gamma)[..., 0].div_(self.woodbury_D)
+        return w, y
+
     def _probs(self, theta: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """``[A, N, U]`` action probabilities in ``dtype`` (the layout the GEMMs read without a copy)."""
         logits = self.population.logits_from(theta, inputs)  # [N, U, A]
         x = torch.empty(logits.shape[2], logits.shape[0], logits.shape[1], dtype=self.dtype, device=logits.device)
-        if x.shape[0] == 2:  # two actions: a sigmoid of the logit difference each, 4 passes instead of 10
+        if x.shape[0] == 2:  # two actions: a sigmoid of the logit difference, 3 passes instead of 10
             diff = torch.sub(logits[..., 0], logits[..., 1], out=x[1])
             torch.sigmoid(diff, out=x[0])
-            torch.sigmoid(diff.neg_(), out=x[1])
+            # 1 - pi(0|s) rather than a second sigmoid (the costliest pass): the same to an absolute rounding
+            # error, and the factored solve and bootstrap read pi(1|s) only beside pi(0|s) (as its complement)
+            torch.sub(x.new_ones(()), x[0], out=x[1])
             return x
         x.copy_(logits.permute(2, 0, 1))
         # a softmax over the leading (action) axis, elementwise over [N, U] slices (torch's over a last
@@ -399,7 +500,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.cross_form == "dense" and (A - 1) * N >= F:
             out = pi.new_empty(A, A, N, F * F)  # (a, b, n, i j)
             for a, (lo, hi) in enumerate(self._groups):
-                torch.mm(pi[:A - 1, :, lo:hi].reshape((A - 1) * N, hi - lo), self.cross_rows[lo:hi],
+                torch.mm(pi[:A - 1, :, lo:hi].reshape((A - 1) * N, hi - lo), self.cross_rows_t[:, lo:hi].T,
                          out=out[a, :A - 1].view((A - 1) * N, F * F))
                 torch.sub(self.cross_totals[a], out[a, :A - 1].sum(0), out=out[a, A - 1])
             return out.view(A, A, N, F, F).permute(2, 0, 3, 1, 4)
@@ -414,13 +515,18 @@ class LSTDQEvaluator(KeyedEvaluator):
                 out[a, :, lo_n:lo_n + n] = (nbar @ self.weighted_f[lo:hi]).view(A, n, F, F)
         return out.permute(2, 0, 4, 1, 3)
 
-    def _fast_solve(self, theta: torch.Tensor) -> dict:
+    def _fast_solve(self, theta: torch.Tensor, return_system: bool = True) -> dict:
         """The estimates of ``theta [N, d]`` on the data from the policy-free factors (:meth:`_factor`):
         the same ``A``, ``w`` as :meth:`solve`, with no ``[N, R, A F]`` tensor.
 
+        Args:
+            theta: ``[N, d]`` policies.
+            return_system: also build the ``[N, d, d]`` systems ``A`` (for checks); without it the state-level
+                solve (:meth:`_factor_woodbury`, when it applies) never forms them.
+
         Returns:
-            dict with ``A`` ``[N, d, d]``, ``w`` ``[N, d, C]`` (and ``w_t``, its ``[A, N C, F]``
-            blocks), ``y = A^{-T} u`` ``[N, d]``, ``u`` (the mean start feature), ``q_start``
+            dict with ``A`` ``[N, d, d]`` (None when not built), ``w`` ``[N, d, C]`` (and ``w_t``, its
+            ``[A, N C, F]`` blocks), ``y = A^{-T} u`` ``[N, d]``, ``u`` (the mean start feature), ``q_start``
             ``[J, N, C]``, ``totals`` ``[N, C]`` and ``pi`` ``[A, N, U]`` (at the distinct next states).
         """
         theta = theta.to(self.f_taken.device)
@@ -429,25 +535,29 @@ class LSTDQEvaluator(KeyedEvaluator):
         A, C = self.population.num_actions, self.signals.shape[1]
         d = A * F
         pi = self._probs(theta, self.next_unique)  # [A, N, U]
-        total = self.counts.sum()
-        system = (self.second_moment / total).expand(N, d, d).clone()
-        system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
-        system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
-        with cpu_lapack_guard(system):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
-            lu, pivots = torch.linalg.lu_factor(system)
-            w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
-        # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
-        # fresh output): w_t[a] @ f(s) = f(s)^T w_a
-        w_t = w.view(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
         start_pi = self._probs(theta, self.start_inputs)  # [A, N, J]
         J = start_pi.shape[-1]
+        u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
+        u = u.transpose(0, 1).reshape(N, d)
+        system = None
+        if return_system or not self.woodbury:
+            total = self.counts.sum()
+            system = (self.second_moment / total).expand(N, d, d).clone()
+            system.view(N, A, F, A, F).sub_(self._cross(pi), alpha=self.gamma / float(total))
+            system.diagonal(dim1=-2, dim2=-1).add_(self.ridge)
+        if self.woodbury:
+            w, y = self._woodbury_solve(pi, u)
+        else:
+            with cpu_lapack_guard(system):  # batched CPU LU from several threads fails (pytorch/pytorch#142815)
+                lu, pivots = torch.linalg.lu_factor(system)
+                w = torch.linalg.lu_solve(lu, pivots, self.reward_moment.expand(N, d, C))
+                y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
+        # [A, N C, F] column-major (MKL's GEMM against a row-major [F, R] is then several times faster for a
+        # fresh output): w_t[a] @ f(s) = f(s)^T w_a
+        w_t = w.reshape(N, A, F, C).permute(1, 2, 0, 3).reshape(A, F, N * C).transpose(1, 2)
         q_start = ((w_t @ self.start_f.T).view(A, N, C, J) * start_pi[:, :, None]).sum(0)
         q_start = q_start.permute(2, 0, 1) + self.offset  # [J, N, C]; Q = offset + psi^T w (``prior``)
         totals = torch.einsum("j,jnc->nc", self.start_weights, q_start)
-        u = (start_pi.reshape(A * N, J) @ (self.start_f * self.start_weights[:, None])).view(A, N, F)
-        u = u.transpose(0, 1).reshape(N, d)
-        with cpu_lapack_guard(lu):
-            y = torch.linalg.lu_solve(lu, pivots, u[..., None], adjoint=True)[..., 0]
         return {"A": system, "w": w, "w_t": w_t, "y": y, "u": u, "q_start": q_start, "totals": totals, "pi": pi}
 
     # ------------------------------------------------------------------ the solve
@@ -489,7 +599,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         home = theta.device
         with torch.no_grad():
             if self.correction is None:
-                sol = self._fast_solve(theta)
+                sol = self._fast_solve(theta, return_system=False)
                 totals, std = sol["totals"], self._bootstrap_std(sol)
             else:  # the reference solve: its [N, R, A F] expected next features give the fit's next values
                 totals, std = doubly_robust(self._doubly_robust_returns(theta, self.solve(theta)))
@@ -541,8 +651,25 @@ class LSTDQEvaluator(KeyedEvaluator):
                                             pi[b, :, None, cols])
             return out
 
+        moments = self.boot_moments is not None
+
+        def diff_value(cols, scale=None):  # [N C, len] gamma sum_{b < last} pi(b|s') f(s')^T (w_b - w_last)
+            if A == 1:  # times scale [N, len] (its product with the probabilities first, two actions)
+                return y.new_zeros(NC, self.next_unique_ft[:, cols].shape[1])
+            out = g_diff[0] @ self.next_unique_ft[:, cols]
+            first = pi[0, :, cols] if scale is None or A > 2 else pi[0, :, cols] * scale
+            out.view(N, C, -1).mul_(first[:, None])
+            for b in range(1, A - 1):
+                out.view(N, C, -1).addcmul_((g_diff[b] @ self.next_unique_ft[:, cols]).view(N, C, -1),
+                                            pi[b, :, None, cols])
+            if scale is not None and A > 2:
+                out.view(N, C, -1).mul_(scale[:, None])
+            return out
+
         if self.next_index is not None:  # few distinct next states: their values once, gathered per chunk
-            values = next_value(slice(None))
+            values = (diff_value if moments and not self.pair_form else next_value)(slice(None))
+        if self.pair_form:
+            return self._pair_form_std(sol, values, y)
         if self.by_trajectory:
             acc = y.new_zeros(NC, self.num_trajectories)
         else:
@@ -551,9 +678,15 @@ class LSTDQEvaluator(KeyedEvaluator):
         for a, (lo, hi) in enumerate(self._groups):
             for c0 in range(lo, hi, step):
                 c1 = min(c0 + step, hi)
-                part = values[:, self.next_index[c0:c1]] if self.next_index is not None else next_value(slice(c0, c1))
-                part.addmm_(w_t[a], self.f_taken_t[:, c0:c1], alpha=-1.0)  # - phi_r^T w = - f(s_r)^T w_{a_r}
-                part.view(N, C, -1).mul_((y[:, a * F:(a + 1) * F] @ self.f_taken_t[:, c0:c1])[:, None])
+                y_phi = y[:, a * F:(a + 1) * F] @ self.f_taken_t[:, c0:c1]  # [N, len] y^T phi_r
+                if moments and self.next_index is None:
+                    part = diff_value(slice(c0, c1), y_phi)
+                else:
+                    part = values[:, self.next_index[c0:c1]] if self.next_index is not None else next_value(
+                        slice(c0, c1))
+                    if not moments:
+                        part.addmm_(w_t[a], self.f_taken_t[:, c0:c1], alpha=-1.0)  # - phi_r^T w = - f(s_r)^T w_{a_r}
+                    part.view(N, C, -1).mul_(y_phi[:, None])
                 if not self.by_trajectory:
                     acc.addmm_(part, self.boot_rows[c0:c1])
                 elif self.pair_row is None:
@@ -562,19 +695,107 @@ class LSTDQEvaluator(KeyedEvaluator):
                     p0, p1 = int(self.pair_start[c0]), int(self.pair_start[c1])
                     acc.index_add_(1, self.pair_trajectory[p0:p1],
                                    part[:, self.pair_row[p0:p1] - c0] * self.pair_count[p0:p1])
-        start = None
-        if self.starts_from_data:  # a start moves the mean start value by (q_start - v) / J0
-            start = ((sol["q_start"] - sol["totals"]) / len(self.start_row)).reshape(-1, NC)
+        start = self._start_shift(sol)
         if self.by_trajectory:
             if start is not None:  # ... and weighs as much as its trajectory
-                acc.index_add_(1, self.start_traj, start[self.start_row].T)
+                acc.index_add_(1, self.start_traj, start[:, self.start_row])
             shift = (acc @ self.boot_trajectories).T
         else:
             shift = acc.T
             if start is not None:
-                shift = shift + self.boot_starts @ start
+                shift = shift + self.boot_starts @ start.T
         shift = shift.reshape(-1, N, C) + torch.einsum("bcd,nd->bnc", self.boot_signal_phi, y)
+        if moments:
+            shift = shift + self._moment_shift(sol["w"], y)
         return shift.std(0)
+
+    def _factor_moments(self, boot: torch.Tensor, boot_rows: torch.Tensor | None) -> None:
+        """``boot_moments [A F, B (A + 1) F]``: per action block ``a`` and replicate ``b``, ``G_b = sum_{r: a_r = a}
+        M_rb f(s_r) f(s_r)^T`` and ``H_b = sum_{r: a_r = a} M_rb f(s_r) f(s'_r)^T`` (``M_rb`` row ``r``'s extra
+        copies in replicate ``b``); None where the pair form applies, they do not fit ``_CROSS_BYTES`` or cost
+        more than the per-row parts they replace.
+
+        Row ``r``'s influence ``(y^T phi_r)(gamma phi_bar_r^T w - phi_r^T w)`` is, the probabilities summing to
+        1, ``(y^T phi_r)(gamma f(s'_r)^T w_last - f(s_r)^T w_{a_r}) + (y^T phi_r) gamma sum_{b < last}
+        pi(b|s'_r) f(s'_r)^T (w_b - w_last)``: the first part summed with ``M`` is ``y_a^T (gamma H_b w_last - G_b
+        w_a)``, so only the second (``A - 1`` GEMMs against the rows instead of ``A + 1``) is built per row."""
+        self.register_buffer("boot_moments", None)
+        if self.pair_form or _MOMENT_FORM is False:
+            return
+        R, F = self.f_taken.shape
+        A, B = self.population.num_actions, self.replicates
+        J = self.num_trajectories
+        build = A * 2 * F * F * (B + (J if self.by_trajectory else 0))  # entries while summing them
+        # the [A F, B (A + 1) F] factor (block-diagonal: A + 1 times the entries it needs) must fit, and its GEMM
+        # with y cost no more than the two per-row GEMMs [N C, F] x [F, R] it replaces
+        if 8 * max(build, A * (A + 1) * F * F * B) > _CROSS_BYTES or (
+                _MOMENT_FORM is None and A * (A + 1) * F * B > 2 * self.signals.shape[1] * R):
+            return
+        moments = self.f_taken.new_zeros(A, B, 2 * F * F)
+        step = max(1, _CROSS_BYTES // (2 * F * F * 8 * 4))  # rows of the [rows, 2 F F] products at a time
+        for a, (lo, hi) in enumerate(self._groups):
+            per_traj = self.f_taken.new_zeros(J, 2 * F * F) if self.by_trajectory else None
+            for c0 in range(lo, hi, step):
+                c1 = min(c0 + step, hi)
+                f, f_next = self.f_taken[c0:c1], self.f_next[c0:c1]
+                x = torch.cat([(f[:, :, None] * f[:, None, :]).reshape(c1 - c0, F * F),
+                               (f[:, :, None] * f_next[:, None, :]).reshape(c1 - c0, F * F)], 1)
+                if not self.by_trajectory:
+                    moments[a].addmm_(boot_rows[c0:c1].T, x)
+                elif self.pair_row is None:
+                    per_traj.index_add_(0, self.pair_trajectory[c0:c1], x)
+                else:
+                    p0, p1 = int(self.pair_start[c0]), int(self.pair_start[c1])
+                    per_traj.index_add_(0, self.pair_trajectory[p0:p1],
+                                        x[self.pair_row[p0:p1] - c0] * self.pair_count[p0:p1, None])
+            if self.by_trajectory:
+                moments[a] = (boot - 1) @ per_traj
+        # [d (y's index), B, (A + 1) F (w's)]: the G_b blocks on the diagonal, then H_b against w_last, so that one
+        # GEMM with y and one batched product with [-w, gamma w_last] give every replicate
+        moments = moments.view(A, B, 2, F, F)
+        big = moments.new_zeros(A, F, B, A + 1, F)
+        for a in range(A):
+            big[a, :, :, a] = moments[a, :, 0].transpose(0, 1)
+            big[a, :, :, A] = moments[a, :, 1].transpose(0, 1)
+        self.boot_moments = big.view(A * F, B * (A + 1) * F)
+
+    def _moment_shift(self, w: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``[B, N, C]`` ``sum_a y_a^T (gamma H_b w_last - G_b w_a)`` (:meth:`_factor_moments`), ``y`` scaled by
+        ``1 / W``."""
+        N, d, C = w.shape
+        F = d // self.population.num_actions
+        z = (y @ self.boot_moments).view(N, self.replicates, -1)  # [N, B, (A + 1) F]
+        return torch.bmm(z, torch.cat([-w, self.gamma * w[:, d - F:]], 1)).transpose(0, 1)
+
+    def _start_shift(self, sol: dict) -> torch.Tensor | None:
+        """``[N C, J]``: a start moves the mean start value by ``(q_start - v) / J0`` (None: known starts); built
+        from ``q_start``'s own ``[N, C, J]`` memory, so that the per-trajectory sums read whole rows."""
+        if not self.starts_from_data:
+            return None
+        q = sol["q_start"].permute(1, 2, 0)  # [N, C, J], contiguous as _fast_solve builds it
+        return ((q - sol["totals"][..., None]) / len(self.start_row)).reshape(-1, q.shape[-1])
+
+    def _pair_form_std(self, sol: dict, values: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """:meth:`_bootstrap_std` summed per (taken pair, live next state) (a finite env, ``self.pair_form``):
+        ``values [N C, U']`` the ``gamma phi_bar^T w`` of each distinct next state, ``y [N, d]`` scaled by ``1 / W``.
+        Every replicate is built ``[N, C, B]`` (the std over the last axis): the signal part rides in the same
+        GEMM as the next-state part, as ``C`` more "next states" of value 1."""
+        w = sol["w"]
+        N, d, C = w.shape
+        B = self.replicates
+        P = self.taken_phi_t.shape[1]
+        taken_y = y @ self.taken_phi_t  # [N, P] y^T phi_p
+        taken_w = w.transpose(1, 2) @ self.taken_phi_t  # [N, C, P] phi_p^T w
+        acc = (taken_y[:, None] * taken_w).view(N * C, P) @ self.boot_taken  # [N C, B]
+        start = self._start_shift(sol)
+        if start is not None:
+            acc.sub_(start @ self.boot_starts_t)
+        per_next = (taken_y @ self.boot_taken_next).view(N, -1, B)  # [N, U + C, B]
+        U = self.boot_live_next.numel()
+        coef = values.new_empty(N, C, U + C)
+        coef[:, :, :U] = values[:, self.boot_live_next].view(N, C, U)
+        coef[:, :, U:] = torch.eye(C, dtype=values.dtype, device=values.device)
+        return torch.baddbmm(acc.view(N, C, B), coef, per_next, beta=-1.0).std(-1)
 
     def bootstrap(self, theta: torch.Tensor, *, replicates: int = 20, seed: int | torch.Generator = 0) -> TensorDict:
         """Re-solving trajectory bootstrap: each replicate redraws whole trajectories and solves again.
