@@ -13,11 +13,11 @@ from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Cer
                                                 candidate_level, certify_folds, certify_tables, describe_certificate, mixture_candidates)
 from safe_cce.certification.search import (CertifiedResult, anchor_table, anchored_population, behaviour_start,
                                            certified_tabular_cce, certify_cross_fitted, certify_search_policy,
-                                           search_bound)
+                                           num_candidates, search_bound)
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "anchor_table", "behaviour_start",
-           "certify_search_policy", "certify_cross_fitted", "search_bound",
+           "certify_search_policy", "certify_cross_fitted", "num_candidates", "search_bound",
            "BehaviourAnchoredPopulation", "behaviour_table", "default_anchor_count", "RARE_PAIRS", "Certificate",
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "split_trajectories", "trajectory_ids"]

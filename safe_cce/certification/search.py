@@ -16,8 +16,8 @@ import torch
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import BehaviourAnchoredPopulation, behaviour_table, default_anchor_count
-from safe_cce.certification.certificate import (Certificate, behaviour_is_candidate, candidate_level, certify_folds,
-                                                certify_tables, mixture_candidates)
+from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
+                                                candidate_level, certify_folds, certify_tables, mixture_candidates)
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -25,7 +25,7 @@ from safe_cce.prediction.statistics import TabularStatistics, as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "search_bound", "behaviour_start",
-           "certify_search_policy", "certify_cross_fitted", "anchor_table"]
+           "certify_search_policy", "certify_cross_fitted", "anchor_table", "num_candidates"]
 
 
 @dataclass
@@ -116,7 +116,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         with_behaviour = behaviour_is_candidate(search, behaviour if anchor is None else anchor, alpha,
                                                 gamma=gamma, initial=initial, maximize=maximize)
         evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
-                                     **search_bound(search, holdout, confidence, num_folds))
+                                     **search_bound(search, holdout, confidence,
+                                                    num_folds * num_candidates(anchor, with_behaviour)))
         trainer = ConstrainedCEM(evaluator, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
                                  alpha.float(), num_samples=samples, elite_fraction=elite_fraction, maximize=maximize,
                                  seed=seed, bound_key="constraint_bound", **cem_kwargs)
@@ -164,14 +165,26 @@ def anchor_table(population, behaviour: torch.Tensor) -> torch.Tensor | None:
 
 
 def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float,
-                 num_folds: int = 1) -> dict:
+                 num_candidates: int = len(MIXTURE_WEIGHTS) + 1) -> dict:
     """The :class:`~safe_cce.prediction.TabularEvaluator` settings of a search that predicts the
-    held-out test: the certificate's bound at the level the search's policy is tested at when its
-    safer candidates pass (its fold's share of ``1 - confidence``: Holm's step-down,
-    :func:`~safe_cce.certification.certify_tables`), widened by ``1.5 sqrt(T_search / T_holdout)``
-    (its width scales as ``1 / sqrt(T)``, and half as much again for the optimism of a selection)."""
+    held-out test: the certificate's bound at the level the search's policy is first tested at
+    (Bonferroni's; Holm's step-down, :func:`~safe_cce.certification.certify_tables`, may test it
+    again higher once the safer candidates pass), widened by ``1.5 sqrt(T_search / T_holdout)`` (its
+    width scales as ``1 / sqrt(T)``, and half as much again for the optimism of a selection).
+    Predicting Holm's last step instead (the whole level) moved the threshold MDP's seeds 0-4 from
+    99.0 / 99.1 / 99.1 / 99.0 / 99.1% to 98.5 / 99.2 / 99.2 / 99.1 / 99.2% of the optimum and the
+    data-scarce benchmark at 1000 trajectories (seeds 0-9) from 0.974 to 0.973 of V*: no gain."""
     scale = max(1.0, 1.5 * math.sqrt(search.num_transitions / holdout.num_transitions))
-    return dict(bound="certificate", confidence=candidate_level(confidence, num_folds), bound_scale=scale)
+    return dict(bound="certificate", confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
+
+
+def num_candidates(anchor: torch.Tensor | None, with_behaviour: bool = True) -> int:
+    """How many candidates :func:`certify_search_policy` tests (the first level of Holm's step-down,
+    Bonferroni's): the search's policy alone when the behaviour is no candidate
+    (:func:`~safe_cce.certification.behaviour_is_candidate`)."""
+    if not with_behaviour:
+        return 1
+    return len(MIXTURE_WEIGHTS) + 1 + (anchor is not None)
 
 
 def behaviour_start(behaviour: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:

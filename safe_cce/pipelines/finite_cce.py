@@ -40,7 +40,7 @@ from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction.statistics import TabularStatistics
 from safe_cce.certification import (anchor_table, anchored_population, behaviour_is_candidate, behaviour_start,
-                                    behaviour_table, certify_cross_fitted, search_bound, split_trajectories)
+                                    behaviour_table, certify_cross_fitted, num_candidates, search_bound, split_trajectories)
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
@@ -150,7 +150,8 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         with_behaviour = behaviour_is_candidate(
             search_stats, behaviour if anchor is None else anchor, env.thresholds.double(), gamma=env.gamma,
             initial=env.model.initial.double(), maximize=env.model.maximize, strict=config.strict)
-        bound = search_bound(search_stats, holdout, config.confidence or config.certify, num_folds)
+        bound = search_bound(search_stats, holdout, config.confidence or config.certify,
+                             num_folds * num_candidates(anchor, with_behaviour))
         evaluator = _evaluator(config, env, fold_pop, tds[f], lambda: search_stats, bound)
         tabular = config.evaluator in TABULAR
         start = behaviour_start(behaviour) if config.policy_features == "onehot" else None  # start at the behaviour
