@@ -48,11 +48,13 @@ def test_chain_walk_reduced_run_is_feasible_and_within_5_percent(tmp_path):
     assert s["final_feasible"], s["final_exact_constraint"]
     assert s["final_exact_value"] >= 0.95 * s["lp_value"], s["final_exact_value"]
     assert s["iterations_infeasible_after_first_feasible"] == 0
-    # the search tested the certificate's bound on its part of the data; the held-out part certifies
-    # the returned policy at 99%, and the certified bound holds in truth
-    est = s["final_estimate"]
-    assert est["bound"] == "certificate" and est["confidence"] == pytest.approx(0.9975) and est["constraint_bound"][0] < 8.0
-    cert = s["certificate"]
+    # the search tested the certificate's bound on its part of the data at the level its policy is
+    # first tested at on the held-out part: the uniform behaviour is far from feasible (G about 10.5),
+    # so the search's policy is the only candidate, at 99%; the certified bound holds in truth
+    est, cert = s["final_estimate"], s["certificate"]
+    tested = [c for c in cert["candidates"] if c["candidate"]]
+    assert [c["label"] for c in tested] == ["search"]
+    assert est["bound"] == "certificate" and est["confidence"] == pytest.approx(0.99) and est["constraint_bound"][0] < 8.0
     assert cert["certified"] and cert["confidence"] == 0.99
     assert s["final_exact_constraint"][0] <= cert["constraint_bound"][0] < 8.0
 
