@@ -21,7 +21,8 @@ parameters and the fallback itself are then estimated on the held-out part with 
 error (the evaluator's own ``constraint_std``, else its trajectory bootstrap) and a candidate is
 *certified* when its estimate is attainable (inside ``[min signal, max signal] / (1 - gamma)``)
 and its bound meets ``alpha`` for every cost, each candidate tested at ``1 - delta / M`` for ``M``
-candidates. When the observations are state indices (``holdout_bound="auto"``, the default) the
+candidates first, then (Holm's step-down, ``certify_parameters(procedure="holm")``) the rest at
+``1 - delta / (M - R)`` once ``R`` have passed. When the observations are state indices (``holdout_bound="auto"``, the default) the
 bound is the tabular certificate of :mod:`safe_cce.certification` (a confidence set of models per
 visited pair, valid at every count), whatever evaluator the search used; otherwise it is
 ``G + z SE``, a normal approximation resting on the evaluator's consistency. (With LSTDQ's
@@ -47,7 +48,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.certification.certificate import candidate_level
+from safe_cce.certification.certificate import PROCEDURES, candidate_level
 from safe_cce.certification.split import split_trajectories
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
@@ -336,13 +337,19 @@ def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed:
 def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, thresholds: torch.Tensor, *,
                        confidence: float, signal_range: torch.Tensor, maximize: bool = True, strict: bool = True,
                        fallback: str | None = None, replicates: int = 100, seed: int = 0,
-                       own_bounds: bool = False) -> dict:
+                       own_bounds: bool = False, procedure: str = "holm",
+                       evaluator_at: Callable[[float], Any] | None = None) -> dict:
     """Test candidate parameters on held-out data; return the one to use and what may be claimed.
 
     Each candidate ``theta [d]`` is estimated by ``evaluator`` (built on data the search never
     saw) with a standard error; it is certified when every estimate lies in the attainable range
     and ``G_k + z SE_k`` meets ``alpha_k`` (``<`` when ``strict``) for every cost, ``z`` the normal
-    quantile at ``1 - (1 - confidence) / M`` (Bonferroni over the ``M`` candidates). Among the
+    quantile at ``1 - (1 - confidence) / M`` (Bonferroni over the ``M`` candidates); with
+    ``procedure="holm"`` (Holm's step-down, the default, as :func:`~safe_cce.certification.certify_tables`)
+    the ones not yet certified are then tested again at ``1 - (1 - confidence) / (M - R)`` once
+    ``R`` have passed, until no more pass: every claim still holds together at ``confidence``, and
+    it certifies every candidate Bonferroni does. Constraint bounds are recorded at the last level
+    a candidate was tested at; value bounds at the first. Among the
     certified, the best pessimistic value ``V - z SE`` wins; but a ``fallback`` (the behaviour,
     say) is kept unless a certified candidate's pessimistic value beats the fallback's estimate,
     so what comes back is, as far as the data can tell, no worse than the fallback (safe policy
@@ -360,45 +367,78 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             ``estimate -+ z SE``; the evaluator must bound at the candidate level
             ``1 - (1 - confidence) / M`` (its ``confidence``), e.g. a
             :class:`~safe_cce.prediction.TabularEvaluator` with ``bound="certificate"``.
+        procedure: ``"holm"`` or ``"bonferroni"`` (:data:`~safe_cce.certification.PROCEDURES`).
+        evaluator_at: with ``own_bounds`` and Holm, ``level -> evaluator`` building the same
+            held-out evaluator at another candidate level (its bounds are built at construction);
+            without it ``own_bounds`` stays at Bonferroni's level (``procedure`` is recorded so).
 
     Returns:
         a JSON-like dict: ``certified``, ``choice``, ``theta`` (a tensor), ``confidence``,
-        ``z``, ``standard_error``, the chosen candidate's ``value_estimate``, ``value_bound``,
+        ``procedure`` (the one applied), ``z`` (the first step's), ``standard_error``, the chosen candidate's ``value_estimate``, ``value_bound``,
         ``constraint_estimate``, ``constraint_bound``, ``attainable``, ``candidates`` (one record
         each) and ``message``.
     """
+    if procedure not in PROCEDURES:
+        raise ValueError(f"procedure must be one of {list(PROCEDURES)}, got {procedure!r}.")
     labels = list(candidates)
+    M = len(labels)
     theta = torch.stack([candidates[k].reshape(-1) for k in labels]).float()
     with torch.no_grad():
         out = evaluator(theta)
-    value, constraint = out.get("value").double().reshape(-1), out.get("constraint").double().reshape(len(labels), -1)
+    value, constraint = out.get("value").double().reshape(-1), out.get("constraint").double().reshape(M, -1)
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
-    level = candidate_level(confidence, len(labels))
+    level = candidate_level(confidence, M)
     z = NormalDist().inv_cdf(level)
     totals = torch.cat([value[:, None], constraint], -1)
     ok_range = attainable(totals, signal_range)
     if "attainable" in out.keys():
         ok_range &= out.get("attainable").reshape(-1).bool()
-    if own_bounds:
-        if "constraint_bound" not in out.keys() or "value_bound" not in out.keys():
+
+    def own_constraint_bound(ev, out_ev, lvl: float) -> torch.Tensor:
+        if "constraint_bound" not in out_ev.keys() or "value_bound" not in out_ev.keys():
             raise ValueError(f"own_bounds=True needs an evaluator that writes value_bound and constraint_bound; "
-                             f"{type(evaluator).__name__} wrote {sorted(map(str, out.keys()))}.")
-        own = getattr(evaluator, "confidence", None)
-        if own is None or abs(float(own) - level) > 1e-9:
-            raise ValueError(f"the held-out evaluator bounds at level {own}; {len(labels)} candidates at overall "
-                             f"confidence {confidence} need {level:.6g} each (Bonferroni): build it with that level.")
-        g_bound = out.get("constraint_bound").double().reshape(constraint.shape)
+                             f"{type(ev).__name__} wrote {sorted(map(str, out_ev.keys()))}.")
+        own = getattr(ev, "confidence", None)
+        if own is None or abs(float(own) - lvl) > 1e-9:
+            raise ValueError(f"the held-out evaluator bounds at level {own}; {M} candidates at overall "
+                             f"confidence {confidence} need {lvl:.6g} each at this step: build it with that level.")
+        return out_ev.get("constraint_bound").double().reshape(constraint.shape)
+
+    if own_bounds:
+        g_bound = own_constraint_bound(evaluator, out, level)
         v_bound = out.get("value_bound").double().reshape(-1)
         v_se = (value - v_bound).abs() / z  # the widths, as standard errors at z, for the records
         g_se = (g_bound - constraint) / z
         how = f"{type(evaluator).__name__}'s {getattr(evaluator, 'bound', 'own')} bound (valid at every count)"
+        if evaluator_at is None:
+            procedure = "bonferroni"  # its bounds were built at one level: no step-down without a rebuild
     else:
         v_se, g_se, how = _standard_errors(evaluator, out, theta, replicates, seed)
-        g_bound = constraint + z * g_se.reshape(constraint.shape)
+        g_se = g_se.reshape(constraint.shape)
+        g_bound = constraint + z * g_se
         v_bound = value - z * v_se.reshape(-1) if maximize else value + z * v_se.reshape(-1)
-    meets = (g_bound < alpha) if strict else (g_bound <= alpha)
-    finite = torch.isfinite(totals).all(-1) & torch.isfinite(g_bound).all(-1) & torch.isfinite(v_bound)
-    certified = meets.all(-1) & ok_range & finite
+
+    def bounds_at(lvl: float) -> torch.Tensor:
+        if not own_bounds:
+            return constraint + NormalDist().inv_cdf(lvl) * g_se
+        ev = evaluator_at(lvl)
+        with torch.no_grad():
+            return own_constraint_bound(ev, ev(theta), lvl)
+
+    finite_est = torch.isfinite(totals).all(-1) & torch.isfinite(v_bound) & ok_range
+
+    def passes(bound: torch.Tensor) -> torch.Tensor:
+        meets = (bound < alpha) if strict else (bound <= alpha)
+        return meets.all(-1) & torch.isfinite(bound).all(-1) & finite_est
+
+    certified = passes(g_bound)
+    while procedure == "holm" and 0 < int(certified.sum()) < M:  # step down: the rest at delta / (M - R)
+        retest = bounds_at(candidate_level(confidence, M - int(certified.sum())))
+        g_bound = torch.where(certified[:, None], g_bound, retest)
+        new = passes(retest) & ~certified
+        if not new.any():
+            break
+        certified |= new
     records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
                 "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
                 "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se.reshape(constraint.shape)[i].tolist(),
@@ -428,7 +468,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                 if labels[pick] == fallback else f"returned {records[pick]['label']}")
         message = f"NOT certified: {head}; its {why}" if not why.startswith("its") else f"NOT certified: {head}; {why}"
     return {"certified": ok, "choice": labels[pick], "theta": theta[pick].clone(), "confidence": float(confidence),
-            "z": z, "standard_error": how, "value_estimate": float(value[pick]), "value_bound": float(v_bound[pick]),
+            "procedure": procedure, "z": z, "standard_error": how, "value_estimate": float(value[pick]), "value_bound": float(v_bound[pick]),
             "constraint_estimate": constraint[pick].tolist(), "constraint_bound": g_bound[pick].tolist(),
             "attainable": bool(ok_range[pick]), "thresholds": alpha.tolist(), "candidates": records,
             "message": message}
@@ -575,7 +615,7 @@ def run_offline_cce(
     settings = config.evaluator_settings
     search_settings, bound_key = settings, None
     if config.certify is not None and config.search_bound and spec in ("tabular", *Q_EVALUATORS):
-        # the level each held-out candidate is tested at (Bonferroni over the candidates)
+        # the level the search's policy is first tested at on the held-out part (Bonferroni, Holm's first step)
         level = candidate_level(config.certify, len(INTERPOLATIONS) + 1 if fallback is not None else 1)
         search_settings, bound_key = {**settings, "bound": "delta", "confidence": level}, "constraint_bound"
     search_eval = make_offline_evaluator(spec, search_td, population, features, problem,
@@ -620,13 +660,16 @@ def run_offline_cce(
                 candidates[f"interpolation {w:g}"] = fallback + w * (search_theta.to(fallback) - fallback)
             candidates["fallback"] = fallback
         own_bounds = holdout_bound == "certificate"
+        certificate_at = None
         if own_bounds:  # the tabular certificate at each candidate's level, whatever the search's evaluator
-            holdout_eval = TabularEvaluator(
-                holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
-                initial=None if initial_features is None or spec not in TABULAR
-                else torch.as_tensor(initial_features, dtype=torch.float64),
-                maximize=problem.maximize, bound="certificate",
-                confidence=candidate_level(config.certify, len(candidates)))
+            def certificate_at(level: float) -> TabularEvaluator:
+                return TabularEvaluator(
+                    holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
+                    initial=None if initial_features is None or spec not in TABULAR
+                    else torch.as_tensor(initial_features, dtype=torch.float64),
+                    maximize=problem.maximize, bound="certificate", confidence=level)
+
+            holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
         elif holdout_bound == "doubly_robust":  # unbiased for any features: LSTDQ's fit as the control variate
             holdout_eval = LSTDQEvaluator(holdout_td, population, features, gamma=problem.gamma,
                                           maximize=problem.maximize, seed=config.seed, correction="doubly_robust")
@@ -637,7 +680,8 @@ def run_offline_cce(
         cert = certify_parameters(candidates, holdout_eval, problem.thresholds, confidence=config.certify,
                                   signal_range=_signal_range(holdout_td, problem.gamma), maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
-                                  replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds)
+                                  replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
+                                  evaluator_at=certificate_at)
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),

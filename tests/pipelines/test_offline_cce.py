@@ -169,7 +169,7 @@ def test_own_bounds_must_be_at_the_candidate_level():
 
     rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
     cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
-    with pytest.raises(ValueError, match="need 0.975 each"):
+    with pytest.raises(ValueError, match="need 0.975 each at this step"):
         certify_parameters(cand, _Bounded([12.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
                            signal_range=rng, fallback="fallback", own_bounds=True)
     ev = _Bounded([12.0, 10.0], [1.0, 1.0])
@@ -221,6 +221,81 @@ def test_the_fallback_is_kept_unless_a_certified_candidate_surely_beats_it():
     cert = certify_parameters(cand, _Fixed([8.0, 10.0], [1.0, 3.0]), torch.tensor([2.0]), confidence=0.95,
                               signal_range=rng, fallback="fallback")
     assert cert["choice"] == "fallback" and not cert["certified"] and "NOT certified" in cert["message"]
+
+
+class _WithStd(_Fixed):
+    """Given estimates with given constraint standard errors."""
+
+    def __init__(self, value, constraint, constraint_std):
+        super().__init__(value, constraint)
+        self.constraint_std = torch.tensor(constraint_std)
+
+    def __call__(self, theta):
+        out = super().__call__(theta)
+        out.set("constraint_std", self.constraint_std[: theta.shape[0], None])
+        return out
+
+
+def test_holm_certifies_what_bonferroni_misses_by_hand():
+    # M = 2 at 95%: Bonferroni tests both at 97.5% (z 1.960); the fallback passes (G 1.0 + 1.96 x 0.01),
+    # so Holm tests the search alone at 95% (z 1.645): G 0.2 + 1.645 = 1.845 <= 2 < 0.2 + 1.960
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
+    ev = _WithStd([12.0, 10.0], [0.2, 1.0], [1.0, 0.01])
+    bonf = certify_parameters(cand, ev, torch.tensor([2.0]), confidence=0.95, signal_range=rng, fallback="fallback",
+                              procedure="bonferroni")
+    assert bonf["choice"] == "fallback" and bonf["certified"] and bonf["procedure"] == "bonferroni"
+    assert bonf["candidates"][0]["constraint_bound"][0] == pytest.approx(0.2 + 1.959964, abs=1e-5)
+    holm = certify_parameters(cand, ev, torch.tensor([2.0]), confidence=0.95, signal_range=rng, fallback="fallback")
+    assert holm["procedure"] == "holm" and holm["choice"] == "search" and holm["certified"]
+    assert holm["constraint_bound"][0] == pytest.approx(0.2 + 1.644854, abs=1e-5)  # recorded at the last level
+    assert holm["z"] == pytest.approx(1.959964, abs=1e-5)  # the value bound stays at the first step's level
+    assert holm["candidates"][1]["constraint_bound"][0] == pytest.approx(1.0 + 0.01959964, abs=1e-7)
+    # nothing passes at the first step: Holm does not step down
+    none = certify_parameters(cand, _WithStd([12.0, 10.0], [0.2, 1.9], [1.0, 1.0]), torch.tensor([2.0]),
+                              confidence=0.95, signal_range=rng, fallback="fallback")
+    assert not none["certified"] and none["choice"] == "fallback"
+    with pytest.raises(ValueError, match="procedure must be one of"):
+        certify_parameters(cand, ev, torch.tensor([2.0]), confidence=0.95, signal_range=rng, procedure="sidak")
+
+
+def test_holm_with_own_bounds_rebuilds_the_evaluator_at_each_level():
+    from statistics import NormalDist
+
+    class _AtLevel(_Fixed):
+        bound = "certificate"
+
+        def __init__(self, level):
+            super().__init__([12.0, 10.0], [0.2, 1.0])
+            self.confidence = level
+
+        def __call__(self, theta):
+            out = super().__call__(theta)
+            width = NormalDist().inv_cdf(self.confidence) * torch.tensor([1.0, 0.01])[: theta.shape[0], None]
+            out.set("value_bound", out["value"] - 1e-3)
+            out.set("constraint_bound", out["constraint"] + width)
+            return out
+
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
+    asked = []
+
+    def at(level):
+        asked.append(level)
+        return _AtLevel(level)
+
+    cert = certify_parameters(cand, _AtLevel(0.975), torch.tensor([2.0]), confidence=0.95, signal_range=rng,
+                              fallback="fallback", own_bounds=True, evaluator_at=at)
+    assert asked == [pytest.approx(0.95)] and cert["choice"] == "search" and cert["certified"]
+    assert cert["procedure"] == "holm" and cert["constraint_bound"][0] == pytest.approx(1.844854, abs=1e-5)
+    # without a way to rebuild it, the evaluator's one level is all there is: Bonferroni, said so
+    cert = certify_parameters(cand, _AtLevel(0.975), torch.tensor([2.0]), confidence=0.95, signal_range=rng,
+                              fallback="fallback", own_bounds=True)
+    assert cert["procedure"] == "bonferroni" and cert["choice"] == "fallback"
+    # a rebuilt evaluator at the wrong level is refused
+    with pytest.raises(ValueError, match="need 0.95 each at this step"):
+        certify_parameters(cand, _AtLevel(0.975), torch.tensor([2.0]), confidence=0.95, signal_range=rng,
+                           fallback="fallback", own_bounds=True, evaluator_at=lambda level: _AtLevel(0.975))
 
 
 class _NoGamma:
