@@ -10,7 +10,8 @@
 """
 from safe_cce.certification.behaviour import RARE_PAIRS, BehaviourAnchoredPopulation, behaviour_table, default_anchor_count
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Certificate, behaviour_is_candidate,
-                                                candidate_level, certify_folds, certify_tables, describe_certificate, mixture_candidates)
+                                                candidate_level, certify_folds, certify_tables, describe_certificate,
+                                                holm_step_down, mixture_candidates)
 from safe_cce.certification.search import (CertifiedResult, anchor_table, anchored_population, behaviour_start,
                                            certified_tabular_cce, certify_cross_fitted, certify_search_policy,
                                            num_candidates, search_bound)
@@ -20,4 +21,5 @@ __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "a
            "certify_search_policy", "certify_cross_fitted", "num_candidates", "search_bound",
            "BehaviourAnchoredPopulation", "behaviour_table", "default_anchor_count", "RARE_PAIRS", "Certificate",
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
-           "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "split_trajectories", "trajectory_ids"]
+           "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "holm_step_down", "split_trajectories",
+           "trajectory_ids"]

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict
@@ -38,6 +38,7 @@ from tensordict import TensorDict
 from safe_cce.prediction.tabular import TabularEvaluator
 
 __all__ = ["Certificate", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds", "PROCEDURES",
+           "holm_step_down",
            "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
 
@@ -116,6 +117,42 @@ def candidate_level(confidence: float, num_candidates: int = len(MIXTURE_WEIGHTS
         0.9975
     """
     return 1 - (1 - float(confidence)) / num_candidates
+
+
+def holm_step_down(ok: torch.Tensor, bound: torch.Tensor, passes: Callable[[torch.Tensor], torch.Tensor],
+                   bound_at: Callable[[float], torch.Tensor], num: int,
+                   confidence: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Holm's step-down (Holm 1979) after a first Bonferroni test of ``num`` candidates.
+
+    With ``R`` certified, the others are tested again at ``1 - (1 - confidence) / (num - R)`` until
+    no more pass; every claim still holds together at ``confidence`` (a closed testing procedure
+    with Bonferroni's local tests, valid under any dependence).
+
+    Args:
+        ok: ``[M]`` which candidates passed at ``1 - (1 - confidence) / num``.
+        bound: ``[M, K]`` their constraint bounds at that level.
+        passes: ``bound [M, K] -> [M]`` bool, which bounds certify (thresholds, attainability).
+        bound_at: ``level -> [M, K]`` every candidate's constraint bound at another level.
+        num: the candidates sharing ``1 - confidence`` (a reference row, never certified, excluded).
+        confidence: the overall level.
+
+    Returns:
+        ``(ok, bound)``: the certified candidates and each one's bound at the last level it was tested at.
+
+    Examples:
+        >>> at = lambda level: torch.tensor([[1.0], [3.0 if level > 0.9 else 2.5]])  # narrower at 0.9
+        >>> ok, b = holm_step_down(torch.tensor([True, False]), at(0.95), lambda g: (g <= 2.9).all(-1), at, 2, 0.9)
+        >>> ok.tolist(), b.tolist()  # the second fails at 0.95, then passes alone at 0.9
+        ([True, True], [[1.0], [2.5]])
+    """
+    while 0 < int(ok.sum()) < num:
+        retest = bound_at(candidate_level(confidence, num - int(ok.sum())))
+        bound = torch.where(ok[:, None], bound, retest)
+        new = passes(retest) & ~ok
+        if not new.any():
+            break
+        ok = ok | new
+    return ok, bound
 
 
 def behaviour_is_candidate(search, behaviour: torch.Tensor, thresholds, *, gamma: float,
@@ -259,15 +296,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         return ok
 
     ok = passes(g_bound)
-    level = value_level
-    while procedure == "holm" and 0 < int(ok.sum()) < num:  # step down: the rest at delta / (M - R)
-        level = candidate_level(confidence, num - int(ok.sum()))
-        retest = evaluate(level, tables)["constraint_bound"]
-        g_bound = torch.where(ok[:, None], g_bound, retest)
-        new = passes(retest) & ~ok
-        if not new.any():
-            break
-        ok |= new
+    if procedure == "holm":
+        ok, g_bound = holm_step_down(ok, g_bound, passes, lambda level: evaluate(level, tables)["constraint_bound"],
+                                     num, confidence)
     records = [{"label": labels[m], "value_estimate": float(out["value"][m]), "value_bound": float(value_bound[m]),
                 "constraint_estimate": out["constraint"][m].tolist(), "constraint_bound": g_bound[m].tolist(),
                 "certified": bool(ok[m]), "candidate": not (reference and m == M - 1)}

@@ -48,7 +48,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.certification.certificate import PROCEDURES, candidate_level
+from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
 from safe_cce.certification.split import split_trajectories
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
@@ -432,16 +432,11 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         return meets.all(-1) & torch.isfinite(bound).all(-1) & finite_est
 
     certified = passes(g_bound)
-    while procedure == "holm" and 0 < int(certified.sum()) < M:  # step down: the rest at delta / (M - R)
-        retest = bounds_at(candidate_level(confidence, M - int(certified.sum())))
-        g_bound = torch.where(certified[:, None], g_bound, retest)
-        new = passes(retest) & ~certified
-        if not new.any():
-            break
-        certified |= new
+    if procedure == "holm":
+        certified, g_bound = holm_step_down(certified, g_bound, passes, bounds_at, M, confidence)
     records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
                 "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
-                "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se.reshape(constraint.shape)[i].tolist(),
+                "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se[i].tolist(),
                 "attainable": bool(ok_range[i]), "certified": bool(certified[i])} for i, k in enumerate(labels)]
     sign = 1.0 if maximize else -1.0
     score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))
