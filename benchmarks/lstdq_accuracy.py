@@ -360,8 +360,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--spread", type=float, default=0.3, help="std of the target policies' parameter noise")
     p.add_argument("--mc-episodes", type=int, default=None,
                    help="Monte Carlo episodes per policy (default: 20,000 FrozenLake check, 4,000 CartPole)")
-    p.add_argument("--correction", nargs="+", default=["none"], choices=("none", "doubly_robust"),
-                   help="LSTDQEvaluator's corrections to run: none (LSTDQ itself), doubly_robust")
+    p.add_argument("--correction", nargs="+", default=["none"], choices=("none", "doubly_robust", "weighted_doubly_robust"),
+                   help="LSTDQEvaluator's corrections to run: none (LSTDQ itself), doubly_robust, weighted_doubly_robust")
     p.add_argument("--no-mc-check", dest="mc_check", action="store_false", help="FrozenLake: skip the MC check")
     args = p.parse_args(argv)
     args.frames = args.frames or (50_000 if args.problem == "frozenlake" else 20_000)

@@ -42,14 +42,19 @@ from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
 from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
-from safe_cce.prediction.functional.doubly_robust import doubly_robust, doubly_robust_returns, observed_trajectories
+from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, observed_trajectories,
+                                                          weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.utils.linalg import cpu_lapack_guard
 from safe_cce.utils.seeding import make_generator
 
-__all__ = ["LSTDQEvaluator", "PRIORS"]
+__all__ = ["LSTDQEvaluator", "PRIORS", "CORRECTIONS"]
+
+# what LSTDQEvaluator(correction=) does with its fit: report it, or make it the control variate of the
+# per-decision doubly robust estimate, plain (unbiased) or self-normalised (consistent, far less variance)
+CORRECTIONS = (None, "doubly_robust", "weighted_doubly_robust")
 
 # what LSTDQEvaluator's ridge shrinks the action values to (its ``prior``)
 PRIORS = ("pessimistic", "zero")
@@ -129,7 +134,11 @@ class LSTDQEvaluator(KeyedEvaluator):
             robust estimate with the LSTDQ fit as its control variate, unbiased for any features;
             needs ``behaviour_prob``, time-ordered trajectories and the data's own starts (no
             ``initial_observations``); ``*_std`` is then its standard error over trajectories
-            (:meth:`bootstrap` still re-solves the uncorrected LSTDQ estimate).
+            (:meth:`bootstrap` still re-solves the uncorrected LSTDQ estimate);
+            ``"weighted_doubly_robust"``: the same with each step's ratios divided by their mean
+            over the trajectories (:func:`~safe_cce.prediction.functional.doubly_robust.weighted_doubly_robust`):
+            consistent rather than unbiased (a bias of order ``1 / J``), with far less variance
+            for targets far from the behaviour; ``*_std`` its delta-method standard error.
 
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N], ``constraint_std`` [N, K], ``attainable`` [N] (every estimate within
@@ -189,10 +198,10 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.population, self.gamma, self.dtype = population, float(gamma), dtype
         self.bound, self.confidence, self.maximize = bound, float(confidence), bool(maximize)
         self.replicates = int(replicates)
-        if correction not in (None, "doubly_robust"):
-            raise ValueError(f"correction must be None or 'doubly_robust', got {correction!r}.")
+        if correction not in CORRECTIONS:
+            raise ValueError(f"correction must be one of {CORRECTIONS}, got {correction!r}.")
         if correction is not None and initial_observations is not None:
-            raise ValueError("correction='doubly_robust' averages over the data's own trajectories from their starts; "
+            raise ValueError(f"correction={correction!r} averages over the data's own trajectories from their starts; "
                              "drop initial_observations (or use correction=None).")
         self.correction = correction
         ordered = correction is not None  # the doubly robust weights are products along each trajectory
@@ -601,8 +610,10 @@ class LSTDQEvaluator(KeyedEvaluator):
             if self.correction is None:
                 sol = self._fast_solve(theta, return_system=False)
                 totals, std = sol["totals"], self._bootstrap_std(sol)
-            else:  # the reference solve: its [N, R, A F] expected next features give the fit's next values
-                totals, std = doubly_robust(self._doubly_robust_returns(theta, self.solve(theta)))
+            elif self.correction == "doubly_robust":  # the reference solve gives the fit's next values
+                totals, std = doubly_robust(doubly_robust_returns(*self._doubly_robust_parts(theta, self.solve(theta))))
+            else:
+                totals, std = weighted_doubly_robust(*self._doubly_robust_parts(theta, self.solve(theta)))
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
                "constraint_std": std[:, 1:], "attainable": attainable(totals, self.attainable_range)}
         if self.bound is not None:
@@ -612,8 +623,9 @@ class LSTDQEvaluator(KeyedEvaluator):
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
         return tensordict
 
-    def _doubly_robust_returns(self, theta: torch.Tensor, sol: dict) -> torch.Tensor:
-        """``[N, J, C]`` each trajectory's doubly robust return with the LSTDQ fit as control variate.
+    def _doubly_robust_parts(self, theta: torch.Tensor, sol: dict) -> tuple:
+        """The arguments of :func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns` with the
+        LSTDQ fit as control variate (its start values, ``Q`` of each taken pair, ``V`` of each next state).
 
         With the prior's offset ``c`` (``Q = c + psi^T w``) the TD residual ``r + gamma V(s') - Q(s, a)``
         equals ``(r - c (1 - gamma 1{s' alive})) + gamma phi_bar^T w - phi^T w``: the shifted signals the
@@ -624,8 +636,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         v_next = torch.einsum("nrd,ndc->nrc", sol["next_phi_bar"], w)[:, self.row_of]  # 0 after termination
         log_pi = self.population.log_probs_from(theta, self.dr_inputs).to(self.dtype)  # [N, T, A]
         log_ratio = log_pi.gather(-1, self.dr_action.expand(theta.shape[0], -1)[..., None])[..., 0] - self.dr_log_mu
-        return doubly_robust_returns(sol["q_start"][:, self.start_row], q_taken, v_next, self.transition_signals,
-                                     log_ratio, self.dr_trajectory, self.dr_step, self.gamma)
+        return (sol["q_start"][:, self.start_row], q_taken, v_next, self.transition_signals,
+                log_ratio, self.dr_trajectory, self.dr_step, self.gamma)
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate

@@ -11,7 +11,8 @@ from safe_cce.data.dataset import DatasetError
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction import LSTDQEvaluator
-from safe_cce.prediction.functional.doubly_robust import doubly_robust, doubly_robust_returns, observed_trajectories
+from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, observed_trajectories,
+                                                          weighted_doubly_robust)
 
 F64 = torch.float64
 
@@ -40,6 +41,50 @@ def test_returns_equal_the_backward_recursion():
     est, se = doubly_robust(got)
     torch.testing.assert_close(est, got.mean(1))
     torch.testing.assert_close(se, got.std(1) / 3**0.5)
+
+
+def test_weighted_estimate_and_its_standard_error_equal_the_formula_written_out():
+    # WDR = mean_i V_i0 + sum_t gamma^t sum_i w_i rho_it res_it / sum_i w_i rho~_it at trajectory weights w = 1
+    # (rho~ holds an ended trajectory's last ratio), written with Python loops; its standard error is the std
+    # of the influence J d WDR / d w_i (autograd) over sqrt(J)
+    g = torch.Generator().manual_seed(3)
+    lengths = [3, 5, 1, 4, 2, 6]
+    J, N, C, gamma = len(lengths), 2, 2, 0.9
+    traj = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    step = torch.cat([torch.arange(n) for n in lengths])
+    T = traj.shape[0]
+    v0, q, v = (torch.randn(N, J, C, generator=g, dtype=F64), torch.randn(N, T, C, generator=g, dtype=F64),
+                torch.randn(N, T, C, generator=g, dtype=F64))
+    r, log_ratio = torch.randn(T, C, generator=g, dtype=F64), 0.5 * torch.randn(N, T, generator=g, dtype=F64)
+    est, se = weighted_doubly_robust(v0, q, v, r, log_ratio, traj, step, gamma)
+
+    def written_out(w):
+        out = (w[None, :, None] * v0).sum(1) / w.sum()
+        rows = [(traj == i).nonzero()[:, 0] for i in range(J)]
+        for n in range(N):
+            for t in range(max(lengths)):
+                num, den = torch.zeros(C, dtype=F64), 0.0
+                for i, n_i in enumerate(lengths):
+                    rho = log_ratio[n, rows[i]].cumsum(0).exp()[min(t, n_i - 1)]
+                    den = den + w[i] * rho
+                    if t < n_i:
+                        row = rows[i][t]
+                        num = num + w[i] * rho * (r[row] + gamma * v[n, row] - q[n, row])
+                out[n] = out[n] + gamma**t * num / den
+        return out
+
+    w = torch.ones(J, dtype=F64, requires_grad=True)
+    ref = written_out(w)
+    torch.testing.assert_close(est, ref.detach())
+    influence = torch.stack([torch.autograd.grad(ref[n, c], w, retain_graph=True)[0]
+                             for n in range(N) for c in range(C)]).reshape(N, C, J) * J
+    torch.testing.assert_close(se, influence.std(-1) / J**0.5)
+    # every ratio 1: the plain doubly robust estimate and standard error
+    ones = torch.zeros(N, T, dtype=F64)
+    plain, plain_se = doubly_robust(doubly_robust_returns(v0, q, v, r, ones, traj, step, gamma))
+    est1, se1 = weighted_doubly_robust(v0, q, v, r, ones, traj, step, gamma)
+    torch.testing.assert_close(est1, plain)
+    torch.testing.assert_close(se1, plain_se)
 
 
 class Constant(StateFeatures):
@@ -102,14 +147,15 @@ def test_unbiased_and_its_std_right_over_independent_datasets_where_lstdq_is_bia
     truth = exact_values(m, pop.log_probs(theta, torch.arange(S)).exp().to(F64), gamma)  # [N, 2]
     mu = torch.full((S, A), 1.0 / A, dtype=F64)
     g = torch.Generator().manual_seed(2)
-    dr, dr_std, plain, plain_std = [], [], [], []
+    dr, dr_std, plain, plain_std, wdr, wdr_std = [], [], [], [], [], []
     for _ in range(40):
         data = simulate(m, mu, 300, g)
-        for corr, est, std in ((("doubly_robust"), dr, dr_std), (None, plain, plain_std)):
+        for corr, est, std in (("doubly_robust", dr, dr_std), (None, plain, plain_std),
+                               ("weighted_doubly_robust", wdr, wdr_std)):
             out = LSTDQEvaluator(data, pop, Constant(), gamma=gamma, correction=corr, replicates=50)(theta)
             est.append(torch.cat([out["value"][:, None], out["constraint"]], 1))
             std.append(torch.cat([out["value_std"][:, None], out["constraint_std"]], 1))
-    dr, dr_std, plain, plain_std = (torch.stack(x) for x in (dr, dr_std, plain, plain_std))  # [40, N, 2]
+    dr, dr_std, plain, plain_std, wdr, wdr_std = (torch.stack(x) for x in (dr, dr_std, plain, plain_std, wdr, wdr_std))
     spread = dr.std(0)
     # unbiased: the mean over 40 datasets within 3 standard errors of that mean
     assert ((dr.mean(0) - truth).abs() <= 3 * spread / 40**0.5).all(), (dr.mean(0), truth, spread)
@@ -120,13 +166,20 @@ def test_unbiased_and_its_std_right_over_independent_datasets_where_lstdq_is_bia
     assert covered >= 0.88, covered
     # and the same features without the correction are off by several of their own std (the test can fail)
     assert ((plain.mean(0) - truth).abs() > 3 * plain_std.mean(0)).any()
+    # self-normalised: its 1 / J bias (300 episodes) within 3 standard errors of the mean over datasets too,
+    # its delta-method std the spread, and coverage as the plain estimate's
+    w_spread = wdr.std(0)
+    assert ((wdr.mean(0) - truth).abs() <= 3 * w_spread / 40**0.5).all(), (wdr.mean(0), truth, w_spread)
+    w_ratio = wdr_std.mean(0) / w_spread
+    assert ((w_ratio > 0.75) & (w_ratio < 1.3)).all(), w_ratio
+    assert ((wdr - truth).abs() <= 1.96 * wdr_std).to(F64).mean() >= 0.88
 
 
 def test_bad_inputs_say_what_is_wrong():
     m = random_cmdp()
     data = simulate(m, torch.full((5, 2), 0.5, dtype=F64), 20, torch.Generator().manual_seed(0))
     pop = SoftmaxPopulation(OneHotFeatures(5), 2)
-    with pytest.raises(ValueError, match="correction must be None or 'doubly_robust'"):
+    with pytest.raises(ValueError, match="correction must be one of"):
         LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="dr")
     with pytest.raises(ValueError, match="drop initial_observations"):
         LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust",

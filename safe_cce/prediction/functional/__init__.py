@@ -19,5 +19,6 @@ __getattr__, __dir__, __all__ = lazy_exports(__name__, {
     "safe_cce.prediction.functional.perturbed": ["perturbed_td", "perturbed_lstd", "perturbed_statistics"],
     "safe_cce.prediction.functional.lstdq": ["lstdq", "lstdq_system", "lstdq_influence", "default_ridge",
                                              "trajectory_draws", "trajectory_ids"],
-    "safe_cce.prediction.functional.doubly_robust": ["doubly_robust_returns", "doubly_robust", "observed_trajectories"],
+    "safe_cce.prediction.functional.doubly_robust": ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust",
+                                                     "observed_trajectories"],
 })

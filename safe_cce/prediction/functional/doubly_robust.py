@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["doubly_robust_returns", "doubly_robust", "observed_trajectories"]
+__all__ = ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust", "observed_trajectories"]
 
 
 def observed_trajectories(is_init: torch.Tensor, segment_start: torch.Tensor | None = None
@@ -50,6 +50,27 @@ def observed_trajectories(is_init: torch.Tensor, segment_start: torch.Tensor | N
     start_no = is_init.long().cumsum(0) - 1  # the index of the latest start
     trajectory = torch.where(is_init[first][segment], start_no, torch.full_like(start_no, -1))
     return trajectory, step
+
+
+def _path_log_ratio(log_ratio: torch.Tensor, trajectory: torch.Tensor, J: int
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``[N, T]`` ``log rho_{0:t}`` of each row along its trajectory, ``[T]`` the rows kept, ``[T]`` their trajectory."""
+    T = trajectory.shape[0]
+    keep = trajectory >= 0
+    traj = trajectory.clamp_min(0)
+    # a cumulative sum over the data less its value before each trajectory's start
+    lr = log_ratio * keep.to(log_ratio)
+    total = lr.cumsum(-1)
+    before = total - lr  # the sum up to the row before
+    first = torch.full((J,), T, dtype=torch.long, device=traj.device).scatter_reduce_(
+        0, traj[keep], torch.arange(T, device=traj.device)[keep], "amin")
+    return total - before[:, first.clamp_max(T - 1)][:, traj], keep, traj
+
+
+def _discount(step: torch.Tensor, gamma: float, dtype: torch.dtype) -> torch.Tensor:
+    """``[T]`` ``gamma^step`` (``0^0 = 1``), in ``dtype`` throughout (a float32 ``log gamma`` errs by 1e-7)."""
+    g = torch.tensor(float(gamma), dtype=dtype, device=step.device)
+    return torch.pow(g, step.to(dtype))
 
 
 def doubly_robust_returns(v_start: torch.Tensor, q_taken: torch.Tensor, v_next: torch.Tensor,
@@ -82,17 +103,8 @@ def doubly_robust_returns(v_start: torch.Tensor, q_taken: torch.Tensor, v_next: 
     """
     N, T, C = q_taken.shape
     J = v_start.shape[1]
-    keep = trajectory >= 0
-    traj = trajectory.clamp_min(0)
-    # rho_{0:t} in logs: a cumulative sum over the data less its value before each trajectory's start
-    lr = log_ratio.to(q_taken) * keep.to(q_taken)
-    total = lr.cumsum(-1)
-    before = total - lr  # the sum up to the row before
-    first = torch.full((J,), T, dtype=torch.long, device=traj.device).scatter_reduce_(
-        0, traj[keep], torch.arange(T, device=traj.device)[keep], "amin")
-    log_rho = total - before[:, first.clamp_max(T - 1)][:, traj]
-    weight = torch.exp(log_rho + step.to(q_taken) * torch.log(torch.as_tensor(float(gamma)).to(q_taken))) \
-        if gamma > 0 else torch.exp(log_rho) * (step == 0).to(q_taken)
+    log_rho, keep, traj = _path_log_ratio(log_ratio.to(q_taken), trajectory, J)
+    weight = torch.exp(log_rho) * _discount(step, gamma, q_taken.dtype)
     residual = signals.to(q_taken)[None] + gamma * v_next - q_taken  # [N, T, C]
     terms = (weight * keep.to(q_taken))[..., None] * residual
     return v_start + q_taken.new_zeros(N, J, C).index_add_(1, traj, terms)
@@ -111,3 +123,70 @@ def doubly_robust(returns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise ValueError(f"the doubly robust standard error needs at least 2 trajectories observed from their start; "
                          f"got {J}. Collect more episodes (more env copies or a shorter horizon).")
     return returns.mean(-2), returns.std(-2) / J**0.5
+
+
+def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next: torch.Tensor,
+                           signals: torch.Tensor, log_ratio: torch.Tensor, trajectory: torch.Tensor,
+                           step: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The weighted (self-normalised) doubly robust estimate ``[N, C]`` and its standard error ``[N, C]``.
+
+    Thomas and Brunskill's (2016) WDR: the per-decision ratio ``rho^i_{0:t}`` of
+    :func:`doubly_robust_returns` is divided by its mean over the trajectories at the same step,
+    ``bar rho_t = mean_j rho^j_{0:min(t, L_j - 1)}`` (a trajectory that has ended, after ``L_j``
+    steps, keeps its last ratio: the absorbing pad, whose ratio is 1 and residual 0):
+
+        ``WDR = mean_i V(s^i_0) + sum_t gamma^t mean_i rho^i_t res^i_t / bar rho_t``.
+
+    Dividing by ``bar rho_t`` (whose expectation is 1) bounds every step's weights by ``J`` and
+    takes out the ratios' common fluctuation: where a target is far from the behaviour and a few
+    paths carry huge products, the variance falls by an order of magnitude, for a bias of order
+    ``1 / J`` (it is consistent, and equals :func:`doubly_robust_returns`' mean where every
+    ratio is 1). The standard error is the delta method's over trajectories: the std of each
+    trajectory's influence ``D_i - sum_t b_t rho^i_t`` (``b_t = gamma^t mean_j rho^j_t res^j_t /
+    bar rho_t^2``, the denominators' share), over ``sqrt(J)``.
+
+    Args: as :func:`doubly_robust_returns`.
+
+    Returns:
+        the estimate ``[N, C]`` and its standard error ``[N, C]``.
+
+    Examples:
+        >>> # two one-step trajectories with ratios 2 and 0: self-normalised, the weights are 2 and 0
+        >>> z = torch.zeros(1, 2, 1, dtype=torch.float64)
+        >>> r = torch.tensor([[1.0], [3.0]], dtype=torch.float64)
+        >>> lr = torch.log(torch.tensor([[2.0, 1e-300]], dtype=torch.float64))
+        >>> est, se = weighted_doubly_robust(z, z, z, r, lr, torch.tensor([0, 1]), torch.tensor([0, 0]), 0.9)
+        >>> est[0, 0].item()
+        1.0
+    """
+    N, T, C = q_taken.shape
+    J = v_start.shape[1]
+    if J < 2:
+        raise ValueError(f"the weighted doubly robust estimate needs at least 2 trajectories observed from their "
+                         f"start; got {J}. Collect more episodes (more env copies or a shorter horizon).")
+    dt, dev = q_taken.dtype, q_taken.device
+    log_rho, keep, traj = _path_log_ratio(log_ratio.to(q_taken), trajectory, J)
+    rho = torch.exp(log_rho) * keep.to(dt)  # [N, T]
+    kept = keep.nonzero()[:, 0]
+    rows, t_of, i_of = kept, step[kept].long(), traj[kept]
+    S = int(t_of.max()) + 1
+    length = torch.zeros(J, dtype=torch.long, device=dev).scatter_reduce_(0, i_of, t_of + 1, "amax")
+    last = torch.zeros(J, dtype=torch.long, device=dev).scatter_reduce_(0, i_of, rows, "amax")
+    rho_last = rho[:, last]  # [N, J] each trajectory's ratio when it ended, held after
+    alive = rho.new_zeros(N, S).index_add_(1, t_of, rho[:, rows])
+    ended = rho.new_zeros(N, S + 1).index_add_(1, length, rho_last).cumsum(1)[:, :S]
+    rho_bar = (alive + ended) / J  # [N, S]
+    if not (rho_bar > 0).all():
+        raise ValueError("every trajectory's importance ratio is 0 at some step (the target never takes the "
+                         "actions the data took); the weighted estimate is undefined there.")
+    disc = _discount(torch.arange(S, device=dev), gamma, dt)  # [S]
+    residual = (signals.to(q_taken)[None] + gamma * v_next - q_taken)[:, rows]  # [N, R, C]
+    rho_res = rho[:, rows, None] * residual
+    D = v_start + q_taken.new_zeros(N, J, C).index_add_(
+        1, i_of, rho_res * (disc[t_of] / rho_bar[:, t_of])[..., None])
+    # the influence's denominator part: sum_t b_t rho^i_t, with the ended trajectories' held ratio
+    b = disc[None, :, None] * rho_res.new_zeros(N, S, C).index_add_(1, t_of, rho_res) / J / rho_bar[..., None] ** 2
+    share = q_taken.new_zeros(N, J, C).index_add_(1, i_of, rho[:, rows, None] * b[:, t_of])
+    after = torch.cat([b.flip(1).cumsum(1).flip(1), b.new_zeros(N, 1, C)], 1)  # sum_{t >= s} b_t
+    psi = D - share - rho_last[..., None] * after[:, length]
+    return D.mean(1), psi.std(1) / J**0.5
