@@ -13,6 +13,7 @@ from safe_cce.cac.spsa import rademacher
 from safe_cce.cac.timescales import check_timescales
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
+from safe_cce.utils.attributes import optional_attribute
 from safe_cce.utils.schedules import PowerSchedule, ScheduleLike, as_step_size
 from safe_cce.utils.seeding import make_generator
 from safe_cce.trainers.contract import run_trainer
@@ -133,10 +134,10 @@ class ConstrainedActorCritic(nn.Module):
         self.env, self.policy, self.features = env, policy, features
         self.num_replicas = R = batch[0] // 2
         self.device, self.dtype = env.device, dtype
-        model = getattr(env, "model", None)
+        model = optional_attribute(env, "model")
 
         if thresholds is None:
-            thresholds = getattr(env, "thresholds", None)
+            thresholds = optional_attribute(env, "thresholds")
             if thresholds is None:
                 raise ValueError("env has no thresholds attribute; pass thresholds=.")
         alpha = torch.as_tensor(thresholds, dtype=dtype).to(self.device)

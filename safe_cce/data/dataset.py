@@ -28,6 +28,7 @@ from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from tqdm.auto import trange
 
 from safe_cce.data.behaviours import PopulationBehaviour, TabularBehaviour, UniformBehaviour  # noqa: F401  (re-exported)
+from safe_cce.utils.attributes import optional_attribute
 
 __all__ = [
     "BehaviourDataset",
@@ -290,7 +291,7 @@ def _check_collect_arguments(env, behaviour, num_steps) -> None:
                         f"or TabularBehaviour(table)), got {behaviour!r}; the names ('uniform', ...) are for "
                         "collect_benchmark / safe-cce collect.")
     A = getattr(behaviour, "num_actions", None)
-    n = getattr(getattr(env, "action_spec", None), "n", None) or getattr(env, "num_actions", None)
+    n = getattr(optional_attribute(env, "action_spec"), "n", None) or optional_attribute(env, "num_actions")
     if A is not None and n is not None and int(A) != int(n):
         raise ValueError(f"the behaviour has {A} actions but the env has {n}; build it for this env "
                          f"(e.g. UniformBehaviour({n})).")
@@ -352,7 +353,7 @@ def collect(
     data = data.reshape(-1)
     data.set("is_init", data.get("is_init").reshape(-1))
     meta = {
-        "env": getattr(env, "config", {"name": type(env).__name__}),
+        "env": optional_attribute(env, "config", {"name": type(env).__name__}),
         "behaviour": behaviour.describe() if hasattr(behaviour, "describe") else {"kind": type(behaviour).__name__},
         "seed": int(seed),
         "num_steps": int(num_steps),

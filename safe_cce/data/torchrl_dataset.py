@@ -38,6 +38,7 @@ from tensordict import TensorDictBase
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 
 from safe_cce.data.dataset import METADATA_FILE, BehaviourDataset, DatasetError, TabularBehaviour, UniformBehaviour, collect
+from safe_cce.utils.attributes import optional_attribute
 
 __all__ = [
     "SafeCCEOfflineDataset",
@@ -80,7 +81,7 @@ def check_dataset_matches(metadata: dict, env, source: str | Path = "the dataset
         >>> check_dataset_matches({"env": {"name": "chain_walk", "seed": 0}}, envs.make("chain_walk"))
     """
     env_cfg = metadata.get("env") or {}
-    ref = dict(getattr(env, "config", {}) or {})
+    ref = dict(optional_attribute(env, "config", {}) or {})
     benchmark = ref.get("name")
     name = metadata.get("benchmark") or env_cfg.get("name")
     if name is not None and benchmark is not None and name != benchmark:
@@ -175,7 +176,7 @@ def make_behaviour(name: str, env) -> Callable[[torch.Tensor], torch.Tensor]:
     if name == "lp-mixture":
         from safe_cce.cmdp.solvers import solve_cmdp_lp
 
-        model = getattr(env, "model", None)
+        model = optional_attribute(env, "model")
         if model is None:
             raise ValueError("behaviour 'lp-mixture' needs a finite benchmark with an exact model; use 'uniform'.")
         lp = solve_cmdp_lp(model.to(dtype=torch.float64), env.thresholds.double())
@@ -183,7 +184,7 @@ def make_behaviour(name: str, env) -> Callable[[torch.Tensor], torch.Tensor]:
             raise ValueError("behaviour 'lp-mixture' needs a feasible LP; use 'uniform'.")
         return TabularBehaviour((0.5 * lp.policy + 0.5 / env.num_actions).float())
     if name == "benchmark":  # a benchmark's own behaviour policy (scarce_cmdp's env.behaviour_table)
-        if getattr(env, "behaviour_table", None) is None:
+        if optional_attribute(env, "behaviour_table") is None:
             raise ValueError("behaviour 'benchmark' needs a benchmark with its own behaviour policy (scarce_cmdp).")
         return TabularBehaviour(env.behaviour_table.float())
     raise ValueError(f"behaviour must be one of {list(BEHAVIOURS)}, got {name!r}.")

@@ -63,6 +63,7 @@ from safe_cce.trainers.contract import estimate_row
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
+from safe_cce.utils.attributes import optional_attribute
 from safe_cce.utils.registry import HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
@@ -170,7 +171,7 @@ class OfflineProblem:
             >>> p.num_actions, p.num_states, p.gamma
             (2, 450, 0.95)
         """
-        spec = getattr(env, "action_spec", None)
+        spec = optional_attribute(env, "action_spec")
         if spec is None:
             raise TypeError(f"expected a TorchRL env (or an object with its action_spec); got {type(env).__name__}.")
         space = getattr(spec, "space", None)
@@ -179,20 +180,20 @@ class OfflineProblem:
         else:
             raise ValueError(f"the env's action spec is {type(spec).__name__}; offline CCE searches softmax policies "
                              "over discrete actions: use a Categorical or OneHot action spec (GymWrapper does by default).")
-        gamma = getattr(env, "gamma", None) if gamma is None else gamma
+        gamma = optional_attribute(env, "gamma") if gamma is None else gamma
         if gamma is None or not 0.0 < float(gamma) < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}: pass gamma= (the env has none of its own).")
-        thresholds = getattr(env, "thresholds", None) if thresholds is None else thresholds
+        thresholds = optional_attribute(env, "thresholds") if thresholds is None else thresholds
         if thresholds is None:
             raise ValueError("no constraint thresholds: pass thresholds=[alpha_1, ...] (one per cost).")
         alpha = torch.as_tensor(thresholds, dtype=torch.float32).reshape(-1)
         if alpha.numel() == 0 or not torch.isfinite(alpha).all():
             raise ValueError(f"thresholds must be finite numbers, one per cost; got {thresholds!r}.")
         if maximize is None:
-            model = getattr(env, "model", None)
+            model = optional_attribute(env, "model")
             maximize = bool(getattr(model, "maximize", True))
         num_states = None
-        obs_spec = getattr(env, "observation_spec", None)
+        obs_spec = optional_attribute(env, "observation_spec")
         if obs_spec is not None and "observation" in obs_spec.keys():
             n = getattr(getattr(obs_spec["observation"], "space", None), "n", None)
             num_states = None if n is None else int(n)
@@ -680,6 +681,8 @@ def run_offline_cce(
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),
+                        "search_transitions": int(search_td.batch_size[0]),
+                        "search_trajectories": int(search_td.get("is_init").sum()),
                         "holdout_fraction": config.holdout_fraction, "split_seed": config.seed}
         summary["certificate"] = cert
         summary["claim"] = cert["message"]
@@ -691,7 +694,7 @@ def run_offline_cce(
     summary["certified"] = summary["certificate"] is not None and bool(summary["certificate"]["certified"])
     summary["returned"] = summary["certificate"]["choice"] if summary["certificate"] else "search"
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    name = env.config.get("name") if isinstance(getattr(env, "config", None), dict) else None
+    name = env.config.get("name") if isinstance(optional_attribute(env, "config"), dict) else None
     file_kw: dict[str, Any] = {"kind": "parameters", "benchmark": str(name or type(env).__name__),
                                "config": run_config, "certified": summary["certified"], "claim": summary["claim"]}
     if problem.num_states is not None and hasattr(population, "probs_table"):  # `safe-cce evaluate` reads the table

@@ -18,6 +18,7 @@ from safe_cce.cmdp.solvers import solve_cmdp_lp
 from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns, table_actor
 from safe_cce.pipelines.checks import check_env_kwargs
 from safe_cce.trainers.policy_file import load_policy_file, policy_kind, resolve_policy_path
+from safe_cce.utils.attributes import optional_attribute
 
 __all__ = ["evaluate_policy_file", "mean_and_standard_error"]  # the standard error lives in modules.rollouts
 
@@ -111,7 +112,7 @@ def _evaluate_on(file: Path, policy: dict, cfg: dict, name: str, kwargs: dict, m
     result: dict[str, Any] = {"policy": str(file), "benchmark": name, "env_kwargs": kwargs,
                               "algorithm": policy.get("algorithm", "cce" if cfg else None),
                               "thresholds": env.thresholds.tolist(), "finite": finite,
-                              "maximize": bool(getattr(getattr(env, "model", None), "maximize", True))}
+                              "maximize": bool(getattr(optional_attribute(env, "model"), "maximize", True))}
     if policy.get("algorithm") == "cce" and isinstance(policy.get("config"), dict) and "certify" in policy["config"]:
         result["certificate"] = policy.get("certificate")  # None: trained without one (certify=None)
     probs = policy.get("probs")

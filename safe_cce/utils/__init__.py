@@ -4,8 +4,9 @@
 ``rho_j`` / ``n_j`` and the step sizes ``PowerSchedule``), :mod:`~safe_cce.utils.threads` (the
 ``--threads`` policy), :mod:`~safe_cce.utils.flags` (command-line flags generated from config
 dataclasses), :mod:`~safe_cce.utils.formatting` (numbers as text), :mod:`~safe_cce.utils.plotting`
-(PNG figures, imported on use: it loads matplotlib) and :mod:`~safe_cce.utils.linalg` (the CPU
-LAPACK guard).
+(PNG figures, imported on use: it loads matplotlib), :mod:`~safe_cce.utils.linalg` (the CPU
+LAPACK guard) and :mod:`~safe_cce.utils.attributes` (an env's optional attribute, also from a closed
+batched env).
 """
 from __future__ import annotations
 

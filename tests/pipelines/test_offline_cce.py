@@ -414,3 +414,33 @@ def test_gym_cartpole_path_with_a_tiny_budget(tmp_path):
         assert "NOT certified" in res["claim"] and torch.equal(res["theta"], theta_b)
     mc = episode_returns(cp.make_env(0.1, num_envs=20), population.actor(theta_b), gamma=0.95, steps=100, seed=0)
     assert 0.0 < mc["value_mean"] <= 20.0 and mc["episodes"] == 20
+
+
+def test_a_closed_serial_env_and_its_collector_batch_go_in_as_they_are(tmp_path):
+    """SerialEnv data ``[3, T]`` from a Collector, which closes the env on shutdown: a closed (or not yet
+    started) batched env answers an unknown attribute with a RecursionError, so reading its optional
+    ``model`` / ``config`` used to fail; each copy's rows stay its own trajectory stream (every transition
+    counted, trajectories as many as the batch's starts), and the certificate says what data it split."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, GymEnv, InitTracker, SerialEnv, TransformedEnv, UnaryTransform
+
+    from safe_cce.figures import cartpole_cce as cp
+    from safe_cce.pipelines.offline_cce import OfflineProblem
+
+    cost = UnaryTransform(in_keys=["observation"], out_keys=["cost"], fn=lambda o: (o[..., :1].abs() > 0.1).float())
+    env = TransformedEnv(SerialEnv(3, lambda: GymEnv("CartPole-v1", categorical_action_encoding=True)),
+                         Compose(InitTracker(), cost))
+    assert OfflineProblem.from_env(env, gamma=0.95, thresholds=[2.5]).num_actions == 2  # not started yet
+    env.set_seed(0)
+    torch.manual_seed(0)
+    population, theta_b = cp.policy_family(), cp.behaviour_theta()
+    collector = Collector(env, population.actor(theta_b), frames_per_batch=600, total_frames=600)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == torch.Size([3, 200]) and env.is_closed
+    res = run_offline_cce(env, batch, population, cp.value_features(), tmp_path / "run", gamma=0.95, thresholds=[2.5],
+                          config=OfflineCCEConfig(iterations=1, samples=12, bootstrap=10, evaluator="lstdq"), theta0=theta_b,
+                          fallback=theta_b, progress=False)
+    data = res["certificate"]["data"]
+    assert data["search_transitions"] + data["holdout_transitions"] == 600
+    assert data["search_trajectories"] + data["holdout_trajectories"] == int(batch["is_init"].sum())
