@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.modules import ProbabilisticActor
+from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
 
@@ -84,38 +84,71 @@ class PolicyPopulation(nn.Module):
         idx = action.long().unsqueeze(0).expand(lp.shape[:-1]).unsqueeze(-1)
         return lp.gather(-1, idx).squeeze(-1)
 
-    def actor(self, theta: torch.Tensor, *, in_key="observation", out_key="action") -> ProbabilisticActor:
-        """One member as a TorchRL actor writing ``"logits"`` and a sampled integer ``"action"``.
+    def actor(self, theta: torch.Tensor, *, in_key="observation", out_key="action", env=None) -> ProbabilisticActor:
+        """One member as a TorchRL actor writing ``"logits"`` and a sampled ``"action"``.
 
         Sampling happens under ``set_exploration_type(ExplorationType.RANDOM)``; otherwise
         the actor plays the most likely action, as TorchRL actors do.
 
         Args:
             theta: ``[d]`` (or ``[1, d]``) parameters of the member.
+            env: the env it will act in (optional). Its specs decide the encodings: a ``OneHot``
+                observation spec (``GymEnv``'s default for a ``Discrete`` space) is read as state
+                indices, and a ``OneHot`` action spec gets one-hot actions (``OneHotCategorical``);
+                without it, observations are what the population reads and actions are indices
+                (``GymEnv(..., categorical_action_encoding=True)``).
+
+        Examples:
+            >>> from torchrl.envs import GymEnv
+            >>> env = GymEnv("FrozenLake-v1")  # one-hot observations and actions
+            >>> pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+            >>> td = env.rollout(3, pop.actor(torch.zeros(64), env=env))
+            >>> td["action"].shape, int(td["action"].sum())
+            (torch.Size([3, 4]), 3)
         """
+        from torchrl.data import OneHot
+
         theta = self.check_theta(theta)
         if theta.shape[0] != 1:
             raise ValueError(f"actor() takes one member's parameters, got {theta.shape[0]}.")
-        module = TensorDictModule(_Member(self, theta[0]), in_keys=[in_key], out_keys=["logits"])
+        one_hot_obs = one_hot_action = False
+        if env is not None:
+            obs_spec = env.observation_spec.get(in_key, None) if in_key in env.observation_spec.keys(True) else None
+            one_hot_obs = isinstance(obs_spec, OneHot)
+            one_hot_action = isinstance(env.action_spec, OneHot)
+            n = getattr(getattr(env.action_spec, "space", None), "n", None)
+            if n is not None and int(n) != self.num_actions:
+                raise ValueError(f"the env has {int(n)} actions, this population {self.num_actions}.")
+        module = TensorDictModule(_Member(self, theta[0], one_hot_obs), in_keys=[in_key], out_keys=["logits"])
         return ProbabilisticActor(
             module,
             in_keys=["logits"],
             out_keys=[out_key],
-            distribution_class=torch.distributions.Categorical,
+            distribution_class=_OneHotCategorical if one_hot_action else torch.distributions.Categorical,
             return_log_prob=True,
         )
+
+
+class _OneHotCategorical(OneHotCategorical):
+    """torchrl's ``OneHotCategorical`` whose mode is one action on ties too (the first most likely, as
+    ``Categorical``'s): torchrl's marks every tied action, which no env can step."""
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return torch.nn.functional.one_hot(self.logits.argmax(-1), self.logits.shape[-1])
 
 
 class _Member(nn.Module):
     """Logits of one fixed member, for observations of any batch shape."""
 
-    def __init__(self, population: PolicyPopulation, theta: torch.Tensor) -> None:
+    def __init__(self, population: PolicyPopulation, theta: torch.Tensor, one_hot_obs: bool = False) -> None:
         super().__init__()
         self.population = population
+        self.one_hot_obs = one_hot_obs  # the env writes states one-hot: the population reads indices
         self.register_buffer("theta", theta.detach().clone())
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        inputs = self.population.preprocess(obs)
+        inputs = self.population.preprocess(obs.argmax(-1) if self.one_hot_obs else obs)
         return self.population.logits_from(self.theta.unsqueeze(0), inputs)[0]
 
 

@@ -105,9 +105,10 @@ class OfflineCCEConfig:
             confidence set of models per visited pair, unvisited pairs at their worst: valid at every
             count; needs state-index observations); ``"doubly_robust"``, ``G + z SE`` with the
             held-out doubly robust estimate (:class:`~safe_cce.prediction.LSTDQEvaluator` with
-            ``correction="doubly_robust"`` over the value features: unbiased whatever the features,
-            given the behaviour probabilities the data record, so only the normal approximation of a
-            mean over held-out trajectories remains); ``"normal"``, ``G + z SE`` with the held-out
+            ``correction="doubly_robust"`` over the value features, its control variate LSTDQ's fit
+            on the search part: unbiased whatever the features, given the behaviour probabilities the
+            data record and a fit the held-out actions did not shape, so only the normal
+            approximation of a mean over held-out trajectories remains); ``"normal"``, ``G + z SE`` with the held-out
             evaluator's own estimate and standard error (resting on the evaluator's consistency:
             LSTDQ's CartPole G is 131-143% off); ``"auto"`` (default), the certificate when the
             observations are state indices (a ``Categorical`` observation spec), else the doubly
@@ -149,7 +150,9 @@ class OfflineProblem:
         gamma: the discount.
         thresholds: ``[K]`` alpha.
         maximize: whether the objective is maximised.
-        num_states: S when observations are state indices (a ``Categorical`` spec), else None.
+        num_states: S when observations are states (a ``Categorical`` or ``OneHot`` spec), else None.
+        one_hot_states: whether the env writes its states one-hot (``GymEnv``'s default for a
+            ``Discrete`` space); the data's are then read as indices (the data digest covers that).
     """
 
     num_actions: int
@@ -157,6 +160,7 @@ class OfflineProblem:
     thresholds: torch.Tensor
     maximize: bool = True
     num_states: int | None = None
+    one_hot_states: bool = False
 
     @classmethod
     def from_env(cls, env, *, gamma: float | None = None, thresholds=None, maximize: bool | None = None):
@@ -192,12 +196,15 @@ class OfflineProblem:
         if maximize is None:
             model = optional_attribute(env, "model")
             maximize = bool(getattr(model, "maximize", True))
-        num_states = None
+        from torchrl.data import OneHot
+
+        num_states, one_hot = None, False
         obs_spec = optional_attribute(env, "observation_spec")
         if obs_spec is not None and "observation" in obs_spec.keys():
             n = getattr(getattr(obs_spec["observation"], "space", None), "n", None)
             num_states = None if n is None else int(n)
-        return cls(num_actions, float(gamma), alpha, bool(maximize), num_states)
+            one_hot = num_states is not None and isinstance(obs_spec["observation"], OneHot)
+        return cls(num_actions, float(gamma), alpha, bool(maximize), num_states, one_hot)
 
     def to_dict(self) -> dict:
         return {"num_actions": self.num_actions, "gamma": self.gamma, "thresholds": self.thresholds.tolist(),
@@ -243,18 +250,28 @@ def _logits_network(policy) -> nn.Module:
                     f"ProbabilisticActor; got {type(policy).__name__}.")
 
 
-def offline_transitions(data, keys=None, *, num_actions: int | None = None) -> TensorDictBase:
+def offline_transitions(data, keys=None, *, num_actions: int | None = None,
+                        one_hot_states: bool = False) -> TensorDictBase:
     """The transitions ``[T]`` of any dataset form, in the library's layout, validated.
 
     Accepts what :func:`~safe_cce.prediction.statistics.as_transitions` reads; a collector's
     own layout (``action_log_prob`` or ``logits`` instead of ``behaviour_prob``, time last) goes
-    through :func:`~safe_cce.data.torchrl_dataset.transitions_from_rollout` first.
+    through :func:`~safe_cce.data.torchrl_dataset.transitions_from_rollout` first. With
+    ``one_hot_states`` (an env whose observation spec is ``OneHot``) one-hot observation rows
+    ``[T, S]`` become state indices ``[T]``.
     """
     td = as_transitions(data, keys)
     if "behaviour_prob" not in td.keys() and ("action_log_prob" in td.keys() or "logits" in td.keys()):
         from safe_cce.data.torchrl_dataset import transitions_from_rollout
 
         td = transitions_from_rollout(td)
+    if one_hot_states and td.get("observation").dim() == 2:
+        from safe_cce.data.layout import action_indices
+
+        T = td.batch_size[0]
+        td = td.clone()
+        td.set("observation", action_indices(td.get("observation"), T, "'observation'"))
+        td.set(("next", "observation"), action_indices(td.get(("next", "observation")), T, "('next', 'observation')"))
     try:
         validate_transitions(td, num_actions=num_actions)
     except DatasetError as err:
@@ -452,14 +469,15 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         pick = 0
     ok = bool(certified[pick])
     overall = f"{100 * confidence:g}%"
+    alphas = [round(a, 6) for a in alpha.tolist()]  # float32 thresholds print as 0.20000000298023224
     if ok:
         basis = how if own_bounds else f"a normal approximation with {how}"
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
-                   f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
+                   f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
     else:
         why = ("its estimate lies outside the attainable range " f"{signal_range.tolist()}"
                if not bool(ok_range[pick]) else
-               f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alpha.tolist()}")
+               f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
         head = ("no candidate is certified to improve on the fallback, which comes back"
                 if labels[pick] == fallback else f"returned {records[pick]['label']}")
         message = f"NOT certified: {head}; its {why}" if not why.startswith("its") else f"NOT certified: {head}; {why}"
@@ -587,7 +605,8 @@ def run_offline_cce(
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
     population = as_population(policy, problem.num_actions)
     spec = config.evaluator if evaluator is None else evaluator
-    td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions)
+    td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions,
+                             one_hot_states=problem.one_hot_states)
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
     if theta0 is None:
         theta0 = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
@@ -666,9 +685,18 @@ def run_offline_cce(
                     maximize=problem.maximize, bound="certificate", confidence=level)
 
             holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
-        elif holdout_bound == "doubly_robust":  # unbiased for any features: LSTDQ's fit as the control variate
+        elif holdout_bound == "doubly_robust":
+            # unbiased for any features, given the control variate: LSTDQ's fit made on the search part, which
+            # the held-out actions cannot have shaped (a fit on the held-out part values exactly the pairs its
+            # paths did not take at the prior, and the residuals no longer average to 0: on Taxi-v4 the
+            # behaviour's held-out V came out -31 against its true -10.3). Its ridge shrinks to 0, not to the
+            # worst total: a control variate only sets the variance, and untaken pairs valued at the worst
+            # made it 9x the standard error of the zero prior's (Taxi-v4: V -8.0 +- 1.18 against -10.5 +- 0.14)
+            fit = LSTDQEvaluator(search_td, population, features, gamma=problem.gamma, maximize=problem.maximize,
+                                 seed=config.seed, prior="zero")
             holdout_eval = LSTDQEvaluator(holdout_td, population, features, gamma=problem.gamma,
-                                          maximize=problem.maximize, seed=config.seed, correction="doubly_robust")
+                                          maximize=problem.maximize, seed=config.seed, correction="doubly_robust",
+                                          control_variate=fit, prior="zero")
         else:
             holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
                                                   initial_features=initial_features, settings=settings,

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch import nn
 
 from safe_cce.data.dataset import validate_transitions
 from safe_cce.data.keys import DatasetKeys
@@ -139,6 +140,19 @@ class LSTDQEvaluator(KeyedEvaluator):
             over the trajectories (:func:`~safe_cce.prediction.functional.doubly_robust.weighted_doubly_robust`):
             consistent rather than unbiased (a bias of order ``1 / J``), with far less variance
             for targets far from the behaviour; ``*_std`` its delta-method standard error.
+        control_variate: with a ``correction``, the :class:`LSTDQEvaluator` whose fit is the control
+            variate (same population, value features and gamma, on other data: the search part of a
+            split); default, the cross-fitted folds' fits (``cross_fit``). A fit made on the same
+            trajectories is shaped by their actions: with one-hot features it values exactly the
+            pairs they did not take at the prior, so ``V(s) - Q(s, a_t)`` no longer averages to 0
+            over the taken actions (on Taxi-v4 the behaviour's held-out V came out -31 against its
+            true -10.3). Fitted on other data, ``Q`` is a fixed function for these trajectories and
+            the estimate exactly unbiased.
+        cross_fit: with a ``correction`` and no ``control_variate`` (default True): the trajectories
+            go to two folds (alternate ones) and each fold's residuals are centred on LSTDQ's fit to
+            the other fold (ridge shrunk to 0: a control variate only sets the variance), the
+            estimate the mean over both and its standard error that of a mean over all
+            trajectories; ``False`` centres them on this evaluator's own fit (biased as above).
 
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N], ``constraint_std`` [N, K], ``attainable`` [N] (every estimate within
@@ -182,6 +196,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         dtype: torch.dtype = torch.float64,
         dataset_keys: DatasetKeys | None = None,
         correction: str | None = None,
+        control_variate: "LSTDQEvaluator | None" = None,
+        cross_fit: bool = True,
     ) -> None:
         super().__init__()
         if not 0.0 <= float(gamma) < 1.0:
@@ -204,6 +220,18 @@ class LSTDQEvaluator(KeyedEvaluator):
             raise ValueError(f"correction={correction!r} averages over the data's own trajectories from their starts; "
                              "drop initial_observations (or use correction=None).")
         self.correction = correction
+        if control_variate is not None:
+            if correction is None:
+                raise ValueError("control_variate= is the fit a correction centres its residuals on: pass "
+                                 "correction='doubly_robust' (or 'weighted_doubly_robust') with it.")
+            if not isinstance(control_variate, LSTDQEvaluator):
+                raise TypeError(f"control_variate must be an LSTDQEvaluator, got {type(control_variate).__name__}.")
+            if control_variate.population is not population or control_variate.gamma != float(gamma) \
+                    or control_variate.features_dim != features.dim:
+                raise ValueError("control_variate must share this evaluator's population, value features and gamma "
+                                 "(an LSTDQEvaluator on the other part of the data, built with the same arguments).")
+        self.control_variate = control_variate
+        self.features_dim = int(features.dim)
         ordered = correction is not None  # the doubly robust weights are products along each trajectory
         # LSTDQ sums over transitions: it needs no time order (its bootstrap resamples the
         # trajectories that is_init opens), so unordered and wrapped buffers are read as they are
@@ -360,6 +388,21 @@ class LSTDQEvaluator(KeyedEvaluator):
         elif not self.by_trajectory:
             self.register_buffer("boot_rows", boot_rows)
         self._factor_moments(boot, boot_rows if not self.by_trajectory else None)
+        self._folds = None
+        if correction is not None and control_variate is None and cross_fit:
+            # two folds of whole trajectories, alternate ones (independent given the behaviour): each fold's
+            # residuals are centred on the other fold's fit, which its own actions did not shape
+            fold = trajectory_ids(starts) % 2 == 1
+            if not fold.any() or fold.all():
+                raise ValueError("cross_fit=True needs at least 2 trajectories observed from their start, one per "
+                                 "fold; collect more episodes, or pass cross_fit=False.")
+            kw = dict(gamma=gamma, ridge=ridge, replicates=2, maximize=maximize, signal_range=signal_range,
+                      dtype=dtype)
+            parts = [td[~fold], td[fold]]
+            fits = [LSTDQEvaluator(part, population, features, prior="zero", **kw) for part in parts]
+            self._folds = nn.ModuleList([LSTDQEvaluator(parts[i], population, features, prior="zero",
+                                                        correction=correction, control_variate=fits[1 - i], **kw)
+                                         for i in range(2)])
         if correction is not None:
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
@@ -367,6 +410,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("dr_inputs", population.preprocess(obs))
             self.register_buffer("dr_action", td.get("action").long().reshape(-1))
             self.register_buffer("dr_log_mu", td.get("behaviour_prob").reshape(-1).to(dtype).log())
+            self.register_buffer("dr_alive", alive)  # [T]: a fit with another offset shifts the signals by it
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -610,10 +654,10 @@ class LSTDQEvaluator(KeyedEvaluator):
             if self.correction is None:
                 sol = self._fast_solve(theta, return_system=False)
                 totals, std = sol["totals"], self._bootstrap_std(sol)
-            elif self.correction == "doubly_robust":  # the reference solve gives the fit's next values
-                totals, std = doubly_robust(doubly_robust_returns(*self._doubly_robust_parts(theta, self.solve(theta))))
+            elif self.correction == "doubly_robust":
+                totals, std = doubly_robust(doubly_robust_returns(*self._corrected_parts(theta)))
             else:
-                totals, std = weighted_doubly_robust(*self._doubly_robust_parts(theta, self.solve(theta)))
+                totals, std = weighted_doubly_robust(*self._corrected_parts(theta))
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
                "constraint_std": std[:, 1:], "attainable": attainable(totals, self.attainable_range)}
         if self.bound is not None:
@@ -623,21 +667,44 @@ class LSTDQEvaluator(KeyedEvaluator):
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
         return tensordict
 
-    def _doubly_robust_parts(self, theta: torch.Tensor, sol: dict) -> tuple:
-        """The arguments of :func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns` with the
-        LSTDQ fit as control variate (its start values, ``Q`` of each taken pair, ``V`` of each next state).
+    def _corrected_parts(self, theta: torch.Tensor) -> tuple:
+        """:meth:`_doubly_robust_parts` of the whole data: this evaluator's, or its two folds' side by side
+        (cross-fitted: each fold's trajectories centred on the other fold's fit)."""
+        if self._folds is None:
+            return self._doubly_robust_parts(theta)
+        a, b = (fold._doubly_robust_parts(theta) for fold in self._folds)
+        J_a = a[0].shape[1]
+        traj_b = torch.where(b[5] >= 0, b[5] + J_a, b[5])
+        return (torch.cat([a[0], b[0]], 1), torch.cat([a[1], b[1]], 1), torch.cat([a[2], b[2]], 1),
+                torch.cat([a[3], b[3]], 0), torch.cat([a[4], b[4]], 1), torch.cat([a[5], traj_b]),
+                torch.cat([a[6], b[6]]), self.gamma)
+
+    def _doubly_robust_parts(self, theta: torch.Tensor) -> tuple:
+        """The arguments of :func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns` with an
+        LSTDQ fit as control variate (its start values, ``Q`` of each taken pair, ``V`` of each next state):
+        this evaluator's own fit, or ``control_variate``'s (made on other data) read at this data's rows.
 
         With the prior's offset ``c`` (``Q = c + psi^T w``) the TD residual ``r + gamma V(s') - Q(s, a)``
         equals ``(r - c (1 - gamma 1{s' alive})) + gamma phi_bar^T w - phi^T w``: the shifted signals the
-        fit was solved for, without the offset; only the start value ``q_start`` carries it.
+        fit was solved for, without the offset; only the start value ``q_start`` carries it. A fit with
+        another offset ``c'`` shifts this data's signals by ``(c - c') (1 - gamma 1{s' alive})``.
         """
-        w = sol["w"]
+        cv = self if self.control_variate is None else self.control_variate
+        fit = cv.solve(theta)  # the reference solve: its [N, R, A F] expected next features give the fit's V(s')
+        w = fit["w"]
+        if cv is self:
+            nbar, q_start, signals = fit["next_phi_bar"], fit["q_start"], self.transition_signals
+        else:
+            nbar = self._expected(theta, self.next_inputs, self.f_next)
+            start = self._expected(theta, self.start_inputs, self.start_f)  # [N, J, A F]
+            q_start = torch.einsum("njd,ndc->njc", start, w) + cv.offset
+            signals = self.transition_signals + (self.offset - cv.offset) * (1 - self.gamma * self.dr_alive)[:, None]
         q_taken = torch.einsum("rd,ndc->nrc", self.phi, w)[:, self.row_of]
-        v_next = torch.einsum("nrd,ndc->nrc", sol["next_phi_bar"], w)[:, self.row_of]  # 0 after termination
+        v_next = torch.einsum("nrd,ndc->nrc", nbar, w)[:, self.row_of]  # 0 after termination
         log_pi = self.population.log_probs_from(theta, self.dr_inputs).to(self.dtype)  # [N, T, A]
         log_ratio = log_pi.gather(-1, self.dr_action.expand(theta.shape[0], -1)[..., None])[..., 0] - self.dr_log_mu
-        return (sol["q_start"][:, self.start_row], q_taken, v_next, self.transition_signals,
-                log_ratio, self.dr_trajectory, self.dr_step, self.gamma)
+        return (q_start[:, self.start_row], q_taken, v_next, signals, log_ratio, self.dr_trajectory, self.dr_step,
+                self.gamma)
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate

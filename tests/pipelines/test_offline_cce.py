@@ -397,14 +397,18 @@ def test_gym_cartpole_path_with_a_tiny_budget(tmp_path):
     cert = res["certificate"]
     assert all(c["attainable"] or not c["certified"] for c in cert["candidates"])
     # continuous observations with recorded behaviour probabilities: the held-out check is doubly robust,
-    # each candidate's estimate that of LSTDQEvaluator(correction="doubly_robust") on the held-out part
+    # each candidate's estimate that of LSTDQEvaluator(correction="doubly_robust") on the held-out part with
+    # the control variate fitted on the search part
     assert cert["standard_error"] == "the doubly robust estimate's standard error"
     from safe_cce.certification.split import split_trajectories
     from safe_cce.pipelines.offline_cce import offline_transitions
     from safe_cce.prediction import LSTDQEvaluator
 
-    _, holdout = split_trajectories(offline_transitions(data, None, num_actions=2), cfg.holdout_fraction, seed=cfg.seed)
-    dr = LSTDQEvaluator(holdout, population, cp.value_features(), gamma=0.95, correction="doubly_robust")
+    search, holdout = split_trajectories(offline_transitions(data, None, num_actions=2), cfg.holdout_fraction,
+                                         seed=cfg.seed)
+    fit = LSTDQEvaluator(search, population, cp.value_features(), gamma=0.95, prior="zero")
+    dr = LSTDQEvaluator(holdout, population, cp.value_features(), gamma=0.95, correction="doubly_robust",
+                        control_variate=fit, prior="zero")
     s_theta = res["search_theta"]
     out = dr(torch.stack([s_theta, theta_b + 0.5 * (s_theta - theta_b), theta_b + 0.25 * (s_theta - theta_b), theta_b]))
     for m, rec in enumerate(cert["candidates"]):
@@ -444,3 +448,37 @@ def test_a_closed_serial_env_and_its_collector_batch_go_in_as_they_are(tmp_path)
     data = res["certificate"]["data"]
     assert data["search_transitions"] + data["holdout_transitions"] == 600
     assert data["search_trajectories"] + data["holdout_trajectories"] == int(batch["is_init"].sum())
+
+
+def test_one_hot_states_and_actions_as_gym_env_writes_them_by_default(tmp_path):
+    """GymEnv("FrozenLake-v1") without categorical_action_encoding: one-hot observations and actions. The
+    population's actor steps it (``env=``: states read as indices, actions written one-hot; without it
+    gymnasium fails on an index it cannot look up), and the run on the one-hot batch is the run on the
+    same batch with the indices written out by hand: the same policy and the same certificate."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, GymEnv, InitTracker, StepCounter, TransformedEnv, UnaryTransform
+
+    cost = UnaryTransform(in_keys=["observation"], out_keys=["cost"],
+                          fn=lambda o: o[..., [6, 10]].sum(-1, keepdim=True).float())
+    env = TransformedEnv(GymEnv("FrozenLake-v1", is_slippery=True), Compose(StepCounter(100), InitTracker(), cost))
+    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+    theta_b = torch.zeros(pop.param_dim)
+    env.set_seed(0)
+    torch.manual_seed(0)
+    collector = Collector(env, pop.actor(theta_b, env=env), frames_per_batch=2000, total_frames=2000)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["observation"].shape == (2000, 16) and (batch["action"].sum(-1) == 1).all()
+    kw = dict(gamma=0.95, thresholds=[0.2], theta0=theta_b, progress=False,
+              config=OfflineCCEConfig(iterations=2, samples=12, bootstrap=10))
+    one_hot = run_offline_cce(env, batch, pop, OneHotFeatures(16), tmp_path / "one_hot", **kw)
+    indices = batch.clone()
+    indices["observation"] = batch["observation"].argmax(-1)
+    indices["next", "observation"] = batch["next", "observation"].argmax(-1)
+    indices["action"] = batch["action"].argmax(-1)
+    index_env = TransformedEnv(GymEnv("FrozenLake-v1", is_slippery=True, categorical_action_encoding=True),
+                               Compose(StepCounter(100), InitTracker()))
+    plain = run_offline_cce(index_env, indices, pop, OneHotFeatures(16), tmp_path / "indices", **kw)
+    assert torch.equal(one_hot["theta"], plain["theta"])
+    assert one_hot["certificate"]["constraint_bound"] == plain["certificate"]["constraint_bound"]
+    assert one_hot["claim"] == plain["claim"]

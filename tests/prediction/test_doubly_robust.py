@@ -191,3 +191,59 @@ def test_bad_inputs_say_what_is_wrong():
         LSTDQEvaluator(shuffled, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust")
     with pytest.raises(ValueError, match="at least 2 trajectories"):
         doubly_robust(torch.zeros(1, 1, 2))
+
+
+def test_a_fit_on_other_data_makes_the_estimate_unbiased_where_its_own_fit_is_not():
+    # 12 states x 3 actions, a behaviour taking action 0 with probability 0.91: 40 episodes leave most
+    # other pairs untaken, and a one-hot fit on the same episodes values exactly those at the prior (the
+    # worst attainable total), so V(s) - Q(s, a_t) is negative on average over the taken actions. Fitted on
+    # an independent dataset of the same size (the search part of a split), Q is a fixed function for these
+    # episodes: unbiased, its standard error the spread. 60 datasets; exact values of the CMDP.
+    S, A, gamma = 12, 3, 0.9
+    m = random_cmdp(S, A, seed=1)
+    pop = SoftmaxPopulation(OneHotFeatures(S), A)
+    theta_mu = torch.zeros(1, pop.param_dim)
+    theta_mu.view(A, S)[0] = 3.0
+    mu = pop.log_probs(theta_mu, torch.arange(S)).exp()[0].to(F64)
+    theta = torch.cat([theta_mu, theta_mu + 0.5 * torch.randn(2, pop.param_dim, generator=torch.Generator().manual_seed(5))])
+    truth = exact_values(m, pop.log_probs(theta, torch.arange(S)).exp().to(F64), gamma)
+    g = torch.Generator().manual_seed(2)
+    runs = {"own": ([], []), "other": ([], []), "cross-fitted": ([], [])}
+    for _ in range(60):
+        other, data = simulate(m, mu, 40, g), simulate(m, mu, 40, g)
+        fit = LSTDQEvaluator(other, pop, OneHotFeatures(S), gamma=gamma)
+        for name, cv, cross in (("own", None, False), ("other", fit, False), ("cross-fitted", None, True)):
+            out = LSTDQEvaluator(data, pop, OneHotFeatures(S), gamma=gamma, correction="doubly_robust",
+                                 control_variate=cv, cross_fit=cross)(theta)
+            runs[name][0].append(torch.cat([out["value"][:, None], out["constraint"]], 1))
+            runs[name][1].append(torch.cat([out["value_std"][:, None], out["constraint_std"]], 1))
+    # the other data's fit, and (the default) each half of the data centred on the other half's fit
+    for name in ("other", "cross-fitted"):
+        est, std = (torch.stack(x) for x in runs[name])
+        spread = est.std(0)
+        assert ((est.mean(0) - truth).abs() <= 3 * spread / 60**0.5).all(), (name, est.mean(0), truth)
+        assert ((std.mean(0) / spread > 0.75) & (std.mean(0) / spread < 1.3)).all(), name
+        assert ((est - truth).abs() <= 1.96 * std).to(F64).mean() >= 0.85, name
+    own = torch.stack(runs["own"][0])
+    # the test has teeth: the own fit is off by many of its spread's standard errors
+    assert ((own.mean(0) - truth).abs() > 5 * own.std(0) / 60**0.5).any()
+
+
+def test_a_control_variate_must_match():
+    m = random_cmdp()
+    data = simulate(m, torch.full((5, 2), 0.5, dtype=F64), 20, torch.Generator().manual_seed(0))
+    pop = SoftmaxPopulation(OneHotFeatures(5), 2)
+    fit = LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9)
+    with pytest.raises(ValueError, match="pass correction="):
+        LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, control_variate=fit)
+    with pytest.raises(ValueError, match="share this evaluator's population, value features and gamma"):
+        LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.8, correction="doubly_robust", control_variate=fit)
+    with pytest.raises(TypeError, match="must be an LSTDQEvaluator"):
+        LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust", control_variate=object())
+    # with its own data as the other data, the estimate is the own fit's
+    a = LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust",
+                       cross_fit=False)(torch.zeros(2, 10))
+    b = LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust",
+                       control_variate=fit)(torch.zeros(2, 10))
+    torch.testing.assert_close(a["value"], b["value"])
+    torch.testing.assert_close(a["constraint_std"], b["constraint_std"])
