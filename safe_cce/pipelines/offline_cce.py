@@ -62,7 +62,7 @@ from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.trainers.contract import estimate_row
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
-from safe_cce.prediction.q_evaluation import LSTDQEvaluator
+from safe_cce.prediction.q_evaluation import Z_ATTAINABLE, LSTDQEvaluator
 from safe_cce.utils.attributes import optional_attribute
 from safe_cce.utils.registry import HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
 
@@ -408,9 +408,6 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     level = candidate_level(confidence, M)
     z = NormalDist().inv_cdf(level)
     totals = torch.cat([value[:, None], constraint], -1)
-    ok_range = attainable(totals, signal_range)
-    if "attainable" in out.keys():
-        ok_range &= out.get("attainable").reshape(-1).bool()
 
     def own_constraint_bound(ev, out_ev, lvl: float) -> torch.Tensor:
         if "constraint_bound" not in out_ev.keys() or "value_bound" not in out_ev.keys():
@@ -435,6 +432,12 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         g_se = g_se.reshape(constraint.shape)
         g_bound = constraint + z * g_se
         v_bound = value - z * v_se.reshape(-1) if maximize else value + z * v_se.reshape(-1)
+
+    # a normal approximation's estimate may lie outside the attainable range by its noise (an edge truth)
+    slack = None if own_bounds else Z_ATTAINABLE * torch.cat([v_se.reshape(-1, 1), g_se], -1)
+    ok_range = attainable(totals, signal_range, slack=slack)
+    if "attainable" in out.keys():
+        ok_range &= out.get("attainable").reshape(-1).bool()
 
     def bounds_at(lvl: float) -> torch.Tensor:
         if not own_bounds:

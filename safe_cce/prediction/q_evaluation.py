@@ -33,6 +33,8 @@ sums (``python -m benchmarks.lstdq_speed`` times it and names the forms it takes
 """
 from __future__ import annotations
 
+from statistics import NormalDist
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -56,6 +58,10 @@ __all__ = ["LSTDQEvaluator", "PRIORS", "CORRECTIONS"]
 # what LSTDQEvaluator(correction=) does with its fit: report it, or make it the control variate of the
 # per-decision doubly robust estimate, plain (unbiased) or self-normalised (consistent, far less variance)
 CORRECTIONS = (None, "doubly_robust", "weighted_doubly_robust")
+
+# standard errors a doubly robust estimate may lie outside the attainable range by: its noise, one-sided
+# 1 in 10^6 (a wider miss is an artefact, whatever its level)
+Z_ATTAINABLE = NormalDist().inv_cdf(1 - 1e-6)
 
 # what LSTDQEvaluator's ridge shrinks the action values to (its ``prior``)
 PRIORS = ("pessimistic", "zero")
@@ -659,7 +665,10 @@ class LSTDQEvaluator(KeyedEvaluator):
             else:
                 totals, std = weighted_doubly_robust(*self._corrected_parts(theta))
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
-               "constraint_std": std[:, 1:], "attainable": attainable(totals, self.attainable_range)}
+               "constraint_std": std[:, 1:],
+               # a corrected estimate is unbiased but noisy: outside the range by its noise is no artefact
+               "attainable": attainable(totals, self.attainable_range,
+                                        slack=None if self.correction is None else Z_ATTAINABLE * std)}
         if self.bound is not None:
             bound = delta_bound(totals, std, self.confidence, self.maximize)
             out.update(value_bound=bound[:, 0], constraint_bound=bound[:, 1:])

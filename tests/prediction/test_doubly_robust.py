@@ -247,3 +247,25 @@ def test_a_control_variate_must_match():
                        control_variate=fit)(torch.zeros(2, 10))
     torch.testing.assert_close(a["value"], b["value"])
     torch.testing.assert_close(a["constraint_std"], b["constraint_std"])
+
+
+def test_an_estimate_at_the_edge_of_the_attainable_range_is_attainable():
+    # every reward -1, no cost, no path ends: every policy's V is exactly -1 / (1 - gamma) = -10, G = 0, the
+    # attainable range has width 0. The cross-fitted estimate is unbiased and noisy (its fits shrink to 0),
+    # so it lies just outside half the time: by its noise, not as an artefact. A far-off estimate still is one.
+    m = random_cmdp(5, 2, seed=3)
+    m = {**m, "r": torch.full_like(m["r"], -1.0), "c": torch.zeros_like(m["c"]), "p_end": 0.0}
+    g = torch.Generator().manual_seed(4)
+    data = simulate(m, torch.full((5, 2), 0.5, dtype=F64), 30, g, horizon=80)
+    data["next", "reward"] = torch.full_like(data["next", "reward"], -1.0)  # simulate adds noise
+    pop = SoftmaxPopulation(OneHotFeatures(5), 2)
+    theta = 0.5 * torch.randn(8, pop.param_dim, generator=g)
+    ev = LSTDQEvaluator(data, pop, OneHotFeatures(5), gamma=0.9, correction="doubly_robust")
+    out = ev(theta)
+    assert (out["value"] - (-10.0)).abs().max() < 0.05 and out["constraint"].abs().max() < 1e-12
+    assert out["attainable"].all()
+    from safe_cce.prediction.functional.bounds import attainable
+
+    far = torch.cat([out["value"][:, None] + 1.0, out["constraint"]], 1)  # 1 above the largest attainable V
+    std = torch.cat([out["value_std"][:, None], out["constraint_std"]], 1)
+    assert not attainable(far, ev.attainable_range, slack=4.75 * std).any()

@@ -112,16 +112,27 @@ def value_range(signal_min: torch.Tensor, signal_max: torch.Tensor, gamma: float
     return lo, hi
 
 
-def attainable(totals: torch.Tensor, value_range: torch.Tensor, rtol: float = 1e-6) -> torch.Tensor:
+def attainable(totals: torch.Tensor, value_range: torch.Tensor, rtol: float = 1e-6,
+               slack: torch.Tensor | None = None) -> torch.Tensor:
     """``[N]`` bool: every estimate of ``totals`` ``[N, C]`` lies in ``value_range`` ``[2, C]``
-    (lows, highs), up to ``rtol`` of the range's width for rounding.
+    (lows, highs), up to ``rtol`` of the range's width for rounding and ``slack`` ``[N, C]``.
+
+    ``slack`` is for an unbiased but noisy estimate (doubly robust): ``z`` of its standard errors. A
+    truth at the range's edge (every policy's G = 0 when no cost was ever seen; V = -1 / (1 - gamma)
+    when every reward is -1 and no path ends) has such an estimate outside the range half the time,
+    by sampling noise, not as the artefact (CartPole V = 126.7 <= 20) that the check is for.
 
     Examples:
         >>> attainable(torch.tensor([[5.0, 1.0], [21.0, 1.0]]), torch.tensor([[0.0, 0.0], [20.0, 20.0]]))
         tensor([ True, False])
+        >>> attainable(torch.tensor([[20.5, 1.0]]), torch.tensor([[0.0, 0.0], [20.0, 20.0]]),
+        ...            slack=torch.tensor([[1.0, 1.0]]))
+        tensor([True])
     """
     lo, hi = value_range[0].to(totals), value_range[1].to(totals)
     tol = rtol * (hi - lo).clamp_min(1.0)
+    if slack is not None:
+        tol = tol + slack.to(totals).clamp_min(0.0)
     return ((totals >= lo - tol) & (totals <= hi + tol)).all(-1)
 
 
