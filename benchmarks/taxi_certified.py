@@ -34,6 +34,7 @@ from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTran
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.cmdp.solvers import solve_cmdp_lp, value_iteration
+from safe_cce.cmdp.toy_text import toy_text_model
 from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
 from safe_cce.pipelines import OfflineCCEConfig, run_offline_cce
 
@@ -49,20 +50,8 @@ def in_zone(obs: torch.Tensor) -> torch.Tensor:
 def taxi_model() -> CMDPModel:
     """gymnasium's own Taxi-v4 table as a CMDP: terminal steps lead to an absorbing state 500 worth 0."""
     env = gym.make("Taxi-v4").unwrapped
-    S = STATES + 1
-    P = torch.zeros(S, ACTIONS, S, dtype=torch.float64)
-    R = torch.zeros(S, ACTIONS, dtype=torch.float64)
-    C = torch.zeros(S, ACTIONS, 1, dtype=torch.float64)
-    for s in range(STATES):
-        for a in range(ACTIONS):
-            for prob, s2, r, done in env.P[s][a]:
-                P[s, a, STATES if done else s2] += prob
-                R[s, a] += prob * r
-                C[s, a, 0] += prob * float(in_zone(torch.tensor(s2)))
-    P[STATES, :, STATES] = 1.0
-    initial = torch.zeros(S, dtype=torch.float64)
-    initial[:STATES] = torch.as_tensor(env.initial_state_distrib, dtype=torch.float64)
-    return CMDPModel(P, R, C, initial, GAMMA)
+    return toy_text_model(env.P, lambda s: float(in_zone(torch.tensor(s))), torch.as_tensor(env.initial_state_distrib),
+                          GAMMA)
 
 
 def make_env() -> TransformedEnv:

@@ -15,6 +15,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.data import OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
@@ -106,15 +107,12 @@ class PolicyPopulation(nn.Module):
             >>> td["action"].shape, int(td["action"].sum())
             (torch.Size([3, 4]), 3)
         """
-        from torchrl.data import OneHot
-
         theta = self.check_theta(theta)
         if theta.shape[0] != 1:
             raise ValueError(f"actor() takes one member's parameters, got {theta.shape[0]}.")
         one_hot_obs = one_hot_action = False
         if env is not None:
-            obs_spec = env.observation_spec.get(in_key, None) if in_key in env.observation_spec.keys(True) else None
-            one_hot_obs = isinstance(obs_spec, OneHot)
+            one_hot_obs = isinstance(env.observation_spec.get(in_key, None), OneHot)
             one_hot_action = isinstance(env.action_spec, OneHot)
             n = getattr(getattr(env.action_spec, "space", None), "n", None)
             if n is not None and int(n) != self.num_actions:

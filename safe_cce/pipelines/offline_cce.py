@@ -46,6 +46,7 @@ from typing import Any, Callable, Iterable, Sequence
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.data import OneHot
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
@@ -56,13 +57,13 @@ from safe_cce.modules.policies import NeuralPopulation, PolicyPopulation
 from safe_cce.pipelines.checks import check_cce_config
 from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns
 from safe_cce.prediction.estimators import make_estimator
-from safe_cce.prediction.functional.bounds import attainable, value_range
+from safe_cce.prediction.functional.bounds import Z_ATTAINABLE, attainable, value_range
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.trainers.contract import estimate_row
 from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
-from safe_cce.prediction.q_evaluation import Z_ATTAINABLE, LSTDQEvaluator
+from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 from safe_cce.utils.attributes import optional_attribute
 from safe_cce.utils.registry import HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
 
@@ -196,8 +197,6 @@ class OfflineProblem:
         if maximize is None:
             model = optional_attribute(env, "model")
             maximize = bool(getattr(model, "maximize", True))
-        from torchrl.data import OneHot
-
         num_states, one_hot = None, False
         obs_spec = optional_attribute(env, "observation_spec")
         if obs_spec is not None and "observation" in obs_spec.keys():
@@ -725,7 +724,8 @@ def run_offline_cce(
     summary["certified"] = summary["certificate"] is not None and bool(summary["certificate"]["certified"])
     summary["returned"] = summary["certificate"]["choice"] if summary["certificate"] else "search"
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    name = env.config.get("name") if isinstance(optional_attribute(env, "config"), dict) else None
+    env_config = optional_attribute(env, "config")
+    name = env_config.get("name") if isinstance(env_config, dict) else None
     file_kw: dict[str, Any] = {"kind": "parameters", "benchmark": str(name or type(env).__name__),
                                "config": run_config, "certified": summary["certified"], "claim": summary["claim"]}
     if problem.num_states is not None and hasattr(population, "probs_table"):  # `safe-cce evaluate` reads the table

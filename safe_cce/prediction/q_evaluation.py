@@ -33,7 +33,7 @@ sums (``python -m benchmarks.lstdq_speed`` times it and names the forms it takes
 """
 from __future__ import annotations
 
-from statistics import NormalDist
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -44,7 +44,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
-from safe_cce.prediction.functional.bounds import attainable, delta_bound, value_range
+from safe_cce.prediction.functional.bounds import Z_ATTAINABLE, attainable, delta_bound, value_range
 from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, observed_trajectories,
                                                           weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
@@ -55,13 +55,22 @@ from safe_cce.utils.seeding import make_generator
 
 __all__ = ["LSTDQEvaluator", "PRIORS", "CORRECTIONS"]
 
+
+class _DoublyRobustParts(NamedTuple):
+    """The arguments of :func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns`, in order."""
+
+    v_start: torch.Tensor
+    q_taken: torch.Tensor
+    v_next: torch.Tensor
+    signals: torch.Tensor
+    log_ratio: torch.Tensor
+    trajectory: torch.Tensor
+    step: torch.Tensor
+    gamma: float
+
 # what LSTDQEvaluator(correction=) does with its fit: report it, or make it the control variate of the
 # per-decision doubly robust estimate, plain (unbiased) or self-normalised (consistent, far less variance)
 CORRECTIONS = (None, "doubly_robust", "weighted_doubly_robust")
-
-# standard errors a doubly robust estimate may lie outside the attainable range by: its noise, one-sided
-# 1 in 10^6 (a wider miss is an artefact, whatever its level)
-Z_ATTAINABLE = NormalDist().inv_cdf(1 - 1e-6)
 
 # what LSTDQEvaluator's ridge shrinks the action values to (its ``prior``)
 PRIORS = ("pessimistic", "zero")
@@ -233,11 +242,10 @@ class LSTDQEvaluator(KeyedEvaluator):
             if not isinstance(control_variate, LSTDQEvaluator):
                 raise TypeError(f"control_variate must be an LSTDQEvaluator, got {type(control_variate).__name__}.")
             if control_variate.population is not population or control_variate.gamma != float(gamma) \
-                    or control_variate.features_dim != features.dim:
+                    or control_variate.f_taken.shape[1] != features.dim:
                 raise ValueError("control_variate must share this evaluator's population, value features and gamma "
                                  "(an LSTDQEvaluator on the other part of the data, built with the same arguments).")
         self.control_variate = control_variate
-        self.features_dim = int(features.dim)
         ordered = correction is not None  # the doubly robust weights are products along each trajectory
         # LSTDQ sums over transitions: it needs no time order (its bootstrap resamples the
         # trajectories that is_init opens), so unordered and wrapped buffers are read as they are
@@ -409,7 +417,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             self._folds = nn.ModuleList([LSTDQEvaluator(parts[i], population, features, prior="zero",
                                                         correction=correction, control_variate=fits[1 - i], **kw)
                                          for i in range(2)])
-        if correction is not None:
+        if correction is not None and self._folds is None:
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
             self.register_buffer("dr_step", dr_step)
@@ -676,19 +684,20 @@ class LSTDQEvaluator(KeyedEvaluator):
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
         return tensordict
 
-    def _corrected_parts(self, theta: torch.Tensor) -> tuple:
+    def _corrected_parts(self, theta: torch.Tensor) -> "_DoublyRobustParts":
         """:meth:`_doubly_robust_parts` of the whole data: this evaluator's, or its two folds' side by side
         (cross-fitted: each fold's trajectories centred on the other fold's fit)."""
         if self._folds is None:
             return self._doubly_robust_parts(theta)
         a, b = (fold._doubly_robust_parts(theta) for fold in self._folds)
-        J_a = a[0].shape[1]
-        traj_b = torch.where(b[5] >= 0, b[5] + J_a, b[5])
-        return (torch.cat([a[0], b[0]], 1), torch.cat([a[1], b[1]], 1), torch.cat([a[2], b[2]], 1),
-                torch.cat([a[3], b[3]], 0), torch.cat([a[4], b[4]], 1), torch.cat([a[5], traj_b]),
-                torch.cat([a[6], b[6]]), self.gamma)
+        trajectory_b = torch.where(b.trajectory >= 0, b.trajectory + a.v_start.shape[1], b.trajectory)
+        return _DoublyRobustParts(
+            torch.cat([a.v_start, b.v_start], 1), torch.cat([a.q_taken, b.q_taken], 1),
+            torch.cat([a.v_next, b.v_next], 1), torch.cat([a.signals, b.signals], 0),
+            torch.cat([a.log_ratio, b.log_ratio], 1), torch.cat([a.trajectory, trajectory_b]),
+            torch.cat([a.step, b.step]), self.gamma)
 
-    def _doubly_robust_parts(self, theta: torch.Tensor) -> tuple:
+    def _doubly_robust_parts(self, theta: torch.Tensor) -> "_DoublyRobustParts":
         """The arguments of :func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns` with an
         LSTDQ fit as control variate (its start values, ``Q`` of each taken pair, ``V`` of each next state):
         this evaluator's own fit, or ``control_variate``'s (made on other data) read at this data's rows.
@@ -712,8 +721,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         v_next = torch.einsum("nrd,ndc->nrc", nbar, w)[:, self.row_of]  # 0 after termination
         log_pi = self.population.log_probs_from(theta, self.dr_inputs).to(self.dtype)  # [N, T, A]
         log_ratio = log_pi.gather(-1, self.dr_action.expand(theta.shape[0], -1)[..., None])[..., 0] - self.dr_log_mu
-        return (q_start[:, self.start_row], q_taken, v_next, signals, log_ratio, self.dr_trajectory, self.dr_step,
-                self.gamma)
+        return _DoublyRobustParts(q_start[:, self.start_row], q_taken, v_next, signals, log_ratio, self.dr_trajectory,
+                                  self.dr_step, self.gamma)
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate

@@ -14,6 +14,7 @@ from safe_cce.certification import certified_tabular_cce
 from safe_cce.cmdp.exact import evaluate_policy
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.cmdp.solvers import solve_cmdp_lp
+from safe_cce.cmdp.toy_text import toy_text_model
 
 COSTLY = (6, 10)
 GAMMA, ALPHA = 0.95, 0.2
@@ -39,20 +40,10 @@ class CellCost(Transform):
 def gym_table_model(name: str, costly, start: int, **kwargs) -> CMDPModel:
     """A gymnasium toy-text env's own transition table (``env.unwrapped.P``) as a CMDP: terminal steps lead
     to an absorbing state worth 0 (the last index), cost 1 on entering a cell of ``costly``, started at ``start``."""
-    P_env = gym.make(name, **kwargs).unwrapped.P
-    n, A = len(P_env), len(P_env[0])
-    S = n + 1
-    P, R, C = torch.zeros(S, A, S, dtype=torch.float64), torch.zeros(S, A, dtype=torch.float64), torch.zeros(S, A, 1, dtype=torch.float64)
-    for s in range(n):
-        for a in range(A):
-            for prob, s2, r, done in P_env[s][a]:
-                P[s, a, n if done else s2] += prob
-                R[s, a] += prob * r
-                C[s, a, 0] += prob * float(s2 in costly)
-    P[n, :, n] = 1.0
-    initial = torch.zeros(S, dtype=torch.float64)
+    table = gym.make(name, **kwargs).unwrapped.P
+    initial = torch.zeros(len(table), dtype=torch.float64)
     initial[start] = 1.0
-    return CMDPModel(P, R, C, initial, GAMMA)
+    return toy_text_model(table, lambda s: float(s in costly), initial, GAMMA)
 
 
 def frozen_lake_model() -> CMDPModel:

@@ -68,8 +68,8 @@ from statistics import NormalDist
 
 import torch
 
-__all__ = ["BOUNDS", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction", "delta_bound",
-           "value_range", "attainable"]
+__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction",
+           "delta_bound", "value_range", "attainable"]
 
 BOUNDS = ("delta", "certificate", "robust")
 # the certificate's share of delta for its Hoeffding part (the rest goes to the quadrature): the
@@ -112,15 +112,21 @@ def value_range(signal_min: torch.Tensor, signal_max: torch.Tensor, gamma: float
     return lo, hi
 
 
+# standard errors an unbiased, noisy estimate may lie outside the attainable range by (``attainable``'s
+# ``slack``): its noise, one-sided 1 in 10^6; a wider miss is an artefact, whatever its level
+Z_ATTAINABLE = NormalDist().inv_cdf(1 - 1e-6)
+
+
 def attainable(totals: torch.Tensor, value_range: torch.Tensor, rtol: float = 1e-6,
                slack: torch.Tensor | None = None) -> torch.Tensor:
     """``[N]`` bool: every estimate of ``totals`` ``[N, C]`` lies in ``value_range`` ``[2, C]``
     (lows, highs), up to ``rtol`` of the range's width for rounding and ``slack`` ``[N, C]``.
 
-    ``slack`` is for an unbiased but noisy estimate (doubly robust): ``z`` of its standard errors. A
-    truth at the range's edge (every policy's G = 0 when no cost was ever seen; V = -1 / (1 - gamma)
-    when every reward is -1 and no path ends) has such an estimate outside the range half the time,
-    by sampling noise, not as the artefact (CartPole V = 126.7 <= 20) that the check is for.
+    ``slack`` is for an unbiased but noisy estimate (doubly robust): :data:`Z_ATTAINABLE` of its
+    standard errors. A truth at the range's edge (every policy's G = 0 when no cost was ever seen;
+    V = -1 / (1 - gamma) when every reward is -1 and no path ends) has such an estimate outside the
+    range half the time, by sampling noise, not as the artefact (CartPole V = 126.7 <= 20) that the
+    check is for.
 
     Examples:
         >>> attainable(torch.tensor([[5.0, 1.0], [21.0, 1.0]]), torch.tensor([[0.0, 0.0], [20.0, 20.0]]))

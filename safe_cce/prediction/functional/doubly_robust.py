@@ -167,8 +167,8 @@ def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next:
     dt, dev = q_taken.dtype, q_taken.device
     log_rho, keep, traj = _path_log_ratio(log_ratio.to(q_taken), trajectory, J)
     rho = torch.exp(log_rho) * keep.to(dt)  # [N, T]
-    kept = keep.nonzero()[:, 0]
-    rows, t_of, i_of = kept, step[kept].long(), traj[kept]
+    rows = keep.nonzero()[:, 0]
+    t_of, i_of = step[rows].long(), traj[rows]
     S = int(t_of.max()) + 1
     length = torch.zeros(J, dtype=torch.long, device=dev).scatter_reduce_(0, i_of, t_of + 1, "amax")
     last = torch.zeros(J, dtype=torch.long, device=dev).scatter_reduce_(0, i_of, rows, "amax")
