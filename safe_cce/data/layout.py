@@ -68,12 +68,14 @@ def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tenso
             raise DatasetError(
                 f"{name} of shape {tuple(action.shape)} ({action.dtype}) is read as one-hot rows [T, A], but row {t} "
                 f"is {action[t].tolist()}, not one 1 and the rest 0. Store discrete actions as indices [T] (int64) "
-                "or one-hot rows; continuous actions cannot be evaluated by this library.")
+                "or one-hot rows; for continuous actions collect through torchrl's ActionDiscretizer (the data then "
+                "hold the discrete choices).")
         return action.to(torch.int64).argmax(-1)
     raise DatasetError(
         f"{name} must be integer indices [T] = [{T}] or one-hot rows [T, A]; got {action.dtype} "
-        f"{tuple(action.shape)}" + (" (floating indices: cast them with .long())" if action.shape == (T,) else "")
-        + ".")
+        f"{tuple(action.shape)}" + (" (floating indices: cast them with .long())" if action.shape == (T,) else
+                                    "; continuous actions: collect through torchrl's ActionDiscretizer, whose "
+                                    "discrete choices the data then hold") + ".")
 
 
 def segment_starts(td: TensorDictBase) -> torch.Tensor:

@@ -18,6 +18,7 @@ from torch import nn
 from torchrl.data import OneHot
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
+from safe_cce.modules.action_specs import discrete_actions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
 
 __all__ = ["PolicyPopulation", "SoftmaxPopulation", "NeuralPopulation", "FactorizedPolicyNet"]
@@ -95,7 +96,8 @@ class PolicyPopulation(nn.Module):
             theta: ``[d]`` (or ``[1, d]``) parameters of the member.
             env: the env it will act in (optional). Its specs decide the encodings: a ``OneHot``
                 observation spec (``GymEnv``'s default for a ``Discrete`` space) is read as state
-                indices, and a ``OneHot`` action spec gets one-hot actions (``OneHotCategorical``);
+                indices, and the actions are written as the action spec reads them (indices, one-hot,
+                or torchrl's ``ActionDiscretizer`` encodings; :func:`~safe_cce.modules.action_specs.discrete_actions`);
                 without it, observations are what the population reads and actions are indices
                 (``GymEnv(..., categorical_action_encoding=True)``).
 
@@ -110,19 +112,19 @@ class PolicyPopulation(nn.Module):
         theta = self.check_theta(theta)
         if theta.shape[0] != 1:
             raise ValueError(f"actor() takes one member's parameters, got {theta.shape[0]}.")
-        one_hot_obs = one_hot_action = False
+        one_hot_obs, distribution = False, torch.distributions.Categorical
         if env is not None:
             one_hot_obs = isinstance(env.observation_spec.get(in_key, None), OneHot)
-            one_hot_action = isinstance(env.action_spec, OneHot)
-            n = getattr(getattr(env.action_spec, "space", None), "n", None)
-            if n is not None and int(n) != self.num_actions:
-                raise ValueError(f"the env has {int(n)} actions, this population {self.num_actions}.")
+            actions = discrete_actions(env.action_spec)
+            if actions.num_actions != self.num_actions:
+                raise ValueError(f"the env has {actions.num_actions} actions, this population {self.num_actions}.")
+            distribution = _DISTRIBUTIONS[actions.encoding]
         module = TensorDictModule(_Member(self, theta[0], one_hot_obs), in_keys=[in_key], out_keys=["logits"])
         return ProbabilisticActor(
             module,
             in_keys=["logits"],
             out_keys=[out_key],
-            distribution_class=_OneHotCategorical if one_hot_action else torch.distributions.Categorical,
+            distribution_class=distribution,
             return_log_prob=True,
         )
 
@@ -134,6 +136,43 @@ class _OneHotCategorical(OneHotCategorical):
     @property
     def mode(self) -> torch.Tensor:
         return torch.nn.functional.one_hot(self.logits.argmax(-1), self.logits.shape[-1])
+
+
+class _BoolOneHotCategorical(_OneHotCategorical):
+    """Boolean one-hot actions, as a one-box ``MultiOneHot`` spec (``ActionDiscretizer(categorical=False)``) reads."""
+
+    def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
+        return super().sample(sample_shape).bool()
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return super().mode.bool()
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        return super().log_prob(value.to(self.logits.dtype))
+
+
+class _BoxCategorical(torch.distributions.Categorical):
+    """Index actions ``[..., 1]``, as a one-box ``MultiCategorical`` spec (``ActionDiscretizer``) reads."""
+
+    def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
+        return super().sample(sample_shape).unsqueeze(-1)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return super().mode.unsqueeze(-1)
+
+    @property
+    def deterministic_sample(self) -> torch.Tensor:
+        return self.mode
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        return super().log_prob(value.squeeze(-1))
+
+
+# the distribution that writes each encoding of discrete_actions()
+_DISTRIBUTIONS = {"index": torch.distributions.Categorical, "one_hot": _OneHotCategorical,
+                  "box_index": _BoxCategorical, "box_one_hot": _BoolOneHotCategorical}
 
 
 class _Member(nn.Module):

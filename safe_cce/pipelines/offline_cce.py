@@ -25,7 +25,10 @@ candidates first, then (Holm's step-down, ``certify_parameters(procedure="holm")
 ``1 - delta / (M - R)`` once ``R`` have passed. When the observations are state indices (``holdout_bound="auto"``, the default) the
 bound is the tabular certificate of :mod:`safe_cce.certification` (a confidence set of models per
 visited pair, valid at every count), whatever evaluator the search used; otherwise it is
-``G + z SE``, a normal approximation resting on the evaluator's consistency. (With LSTDQ's
+``G + z SE``, a normal approximation resting on the evaluator's consistency, built from the estimate
+projected onto the attainable range, its quantile corrected for the estimate's skewness, and (for
+the doubly robust check) refused where the candidate's importance mass is not consistent with its
+known mean 1; the improvement on the fallback is then tested on the paired difference. (With LSTDQ's
 ``Q = 0`` on pairs the data never take and the normal approximation, CliffWalking with 2,000
 transitions had 2 of 5 seeds certified feasible and infeasible in truth.) A candidate replaces the fallback only when
 it is certified and its pessimistic value beats the fallback's estimate; otherwise the fallback
@@ -52,12 +55,15 @@ from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
 from safe_cce.certification.split import split_trajectories
 from safe_cce.data.dataset import DatasetError, validate_transitions
+from safe_cce.modules.action_specs import discrete_actions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
 from safe_cce.modules.policies import NeuralPopulation, PolicyPopulation
 from safe_cce.pipelines.checks import check_cce_config
 from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns
 from safe_cce.prediction.estimators import make_estimator
-from safe_cce.prediction.functional.bounds import Z_ATTAINABLE, attainable, value_range
+from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, project_to_range, skew_corrected_z,
+                                                  value_range)
+from safe_cce.prediction.functional.doubly_robust import mass_consistent
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.trainers.contract import estimate_row
@@ -179,12 +185,7 @@ class OfflineProblem:
         spec = optional_attribute(env, "action_spec")
         if spec is None:
             raise TypeError(f"expected a TorchRL env (or an object with its action_spec); got {type(env).__name__}.")
-        space = getattr(spec, "space", None)
-        if getattr(space, "n", None) is not None:
-            num_actions = int(space.n)
-        else:
-            raise ValueError(f"the env's action spec is {type(spec).__name__}; offline CCE searches softmax policies "
-                             "over discrete actions: use a Categorical or OneHot action spec (GymWrapper does by default).")
+        num_actions = discrete_actions(spec).num_actions
         gamma = optional_attribute(env, "gamma") if gamma is None else gamma
         if gamma is None or not 0.0 < float(gamma) < 1.0:
             raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}: pass gamma= (the env has none of its own).")
@@ -366,11 +367,25 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     the ones not yet certified are then tested again at ``1 - (1 - confidence) / (M - R)`` once
     ``R`` have passed, until no more pass: every claim still holds together at ``confidence``, and
     it certifies every candidate Bonferroni does. Constraint bounds are recorded at the last level
-    a candidate was tested at; value bounds at the first. Among the
+    a candidate was tested at; value bounds at the first. An evaluator that weighs paths by
+    importance ratios (LSTDQ's doubly robust corrections) also reports each candidate's importance
+    mass, whose expectation is exactly 1: a candidate whose mean mass lies more than ``z`` of its
+    standard errors from 1 is not certified (its sample missed the paths it takes: the ratios are
+    heavy-tailed there and the estimate's standard error understates its error). Among the
     certified, the best pessimistic value ``V - z SE`` wins; but a ``fallback`` (the behaviour,
     say) is kept unless a certified candidate's pessimistic value beats the fallback's estimate,
     so what comes back is, as far as the data can tell, no worse than the fallback (safe policy
-    improvement). The fallback is labelled certified only when its own bounds hold. Without a
+    improvement). When the evaluator offers ``value_difference_std(theta, reference)`` (LSTDQ's
+    doubly robust corrections: the standard error of the value difference paired over the same
+    held-out trajectories) that test is made on the difference instead, ``V - V_fallback - z
+    SE_diff > 0``, and the largest such bound wins: what both estimates share (the start states)
+    cancels. Every normal-approximation bound is built from the estimate projected onto the
+    attainable range (:func:`~safe_cce.prediction.functional.bounds.project_to_range`: never less
+    valid), and where the evaluator reports its estimates' skewness (``constraint_skewness``,
+    ``value_skewness``: means of per-trajectory terms) its quantile is Hall's Edgeworth-corrected one
+    (:func:`~safe_cce.prediction.functional.bounds.skew_corrected_z`), wider on the side a skewed
+    mean undercovers: importance-weighted costs are right-skewed, and a held-out sample that missed
+    the heavy paths has both its G and its standard error low. The fallback is labelled certified only when its own bounds hold. Without a
     fallback and with none certified the first candidate comes back, not certified.
 
     Args:
@@ -418,6 +433,18 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                              f"confidence {confidence} need {lvl:.6g} each at this step: build it with that level.")
         return out_ev.get("constraint_bound").double().reshape(constraint.shape)
 
+    # a mean of skewed per-trajectory terms (importance-weighted costs) needs a wider quantile on its short side
+    skewed = "constraint_skewness" in out.keys() and not own_bounds
+    if skewed:
+        g_skew = out.get("constraint_skewness").double().reshape(constraint.shape)
+        v_skew = out.get("value_skewness").double().reshape(-1)
+
+    def g_z(zz: float):
+        return skew_corrected_z(zz, g_skew, 1) if skewed else zz
+
+    def v_z(zz: float):
+        return skew_corrected_z(zz, v_skew, -1 if maximize else 1) if skewed else zz
+
     if own_bounds:
         g_bound = own_constraint_bound(evaluator, out, level)
         v_bound = out.get("value_bound").double().reshape(-1)
@@ -429,8 +456,11 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     else:
         v_se, g_se, how = _standard_errors(evaluator, out, theta, replicates, seed)
         g_se = g_se.reshape(constraint.shape)
-        g_bound = constraint + z * g_se
-        v_bound = value - z * v_se.reshape(-1) if maximize else value + z * v_se.reshape(-1)
+        # bounds from the estimates projected onto the attainable range: never less valid, never beyond it
+        projected = project_to_range(totals, signal_range)
+        p_value, p_constraint = projected[:, 0], projected[:, 1:]
+        g_bound = p_constraint + g_z(z) * g_se
+        v_bound = p_value - v_z(z) * v_se.reshape(-1) if maximize else p_value + v_z(z) * v_se.reshape(-1)
 
     # a normal approximation's estimate may lie outside the attainable range by its noise (an edge truth)
     slack = None if own_bounds else Z_ATTAINABLE * torch.cat([v_se.reshape(-1, 1), g_se], -1)
@@ -440,12 +470,20 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
 
     def bounds_at(lvl: float) -> torch.Tensor:
         if not own_bounds:
-            return constraint + NormalDist().inv_cdf(lvl) * g_se
+            return p_constraint + g_z(NormalDist().inv_cdf(lvl)) * g_se
         ev = evaluator_at(lvl)
         with torch.no_grad():
             return own_constraint_bound(ev, ev(theta), lvl)
 
-    finite_est = torch.isfinite(totals).all(-1) & torch.isfinite(v_bound) & ok_range
+    # a weighted estimate's sample must hold the paths the candidate takes: its importance mass (known mean 1)
+    # within z of its standard errors of 1, else estimate and standard error are both off (heavy-tailed ratios)
+    mass = mass_se = None
+    ok_mass = torch.ones(M, dtype=torch.bool)
+    if "importance_mass" in out.keys() and not own_bounds:
+        mass = out.get("importance_mass").double().reshape(-1)
+        mass_se = out.get("importance_mass_std").double().reshape(-1)
+        ok_mass = mass_consistent(mass, mass_se, z)
+    finite_est = torch.isfinite(totals).all(-1) & torch.isfinite(v_bound) & ok_range & ok_mass
 
     def passes(bound: torch.Tensor) -> torch.Tensor:
         meets = (bound < alpha) if strict else (bound <= alpha)
@@ -457,12 +495,32 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
                 "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
                 "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se[i].tolist(),
-                "attainable": bool(ok_range[i]), "certified": bool(certified[i])} for i, k in enumerate(labels)]
+                "attainable": bool(ok_range[i]), "certified": bool(certified[i]),
+                **({} if mass is None else {"importance_mass": float(mass[i]), "importance_mass_se": float(mass_se[i]),
+                                            "importance_mass_ok": bool(ok_mass[i])}),
+                **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()})}
+               for i, k in enumerate(labels)]
     sign = 1.0 if maximize else -1.0
     score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))
     fb = labels.index(fallback) if fallback in labels else None
+    paired = getattr(evaluator, "value_difference_std", None)
+    diff_se = diff_z = None
+    if fb is not None and callable(paired) and not own_bounds:
+        with torch.no_grad():
+            diff = paired(theta, theta[fb], skewness=True) if skewed else paired(theta, theta[fb])
+        if diff is not None:
+            diff_se, diff_skew = (diff[0], diff[1]) if skewed else (diff, None)
+            diff_se = diff_se.double().reshape(-1)
+            diff_z = z if diff_skew is None else skew_corrected_z(z, sign * diff_skew.double().reshape(-1), -1)
+    gain_bound = None
+    if diff_se is not None:  # the improvement tested on the paired difference: shared errors cancel
+        gain_bound = sign * (p_value - value[fb]) - diff_z * diff_se
+        for i, r in enumerate(records):
+            r["improvement_bound"] = float(gain_bound[i])
+            r["improvement_se"] = float(diff_se[i])
+        score = torch.where(certified, gain_bound, torch.full_like(gain_bound, -math.inf))
     if fb is not None:  # the fallback stays unless a certified candidate surely improves on it
-        better = certified & (sign * v_bound > sign * value[fb])
+        better = certified & ((gain_bound > 0) if gain_bound is not None else (sign * v_bound > sign * value[fb]))
         better[fb] = False
         pick = int(torch.where(better, score, torch.full_like(score, -math.inf)).argmax()) if bool(better.any()) else fb
     elif bool(certified.any()):
@@ -477,9 +535,13 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
     else:
-        why = ("its estimate lies outside the attainable range " f"{signal_range.tolist()}"
-               if not bool(ok_range[pick]) else
-               f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
+        if not bool(ok_range[pick]):
+            why = f"its estimate lies outside the attainable range {signal_range.tolist()}"
+        elif not bool(ok_mass[pick]):
+            why = (f"its held-out importance weights average {float(mass[pick]):.3g} +- {float(mass_se[pick]):.2g}, "
+                   "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
+        else:
+            why = f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}"
         head = ("no candidate is certified to improve on the fallback, which comes back"
                 if labels[pick] == fallback else f"returned {records[pick]['label']}")
         message = f"NOT certified: {head}; its {why}" if not why.startswith("its") else f"NOT certified: {head}; {why}"

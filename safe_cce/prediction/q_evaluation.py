@@ -33,6 +33,7 @@ sums (``python -m benchmarks.lstdq_speed`` times it and names the forms it takes
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import torch
@@ -44,8 +45,10 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
-from safe_cce.prediction.functional.bounds import Z_ATTAINABLE, attainable, delta_bound, value_range
-from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, observed_trajectories,
+from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, delta_bound, project_to_range,
+                                                  skewness_of_mean, value_range)
+from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, importance_mass,
+                                                          mass_consistent, observed_trajectories,
                                                           weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
@@ -172,7 +175,17 @@ class LSTDQEvaluator(KeyedEvaluator):
     Output keys (rename with :meth:`set_keys`): ``value`` [N], ``constraint`` [N, K],
     ``value_std`` [N], ``constraint_std`` [N, K], ``attainable`` [N] (every estimate within
     ``[min signal, max signal] / (1 - gamma)``, widened to 0 when paths can end), and with ``bound``
-    ``value_bound`` [N], ``constraint_bound`` [N, K].
+    ``value_bound`` [N], ``constraint_bound`` [N, K]. With a ``correction`` also
+    ``importance_mass`` [N] and ``importance_mass_std`` [N]: the mean of the trajectories'
+    discounted importance mass, whose expectation is exactly 1
+    (:func:`~safe_cce.prediction.functional.doubly_robust.importance_mass`), and its standard
+    error; ``attainable`` is then also False where that mean is more than ``Z_ATTAINABLE`` standard
+    errors from 1 (the sample missed the paths the target takes, and the estimate's own standard
+    error with them: a far-off policy on Pendulum-v1 had a G estimate of -2.7, 4 of its standard
+    errors below the truth 10.7); and ``value_skewness`` [N], ``constraint_skewness`` [N, K], the
+    skewness of each estimate's sampling distribution (its per-trajectory terms' over ``sqrt(J)``,
+    :func:`~safe_cce.prediction.functional.bounds.skewness_of_mean`), which a normal-approximation
+    bound corrects its quantile by (:func:`~safe_cce.prediction.functional.bounds.skew_corrected_z`).
 
     Examples:
         >>> import safe_cce_envs as envs
@@ -189,7 +202,19 @@ class LSTDQEvaluator(KeyedEvaluator):
         (torch.Size([64]), torch.Size([64, 1]), torch.bool)
     """
 
-    _AcceptedKeys = EstimateKeys
+    @dataclasses.dataclass
+    class _AcceptedKeys(EstimateKeys):
+        importance_mass: str = "importance_mass"
+        importance_mass_std: str = "importance_mass_std"
+        value_skewness: str = "value_skewness"
+        constraint_skewness: str = "constraint_skewness"
+
+    def _refresh_keys(self) -> None:
+        super()._refresh_keys()
+        if self.correction is None:  # only the corrected estimates are means of per-trajectory terms
+            keys = self._tensor_keys
+            drop = {keys.importance_mass, keys.importance_mass_std, keys.value_skewness, keys.constraint_skewness}
+            self.out_keys = [k for k in self.out_keys if k not in drop]
 
     def __init__(
         self,
@@ -668,21 +693,65 @@ class LSTDQEvaluator(KeyedEvaluator):
             if self.correction is None:
                 sol = self._fast_solve(theta, return_system=False)
                 totals, std = sol["totals"], self._bootstrap_std(sol)
-            elif self.correction == "doubly_robust":
-                totals, std = doubly_robust(doubly_robust_returns(*self._corrected_parts(theta)))
             else:
-                totals, std = weighted_doubly_robust(*self._corrected_parts(theta))
+                parts = self._corrected_parts(theta)
+                if self.correction == "doubly_robust":
+                    terms = doubly_robust_returns(*parts)
+                    totals, std = doubly_robust(terms)
+                else:
+                    totals, terms = weighted_doubly_robust(*parts, influence=True)
+                    std = terms.std(1) / terms.shape[1] ** 0.5
+                skew = skewness_of_mean(terms, 1)  # [N, C]
+                mass = importance_mass(parts.log_ratio, parts.trajectory, parts.step, self.gamma,
+                                       parts.v_start.shape[1])
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
                "constraint_std": std[:, 1:],
                # a corrected estimate is unbiased but noisy: outside the range by its noise is no artefact
                "attainable": attainable(totals, self.attainable_range,
                                         slack=None if self.correction is None else Z_ATTAINABLE * std)}
-        if self.bound is not None:
-            bound = delta_bound(totals, std, self.confidence, self.maximize)
+        if self.correction is not None:
+            # ... unless its sample missed the paths the target takes: then estimate and std are both off
+            mass_mean, mass_se = mass.mean(-1), mass.std(-1) / mass.shape[-1] ** 0.5
+            out["attainable"] = out["attainable"] & mass_consistent(mass_mean, mass_se, Z_ATTAINABLE)
+            out.update(importance_mass=mass_mean, importance_mass_std=mass_se,
+                       value_skewness=skew[:, 0], constraint_skewness=skew[:, 1:])
+        if self.bound is not None:  # from the estimate projected onto the attainable range: never less valid
+            bound = delta_bound(project_to_range(totals, self.attainable_range), std, self.confidence, self.maximize)
             out.update(value_bound=bound[:, 0], constraint_bound=bound[:, 1:])
         for name, value in out.items():
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
         return tensordict
+
+    def value_difference_std(self, theta: torch.Tensor, reference: torch.Tensor, *, skewness: bool = False):
+        """``[N]`` the standard error of each value estimate's difference from ``reference``'s, paired over
+        the same trajectories (None without a ``correction``: LSTDQ alone gives no per-trajectory terms).
+
+        Both estimates are means over the same trajectories, so their difference's error is that of the
+        mean of per-trajectory differences: what they share (the start states, the common paths)
+        cancels. On Pendulum-v1 a policy near the behaviour had value standard error 4.4 and 0.5 for
+        its difference from the behaviour.
+
+        Args:
+            theta: ``[N, d]`` parameters.
+            reference: ``[d]`` the parameters compared against (the fallback, say).
+            skewness: also return the difference's skewness ``[N]`` (of the mean, as ``value_skewness``).
+
+        Returns:
+            ``[N]`` (with ``skewness``, a pair of ``[N]``) or None.
+        """
+        if self.correction is None:
+            return None
+        theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
+        both = torch.cat([theta, self.population.check_theta(torch.as_tensor(reference)).to(theta)], 0)
+        with torch.no_grad():
+            parts = self._corrected_parts(both)
+            if self.correction == "doubly_robust":
+                terms = doubly_robust_returns(*parts)[..., 0]
+            else:
+                terms = weighted_doubly_robust(*parts, influence=True)[1][..., 0]
+        diff = terms[:-1] - terms[-1:]
+        std = diff.std(1) / diff.shape[1] ** 0.5
+        return (std, skewness_of_mean(diff, 1)) if skewness else std
 
     def _corrected_parts(self, theta: torch.Tensor) -> "_DoublyRobustParts":
         """:meth:`_doubly_robust_parts` of the whole data: this evaluator's, or its two folds' side by side

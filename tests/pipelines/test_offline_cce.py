@@ -482,3 +482,19 @@ def test_one_hot_states_and_actions_as_gym_env_writes_them_by_default(tmp_path):
     assert torch.equal(one_hot["theta"], plain["theta"])
     assert one_hot["certificate"]["constraint_bound"] == plain["certificate"]["constraint_bound"]
     assert one_hot["claim"] == plain["claim"]
+
+
+def test_a_bound_is_built_from_the_estimate_projected_onto_the_attainable_range():
+    # G in [0, 20]: an estimate of -77.5 with standard error 26 is within 4.75 se of the range (attainable by its
+    # noise) but its bound -77.5 + z 26 < 0 claims less than any policy can have; projected, the bound is 0 + z 26
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    ev = _WithStd([10.0], [-77.5], [26.0])
+    cert = certify_parameters({"search": torch.zeros(2)}, ev, torch.tensor([11.0]), confidence=0.95, signal_range=rng)
+    record = cert["candidates"][0]
+    assert record["attainable"] and not cert["certified"]
+    assert abs(record["constraint_bound"][0] - cert["z"] * 26.0) < 1e-9
+    assert record["constraint_estimate"] == [-77.5]  # the estimate itself is reported as it came
+    # inside the range the projection changes nothing
+    cert = certify_parameters({"search": torch.zeros(2)}, _WithStd([10.0], [5.0], [1.0]), torch.tensor([11.0]),
+                              confidence=0.95, signal_range=rng)
+    assert cert["certified"] and abs(cert["constraint_bound"][0] - (5.0 + cert["z"])) < 1e-9

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from factories import exact_values, random_cmdp, simulate
 from tensordict import TensorDict
 
 from safe_cce.data.dataset import DatasetError
@@ -94,48 +95,6 @@ class Constant(StateFeatures):
 
     def features(self, obs):
         return torch.ones(obs.shape[0], 1)
-
-
-def random_cmdp(S=5, A=2, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    P = torch.rand(S, A, S, generator=g, dtype=F64) ** 3
-    return {"P": P / P.sum(-1, keepdim=True), "r": 3 * torch.rand(S, A, generator=g, dtype=F64),
-            "c": (torch.rand(S, A, generator=g, dtype=F64) > 0.6).to(F64), "p_end": 0.1}
-
-
-def exact_values(m, pi, gamma):
-    """V and G of policy tables pi [N, S, A] from state 0 (end with probability p_end after a step)."""
-    S = pi.shape[1]
-    P_pi = torch.einsum("nsa,sat->nst", pi, m["P"]) * (1 - m["p_end"])
-    sig = torch.stack([torch.einsum("nsa,sa->ns", pi, m["r"]), torch.einsum("nsa,sa->ns", pi, m["c"])], -1)
-    return torch.linalg.solve(torch.eye(S, dtype=F64) - gamma * P_pi, sig)[:, 0]
-
-
-def simulate(m, mu, episodes, g, horizon=40):
-    """Behaviour episodes ``mu [S, A]`` in the dataset layout (rewards with noise), trajectory after trajectory."""
-    S, A = mu.shape
-    s = torch.zeros(episodes, dtype=torch.long)  # every episode starts in state 0
-    alive = torch.ones(episodes, dtype=torch.bool)
-    steps = []
-    for t in range(horizon):
-        a = torch.multinomial(mu[s], 1, generator=g)[:, 0]
-        s2 = torch.multinomial(m["P"][s, a], 1, generator=g)[:, 0]
-        end = torch.rand(episodes, generator=g, dtype=F64) < m["p_end"]
-        r = m["r"][s, a] + 0.5 * torch.randn(episodes, generator=g, dtype=F64)
-        steps.append((alive.clone(), s, a, s2, r, m["c"][s, a], end, t))
-        alive &= ~end
-        s = s2
-    keep = torch.stack([x[0] for x in steps], 1)  # [E, H] trajectory-major after flattening
-    col = lambda k: torch.stack([x[k] for x in steps], 1)[keep]  # noqa: E731
-    t = torch.tensor([x[7] for x in steps]).expand(episodes, -1)[keep]
-    end = col(6)
-    trunc = (t == horizon - 1) & ~end
-    n = int(keep.sum())
-    return TensorDict({
-        "observation": col(1), "action": col(2), "is_init": t == 0, "behaviour_prob": mu[col(1), col(2)].float(),
-        "next": {"observation": col(3), "reward": col(4).float()[:, None], "cost": col(5).float()[:, None],
-                 "terminated": end[:, None], "truncated": trunc[:, None], "done": (end | trunc)[:, None]},
-    }, batch_size=[n])
 
 
 def test_unbiased_and_its_std_right_over_independent_datasets_where_lstdq_is_biased():

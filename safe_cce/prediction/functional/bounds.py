@@ -68,7 +68,7 @@ from statistics import NormalDist
 
 import torch
 
-__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction",
+__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "project_to_range", "skewness_of_mean", "skew_corrected_z", "certificate_bound", "robust_bound", "pessimistic_direction",
            "delta_bound", "value_range", "attainable"]
 
 BOUNDS = ("delta", "certificate", "robust")
@@ -84,6 +84,45 @@ def pessimistic_direction(num_signals: int, maximize: bool, dtype=torch.float64)
     if maximize:
         sign[0] = -1.0
     return sign
+
+
+def skewness_of_mean(terms: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """The skewness of a mean of independent ``terms`` along ``dim``: the terms' sample skewness over ``sqrt(n)``.
+
+    Examples:
+        >>> round(float(skewness_of_mean(torch.tensor([0.0, 0.0, 0.0, 4.0]))), 4)  # terms' skewness 1.1547
+        0.5774
+    """
+    n = terms.shape[dim]
+    centred = terms - terms.mean(dim, keepdim=True)
+    m2, m3 = centred.pow(2).mean(dim), centred.pow(3).mean(dim)
+    skew = torch.where(m2 > 0, m3 / m2.clamp_min(torch.finfo(terms.dtype).tiny).pow(1.5), torch.zeros_like(m3))
+    return skew / n**0.5
+
+
+def skew_corrected_z(z, skewness: torch.Tensor, direction) -> torch.Tensor:
+    """The quantile a one-sided normal-approximation bound ``estimate + direction z' SE`` needs for a skewed mean.
+
+    The studentized mean ``T = (mean - mu) / SE`` of terms with skewness ``gamma`` has the Edgeworth
+    expansion ``P(T <= x) = Phi(x) + gamma (2 x^2 + 1) phi(x) / (6 sqrt n) + O(1 / n)`` (Hall 1983):
+    right-skewed terms (a cost weighted by heavy-tailed importance ratios) make ``T`` left-skewed, since
+    a sample that missed the heavy paths has both its mean and its spread low, and an upper bound
+    ``mean + z SE`` then covers less often than ``Phi(z)``. The corrected quantile
+    ``z' = z + max(0, direction kappa) (2 z^2 + 1) / 6``, ``kappa = gamma / sqrt(n)`` the skewness of the
+    mean (:func:`skewness_of_mean`), restores the level to second order; it never narrows a bound
+    (a favourable skew estimated from the same sample is not relied on).
+
+    Args:
+        z: the normal quantile (a number or a tensor broadcasting with ``skewness``).
+        skewness: the mean's skewness ``kappa``.
+        direction: +1 for an upper bound (a cost), -1 for a lower bound (a value maximised).
+
+    Examples:
+        >>> skew_corrected_z(2.0, torch.tensor([0.3, -0.3]), 1)
+        tensor([2.4500, 2.0000])
+    """
+    z = torch.as_tensor(z, dtype=skewness.dtype, device=skewness.device)
+    return z + (torch.as_tensor(direction, dtype=skewness.dtype) * skewness).clamp_min(0.0) * (2 * z**2 + 1) / 6
 
 
 def delta_bound(totals: torch.Tensor, std: torch.Tensor, confidence: float, maximize: bool) -> torch.Tensor:
@@ -140,6 +179,24 @@ def attainable(totals: torch.Tensor, value_range: torch.Tensor, rtol: float = 1e
     if slack is not None:
         tol = tol + slack.to(totals).clamp_min(0.0)
     return ((totals >= lo - tol) & (totals <= hi + tol)).all(-1)
+
+
+def project_to_range(totals: torch.Tensor, value_range: torch.Tensor) -> torch.Tensor:
+    """``totals`` ``[N, C]`` clipped into ``value_range`` ``[2, C]`` (lows, highs): what a normal-approximation bound
+    is built from.
+
+    For a truth ``mu`` in ``[lo, hi]`` the bound ``clip(E) + z s`` fails (lies below ``mu``) only where
+    ``E + z s`` does: below ``lo`` the clip raises ``E``, above ``hi`` it gives ``hi + z s >= mu``. So the
+    projection never makes a bound less valid, and no bound claims more than the range allows: a noisy
+    doubly robust G of -77.5 +- 26 (Pendulum-v1, costs >= 0, one heavy path) gave the bound -19.2
+    unprojected, 58 projected.
+
+    Examples:
+        >>> project_to_range(torch.tensor([[-77.5, 5.0]]), torch.tensor([[0.0, 0.0], [20.0, 20.0]]))
+        tensor([[0., 5.]])
+    """
+    lo, hi = value_range[0].to(totals), value_range[1].to(totals)
+    return torch.maximum(torch.minimum(totals, hi), lo)
 
 
 def _span(U: torch.Tensor, terminal: bool = True) -> torch.Tensor:

@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust", "observed_trajectories"]
+__all__ = ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust", "importance_mass", "mass_consistent",
+           "observed_trajectories"]
 
 
 def observed_trajectories(is_init: torch.Tensor, segment_start: torch.Tensor | None = None
@@ -127,7 +128,8 @@ def doubly_robust(returns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next: torch.Tensor,
                            signals: torch.Tensor, log_ratio: torch.Tensor, trajectory: torch.Tensor,
-                           step: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
+                           step: torch.Tensor, gamma: float, *, influence: bool = False
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
     """The weighted (self-normalised) doubly robust estimate ``[N, C]`` and its standard error ``[N, C]``.
 
     Thomas and Brunskill's (2016) WDR: the per-decision ratio ``rho^i_{0:t}`` of
@@ -145,10 +147,13 @@ def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next:
     trajectory's influence ``D_i - sum_t b_t rho^i_t`` (``b_t = gamma^t mean_j rho^j_t res^j_t /
     bar rho_t^2``, the denominators' share), over ``sqrt(J)``.
 
-    Args: as :func:`doubly_robust_returns`.
+    Args: as :func:`doubly_robust_returns`; ``influence``: return each trajectory's influence
+        ``[N, J, C]`` instead of the standard error (the standard error of any linear combination of
+        the policies' estimates, a paired difference say, is the std of the same combination of
+        influences over ``sqrt(J)``).
 
     Returns:
-        the estimate ``[N, C]`` and its standard error ``[N, C]``.
+        the estimate ``[N, C]`` and its standard error ``[N, C]`` (or the influences ``[N, J, C]``).
 
     Examples:
         >>> # two one-step trajectories with ratios 2 and 0: self-normalised, the weights are 2 and 0
@@ -189,4 +194,59 @@ def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next:
     share = q_taken.new_zeros(N, J, C).index_add_(1, i_of, rho[:, rows, None] * b[:, t_of])
     after = torch.cat([b.flip(1).cumsum(1).flip(1), b.new_zeros(N, 1, C)], 1)  # sum_{t >= s} b_t
     psi = D - share - rho_last[..., None] * after[:, length]
-    return D.mean(1), psi.std(1) / J**0.5
+    return (D.mean(1), psi) if influence else (D.mean(1), psi.std(1) / J**0.5)
+
+
+def importance_mass(log_ratio: torch.Tensor, trajectory: torch.Tensor, step: torch.Tensor, gamma: float,
+                    num_trajectories: int) -> torch.Tensor:
+    """Each trajectory's discounted importance mass ``M_i`` ``[N, J]``, whose expectation is exactly 1.
+
+    ``M_i = sum_{t < L_i} (1 - gamma) gamma^t rho_{0:t} + gamma^{L_i} rho_{0:L_i - 1}`` for a trajectory
+    of ``L_i`` observed steps (ended by termination, a time limit or the data's end). By the
+    per-decision identity ``E_mu[f(h_t) rho_{0:t}] = E_pi[f(h_t)]`` its mean under the behaviour is
+    ``E_pi[1 - gamma^L + gamma^L] = 1`` for every target policy, every dynamics and every length
+    rule that looks only at the past: a known mean the data can be checked against. Where the
+    target leaves the data's support its ratios are heavy-tailed: most paths carry products near 0
+    and the mass sits on paths the sample rarely holds, so the sample mean of ``M_i`` falls well
+    below 1 while its spread stays small, and the doubly robust estimate's standard error, built
+    from the same sample, is then too small as well (see :func:`mass_consistent`).
+
+    Args:
+        log_ratio, trajectory, step, gamma: as :func:`doubly_robust_returns`.
+        num_trajectories: ``J``.
+
+    Returns:
+        ``[N, J]``.
+
+    Examples:
+        >>> # one trajectory of two steps with ratios 2 and 0.5, gamma 0.5: 0.5 * 2 + 0.25 * 1 + 0.25 * 1
+        >>> importance_mass(torch.log(torch.tensor([[2.0, 0.5]], dtype=torch.float64)), torch.tensor([0, 0]),
+        ...                 torch.tensor([0, 1]), 0.5, 1)
+        tensor([[1.5000]], dtype=torch.float64)
+    """
+    J = int(num_trajectories)
+    log_rho, keep, traj = _path_log_ratio(log_ratio, trajectory, J)
+    weight = torch.exp(log_rho) * _discount(step, gamma, log_ratio.dtype) * keep.to(log_ratio.dtype)  # [N, T]
+    rows = keep.nonzero()[:, 0]
+    last = torch.zeros(J, dtype=torch.long, device=rows.device).scatter_reduce_(0, traj[rows], rows, "amax")
+    mass = weight.new_zeros(weight.shape[0], J).index_add_(1, traj[rows], (1 - gamma) * weight[:, rows])
+    return mass + gamma * weight[:, last]
+
+
+def mass_consistent(mean: torch.Tensor, se: torch.Tensor, z) -> torch.Tensor:
+    """Whether each policy's mean importance mass (of :func:`importance_mass`) is within ``z`` of its standard
+    errors ``se`` of its known mean 1: a two-sided test at ``z`` that the sample holds the paths the target
+    takes. A failure says the doubly robust estimate and its standard error rest on a sample that missed
+    the target's heavy tail: the normal approximation is not to be trusted there. (The behaviour itself has
+    every ``M_i = 1``; a tolerance of ``1e-6`` takes the rounding of float32 probabilities over long paths.)
+
+    Args:
+        mean: ``[N]`` the mean mass over the trajectories.
+        se: ``[N]`` its standard error.
+        z: the test's quantile, a number or ``[N]``.
+
+    Examples:
+        >>> mass_consistent(torch.tensor([1.0, 0.15, 1.0]), torch.tensor([0.0, 0.03, 0.5]), 2.0)
+        tensor([ True, False,  True])
+    """
+    return (mean - 1).abs() <= torch.as_tensor(z, dtype=mean.dtype, device=mean.device) * se + 1e-6
