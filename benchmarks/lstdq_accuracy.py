@@ -1,7 +1,8 @@
-"""LSTDQ's estimates against the truth on two gymnasium problems the library did not write.
+"""LSTDQ's estimates against the truth on three gymnasium problems the library did not write.
 
     python -m benchmarks.lstdq_accuracy --problem frozenlake --seeds 0 1 2 3 4
     python -m benchmarks.lstdq_accuracy --problem cartpole --features rbf3q --correction none doubly_robust
+    python -m benchmarks.lstdq_accuracy --problem pendulum --features rbf3p --correction doubly_robust
 
 (``python -m`` from the repository root, so the checkout's ``safe_cce`` is the one imported.)
 
@@ -24,6 +25,14 @@ behaviour (its parameters plus N(0, --spread^2) noise), estimates their V and G 
   <= 2, cross terms included); or over the data's own range (1st to 99th percentile of each
   coordinate): ``rbf3q``, ``rbf4q``, ``rbf5x3q`` (5 centres on x, 3 on the others), ``poly2xq``.
 
+* Pendulum-v1 (continuous state; its torque discretised by torchrl's ``ActionDiscretizer`` into 5
+  levels), cost 1 on every step that ends turning faster than 1.5 rad/s, gamma 0.95, the behaviour
+  and policy family of ``benchmarks/pendulum_certified.py``, 40,000 transitions from 8 gymnasium
+  copies; value features ``rbf3p`` (an RBF 3^3 grid over ``(cos th, sin th, th')``). The truth is
+  Monte Carlo of gymnasium's own dynamics written out batched in torch (``pendulum_truth``: all
+  policies' episodes at once, returns cut at 120 steps; checked against torchrl rollouts of the
+  real env in the printed line of policy 0).
+
 ``--correction`` runs :class:`~safe_cce.prediction.LSTDQEvaluator` as it is (``none``) and/or
 with ``correction="doubly_robust"`` (the LSTDQ fit as the control variate of a per-decision
 importance-weighted estimate, unbiased whatever the features; its std is that of a mean over
@@ -37,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import statistics
 import time
 from pathlib import Path
@@ -142,6 +152,12 @@ def x_grid() -> StateFeatures:
 
 
 def make_env(problem: str, seed: int):
+    if problem == "pendulum":
+        from benchmarks.pendulum_certified import make_env as pendulum_env
+
+        env = pendulum_env(8)
+        env.set_seed(seed)
+        return env
     if problem == "frozenlake":
         base = GymEnv("FrozenLake-v1", map_name="4x4", is_slippery=True, categorical_action_encoding=True)
         cost = CostFromObservation(lambda o: (o == 6) | (o == 10))  # entering cell 6 or 10 (a state index)
@@ -156,6 +172,10 @@ def make_env(problem: str, seed: int):
 
 def behaviour_theta(problem: str, pop: SoftmaxPopulation) -> torch.Tensor:
     """The behaviour's parameters ``[A, F]``: a reasonable policy kept soft so every action is taken."""
+    if problem == "pendulum":
+        from benchmarks.pendulum_certified import behaviour_theta as pendulum_theta
+
+        return pendulum_theta()
     if problem == "frozenlake":
         # logit 1.5 on the action of the optimal policy (value iteration on gymnasium's table): p ~ 0.6
         best = optimal_actions()
@@ -171,6 +191,10 @@ def behaviour_theta(problem: str, pop: SoftmaxPopulation) -> torch.Tensor:
 
 def to_transitions(batch: TensorDict) -> TensorDict:
     """The collector's data in the library's layout (the glue issue 21's data-in step will absorb)."""
+    if batch.dim() == 2:  # copies x time: the library's own reader keeps each copy's trajectories whole
+        from safe_cce.pipelines.offline_cce import offline_transitions
+
+        return offline_transitions(batch)
     batch = batch.reshape(-1)
     T = batch.shape[0]
     return TensorDict({
@@ -185,8 +209,12 @@ def to_transitions(batch: TensorDict) -> TensorDict:
 def collect(problem: str, pop: SoftmaxPopulation, theta_b: torch.Tensor, frames: int, seed: int) -> TensorDict:
     torch.manual_seed(seed)
     env = make_env(problem, seed)
-    collector = Collector(env, pop.actor(theta_b), frames_per_batch=min(frames, 5000), total_frames=frames,
-                          exploration_type=ExplorationType.RANDOM)
+    if problem == "pendulum":  # one batch: the copies' trajectories are cut by nothing but their ends
+        collector = Collector(env, pop.actor(theta_b, env=env), frames_per_batch=frames, total_frames=frames,
+                              exploration_type=ExplorationType.RANDOM)
+    else:
+        collector = Collector(env, pop.actor(theta_b), frames_per_batch=min(frames, 5000), total_frames=frames,
+                              exploration_type=ExplorationType.RANDOM)
     data = torch.cat([to_transitions(b) for b in collector])
     collector.shutdown()
     return data
@@ -275,11 +303,43 @@ def cartpole_truth(pop: SoftmaxPopulation, theta: torch.Tensor, episodes: int, s
     return per.mean(1), per.std(1, ddof=1) / np.sqrt(episodes)
 
 
+PENDULUM_TORQUES = (-1.6, -0.8, 0.0, 0.8, 1.6)  # ActionDiscretizer(5)'s midpoints over [-2, 2]
+
+
+def pendulum_truth(pop: SoftmaxPopulation, theta: torch.Tensor, episodes: int, seed: int, steps: int = 120):
+    """Monte Carlo V and G (and their standard errors) of every policy: gymnasium's Pendulum-v1 step
+    (``PendulumEnv.step``: g 10, m 1, l 1, dt 0.05, speeds clipped to 8) in float64, all episodes at once;
+    starts uniform on ``[-pi, pi] x [-1, 1]`` as its reset; the cost on the next state; gamma^120 < 0.003."""
+    N = theta.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    M = N * episodes
+    th = (torch.rand(M, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
+    thdot = torch.rand(M, generator=g, dtype=torch.float64) * 2 - 1
+    torques = torch.tensor(PENDULUM_TORQUES, dtype=torch.float64)
+    member = torch.arange(N).repeat_interleave(episodes)
+    totals = torch.zeros(M, 2, dtype=torch.float64)
+    for t in range(steps):
+        obs = torch.stack([th.cos(), th.sin(), thdot], -1).float()
+        p = pop.log_probs_from(theta, pop.preprocess(obs)).exp()[member, torch.arange(M)]
+        u = torques[torch.multinomial(p, 1, generator=g).squeeze(-1)]
+        reward = -(((th + math.pi) % (2 * math.pi) - math.pi) ** 2 + 0.1 * thdot**2 + 0.001 * u**2)
+        thdot = (thdot + (3 * 10.0 / 2 * th.sin() + 3.0 * u) * 0.05).clamp(-8.0, 8.0)
+        th = th + thdot * 0.05
+        totals[:, 0] += GAMMA**t * reward
+        totals[:, 1] += GAMMA**t * (thdot.abs() > 1.5).double()
+    per = totals.reshape(N, episodes, 2).numpy()
+    return per.mean(1), per.std(1, ddof=1) / np.sqrt(episodes)
+
+
 # ------------------------------------------------------------------ main
 def seed_problem(args, seed: int):
     """The data, population, target policies and their truth of one seed (shared by every feature set)."""
     if args.problem == "frozenlake":
         pop = SoftmaxPopulation(OneHotFeatures(16), 4)  # GymEnv(categorical_action_encoding=True): state indices
+    elif args.problem == "pendulum":
+        from benchmarks.pendulum_certified import policy_family
+
+        pop = policy_family()
     else:
         pop = SoftmaxPopulation(PolynomialFeatures(1, low=CART_LOW, high=CART_HIGH), 2)
     theta_b = behaviour_theta(args.problem, pop)
@@ -301,6 +361,18 @@ def seed_problem(args, seed: int):
         pi = pop.log_probs(theta, torch.arange(16)).exp()
         truth, truth_se = frozenlake_truth(pi)
         mc = frozenlake_mc(pi[0].double().numpy(), args.mc_episodes, seed) if args.mc_check else None
+    elif args.problem == "pendulum":
+        truth, truth_se = pendulum_truth(pop, theta, args.mc_episodes, seed)
+        if args.mc_check:  # the torch copy of the dynamics against torchrl rollouts of gymnasium's env, policy 0
+            from benchmarks.pendulum_certified import make_env as pendulum_env
+            from safe_cce.pipelines.offline_cce import episode_returns
+
+            check = episode_returns(pendulum_env(1000), pop.actor(theta[0], env=pendulum_env(1)), gamma=GAMMA,
+                                    steps=120, seed=seed)
+            print(f"  truth check, policy 0: torch copy V {truth[0, 0]:.3f} +- {truth_se[0, 0]:.3f} G "
+                  f"{truth[0, 1]:.3f} +- {truth_se[0, 1]:.3f}; gymnasium through torchrl (1000 episodes) V "
+                  f"{check['value_mean']:.3f} +- {check['value_se']:.3f} G {check['constraint_mean'][0]:.3f} +- "
+                  f"{check['constraint_se'][0]:.3f}")
     else:
         truth, truth_se = cartpole_truth(pop, theta, args.mc_episodes, seed)
     print(f"\nseed {seed}: {data.shape[0]} transitions, {int(data['is_init'].sum())} starts "
@@ -314,7 +386,14 @@ def seed_problem(args, seed: int):
 
 def evaluate(args, prob: dict, seed: int, features_name: str, correction: str) -> dict:
     pop, theta, truth, truth_se = prob["pop"], prob["theta"], prob["truth"], prob["truth_se"]
-    vfeat = OneHotFeatures(16) if args.problem == "frozenlake" else cart_features(features_name, prob["data"])
+    if args.problem == "frozenlake":
+        vfeat = OneHotFeatures(16)
+    elif args.problem == "pendulum":
+        from benchmarks.pendulum_certified import HIGH
+
+        vfeat = RadialBasisFeatures(3, low=-torch.tensor(HIGH), high=torch.tensor(HIGH))
+    else:
+        vfeat = cart_features(features_name, prob["data"])
     t0 = time.perf_counter()
     out = LSTDQEvaluator(prob["data"], pop, vfeat, gamma=GAMMA, seed=seed, correction=None if correction == "none" else correction)(theta)
     t_eval = time.perf_counter() - t0
@@ -347,26 +426,27 @@ def evaluate(args, prob: dict, seed: int, features_name: str, correction: str) -
 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--problem", choices=("frozenlake", "cartpole"), default="frozenlake")
+    p.add_argument("--problem", choices=("frozenlake", "cartpole", "pendulum"), default="frozenlake")
     p.add_argument("--features", nargs="+", default=["rbf3"],
                    choices=("rbf3", "rbf4", "poly2", "cheb3", "poly2x", "rbf3q", "rbf4q", "rbf5x3q", "poly2xq",
-                            "rbf3q+cost", "rbf3q+x", "poly2xq+cost"),
-                   help="CartPole state features")
+                            "rbf3q+cost", "rbf3q+x", "poly2xq+cost", "rbf3p"),
+                   help="CartPole state features (Pendulum: rbf3p, its only set)")
     p.add_argument("--cache", default=None, help="folder to keep each seed's collected data in (reused when there)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--frames", type=int, default=None,
-                   help="behaviour transitions (default: 50,000 FrozenLake, 20,000 CartPole)")
+                   help="behaviour transitions (default: 50,000 FrozenLake, 20,000 CartPole, 40,000 Pendulum)")
     p.add_argument("--policies", type=int, default=20)
     p.add_argument("--spread", type=float, default=0.3, help="std of the target policies' parameter noise")
     p.add_argument("--mc-episodes", type=int, default=None,
                    help="Monte Carlo episodes per policy (default: 20,000 FrozenLake check, 4,000 CartPole)")
     p.add_argument("--correction", nargs="+", default=["none"], choices=("none", "doubly_robust", "weighted_doubly_robust"),
                    help="LSTDQEvaluator's corrections to run: none (LSTDQ itself), doubly_robust, weighted_doubly_robust")
-    p.add_argument("--no-mc-check", dest="mc_check", action="store_false", help="FrozenLake: skip the MC check")
+    p.add_argument("--no-mc-check", dest="mc_check", action="store_false",
+                   help="FrozenLake / Pendulum: skip the truth's cross-check")
     args = p.parse_args(argv)
-    args.frames = args.frames or (50_000 if args.problem == "frozenlake" else 20_000)
+    args.frames = args.frames or {"frozenlake": 50_000, "cartpole": 20_000, "pendulum": 40_000}[args.problem]
     args.mc_episodes = args.mc_episodes or (20_000 if args.problem == "frozenlake" else 4_000)
-    names = args.features if args.problem == "cartpole" else ["onehot"]
+    names = {"cartpole": args.features, "frozenlake": ["onehot"], "pendulum": ["rbf3p"]}[args.problem]
     print(f"== {args.problem}, gamma {GAMMA}, {args.frames} transitions, {args.policies} policies "
           f"(behaviour + N(0, {args.spread}^2)), features {names}")
     runs = [(name, corr) for name in names for corr in args.correction]
