@@ -408,7 +408,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         a JSON-like dict: ``certified``, ``choice``, ``theta`` (a tensor), ``confidence``,
         ``procedure`` (the one applied), ``z`` (the first step's), ``standard_error``, the chosen candidate's ``value_estimate``, ``value_bound``,
         ``constraint_estimate``, ``constraint_bound``, ``attainable``, ``candidates`` (one record
-        each) and ``message``.
+        each: estimates, standard errors, bounds, ``attainable``, ``certified``, and where the
+        evaluator gives them ``importance_mass`` / ``importance_mass_se`` / ``importance_mass_ok``,
+        ``value_skewness`` / ``constraint_skewness``, ``improvement_bound`` / ``improvement_se``) and
+        ``message``.
     """
     if procedure not in PROCEDURES:
         raise ValueError(f"procedure must be one of {list(PROCEDURES)}, got {procedure!r}.")
@@ -434,7 +437,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         return out_ev.get("constraint_bound").double().reshape(constraint.shape)
 
     # a mean of skewed per-trajectory terms (importance-weighted costs) needs a wider quantile on its short side
-    skewed = "constraint_skewness" in out.keys() and not own_bounds
+    skewed = "constraint_skewness" in out.keys() and "value_skewness" in out.keys() and not own_bounds
     if skewed:
         g_skew = out.get("constraint_skewness").double().reshape(constraint.shape)
         v_skew = out.get("value_skewness").double().reshape(-1)
