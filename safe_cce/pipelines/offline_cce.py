@@ -375,10 +375,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     certified, the best pessimistic value ``V - z SE`` wins; but a ``fallback`` (the behaviour,
     say) is kept unless a certified candidate's pessimistic value beats the fallback's estimate,
     so what comes back is, as far as the data can tell, no worse than the fallback (safe policy
-    improvement). When the evaluator offers ``value_difference_std(theta, reference)`` (LSTDQ's
-    doubly robust corrections: the standard error of the value difference paired over the same
-    held-out trajectories) that test is made on the difference instead, ``V - V_fallback - z
-    SE_diff > 0``, and the largest such bound wins: what both estimates share (the start states)
+    improvement). When the evaluator offers ``paired_value_difference(theta, reference)`` (LSTDQ's
+    doubly robust corrections: the standard error and skewness of the value difference paired over
+    the same held-out trajectories) that test is made on the difference instead, ``V - V_fallback -
+    z' SE_diff > 0``, and the largest such bound wins: what both estimates share (the start states)
     cancels. Every normal-approximation bound is built from the estimate projected onto the
     attainable range (:func:`~safe_cce.prediction.functional.bounds.project_to_range`: never less
     valid), and where the evaluator reports its estimates' skewness (``constraint_skewness``,
@@ -506,18 +506,15 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     sign = 1.0 if maximize else -1.0
     score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))
     fb = labels.index(fallback) if fallback in labels else None
-    paired = getattr(evaluator, "value_difference_std", None)
-    diff_se = diff_z = None
+    paired = getattr(evaluator, "paired_value_difference", None)
+    diff = None
     if fb is not None and callable(paired) and not own_bounds:
         with torch.no_grad():
-            diff = paired(theta, theta[fb], skewness=True) if skewed else paired(theta, theta[fb])
-        if diff is not None:
-            diff_se, diff_skew = (diff[0], diff[1]) if skewed else (diff, None)
-            diff_se = diff_se.double().reshape(-1)
-            diff_z = z if diff_skew is None else skew_corrected_z(z, sign * diff_skew.double().reshape(-1), -1)
+            diff = paired(theta, theta[fb])
     gain_bound = None
-    if diff_se is not None:  # the improvement tested on the paired difference: shared errors cancel
-        gain_bound = sign * (p_value - value[fb]) - diff_z * diff_se
+    if diff is not None:  # the improvement tested on the paired difference: shared errors cancel
+        diff_se, diff_skew = (x.double().reshape(-1) for x in diff)
+        gain_bound = sign * (p_value - value[fb]) - skew_corrected_z(z, sign * diff_skew, -1) * diff_se
         for i, r in enumerate(records):
             r["improvement_bound"] = float(gain_bound[i])
             r["improvement_se"] = float(diff_se[i])

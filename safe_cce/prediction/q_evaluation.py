@@ -695,13 +695,8 @@ class LSTDQEvaluator(KeyedEvaluator):
                 totals, std = sol["totals"], self._bootstrap_std(sol)
             else:
                 parts = self._corrected_parts(theta)
-                if self.correction == "doubly_robust":
-                    terms = doubly_robust_returns(*parts)
-                    totals, std = doubly_robust(terms)
-                else:
-                    totals, terms = weighted_doubly_robust(*parts, influence=True)
-                    std = terms.std(1) / terms.shape[1] ** 0.5
-                skew = skewness_of_mean(terms, 1)  # [N, C]
+                totals, terms = self._trajectory_terms(parts)
+                std, skew = terms.std(1) / terms.shape[1] ** 0.5, skewness_of_mean(terms, 1)  # [N, C]
                 mass = importance_mass(parts.log_ratio, parts.trajectory, parts.step, self.gamma,
                                        parts.v_start.shape[1])
         out = {"value": totals[:, 0], "constraint": totals[:, 1:], "value_std": std[:, 0],
@@ -722,9 +717,11 @@ class LSTDQEvaluator(KeyedEvaluator):
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
         return tensordict
 
-    def value_difference_std(self, theta: torch.Tensor, reference: torch.Tensor, *, skewness: bool = False):
-        """``[N]`` the standard error of each value estimate's difference from ``reference``'s, paired over
-        the same trajectories (None without a ``correction``: LSTDQ alone gives no per-trajectory terms).
+    def paired_value_difference(self, theta: torch.Tensor, reference: torch.Tensor
+                                ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The standard error ``[N]`` and the skewness ``[N]`` (of the mean, as ``value_skewness``) of each value
+        estimate's difference from ``reference``'s, paired over the same trajectories; None without a
+        ``correction`` (LSTDQ alone gives no per-trajectory terms).
 
         Both estimates are means over the same trajectories, so their difference's error is that of the
         mean of per-trajectory differences: what they share (the start states, the common paths)
@@ -734,24 +731,26 @@ class LSTDQEvaluator(KeyedEvaluator):
         Args:
             theta: ``[N, d]`` parameters.
             reference: ``[d]`` the parameters compared against (the fallback, say).
-            skewness: also return the difference's skewness ``[N]`` (of the mean, as ``value_skewness``).
 
         Returns:
-            ``[N]`` (with ``skewness``, a pair of ``[N]``) or None.
+            ``([N], [N])`` or None.
         """
         if self.correction is None:
             return None
         theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
         both = torch.cat([theta, self.population.check_theta(torch.as_tensor(reference)).to(theta)], 0)
         with torch.no_grad():
-            parts = self._corrected_parts(both)
-            if self.correction == "doubly_robust":
-                terms = doubly_robust_returns(*parts)[..., 0]
-            else:
-                terms = weighted_doubly_robust(*parts, influence=True)[1][..., 0]
+            terms = self._trajectory_terms(self._corrected_parts(both))[1][..., 0]
         diff = terms[:-1] - terms[-1:]
-        std = diff.std(1) / diff.shape[1] ** 0.5
-        return (std, skewness_of_mean(diff, 1)) if skewness else std
+        return diff.std(1) / diff.shape[1] ** 0.5, skewness_of_mean(diff, 1)
+
+    def _trajectory_terms(self, parts: "_DoublyRobustParts") -> tuple[torch.Tensor, torch.Tensor]:
+        """The corrected estimate ``[N, C]`` and its per-trajectory terms ``[N, J, C]``, whose std over
+        ``sqrt(J)`` is its standard error: the doubly robust returns, or the weighted estimate's influences."""
+        if self.correction == "doubly_robust":
+            terms = doubly_robust_returns(*parts)
+            return doubly_robust(terms)[0], terms
+        return weighted_doubly_robust(*parts, influence=True)
 
     def _corrected_parts(self, theta: torch.Tensor) -> "_DoublyRobustParts":
         """:meth:`_doubly_robust_parts` of the whole data: this evaluator's, or its two folds' side by side

@@ -1,4 +1,4 @@
-"""LSTDQEvaluator.value_difference_std (a value difference's standard error paired over the same trajectories)
+"""LSTDQEvaluator.paired_value_difference (a value difference's standard error paired over the same trajectories)
 against the spread of that difference over independent datasets of a random CMDP, and certify_parameters'
 improvement test on it (hand-made estimates)."""
 from __future__ import annotations
@@ -32,7 +32,7 @@ def test_the_paired_standard_error_is_the_spread_of_the_difference_over_datasets
             ev = LSTDQEvaluator(data, pop, OneHotFeatures(S), gamma=gamma, correction=corr)
             out, ref = ev(theta), ev(reference[None])
             diffs.append(out["value"] - ref["value"])
-            paired.append(ev.value_difference_std(theta, reference))
+            paired.append(ev.paired_value_difference(theta, reference)[0])
             unpaired.append((out["value_std"] ** 2 + ref["value_std"] ** 2).sqrt())
         diffs, paired, unpaired = torch.stack(diffs), torch.stack(paired), torch.stack(unpaired)
         ratio = paired.mean(0) / diffs.std(0)  # 100 datasets measure a spread to about 7%
@@ -40,8 +40,8 @@ def test_the_paired_standard_error_is_the_spread_of_the_difference_over_datasets
         # what the estimates share cancels: the paired error is well below the unpaired one
         assert (paired.mean(0) < 0.7 * unpaired.mean(0)).all(), (corr, paired.mean(0), unpaired.mean(0))
     # against itself: no difference, no error; LSTDQ alone gives no per-trajectory terms
-    assert float(ev.value_difference_std(reference[None], reference).abs().max()) < 1e-12
-    assert LSTDQEvaluator(data, pop, OneHotFeatures(S), gamma=gamma).value_difference_std(theta, reference) is None
+    assert float(ev.paired_value_difference(reference[None], reference)[0].abs().max()) < 1e-12
+    assert LSTDQEvaluator(data, pop, OneHotFeatures(S), gamma=gamma).paired_value_difference(theta, reference) is None
 
 
 class _Paired:
@@ -56,8 +56,8 @@ class _Paired:
                           value_std=torch.ones(n, dtype=F64), constraint_std=torch.full((n, 1), 1e-3, dtype=F64),
                           batch_size=[n])
 
-    def value_difference_std(self, theta, reference):
-        return self.diff_std[: theta.shape[0]]
+    def paired_value_difference(self, theta, reference):
+        return self.diff_std[: theta.shape[0]], torch.zeros(theta.shape[0], dtype=F64)
 
 
 def test_the_improvement_on_the_fallback_is_tested_on_the_paired_difference():

@@ -68,8 +68,8 @@ from statistics import NormalDist
 
 import torch
 
-__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "project_to_range", "skewness_of_mean", "skew_corrected_z", "certificate_bound", "robust_bound", "pessimistic_direction",
-           "delta_bound", "value_range", "attainable"]
+__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction",
+           "delta_bound", "value_range", "attainable", "project_to_range", "skewness_of_mean", "skew_corrected_z"]
 
 BOUNDS = ("delta", "certificate", "robust")
 # the certificate's share of delta for its Hoeffding part (the rest goes to the quadrature): the

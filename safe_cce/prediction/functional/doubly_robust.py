@@ -68,6 +68,11 @@ def _path_log_ratio(log_ratio: torch.Tensor, trajectory: torch.Tensor, J: int
     return total - before[:, first.clamp_max(T - 1)][:, traj], keep, traj
 
 
+def _last_rows(rows: torch.Tensor, trajectory_of: torch.Tensor, J: int) -> torch.Tensor:
+    """``[J]`` each trajectory's last row among ``rows`` (``trajectory_of`` their trajectories)."""
+    return torch.zeros(J, dtype=torch.long, device=rows.device).scatter_reduce_(0, trajectory_of, rows, "amax")
+
+
 def _discount(step: torch.Tensor, gamma: float, dtype: torch.dtype) -> torch.Tensor:
     """``[T]`` ``gamma^step`` (``0^0 = 1``), in ``dtype`` throughout (a float32 ``log gamma`` errs by 1e-7)."""
     g = torch.tensor(float(gamma), dtype=dtype, device=step.device)
@@ -176,7 +181,7 @@ def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next:
     t_of, i_of = step[rows].long(), traj[rows]
     S = int(t_of.max()) + 1
     length = torch.zeros(J, dtype=torch.long, device=dev).scatter_reduce_(0, i_of, t_of + 1, "amax")
-    last = torch.zeros(J, dtype=torch.long, device=dev).scatter_reduce_(0, i_of, rows, "amax")
+    last = _last_rows(rows, i_of, J)
     rho_last = rho[:, last]  # [N, J] each trajectory's ratio when it ended, held after
     alive = rho.new_zeros(N, S).index_add_(1, t_of, rho[:, rows])
     ended = rho.new_zeros(N, S + 1).index_add_(1, length, rho_last).cumsum(1)[:, :S]
@@ -228,7 +233,7 @@ def importance_mass(log_ratio: torch.Tensor, trajectory: torch.Tensor, step: tor
     log_rho, keep, traj = _path_log_ratio(log_ratio, trajectory, J)
     weight = torch.exp(log_rho) * _discount(step, gamma, log_ratio.dtype) * keep.to(log_ratio.dtype)  # [N, T]
     rows = keep.nonzero()[:, 0]
-    last = torch.zeros(J, dtype=torch.long, device=rows.device).scatter_reduce_(0, traj[rows], rows, "amax")
+    last = _last_rows(rows, traj[rows], J)
     mass = weight.new_zeros(weight.shape[0], J).index_add_(1, traj[rows], (1 - gamma) * weight[:, rows])
     return mass + gamma * weight[:, last]
 
