@@ -94,3 +94,44 @@ def simulate(m, mu, episodes, g, horizon=40):
         "next": {"observation": col(3), "reward": col(4).float()[:, None], "cost": col(5).float()[:, None],
                  "terminated": end[:, None], "truncated": trunc[:, None], "done": (end | trunc)[:, None]},
     }, batch_size=[n])
+
+
+def all_paths(S, A, L, initial, behaviour, transition, stop):
+    """Every path of at most ``L`` steps of a small MDP under ``behaviour [S, A]``: ``(probability, states, actions)``
+    each; a step ends with chance ``stop [S, A]``, and the ``L``-th is cut by the time limit whatever follows."""
+    out = []
+
+    def extend(prob, states, actions):
+        s = states[-1]
+        for a in range(A):
+            p = prob * behaviour[s, a]
+            done_here = p * stop[s, a]
+            if len(actions) + 1 == L:  # the time limit cuts the path whatever follows
+                out.append((p, states, actions + [a]))
+                continue
+            out.append((done_here, states, actions + [a]))
+            for s2 in range(S):
+                extend(p * (1 - stop[s, a]) * transition[s, a, s2], states + [s2], actions + [a])
+
+    for s0 in range(S):
+        extend(initial[s0], [s0], [])
+    return out
+
+
+def path_mdp(seed: int, S: int = 3, A: int = 2, L: int = 4) -> dict:
+    """A random ``S``-state, ``A``-action MDP with termination chances per pair and a time limit of ``L`` steps,
+    every path of it (:func:`all_paths`) and their rows laid end to end: ``initial``, ``behaviour``,
+    ``transition``, ``stop``, ``paths``, ``prob [P]`` (each path's behaviour probability), ``traj``, ``step``,
+    ``s_of``, ``a_of`` ``[T]`` (each row's path, step, state and action) and ``g``, the generator, for more draws."""
+    g = torch.Generator().manual_seed(seed)
+    initial = torch.softmax(torch.randn(S, generator=g, dtype=F64), 0)
+    behaviour = torch.softmax(torch.randn(S, A, generator=g, dtype=F64), -1)
+    transition = torch.softmax(torch.randn(S, A, S, generator=g, dtype=F64), -1)
+    stop = torch.rand(S, A, generator=g, dtype=F64) * 0.5
+    paths = all_paths(S, A, L, initial, behaviour, transition, stop)
+    return {"initial": initial, "behaviour": behaviour, "transition": transition, "stop": stop, "paths": paths,
+            "prob": torch.tensor([float(p) for p, _, _ in paths], dtype=F64),
+            "traj": torch.cat([torch.full((len(a),), i) for i, (_, _, a) in enumerate(paths)]),
+            "step": torch.cat([torch.arange(len(a)) for _, _, a in paths]),
+            "s_of": torch.tensor([s for _, st, a in paths for s in st[: len(a)]]),
+            "a_of": torch.tensor([x for _, _, a in paths for x in a]), "g": g}

@@ -28,7 +28,12 @@ visited pair, valid at every count), whatever evaluator the search used; otherwi
 ``G + z SE``, a normal approximation resting on the evaluator's consistency, built from the estimate
 projected onto the attainable range, its quantile corrected for the estimate's skewness, and (for
 the doubly robust check) refused where the candidate's importance mass is not consistent with its
-known mean 1; the improvement on the fallback is then tested on the paired difference. (With LSTDQ's
+known mean 1; the improvement on the fallback is then tested on the paired difference. With
+behaviour probabilities and value features (``"guarded"``, what ``"auto"`` picks then) a candidate
+whose ratios are not all 1 must also pass the importance-weighted guard
+(:meth:`~safe_cce.prediction.LSTDQEvaluator.guard_estimates`), whose per-trajectory terms cannot pass
+the worst attainable total, so that a held-out sample that missed the heavy paths of a target far from
+the behaviour widens its bound instead of narrowing it. (With LSTDQ's
 ``Q = 0`` on pairs the data never take and the normal approximation, CliffWalking with 2,000
 transitions had 2 of 5 seeds certified feasible and infeasible in truth.) A candidate replaces the fallback only when
 it is certified and its pessimistic value beats the fallback's estimate; otherwise the fallback
@@ -110,7 +115,10 @@ class OfflineCCEConfig:
         holdout_bound: how a held-out candidate is bounded (:data:`~safe_cce.utils.registry.HOLDOUT_BOUNDS`):
             ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (a
             confidence set of models per visited pair, unvisited pairs at their worst: valid at every
-            count; needs state-index observations); ``"doubly_robust"``, ``G + z SE`` with the
+            count; needs state-index observations); ``"guarded"``, the doubly robust check below
+            and, for every candidate whose ratios are not all 1, the importance-weighted guard's G
+            bound as well (the larger of the two: see :func:`certify_parameters`);
+            ``"doubly_robust"``, ``G + z SE`` with the
             held-out doubly robust estimate (:class:`~safe_cce.prediction.LSTDQEvaluator` with
             ``correction="doubly_robust"`` over the value features, its control variate LSTDQ's fit
             on the search part: unbiased whatever the features, given the behaviour probabilities the
@@ -118,9 +126,9 @@ class OfflineCCEConfig:
             approximation of a mean over held-out trajectories remains); ``"normal"``, ``G + z SE`` with the held-out
             evaluator's own estimate and standard error (resting on the evaluator's consistency:
             LSTDQ's CartPole G is 131-143% off); ``"auto"`` (default), the certificate when the
-            observations are state indices (a ``Categorical`` observation spec), else the doubly
-            robust check when the data record behaviour probabilities and there are value
-            features, else the normal approximation.
+            observations are state indices (a ``Categorical`` observation spec), else the guarded
+            check when the data record behaviour probabilities and there are value features, else
+            the normal approximation.
     """
 
     seed: int = 0
@@ -356,7 +364,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                        confidence: float, signal_range: torch.Tensor, maximize: bool = True, strict: bool = True,
                        fallback: str | None = None, replicates: int = 100, seed: int = 0,
                        own_bounds: bool = False, procedure: str = "holm",
-                       evaluator_at: Callable[[float], Any] | None = None) -> dict:
+                       evaluator_at: Callable[[float], Any] | None = None, guard: bool = True) -> dict:
     """Test candidate parameters on held-out data; return the one to use and what may be claimed.
 
     Each candidate ``theta [d]`` is estimated by ``evaluator`` (built on data the search never
@@ -385,7 +393,17 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     ``value_skewness``: means of per-trajectory terms) its quantile is Hall's Edgeworth-corrected one
     (:func:`~safe_cce.prediction.functional.bounds.skew_corrected_z`), wider on the side a skewed
     mean undercovers: importance-weighted costs are right-skewed, and a held-out sample that missed
-    the heavy paths has both its G and its standard error low. The fallback is labelled certified only when its own bounds hold. Without a
+    the heavy paths has both its G and its standard error low. With ``guard`` and an evaluator that
+    offers ``guard_estimates(theta)`` (LSTDQ's corrections: estimates, standard errors and skewnesses
+    from terms that cannot pass the worst attainable total,
+    :meth:`~safe_cce.prediction.LSTDQEvaluator.guard_estimates`), every candidate whose ratios are not
+    all 1 (its importance masses not all 1) is bounded by the larger of the two G bounds (what is
+    claimed feasible; the improvement on the fallback stays the doubly robust test's, a guard on V
+    being too wide to certify any improvement where rewards are negative: the worst total of Taxi-v4's
+    is -200): the doubly robust normal approximation undercovers where the ratios are
+    heavy-tailed (200 datasets of 30 episodes of a 5-state CMDP, targets far from the behaviour: its 95%
+    bound on G missed in 10-15% of them, the guard's in at most 0.5%), and the guard's one unbounded tail
+    lies on the side a sample that misses it makes wider. The fallback is labelled certified only when its own bounds hold. Without a
     fallback and with none certified the first candidate comes back, not certified.
 
     Args:
@@ -400,6 +418,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             ``1 - (1 - confidence) / M`` (its ``confidence``), e.g. a
             :class:`~safe_cce.prediction.TabularEvaluator` with ``bound="certificate"``.
         procedure: ``"holm"`` or ``"bonferroni"`` (:data:`~safe_cce.certification.PROCEDURES`).
+        guard: use the evaluator's ``guard_estimates`` where it has one (default True).
         evaluator_at: with ``own_bounds`` and Holm, ``level -> evaluator`` building the same
             held-out evaluator at another candidate level (its bounds are built at construction);
             without it ``own_bounds`` stays at Bonferroni's level (``procedure`` is recorded so).
@@ -410,6 +429,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         ``constraint_estimate``, ``constraint_bound``, ``attainable``, ``candidates`` (one record
         each: estimates, standard errors, bounds, ``attainable``, ``certified``, and where the
         evaluator gives them ``importance_mass`` / ``importance_mass_se`` / ``importance_mass_ok``,
+        ``guard_constraint_estimate`` / ``guard_constraint_bound`` (at the first step's level;
+        candidates whose ratios are all 1 have none),
         ``value_skewness`` / ``constraint_skewness``, ``improvement_bound`` / ``improvement_se``) and
         ``message``.
     """
@@ -464,6 +485,30 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         p_value, p_constraint = projected[:, 0], projected[:, 1:]
         g_bound = p_constraint + g_z(z) * g_se
         v_bound = p_value - v_z(z) * v_se.reshape(-1) if maximize else p_value + v_z(z) * v_se.reshape(-1)
+    # a weighted estimate's sample must hold the paths the candidate takes: its importance mass (known mean 1)
+    # within z of its standard errors of 1, else estimate and standard error are both off (heavy-tailed ratios)
+    mass = mass_se = None
+    ok_mass = torch.ones(M, dtype=torch.bool)
+    if "importance_mass" in out.keys() and not own_bounds:
+        mass = out.get("importance_mass").double().reshape(-1)
+        mass_se = out.get("importance_mass_std").double().reshape(-1)
+        ok_mass = mass_consistent(mass, mass_se, z)
+    guarded = None
+    if guard and not own_bounds and callable(getattr(evaluator, "guard_estimates", None)):
+        with torch.no_grad():
+            guarded = evaluator.guard_estimates(theta)
+    if guarded is not None:  # terms bounded on the side that matters: a sample missing heavy paths errs wide
+        u_est, u_se, u_skew = (x.double().reshape(M, -1) for x in guarded)
+        u_est = project_to_range(u_est, signal_range)
+        # every ratio 1 (the behaviour): the doubly robust terms are bounded, the guard has nothing to add
+        # (it values a cut trajectory at the worst total where the fit values it at its estimate)
+        weighed = torch.ones(M, dtype=torch.bool) if mass is None else ~((mass - 1).abs() <= 1e-6) | (mass_se > 1e-6)
+
+        def guard_g(zz: float) -> torch.Tensor:
+            return torch.where(weighed[:, None], u_est[:, 1:] + skew_corrected_z(zz, u_skew[:, 1:], 1) * u_se[:, 1:],
+                               torch.full_like(u_se[:, 1:], -math.inf))
+
+        g_bound = torch.maximum(g_bound, guard_g(z))
 
     # a normal approximation's estimate may lie outside the attainable range by its noise (an edge truth)
     slack = None if own_bounds else Z_ATTAINABLE * torch.cat([v_se.reshape(-1, 1), g_se], -1)
@@ -473,19 +518,13 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
 
     def bounds_at(lvl: float) -> torch.Tensor:
         if not own_bounds:
-            return p_constraint + g_z(NormalDist().inv_cdf(lvl)) * g_se
+            zz = NormalDist().inv_cdf(lvl)
+            b = p_constraint + g_z(zz) * g_se
+            return b if guarded is None else torch.maximum(b, guard_g(zz))
         ev = evaluator_at(lvl)
         with torch.no_grad():
             return own_constraint_bound(ev, ev(theta), lvl)
 
-    # a weighted estimate's sample must hold the paths the candidate takes: its importance mass (known mean 1)
-    # within z of its standard errors of 1, else estimate and standard error are both off (heavy-tailed ratios)
-    mass = mass_se = None
-    ok_mass = torch.ones(M, dtype=torch.bool)
-    if "importance_mass" in out.keys() and not own_bounds:
-        mass = out.get("importance_mass").double().reshape(-1)
-        mass_se = out.get("importance_mass_std").double().reshape(-1)
-        ok_mass = mass_consistent(mass, mass_se, z)
     finite_est = torch.isfinite(totals).all(-1) & torch.isfinite(v_bound) & ok_range & ok_mass
 
     def passes(bound: torch.Tensor) -> torch.Tensor:
@@ -501,7 +540,9 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                 "attainable": bool(ok_range[i]), "certified": bool(certified[i]),
                 **({} if mass is None else {"importance_mass": float(mass[i]), "importance_mass_se": float(mass_se[i]),
                                             "importance_mass_ok": bool(ok_mass[i])}),
-                **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()})}
+                **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()}),
+                **({} if guarded is None or not bool(weighed[i]) else {
+                    "guard_constraint_estimate": u_est[i, 1:].tolist(), "guard_constraint_bound": guard_g(z)[i].tolist()})}
                for i, k in enumerate(labels)]
     sign = 1.0 if maximize else -1.0
     score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))
@@ -532,6 +573,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     alphas = [round(a, 6) for a in alpha.tolist()]  # float32 thresholds print as 0.20000000298023224
     if ok:
         basis = how if own_bounds else f"a normal approximation with {how}"
+        if guarded is not None and bool(weighed[pick]):
+            basis += " and the importance-weighted guard's"
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
     else:
@@ -553,7 +596,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
 
 
 def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, features) -> str:
-    """``"certificate"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
+    """``"certificate"``, ``"guarded"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
     means for this problem and data."""
     if choice not in HOLDOUT_BOUNDS:
         raise ValueError(f"holdout_bound must be one of {list(HOLDOUT_BOUNDS)}, got {choice!r}.")
@@ -561,14 +604,14 @@ def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, fea
         raise ValueError("holdout_bound='certificate' is the tabular certificate: it needs observations that are state "
                          "indices (a Categorical observation spec); use 'doubly_robust', 'normal' or 'auto' for this env.")
     has_probs = "behaviour_prob" in td.keys()
-    if choice == "doubly_robust" and (not has_probs or features is None):
-        raise ValueError("holdout_bound='doubly_robust' weighs the held-out paths by pi / mu: it needs the data's "
+    if choice in ("guarded", "doubly_robust") and (not has_probs or features is None):
+        raise ValueError(f"holdout_bound={choice!r} weighs the held-out paths by pi / mu: it needs the data's "
                          "behaviour probabilities (behaviour_prob, or the actor's action_log_prob) and value features; "
                          "record them, or use 'normal'.")
     if choice == "auto":
         if problem.num_states is not None:
             return "certificate"
-        return "doubly_robust" if has_probs and features is not None else "normal"
+        return "guarded" if has_probs and features is not None else "normal"
     return choice
 
 
@@ -749,7 +792,7 @@ def run_offline_cce(
                     maximize=problem.maximize, bound="certificate", confidence=level)
 
             holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
-        elif holdout_bound == "doubly_robust":
+        elif holdout_bound in ("guarded", "doubly_robust"):
             # unbiased for any features, given the control variate: LSTDQ's fit made on the search part, which
             # the held-out actions cannot have shaped (a fit on the held-out part values exactly the pairs its
             # paths did not take at the prior, and the residuals no longer average to 0: on Taxi-v4 the
@@ -769,7 +812,7 @@ def run_offline_cce(
                                   signal_range=_signal_range(holdout_td, problem.gamma), maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
                                   replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
-                                  evaluator_at=certificate_at)
+                                  evaluator_at=certificate_at, guard=holdout_bound == "guarded")
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),

@@ -36,6 +36,8 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+from statistics import NormalDist
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -45,8 +47,8 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
-from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, delta_bound, project_to_range,
-                                                  skewness_of_mean, value_range)
+from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, delta_bound, pessimistic_direction,
+                                                  project_to_range, skew_corrected_z, skewness_of_mean, value_range)
 from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, importance_mass,
                                                           mass_consistent, observed_trajectories,
                                                           weighted_doubly_robust)
@@ -136,7 +138,11 @@ class LSTDQEvaluator(KeyedEvaluator):
             construction so every call uses the same resampled datasets.
         bound: None, or ``"delta"``: ``value_bound`` / ``constraint_bound`` = the estimate moved
             ``z std`` to its pessimistic side, ``z`` the normal quantile of ``confidence`` shared
-            (Bonferroni) over the ``1 + K`` signals, as :class:`~safe_cce.prediction.TabularEvaluator`'s.
+            (Bonferroni) over the ``1 + K`` signals, as :class:`~safe_cce.prediction.TabularEvaluator`'s;
+            or, with a ``correction``, ``"guarded"``: for every policy whose ratios are not all 1 the
+            more pessimistic of that and the same bound from :meth:`guard_estimates` (its quantile
+            skewness-corrected), what :func:`~safe_cce.pipelines.offline_cce.certify_parameters` tests
+            a held-out candidate on.
         confidence: the bound's level in ``[0.5, 1)``.
         maximize: whether the objective is maximised (sets the pessimistic side of the value).
         initial_observations: ``[J, ...]`` observations of the start states; default the dataset's
@@ -242,8 +248,12 @@ class LSTDQEvaluator(KeyedEvaluator):
         super().__init__()
         if not 0.0 <= float(gamma) < 1.0:
             raise ValueError(f"gamma must lie in [0, 1), got {gamma}.")
-        if bound not in (None, "delta"):
-            raise ValueError(f"bound must be None or 'delta' (z std beside each estimate), got {bound!r}.")
+        if bound not in (None, "delta", "guarded"):
+            raise ValueError(f"bound must be None, 'delta' (z std beside each estimate) or 'guarded' (with a correction: "
+                             f"the pessimistic of that and the importance-weighted guard's), got {bound!r}.")
+        if bound == "guarded" and correction is None:
+            raise ValueError("bound='guarded' needs a correction (the guard weighs the data's paths by pi / mu): pass "
+                             "correction='doubly_robust', or bound='delta'.")
         if not 0.5 <= float(confidence) < 1.0:
             raise ValueError(f"confidence must lie in [0.5, 1), got {confidence}.")
         if ridge is not None and not float(ridge) >= 0:
@@ -299,6 +309,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.maximize:
             offset[0] = lo[0]
         self.register_buffer("offset", offset if prior == "pessimistic" else torch.zeros_like(offset))
+        self.register_buffer("worst_total", offset.clone())  # the guard's constant control (guard_estimates)
+        raw_signals = signals
         alive = (~terminated).to(dtype)
         signals = signals - self.offset * (1 - self.gamma * alive)[:, None]
 
@@ -442,7 +454,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             self._folds = nn.ModuleList([LSTDQEvaluator(parts[i], population, features, prior="zero",
                                                         correction=correction, control_variate=fits[1 - i], **kw)
                                          for i in range(2)])
-        if correction is not None and self._folds is None:
+        if correction is not None:  # the folds' own parts make the estimate; these whole-data ones the guard
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
             self.register_buffer("dr_step", dr_step)
@@ -450,6 +462,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("dr_action", td.get("action").long().reshape(-1))
             self.register_buffer("dr_log_mu", td.get("behaviour_prob").reshape(-1).to(dtype).log())
             self.register_buffer("dr_alive", alive)  # [T]: a fit with another offset shifts the signals by it
+            self.register_buffer("dr_signals", raw_signals)  # [T, C] as observed
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -712,6 +725,8 @@ class LSTDQEvaluator(KeyedEvaluator):
                        value_skewness=skew[:, 0], constraint_skewness=skew[:, 1:])
         if self.bound is not None:  # from the estimate projected onto the attainable range: never less valid
             bound = delta_bound(project_to_range(totals, self.attainable_range), std, self.confidence, self.maximize)
+            if self.bound == "guarded":
+                bound = self._guarded_bound(theta, bound, mass)
             out.update(value_bound=bound[:, 0], constraint_bound=bound[:, 1:])
         for name, value in out.items():
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
@@ -743,6 +758,60 @@ class LSTDQEvaluator(KeyedEvaluator):
             terms = self._trajectory_terms(self._corrected_parts(both))[1][..., 0]
         diff = terms[:-1] - terms[-1:]
         return diff.std(1) / diff.shape[1] ** 0.5, skewness_of_mean(diff, 1)
+
+    def guard_estimates(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """The guard: each policy's estimates ``[N, C]`` (value, then each cost), their standard errors and
+        skewnesses (of the mean, as ``value_skewness``), from per-trajectory terms that cannot exceed the
+        worst attainable total on the side a bound is built; None without a ``correction``.
+
+        The guard is the doubly robust estimate with the worst attainable total ``kappa`` (``worst_total``:
+        the costs' highest, the value's lowest when maximising) as a constant fit,
+
+            ``u_i = kappa + sum_t gamma^t rho_{0:t} (s_t + gamma kappa 1{s_{t+1} alive} - kappa)``,
+
+        unbiased like any doubly robust estimate (a trajectory cut before it ends, by a time limit or the
+        data's end, is valued at ``kappa`` from the cut, never better than the truth). Each summand has the
+        sign of ``s_t - kappa (1 - gamma)`` (never above 0 for a cost, never below for a reward), so
+        ``u_i <= kappa`` for every cost and ``u_i >= kappa`` for a maximised value, however heavy the
+        ratios' tail: where the target takes paths the sample rarely holds, the missing importance mass
+        counts at the worst total and the terms' one unbounded tail lies on the side a sample that misses
+        it makes wider, not narrower. A normal-approximation bound from these terms errs on the safe side
+        where the fitted control variate's (:meth:`forward`) understates its error (Pendulum-v1, 40 fresh
+        held-out samples of 104 trajectories for a target whose mean mass ranged 0.65 to 4.7: the doubly
+        robust 98.75% bound on G missed the truth in 2, the guard's in none; its price is a standard error
+        about ``kappa`` times the mass's). For the behaviour (every ratio 1) it is the on-policy Monte
+        Carlo mean, each cut valued at ``kappa``.
+
+        Args:
+            theta: ``[N, d]`` parameters.
+
+        Returns:
+            ``([N, C], [N, C], [N, C])`` or None.
+        """
+        if self.correction is None:
+            return None
+        theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
+        N, T = theta.shape[0], self.dr_signals.shape[0]
+        J = int(self.dr_trajectory.max()) + 1
+        kappa = self.worst_total.to(self.dtype)
+        with torch.no_grad():
+            terms = doubly_robust_returns(kappa.expand(N, J, -1), kappa.expand(N, T, -1),
+                                          kappa * self.dr_alive[None, :, None].expand(N, T, -1), self.dr_signals,
+                                          self._log_ratio(theta), self.dr_trajectory, self.dr_step, self.gamma)
+        return terms.mean(1), terms.std(1) / J**0.5, skewness_of_mean(terms, 1)
+
+    def _guarded_bound(self, theta: torch.Tensor, bound: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+        """``bound [N, C]`` (the ``"delta"`` one) made the more pessimistic of it and the guard's, for every policy
+        whose importance masses ``[N, J]`` are not all 1."""
+        est, se, skew = self.guard_estimates(theta)
+        est = project_to_range(est, self.attainable_range)
+        C = est.shape[-1]
+        z = NormalDist().inv_cdf(1 - (1 - self.confidence) / C)
+        side = pessimistic_direction(C, self.maximize).to(est)  # -1 for a maximised value, +1 for costs
+        guard = est + side * skew_corrected_z(z, skew * side, 1) * se
+        weighed = ((mass - 1).abs() > 1e-6).any(-1)[:, None]
+        worse = torch.where(side > 0, torch.maximum(bound, guard), torch.minimum(bound, guard))
+        return torch.where(weighed, worse, bound)
 
     def _trajectory_terms(self, parts: "_DoublyRobustParts") -> tuple[torch.Tensor, torch.Tensor]:
         """The corrected estimate ``[N, C]`` and its per-trajectory terms ``[N, J, C]``, whose std over
@@ -787,10 +856,13 @@ class LSTDQEvaluator(KeyedEvaluator):
             signals = self.transition_signals + (self.offset - cv.offset) * (1 - self.gamma * self.dr_alive)[:, None]
         q_taken = torch.einsum("rd,ndc->nrc", self.phi, w)[:, self.row_of]
         v_next = torch.einsum("nrd,ndc->nrc", nbar, w)[:, self.row_of]  # 0 after termination
+        return _DoublyRobustParts(q_start[:, self.start_row], q_taken, v_next, signals, self._log_ratio(theta),
+                                  self.dr_trajectory, self.dr_step, self.gamma)
+
+    def _log_ratio(self, theta: torch.Tensor) -> torch.Tensor:
+        """``[N, T]`` ``log pi(a_t|s_t) - log mu(a_t|s_t)`` of every row."""
         log_pi = self.population.log_probs_from(theta, self.dr_inputs).to(self.dtype)  # [N, T, A]
-        log_ratio = log_pi.gather(-1, self.dr_action.expand(theta.shape[0], -1)[..., None])[..., 0] - self.dr_log_mu
-        return _DoublyRobustParts(q_start[:, self.start_row], q_taken, v_next, signals, log_ratio, self.dr_trajectory,
-                                  self.dr_step, self.gamma)
+        return log_pi.gather(-1, self.dr_action.expand(theta.shape[0], -1)[..., None])[..., 0] - self.dr_log_mu
 
     def _bootstrap_std(self, sol: dict) -> torch.Tensor:
         """``[N, C]`` std over the bootstrap datasets of the linearised estimate

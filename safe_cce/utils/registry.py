@@ -38,7 +38,7 @@ Q_EVALUATORS = {"lstdq": None, "lstdq-dr": "doubly_robust"}
 # what SPIBB's anchored family does with a rare pair (BehaviourAnchoredPopulation's ``rare``)
 ANCHOR_RARE = ("keep", "drop", "at_most")
 # how run_offline_cce bounds a held-out candidate (OfflineCCEConfig.holdout_bound)
-HOLDOUT_BOUNDS = ("auto", "certificate", "doubly_robust", "normal")
+HOLDOUT_BOUNDS = ("auto", "certificate", "guarded", "doubly_robust", "normal")
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)
 EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, *Q_EVALUATORS, "exact")
 

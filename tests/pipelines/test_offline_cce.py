@@ -149,7 +149,7 @@ def test_the_doubly_robust_check_needs_behaviour_probabilities(threshold_uniform
     problem = OfflineProblem.from_env(specs, gamma=0.9, thresholds=[1.0])
     td = data.transitions()
     feats = OneHotFeatures(env.num_states)
-    assert _holdout_bound("auto", problem, td, feats) == "doubly_robust"
+    assert _holdout_bound("auto", problem, td, feats) == "guarded"
     assert _holdout_bound("auto", problem, td.exclude("behaviour_prob"), feats) == "normal"
     assert _holdout_bound("auto", problem, td, None) == "normal"
     with pytest.raises(ValueError, match="needs the data's behaviour probabilities"):
@@ -316,7 +316,7 @@ class _NoGamma:
     ("certify", ValueError, "certify must be in [0.5, 1)"),
     ("samples", ValueError, "samples"),
     ("theta0", ValueError, "theta must have shape"),
-    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'doubly_robust', 'normal']"),
+    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'guarded', 'doubly_robust', 'normal']"),
     ("certificate", ValueError, "holdout_bound='certificate' is the tabular certificate: it needs observations"),
 ])
 def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_uniform, tmp_path, case, error, words):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 
 import torch
+from factories import path_mdp
 from tensordict import TensorDict
 
 import safe_cce_envs as envs
@@ -19,48 +20,18 @@ from safe_cce.prediction.functional.doubly_robust import importance_mass, mass_c
 F64 = torch.float64
 
 
-def _paths(S, A, L, initial, behaviour, transition, stop):
-    """Every path of at most L steps: (probability under the behaviour, states, actions)."""
-    out = []
-
-    def extend(prob, states, actions):
-        s = states[-1]
-        for a in range(A):
-            p = prob * behaviour[s, a]
-            done_here = p * stop[s, a]
-            if len(actions) + 1 == L:  # the time limit cuts the path whatever follows
-                out.append((p, states, actions + [a]))
-                continue
-            out.append((done_here, states, actions + [a]))
-            for s2 in range(S):
-                extend(p * (1 - stop[s, a]) * transition[s, a, s2], states + [s2], actions + [a])
-
-    for s0 in range(S):
-        extend(initial[s0], [s0], [])
-    return out
-
-
 def test_the_mass_has_mean_exactly_one_under_the_behaviour_for_any_target():
     # a 3-state, 2-action MDP, termination chances per pair, a time limit of 4 steps: summing M over every
     # path weighted by its behaviour probability gives 1 (to rounding) for random targets, and each target's
     # M differs from 1 on single paths (the identity is an average, not a per-path fact)
-    g = torch.Generator().manual_seed(0)
-    S, A, L, gamma = 3, 2, 4, 0.8
-    initial = torch.softmax(torch.randn(S, generator=g, dtype=F64), 0)
-    behaviour = torch.softmax(torch.randn(S, A, generator=g, dtype=F64), -1)
-    transition = torch.softmax(torch.randn(S, A, S, generator=g, dtype=F64), -1)
-    stop = torch.rand(S, A, generator=g, dtype=F64) * 0.5
-    paths = _paths(S, A, L, initial, behaviour, transition, stop)
-    assert abs(sum(float(p) for p, _, _ in paths) - 1.0) < 1e-12  # the enumeration is complete
-    targets = torch.softmax(2.0 * torch.randn(3, S, A, generator=g, dtype=F64), -1)  # [N, S, A]
-    traj = torch.cat([torch.full((len(a),), i) for i, (_, _, a) in enumerate(paths)])
-    step = torch.cat([torch.arange(len(a)) for _, _, a in paths])
-    s_of = torch.tensor([s for _, st, a in paths for s in st[: len(a)]])
-    a_of = torch.tensor([x for _, _, a in paths for x in a])
+    S, A, gamma = 3, 2, 0.8
+    m = path_mdp(0, S, A, L=4)
+    paths, behaviour, traj, step, s_of, a_of = (m[k] for k in ("paths", "behaviour", "traj", "step", "s_of", "a_of"))
+    assert abs(float(m["prob"].sum()) - 1.0) < 1e-12  # the enumeration is complete
+    targets = torch.softmax(2.0 * torch.randn(3, S, A, generator=m["g"], dtype=F64), -1)  # [N, S, A]
     log_ratio = (targets[:, s_of, a_of] / behaviour[s_of, a_of]).log()  # [N, T]
     mass = importance_mass(log_ratio, traj, step, gamma, len(paths))  # [N, paths]
-    prob = torch.tensor([float(p) for p, _, _ in paths], dtype=F64)
-    torch.testing.assert_close(mass @ prob, torch.ones(3, dtype=F64), rtol=0, atol=1e-12)
+    torch.testing.assert_close(mass @ m["prob"], torch.ones(3, dtype=F64), rtol=0, atol=1e-12)
     assert (mass - 1).abs().max() > 0.5
     # the behaviour as its own target: every path's mass is 1
     own = importance_mass(torch.zeros(1, traj.shape[0], dtype=F64), traj, step, gamma, len(paths))

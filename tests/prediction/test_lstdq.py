@@ -303,7 +303,7 @@ def test_bad_inputs_say_what_is_wrong():
         LSTDQEvaluator(bad, pop, OneHotFeatures(2), gamma=0.5)
     with pytest.raises(ValueError, match="gamma must lie"):
         LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=1.0)
-    with pytest.raises(ValueError, match="bound must be None or 'delta'"):
+    with pytest.raises(ValueError, match="bound must be None, 'delta' .* or 'guarded'"):
         LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.5, bound="robust")
     with pytest.raises(ValueError, match="pass both"):
         LSTDQEvaluator(td, pop, OneHotFeatures(2), gamma=0.5, initial_weights=torch.ones(2))
