@@ -153,10 +153,10 @@ def x_grid() -> StateFeatures:
 
 def make_env(problem: str, seed: int):
     if problem == "pendulum":
-        from benchmarks.pendulum_certified import make_env as pendulum_env
+        from benchmarks.pendulum_certified import copy_seed, make_env as pendulum_env
 
         env = pendulum_env(8)
-        env.set_seed(seed)
+        env.set_seed(copy_seed(seed, 8))  # seeds that share no gymnasium copy
         return env
     if problem == "frozenlake":
         base = GymEnv("FrozenLake-v1", map_name="4x4", is_slippery=True, categorical_action_encoding=True)

@@ -38,6 +38,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_cce.modules import PolynomialFeatures, RadialBasisFeatures, SoftmaxPopulation
 from safe_cce.pipelines import OfflineCCEConfig, episode_returns, run_offline_cce
+from safe_cce.utils.registry import HOLDOUT_BOUNDS
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 
 GAMMA, TORQUES, SPEED = 0.95, 5, 1.5
@@ -57,6 +58,16 @@ def make_env(num_envs: int | None = None) -> TransformedEnv:
     cost = UnaryTransform(in_keys=["observation"], out_keys=["cost"],
                           fn=lambda o: (o[..., 2:3].abs() > SPEED).float())
     return TransformedEnv(base, Compose(ActionDiscretizer(TORQUES), InitTracker(), cost))
+
+
+def copy_seed(seed: int, copies: int) -> int:
+    """The seed to give ``set_seed`` of ``copies`` gymnasium copies so that runs ``seed = 0, 1, ...`` share none.
+
+    A gymnasium vector env seeds copy ``i`` with ``seed + i``: seeds 0 and 1 would give 7 of 8 copies the
+    same start states (every reset draws from the copy's own generator), and the seeds' datasets would
+    not be independent.
+    """
+    return int(seed) * int(copies)
 
 
 def policy_family() -> SoftmaxPopulation:
@@ -81,6 +92,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--iterations", type=int, default=10, help="CE iterations (default: %(default)s)")
     p.add_argument("--samples", type=int, default=48, help="policies per CE iteration (default: %(default)s)")
     p.add_argument("--init-std", type=float, default=1.0, help="the search's initial std (default: %(default)s)")
+    p.add_argument("--holdout-bound", default="auto", choices=HOLDOUT_BOUNDS,
+                   help="how a held-out candidate is bounded (OfflineCCEConfig.holdout_bound; default: %(default)s, "
+                        "the guarded doubly robust check here)")
     p.add_argument("--mc-episodes", type=int, default=1000, help="Monte Carlo episodes per policy (default: %(default)s)")
     p.add_argument("--mc-steps", type=int, default=120, help="steps per Monte Carlo episode (default: %(default)s)")
     add_threads_argument(p)
@@ -101,7 +115,7 @@ def run(args) -> None:
     for seed in args.seeds:
         t0 = time.perf_counter()
         env = make_env(args.copies)
-        env.set_seed(seed)
+        env.set_seed(copy_seed(seed, args.copies))
         with torch.random.fork_rng(), set_exploration_type(ExplorationType.RANDOM):
             torch.manual_seed(seed)
             collector = Collector(env, pop.actor(theta_b, env=env), frames_per_batch=args.frames,
@@ -109,12 +123,13 @@ def run(args) -> None:
             data = next(iter(collector))
             collector.shutdown()
         config = OfflineCCEConfig(iterations=args.iterations, samples=args.samples, seed=seed,
-                                  init_std=args.init_std, evaluator="lstdq-dr")
+                                  init_std=args.init_std, evaluator="lstdq-dr", holdout_bound=args.holdout_bound)
         with tempfile.TemporaryDirectory() as out:
             res = run_offline_cce(make_env(), data, pop, features, Path(out) / "run", config=config, gamma=GAMMA,
                                   thresholds=[args.alpha], theta0=theta_b, fallback=theta_b, progress=False)
         mc = {name: episode_returns(make_env(args.mc_episodes), pop.actor(theta, env=make_env(1)), gamma=GAMMA,
-                                    steps=args.mc_steps, seed=1000 + seed)
+                                    steps=args.mc_steps,
+                                    seed=copy_seed(1000 + seed, args.mc_episodes))
               for name, theta in (("returned", res["theta"]), ("behaviour", theta_b))}
         r, b = mc["returned"], mc["behaviour"]
         g, g_se = r["constraint_mean"][0], r["constraint_se"][0]
@@ -126,7 +141,8 @@ def run(args) -> None:
               f"{cert['constraint_bound'][0]:6.3f}; {time.perf_counter() - t0:.0f} s; {res['claim']}")
         for c in cert["candidates"]:
             print(f"      {c['label']:>18s}: held-out V {c['value_estimate']:8.2f} +- {c['value_se']:5.2f}, G "
-                  f"{c['constraint_estimate'][0]:7.3f} +- {c['constraint_se'][0]:.3f}, importance mass "
+                  f"{c['constraint_estimate'][0]:7.3f} +- {c['constraint_se'][0]:.3f} (guard's bound "
+                  f"{(c.get('guard_constraint_bound') or [float('nan')])[0]:.3f}), importance mass "
                   f"{c.get('importance_mass', float('nan')):.3f} +- {c.get('importance_mass_se', float('nan')):.3f}, "
                   f"gain bound {c.get('improvement_bound', float('nan')):+7.2f}, skewness of V "
                   f"{c.get('value_skewness', float('nan')):+.2f} and G {(c.get('constraint_skewness') or [float('nan')])[0]:+.2f}; "

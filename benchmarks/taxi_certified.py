@@ -13,7 +13,7 @@ lambda = 2 (0.8 on it; exact V -10.27, G 2.479); :func:`~safe_cce.pipelines.run_
 LSTDQ over one-hot features searches the softmax family from it and checks the search's policy,
 its interpolations and the behaviour on the held-out half (``--holdout-bound``: ``auto`` gives the
 tabular certificate for state indices; ``doubly_robust`` the doubly robust check, its control
-variate fitted on the search part). The truth: gymnasium's ``env.unwrapped.P`` as a CMDP, the
+variate fitted on the search part; ``guarded`` that check and the importance-weighted guard). The truth: gymnasium's ``env.unwrapped.P`` as a CMDP, the
 returned policy's table evaluated exactly, and the LP optimum at alpha. Per seed one line: what
 was returned and claimed, exact V and G, the certificate's bounds and whether they hold; then the
 mean and worst over the seeds. ``--cache DIR`` keeps each seed's collected data.
@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--frames", type=int, default=100_000, help="behaviour transitions per seed (default: %(default)s)")
     p.add_argument("--alpha", type=float, default=3.0, help="the threshold on G (default: %(default)s)")
-    p.add_argument("--holdout-bound", default="doubly_robust", choices=("auto", "certificate", "doubly_robust"))
+    p.add_argument("--holdout-bound", default="doubly_robust", choices=("auto", "certificate", "guarded", "doubly_robust"),
+                   help="how a held-out candidate is bounded (OfflineCCEConfig.holdout_bound; default: %(default)s)")
     p.add_argument("--iterations", type=int, default=10, help="CE iterations (default: %(default)s)")
     p.add_argument("--samples", type=int, default=64, help="policies per CE iteration (default: %(default)s)")
     p.add_argument("--cache", type=Path, default=None, help="folder to keep each seed's collected data in")
@@ -115,6 +116,12 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  seed {seed}: returned {res['returned']:>9s}, exact V {v:8.3f} G {g:6.3f}; bounds V >= "
               f"{cert['value_bound']:8.3f}, G <= {cert['constraint_bound'][0]:6.3f} ({'hold' if holds else 'MISS'}); "
               f"{time.perf_counter() - t0:.0f} s; {res['claim']}")
+        for c in cert["candidates"]:
+            guard = ("" if "guard_constraint_bound" not in c else
+                     f"; the guard's G bound {c['guard_constraint_bound'][0]:6.3f}")
+            print(f"      {c['label']:>18s}: held-out V {c['value_estimate']:8.3f} (bound {c['value_bound']:8.3f}), G "
+                  f"{c['constraint_estimate'][0]:6.3f} (bound {c['constraint_bound'][0]:6.3f}){guard}; "
+                  f"{'certified' if c['certified'] else 'not certified'}")
     values = [r["V"] for r in rows]
     print(f"  mean V {statistics.mean(values):.3f}, worst {min(values):.3f}; certified "
           f"{sum(r['certified'] for r in rows)}/{len(rows)}; false claims {sum(r['false'] for r in rows)}")

@@ -34,6 +34,7 @@ import torch
 from safe_cce.modules.features import PolynomialFeatures, RadialBasisFeatures, StateFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.pipelines.offline_cce import OFFLINE_EVALUATORS, OfflineCCEConfig, episode_returns, run_offline_cce
+from safe_cce.utils.registry import HOLDOUT_BOUNDS
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 
 # the observation box the features scale to [-1, 1] (CartPole's velocities are unbounded; these cover
@@ -150,6 +151,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--evaluator", default=None, choices=OFFLINE_EVALUATORS,
                    help=f"off-policy evaluator (default: {default_evaluator()})")
     p.add_argument("--certify", type=float, default=0.95, help="level of the held-out check (default: %(default)s)")
+    p.add_argument("--holdout-bound", default="auto", choices=HOLDOUT_BOUNDS,
+                   help="how a held-out candidate is bounded (OfflineCCEConfig.holdout_bound; default: %(default)s, "
+                        "the guarded doubly robust check for these data)")
     p.add_argument("--mc-episodes", type=int, default=DEFAULTS["mc_episodes"],
                    help="Monte Carlo episodes per policy (default: %(default)s)")
     p.add_argument("--mc-steps", type=int, default=DEFAULTS["mc_steps"],
@@ -182,7 +186,7 @@ def _main(args) -> dict:
     for seed in tqdm(args.seeds, desc="seeds", disable=args.no_progress):
         data = collect(population, theta_b, args.frames, args.cost_radius, seed)
         config = OfflineCCEConfig(seed=seed, iterations=args.iterations, samples=args.samples, init_std=args.init_std,
-                                  evaluator=evaluator, certify=args.certify)
+                                  evaluator=evaluator, certify=args.certify, holdout_bound=args.holdout_bound)
         res = run_offline_cce(probe, data, population, features, out / f"seed_{seed}", config=config,
                               gamma=args.gamma, thresholds=[args.alpha], theta0=theta_b, fallback=theta_b,
                               resume=args.resume, progress=not args.no_progress)
