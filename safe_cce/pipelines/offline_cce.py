@@ -68,7 +68,7 @@ from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns
 from safe_cce.prediction.estimators import make_estimator
 from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, project_to_range, skew_corrected_z,
                                                   value_range)
-from safe_cce.prediction.functional.doubly_robust import mass_consistent
+from safe_cce.prediction.functional.doubly_robust import mass_consistent, ratios_all_one
 from safe_cce.prediction.statistics import as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.trainers.contract import estimate_row
@@ -498,17 +498,18 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         with torch.no_grad():
             guarded = evaluator.guard_estimates(theta)
     if guarded is not None:  # terms bounded on the side that matters: a sample missing heavy paths errs wide
-        u_est, u_se, u_skew = (x.double().reshape(M, -1) for x in guarded)
-        u_est = project_to_range(u_est, signal_range)
+        u_est, u_se, u_skew = (x.double().reshape(M, -1)[:, 1:] for x in guarded)  # the costs'
+        u_est = project_to_range(u_est, signal_range[:, 1:])
         # every ratio 1 (the behaviour): the doubly robust terms are bounded, the guard has nothing to add
         # (it values a cut trajectory at the worst total where the fit values it at its estimate)
-        weighed = torch.ones(M, dtype=torch.bool) if mass is None else ~((mass - 1).abs() <= 1e-6) | (mass_se > 1e-6)
+        weighed = torch.ones(M, dtype=torch.bool) if mass is None else ~ratios_all_one(mass, mass_se)
 
         def guard_g(zz: float) -> torch.Tensor:
-            return torch.where(weighed[:, None], u_est[:, 1:] + skew_corrected_z(zz, u_skew[:, 1:], 1) * u_se[:, 1:],
-                               torch.full_like(u_se[:, 1:], -math.inf))
+            return torch.where(weighed[:, None], u_est + skew_corrected_z(zz, u_skew, 1) * u_se,
+                               torch.full_like(u_se, -math.inf))
 
-        g_bound = torch.maximum(g_bound, guard_g(z))
+        u_bound = guard_g(z)
+        g_bound = torch.maximum(g_bound, u_bound)
 
     # a normal approximation's estimate may lie outside the attainable range by its noise (an edge truth)
     slack = None if own_bounds else Z_ATTAINABLE * torch.cat([v_se.reshape(-1, 1), g_se], -1)
@@ -542,7 +543,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                                             "importance_mass_ok": bool(ok_mass[i])}),
                 **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()}),
                 **({} if guarded is None or not bool(weighed[i]) else {
-                    "guard_constraint_estimate": u_est[i, 1:].tolist(), "guard_constraint_bound": guard_g(z)[i].tolist()})}
+                    "guard_constraint_estimate": u_est[i].tolist(), "guard_constraint_bound": u_bound[i].tolist()})}
                for i, k in enumerate(labels)]
     sign = 1.0 if maximize else -1.0
     score = torch.where(certified, sign * v_bound, torch.full_like(v_bound, -math.inf))

@@ -49,8 +49,9 @@ from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
 from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, delta_bound, pessimistic_direction,
                                                   project_to_range, skew_corrected_z, skewness_of_mean, value_range)
-from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, importance_mass,
-                                                          mass_consistent, observed_trajectories,
+from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, guard_returns,
+                                                          importance_mass, mass_consistent, observed_trajectories,
+                                                          ratios_all_one,
                                                           weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
@@ -309,8 +310,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.maximize:
             offset[0] = lo[0]
         self.register_buffer("offset", offset if prior == "pessimistic" else torch.zeros_like(offset))
-        self.register_buffer("worst_total", offset.clone())  # the guard's constant control (guard_estimates)
-        raw_signals = signals
+        self.register_buffer("worst_total", offset.clone())  # the guard's constant fit (guard_estimates)
         alive = (~terminated).to(dtype)
         signals = signals - self.offset * (1 - self.gamma * alive)[:, None]
 
@@ -462,7 +462,6 @@ class LSTDQEvaluator(KeyedEvaluator):
             self.register_buffer("dr_action", td.get("action").long().reshape(-1))
             self.register_buffer("dr_log_mu", td.get("behaviour_prob").reshape(-1).to(dtype).log())
             self.register_buffer("dr_alive", alive)  # [T]: a fit with another offset shifts the signals by it
-            self.register_buffer("dr_signals", raw_signals)  # [T, C] as observed
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
@@ -726,7 +725,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.bound is not None:  # from the estimate projected onto the attainable range: never less valid
             bound = delta_bound(project_to_range(totals, self.attainable_range), std, self.confidence, self.maximize)
             if self.bound == "guarded":
-                bound = self._guarded_bound(theta, bound, mass)
+                bound = self._guarded_bound(theta, bound, ratios_all_one(mass_mean, mass_se))
             out.update(value_bound=bound[:, 0], constraint_bound=bound[:, 1:])
         for name, value in out.items():
             tensordict.set(getattr(self._tensor_keys, name), value.to(home))
@@ -764,23 +763,16 @@ class LSTDQEvaluator(KeyedEvaluator):
         skewnesses (of the mean, as ``value_skewness``), from per-trajectory terms that cannot exceed the
         worst attainable total on the side a bound is built; None without a ``correction``.
 
-        The guard is the doubly robust estimate with the worst attainable total ``kappa`` (``worst_total``:
-        the costs' highest, the value's lowest when maximising) as a constant fit,
-
-            ``u_i = kappa + sum_t gamma^t rho_{0:t} (s_t + gamma kappa 1{s_{t+1} alive} - kappa)``,
-
-        unbiased like any doubly robust estimate (a trajectory cut before it ends, by a time limit or the
-        data's end, is valued at ``kappa`` from the cut, never better than the truth). Each summand has the
-        sign of ``s_t - kappa (1 - gamma)`` (never above 0 for a cost, never below for a reward), so
-        ``u_i <= kappa`` for every cost and ``u_i >= kappa`` for a maximised value, however heavy the
-        ratios' tail: where the target takes paths the sample rarely holds, the missing importance mass
-        counts at the worst total and the terms' one unbounded tail lies on the side a sample that misses
-        it makes wider, not narrower. A normal-approximation bound from these terms errs on the safe side
-        where the fitted control variate's (:meth:`forward`) understates its error (Pendulum-v1, 40 fresh
-        held-out samples of 104 trajectories for a target whose mean mass ranged 0.65 to 4.7: the doubly
-        robust 98.75% bound on G missed the truth in 2, the guard's in none; its price is a standard error
-        about ``kappa`` times the mass's). For the behaviour (every ratio 1) it is the on-policy Monte
-        Carlo mean, each cut valued at ``kappa``.
+        The guard is :func:`~safe_cce.prediction.functional.doubly_robust.guard_returns` with the worst
+        attainable total ``kappa`` (``worst_total``: the costs' highest, the value's lowest when
+        maximising) as a constant fit: unbiased, and its terms never pass ``kappa`` on the side a bound
+        is built, so the importance mass a sample misses (the heavy paths of a target far from the
+        behaviour) counts at the worst total. A normal-approximation bound from these terms errs on the
+        safe side where the fitted control variate's (:meth:`forward`) understates its error (Pendulum-v1,
+        40 fresh held-out samples of 104 trajectories for a target whose mean mass ranged 0.65 to 4.7: the
+        doubly robust 98.75% bound on G missed the truth in 2, the guard's in none; its price is a
+        standard error about ``kappa`` times the mass's). For the behaviour (every ratio 1) it is the
+        on-policy Monte Carlo mean, each cut valued at ``kappa``.
 
         Args:
             theta: ``[N, d]`` parameters.
@@ -791,27 +783,24 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.correction is None:
             return None
         theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
-        N, T = theta.shape[0], self.dr_signals.shape[0]
+        # the signals as observed: the fit's shifted ones plus its offset's share
+        signals = self.transition_signals + self.offset * (1 - self.gamma * self.dr_alive)[:, None]
         J = int(self.dr_trajectory.max()) + 1
-        kappa = self.worst_total.to(self.dtype)
         with torch.no_grad():
-            terms = doubly_robust_returns(kappa.expand(N, J, -1), kappa.expand(N, T, -1),
-                                          kappa * self.dr_alive[None, :, None].expand(N, T, -1), self.dr_signals,
-                                          self._log_ratio(theta), self.dr_trajectory, self.dr_step, self.gamma)
+            terms = guard_returns(self.worst_total, signals, self.dr_alive, self._log_ratio(theta), self.dr_trajectory,
+                                  self.dr_step, self.gamma, J)
         return terms.mean(1), terms.std(1) / J**0.5, skewness_of_mean(terms, 1)
 
-    def _guarded_bound(self, theta: torch.Tensor, bound: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    def _guarded_bound(self, theta: torch.Tensor, bound: torch.Tensor, on_policy: torch.Tensor) -> torch.Tensor:
         """``bound [N, C]`` (the ``"delta"`` one) made the more pessimistic of it and the guard's, for every policy
-        whose importance masses ``[N, J]`` are not all 1."""
+        but those whose ratios are all 1 (``on_policy [N]``)."""
         est, se, skew = self.guard_estimates(theta)
-        est = project_to_range(est, self.attainable_range)
         C = est.shape[-1]
         z = NormalDist().inv_cdf(1 - (1 - self.confidence) / C)
         side = pessimistic_direction(C, self.maximize).to(est)  # -1 for a maximised value, +1 for costs
-        guard = est + side * skew_corrected_z(z, skew * side, 1) * se
-        weighed = ((mass - 1).abs() > 1e-6).any(-1)[:, None]
+        guard = project_to_range(est, self.attainable_range) + side * skew_corrected_z(z, skew, side) * se
         worse = torch.where(side > 0, torch.maximum(bound, guard), torch.minimum(bound, guard))
-        return torch.where(weighed, worse, bound)
+        return torch.where(on_policy[:, None], bound, worse)
 
     def _trajectory_terms(self, parts: "_DoublyRobustParts") -> tuple[torch.Tensor, torch.Tensor]:
         """The corrected estimate ``[N, C]`` and its per-trajectory terms ``[N, J, C]``, whose std over

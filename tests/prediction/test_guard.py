@@ -17,15 +17,9 @@ from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.pipelines.offline_cce import certify_parameters
 from safe_cce.prediction import LSTDQEvaluator
 from safe_cce.prediction.functional.bounds import skew_corrected_z
-from safe_cce.prediction.functional.doubly_robust import doubly_robust_returns
+from safe_cce.prediction.functional.doubly_robust import guard_returns
 
 F64 = torch.float64
-
-
-def _guard_terms(kappa, signals, alive, log_ratio, traj, step, gamma, J):
-    N, T = log_ratio.shape
-    return doubly_robust_returns(kappa.expand(N, J, -1), kappa.expand(N, T, -1), kappa * alive[None, :, None].expand(N, T, -1),
-                                 signals, log_ratio, traj, step, gamma)
 
 
 def test_the_guard_is_unbiased_for_the_value_with_the_worst_total_after_a_cut():
@@ -46,7 +40,7 @@ def test_the_guard_is_unbiased_for_the_value_with_the_worst_total_after_a_cut():
     signals = torch.stack([reward[s_of, a_of], cost[s_of, a_of]], -1)
     log_ratio = (targets[:, s_of, a_of] / behaviour[s_of, a_of]).log()
     for kappa in (torch.tensor([-5.0, 5.0], dtype=F64), torch.tensor([0.0, 0.0], dtype=F64)):
-        terms = _guard_terms(kappa, signals, alive, log_ratio, traj, step, gamma, len(paths))  # [N, paths, 2]
+        terms = guard_returns(kappa, signals, alive, log_ratio, traj, step, gamma, len(paths))  # [N, paths, 2]
         # backward induction: value-to-go after k of L steps, kappa once the limit is reached
         sig = torch.stack([reward, cost], -1)[None]
         go = torch.einsum("nsa,nsac->nsc", targets, sig + gamma * kappa)  # the last step, cut after it
@@ -71,7 +65,7 @@ def test_the_guard_terms_never_pass_the_worst_total():
     alive = (torch.rand(T, generator=g) > 0.02).to(F64)
     log_ratio = 3.0 * torch.randn(5, T, generator=g, dtype=F64)
     kappa = torch.tensor([0.0, 1.0 / (1 - gamma)], dtype=F64)
-    terms = _guard_terms(kappa, signals, alive, log_ratio, traj, step, gamma, int(starts.sum()))
+    terms = guard_returns(kappa, signals, alive, log_ratio, traj, step, gamma, int(starts.sum()))
     assert float(terms[..., 0].min()) >= 0.0 and float(terms[..., 1].max()) <= kappa[1] + 1e-9
     assert float(terms[..., 1].min()) < -100  # and the other side is unbounded (ratios up to e^9 and more)
 
@@ -109,9 +103,10 @@ def test_the_guard_bound_covers_where_the_fitted_control_variate_does_not():
     data = simulate(m, mu, 30, g)
     ev = LSTDQEvaluator(data, pop, OneHotFeatures(S), gamma=gamma, correction="doubly_robust")
     est = ev.guard_estimates(torch.zeros(1, pop.param_dim))[0][0]
-    kappa = ev.worst_total.double()
     starts = data["is_init"].nonzero()[:, 0].tolist() + [data.batch_size[0]]
     sig = torch.cat([data["next", "reward"], data["next", "cost"]], -1).double()
+    # the worst totals, from the data: the lowest reward's (at most 0: paths end), the highest cost's (at least 0)
+    kappa = torch.stack([sig[:, 0].min().clamp_max(0.0), sig[:, 1].max().clamp_min(0.0)]) / (1 - gamma)
     totals = []
     for a, b in zip(starts[:-1], starts[1:]):
         disc = gamma ** torch.arange(b - a, dtype=F64)

@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust", "importance_mass", "mass_consistent",
-           "observed_trajectories"]
+__all__ = ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust", "guard_returns", "importance_mass",
+           "mass_consistent", "ratios_all_one", "observed_trajectories"]
 
 
 def observed_trajectories(is_init: torch.Tensor, segment_start: torch.Tensor | None = None
@@ -200,6 +200,54 @@ def weighted_doubly_robust(v_start: torch.Tensor, q_taken: torch.Tensor, v_next:
     after = torch.cat([b.flip(1).cumsum(1).flip(1), b.new_zeros(N, 1, C)], 1)  # sum_{t >= s} b_t
     psi = D - share - rho_last[..., None] * after[:, length]
     return (D.mean(1), psi) if influence else (D.mean(1), psi.std(1) / J**0.5)
+
+
+def guard_returns(kappa: torch.Tensor, signals: torch.Tensor, alive: torch.Tensor, log_ratio: torch.Tensor,
+                  trajectory: torch.Tensor, step: torch.Tensor, gamma: float, num_trajectories: int) -> torch.Tensor:
+    """Each trajectory's guard return ``[N, J, C]``: :func:`doubly_robust_returns` with the constant fit ``kappa``.
+
+    ``u_i = kappa + sum_t gamma^t rho_{0:t} (s_t + gamma kappa 1{s_{t+1} alive} - kappa)``; a trajectory cut
+    before it ends (a time limit, the data's end) is valued at ``kappa`` from the cut. Unbiased like any
+    doubly robust return. With ``kappa`` a signal's worst attainable total (``max(s) / (1 - gamma)``,
+    at least 0, for a cost; ``min(s) / (1 - gamma)``, at most 0, for a maximised value) every summand
+    has the sign of ``s_t - kappa (1 - gamma)``, so ``u_i <= kappa`` for a cost and ``u_i >= kappa`` for
+    such a value, however heavy the ratios: the importance mass a sample misses counts at the worst
+    total, and the terms' one unbounded tail lies on the side where missing it widens a bound.
+
+    Args:
+        kappa: ``[C]`` the constant fit of each signal.
+        signals: ``[T, C]`` the one-step signals.
+        alive: ``[T]`` 1 where the next state is alive (0 after a terminal step).
+        log_ratio, trajectory, step, gamma: as :func:`doubly_robust_returns`.
+        num_trajectories: ``J``.
+
+    Returns:
+        ``[N, J, C]``.
+
+    Examples:
+        >>> # one two-step trajectory cut after its second step, a cost 1 each step, gamma 0.5, kappa 2:
+        >>> # 2 + (1 + 1 - 2) + 0.5 (1 + 1 - 2) = 2, the worst total, whatever happened
+        >>> guard_returns(torch.tensor([2.0]), torch.ones(2, 1), torch.ones(2), torch.zeros(1, 2), torch.tensor([0, 0]),
+        ...               torch.tensor([0, 1]), 0.5, 1)[0, 0, 0]
+        tensor(2.)
+    """
+    N, T, J = log_ratio.shape[0], signals.shape[0], int(num_trajectories)
+    kappa = kappa.to(signals)
+    return doubly_robust_returns(kappa.expand(N, J, -1), kappa.expand(N, T, -1),
+                                 kappa * alive.to(signals)[None, :, None].expand(N, T, -1), signals, log_ratio,
+                                 trajectory, step, gamma)
+
+
+def ratios_all_one(mean: torch.Tensor, se: torch.Tensor) -> torch.Tensor:
+    """``[N]`` bool: each policy's importance masses (mean ``mean``, standard error ``se``, of
+    :func:`importance_mass`) are all 1, so every ratio is (the behaviour itself), up to the rounding of
+    float32 probabilities over long paths (``1e-6``, as :func:`mass_consistent`).
+
+    Examples:
+        >>> ratios_all_one(torch.tensor([1.0, 1.0, 0.9]), torch.tensor([0.0, 0.01, 0.0]))
+        tensor([ True, False, False])
+    """
+    return ((mean - 1).abs() <= 1e-6) & (se <= 1e-6)
 
 
 def importance_mass(log_ratio: torch.Tensor, trajectory: torch.Tensor, step: torch.Tensor, gamma: float,
