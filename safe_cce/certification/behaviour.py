@@ -24,7 +24,12 @@ import torch
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.utils.registry import ANCHOR_RARE
 
-__all__ = ["behaviour_table", "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS"]
+__all__ = ["behaviour_table", "behaviour_start", "behaviour_parameters", "reproduces_behaviour", "BehaviourAnchoredPopulation",
+           "default_anchor_count", "RARE_PAIRS"]
+
+# the largest |log pi(a_t|s_t) - log mu_t| at which parameters count as the behaviour: float32 rounding of the
+# same probabilities computed twice (by the collector's actor and again here), far below any real difference
+REPRODUCE_TOLERANCE = 1e-5
 
 # what the anchored family does with a rare pair: the behaviour's probability, 0, or searched below it
 RARE_PAIRS = ANCHOR_RARE
@@ -58,17 +63,111 @@ def behaviour_table(statistics) -> torch.Tensor:
         statistics: :class:`~safe_cce.prediction.statistics.TabularStatistics` of the data.
     """
     st = statistics
-    S, A = st.num_states, st.num_actions
-    n = st.pair_count().reshape(-1)
-    # inv_mu sums 1/mu over visits: n / sum(1/mu) is mu itself when every visit records the same value
-    inv = st.pair_sum(st.inv_mu)
-    mu = torch.where(n > 0, n / inv.clamp_min(1e-300), torch.zeros_like(n)).reshape(S, A)
+    return _table(st.pair_count().reshape(st.num_states, st.num_actions),
+                  st.pair_sum(st.inv_mu).reshape(st.num_states, st.num_actions))
+
+
+def _table(n: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
+    """:func:`behaviour_table` from the visits ``n`` ``[S, A]`` and the sums of ``1 / mu`` over them."""
+    S, A = n.shape
+    # n / sum(1/mu) is mu itself when every visit records the same value
+    mu = torch.where(n > 0, n / inv.clamp_min(1e-300), torch.zeros_like(n))
     seen = n.reshape(S, A) > 0
     rest = (1 - mu.sum(-1, keepdim=True)).clamp_min(0)
     unseen = (~seen).sum(-1, keepdim=True)
     table = torch.where(seen, mu, rest / unseen.clamp_min(1))
     table = torch.where(seen.any(-1, keepdim=True), table, torch.full_like(table, 1.0 / A))
     return table / table.sum(-1, keepdim=True)
+
+
+def behaviour_start(behaviour: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``[A S]`` the tabular softmax parameters of a behaviour table ``[S, A]`` (theta reads as ``[A, S]``),
+    in ``dtype`` (the search's float32 by default)."""
+    return behaviour.clamp_min(1e-12).log().T.reshape(-1).to(dtype)
+
+
+def reproduces_behaviour(population: PolicyPopulation, data, theta: torch.Tensor,
+                         tolerance: float = REPRODUCE_TOLERANCE) -> bool:
+    """Whether ``theta`` gives every taken action the probability the data record for it.
+
+    Args:
+        population: the policy family.
+        data: transitions ``[T]`` with ``observation``, ``action`` and ``behaviour_prob``.
+        theta: ``[d]`` one member's parameters.
+        tolerance: the largest ``|log pi_theta(a_t|s_t) - log behaviour_prob_t|`` allowed.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from safe_cce.modules.features import OneHotFeatures
+        >>> from safe_cce.modules.policies import SoftmaxPopulation
+        >>> pop = SoftmaxPopulation(OneHotFeatures(2), 2)
+        >>> td = TensorDict({"observation": torch.tensor([0, 1]), "action": torch.tensor([1, 0]),
+        ...                  "behaviour_prob": torch.tensor([0.5, 0.5])}, [2])
+        >>> reproduces_behaviour(pop, td, torch.zeros(4)), reproduces_behaviour(pop, td, torch.ones(4) * torch.arange(4))
+        (True, False)
+    """
+    if "behaviour_prob" not in data.keys() or data.batch_size[0] == 0:
+        return False
+    theta = population.check_theta(torch.as_tensor(theta, dtype=torch.float32))
+    with torch.no_grad():
+        log_pi = population.log_probs_of_actions(theta, population.preprocess(data.get("observation")),
+                                                 data.get("action").reshape(-1))[0].double()
+    log_mu = data.get("behaviour_prob").reshape(-1).double().log()
+    return bool(((log_pi - log_mu).abs() <= tolerance).all())
+
+
+def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tensor | None = None,
+                         num_states: int | None = None) -> tuple[torch.Tensor | None, str | None]:
+    """Parameters of ``population`` that are the behaviour policy the data record, where the data show it.
+
+    ``theta0`` when it gives every taken action its recorded probability (the data were collected
+    with it: the network a collector ran, or the parameters a user started the search from); else,
+    for the tabular softmax (one-hot state features over ``num_states`` indices), the table the data
+    record (:func:`behaviour_table`) as logits, when it reproduces every recorded probability (a
+    stationary behaviour). Either is checked on every transition (:func:`reproduces_behaviour`): a
+    fallback is only what the data vouch for.
+
+    Args:
+        population: the policy family.
+        data: transitions ``[T]`` in the library's layout.
+        theta0: ``[d]`` parameters to try first.
+        num_states: the env's state count, for the tabular softmax.
+
+    Returns:
+        ``(theta [d], how)`` (``how`` says which), or ``(None, None)`` when neither is the behaviour
+        (or the data record no probabilities).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from safe_cce.modules.features import OneHotFeatures
+        >>> from safe_cce.modules.policies import SoftmaxPopulation
+        >>> pop = SoftmaxPopulation(OneHotFeatures(2), 2)
+        >>> td = TensorDict({"observation": torch.tensor([0, 0, 1]), "action": torch.tensor([0, 1, 1]),
+        ...                  "behaviour_prob": torch.tensor([0.8, 0.2, 0.5])}, [3])
+        >>> theta, how = behaviour_parameters(pop, td, torch.zeros(4), num_states=2)
+        >>> how, pop.probs_table(theta[None], 2)[0].round(decimals=4)
+        ('the behaviour table the data record', tensor([[0.8000, 0.2000],
+                [0.5000, 0.5000]]))
+    """
+    from safe_cce.modules.features import OneHotFeatures
+    from safe_cce.modules.policies import SoftmaxPopulation
+    if "behaviour_prob" not in data.keys():
+        return None, None
+    if theta0 is not None and reproduces_behaviour(population, data, theta0):
+        return torch.as_tensor(theta0, dtype=torch.float32).reshape(-1).clone(), \
+            "theta0, which reproduces the data's behaviour probabilities"
+    if (num_states is not None and type(population) is SoftmaxPopulation
+            and isinstance(population.features, OneHotFeatures) and population.feature_dim == num_states):
+        A = population.num_actions
+        pair = data.get("observation").reshape(-1).long() * A + data.get("action").reshape(-1).long()
+        n = torch.zeros(num_states * A, dtype=torch.float64).index_add_(0, pair, torch.ones_like(pair, dtype=torch.float64))
+        inv = torch.zeros_like(n).index_add_(0, pair, 1 / data.get("behaviour_prob").reshape(-1).double())
+        table = _table(n.reshape(num_states, A), inv.reshape(num_states, A))
+        # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
+        theta = population.temperature * behaviour_start(table)
+        if reproduces_behaviour(population, data, theta):
+            return theta, "the behaviour table the data record"
+    return None, None
 
 
 class BehaviourAnchoredPopulation(PolicyPopulation):

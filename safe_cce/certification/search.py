@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import torch
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.certification.behaviour import BehaviourAnchoredPopulation, behaviour_table, default_anchor_count
+from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behaviour_start, behaviour_table,
+                                             default_anchor_count)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, mixture_candidates)
 from safe_cce.certification.split import split_trajectories
@@ -24,7 +25,7 @@ from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction.statistics import TabularStatistics, as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 
-__all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "search_bound", "behaviour_start",
+__all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "search_bound",
            "certify_search_policy", "certify_cross_fitted", "anchor_table", "num_candidates"]
 
 
@@ -185,12 +186,6 @@ def num_candidates(anchor: torch.Tensor | None, with_behaviour: bool = True) -> 
     if not with_behaviour:
         return 1
     return len(MIXTURE_WEIGHTS) + 1 + (anchor is not None)
-
-
-def behaviour_start(behaviour: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """``[A S]`` the tabular softmax parameters of a behaviour table ``[S, A]`` (theta reads as ``[A, S]``),
-    in ``dtype`` (the search's float32 by default)."""
-    return behaviour.clamp_min(1e-12).log().T.reshape(-1).to(dtype)
 
 
 def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, holdout: TabularStatistics,

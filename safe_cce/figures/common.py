@@ -16,6 +16,7 @@ from safe_cce.pipelines.finite_cce import run_finite_cce
 from safe_cce.pipelines.summary import describe_final_estimate
 from safe_cce.utils.plotting import value_constraint_panels as curves_panels  # noqa: F401 (Figs. 3/4/6/7; train cce)
 from safe_cce.pipelines.checks import CheckedArgumentParser
+from safe_cce.utils.formatting import fmt as fmt_number
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 
 
@@ -112,7 +113,7 @@ def report(name: str, summary: dict, out: Path) -> None:
     fmt = lambda v: "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.4f}"  # noqa: E731
     print(
         f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = "
-        f"{[round(g, 4) for g in summary['final_exact_constraint']]} (alpha {summary['thresholds']}, "
+        f"{[round(g, 4) for g in summary['final_exact_constraint']]} (alpha {fmt_number(summary['thresholds'], 6)}, "
         f"feasible: {summary['final_feasible']}); LP optimum V* = {fmt(summary['lp_value'])}, "
         f"gap {fmt(summary['optimality_gap'])}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )

@@ -38,7 +38,9 @@ the behaviour widens its bound instead of narrowing it. (With LSTDQ's
 transitions had 2 of 5 seeds certified feasible and infeasible in truth.) A candidate replaces the fallback only when
 it is certified and its pessimistic value beats the fallback's estimate; otherwise the fallback
 comes back, certified only if its own bounds hold (else the search's policy, when there is no
-fallback), and an uncertified policy is labelled NOT certified, never feasible.
+fallback), and an uncertified policy is labelled NOT certified, never feasible. With no fallback
+given, the behaviour is the fallback wherever the data show it in the family (``theta0`` that
+reproduces every recorded probability, or the tabular softmax's recorded table).
 """
 from __future__ import annotations
 
@@ -57,6 +59,7 @@ from torch import nn
 from torchrl.data import OneHot
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
+from safe_cce.certification.behaviour import behaviour_parameters
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
 from safe_cce.certification.split import split_trajectories
 from safe_cce.data.dataset import DatasetError, validate_transitions
@@ -677,7 +680,11 @@ def run_offline_cce(
         theta0: the search's initial mean (default: the family's own start: the network's
             parameters, or zeros).
         fallback: parameters returned when nothing is certified (e.g. the behaviour's, when the
-            family holds it); also a candidate, with interpolations toward it.
+            family holds it); also a candidate, with interpolations toward it. Default (with
+            ``certify``): the behaviour, where the data show it in the family: ``theta0`` if it gives
+            every taken action its recorded probability (the actor a collector ran), or the tabular
+            softmax's table the data record (:func:`~safe_cce.certification.behaviour.behaviour_parameters`);
+            the summary's ``"fallback"`` says which (``"given"``, how it was found, or None).
         dataset_keys: a :class:`~safe_cce.data.keys.DatasetKeys` for data with other names.
         resume: continue the run in ``out`` (same settings; ``iterations`` may grow).
         progress: a tqdm bar.
@@ -704,7 +711,9 @@ def run_offline_cce(
         >>> cfg = OfflineCCEConfig(iterations=3, samples=30, evaluator="tabular")
         >>> s = run_offline_cce(env, data, pop, None, tempfile.mkdtemp(), config=cfg)
         >>> s["iterations"], s["returned"], s["certified"]  # 20 uniform paths certify nothing better
-        (3, 'search', False)
+        (3, 'fallback', False)
+        >>> s["fallback"]  # theta0 = 0 is the uniform behaviour the data record: it comes back, said uncertified
+        "theta0, which reproduces the data's behaviour probabilities"
     """
     config = OfflineCCEConfig() if config is None else config
     check_cce_config(config)
@@ -719,8 +728,13 @@ def run_offline_cce(
     if theta0 is None:
         theta0 = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
     theta0 = population.check_theta(torch.as_tensor(theta0).float())[0]
+    fallback_source = None
     if fallback is not None:
-        fallback = population.check_theta(torch.as_tensor(fallback).float())[0]
+        fallback, fallback_source = population.check_theta(torch.as_tensor(fallback).float())[0], "given"
+    elif config.certify is not None:
+        # nothing given: the behaviour itself, when the family holds it and the data show it (the fallback
+        # an uncertified run returns must be a policy the data vouch for, not the search's)
+        fallback, fallback_source = behaviour_parameters(population, td, theta0, problem.num_states)
 
     out = Path(out)
     from safe_cce.data.dataset import _digest  # the dataset's content hash: a resume on other data is refused
@@ -771,7 +785,7 @@ def run_offline_cce(
         "evaluator": run_config.get("evaluator", str(spec)), "param_dim": population.param_dim,
         "iterations": trainer.iteration, "wall_seconds": elapsed,
         "dataset_transitions": int(td.batch_size[0]), "dataset_trajectories": int(td.get("is_init").sum()),
-        "search_transitions": samples,
+        "search_transitions": samples, "fallback": fallback_source,
         "final_estimate": {"value": fvalue, "constraint": fconstraint, "attainable": fattainable,
                            "attainable_range": frange.tolist(), "data": "search part"},
     }
@@ -820,6 +834,10 @@ def run_offline_cce(
                         "search_transitions": int(search_td.batch_size[0]),
                         "search_trajectories": int(search_td.get("is_init").sum()),
                         "holdout_fraction": config.holdout_fraction, "split_seed": config.seed}
+        if fallback is None and not cert["certified"]:
+            cert["message"] += ("; there was no fallback (none given, and neither theta0 nor the data's table "
+                                "reproduces the recorded behaviour probabilities): pass fallback= the behaviour's "
+                                "parameters to have an uncertified run return the behaviour")
         summary["certificate"] = cert
         summary["claim"] = cert["message"]
     else:
