@@ -11,6 +11,8 @@ actions, ``behaviour_prob`` = mu(a_t|s_t), ``is_init`` at true trajectory starts
 - costs ``[T]`` or ``[T, K]`` of any dtype (rewards stay TorchRL's ``[T, 1]``);
 - data ``[*B, T]`` of B env copies (``SerialEnv``, ``ParallelEnv``, a Collector over several
   envs), each copy's time series after the other's;
+- a collector's ``split_trajs=True`` batch ``[trajectories, longest]``: the padding rows, where
+  ``("collector", "mask")`` is False, are dropped;
 - collector trajectory ids ``("collector", "traj_ids")``: rows are grouped by trajectory
   (a buffer filled batch after batch interleaves the copies) and a new id opens a segment;
 - a missing ``is_init``: taken from the previous step's ``done`` (the first row of a copy, whose
@@ -37,9 +39,10 @@ from safe_cce.data.dataset import DatasetError
 from safe_cce.data.keys import DatasetKeys
 
 __all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
-           "action_indices", "TRAJ_IDS", "SEGMENT_START", "LOG_PROB_KEYS"]
+           "action_indices", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
+MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest
 SEGMENT_START = "segment_start"
 # where torchrl actors write log mu(a_t|s_t): ProbabilisticActor(return_log_prob=True) in 0.15, older releases
 LOG_PROB_KEYS = ("action_log_prob", "sample_log_prob")
@@ -167,7 +170,14 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     if action is not None and (action.shape[td.batch_dims:] != () or action.is_floating_point()
                                or action.dtype == torch.bool):
         flat = action.reshape(td.batch_size.numel(), *action.shape[td.batch_dims:])
-        changes["action"] = action_indices(flat, flat.shape[0]).reshape(td.batch_size)
+        real = _get(td, MASK)
+        if real is None:
+            changes["action"] = action_indices(flat, flat.shape[0]).reshape(td.batch_size)
+        else:  # a padding row's all-zero one-hot action is no action: only the real rows are read
+            real = real.reshape(-1).bool()
+            index = torch.zeros(flat.shape[0], dtype=torch.long)
+            index[real] = action_indices(flat[real], int(real.sum()))
+            changes["action"] = index.reshape(td.batch_size)
     cost = _get(td, ("next", "cost"))
     if cost is not None and cost.shape == td.batch_size:
         changes[("next", "cost")] = cost.unsqueeze(-1)  # one constraint [T] -> [T, 1]
@@ -199,7 +209,7 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     elif init.shape != td.batch_size:
         changes["is_init"] = init.reshape(td.batch_size)
     init = changes.get("is_init", init).bool()
-    if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and bool(init[0]):
+    if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
         if ordered:
             check_continuity(td)
         return td  # already the layout: untouched
@@ -212,6 +222,11 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
         cut[..., 0] = ~init[..., 0]
     out = out.reshape(-1)
     cut = cut.reshape(-1)
+    if MASK in present:  # padding (at each trajectory's end) is no transition: before cuts and ids are read
+        real = out.get(MASK).reshape(-1).bool()
+        if not real.any():
+            raise DatasetError("('collector', 'mask') is False on every row: the batch holds no transition.")
+        out, cut = out[real], cut[real]
     if TRAJ_IDS in present:
         ids = out.get(TRAJ_IDS).reshape(-1)
         if ordered:

@@ -291,3 +291,37 @@ def test_collector_over_several_envs_grouped_by_trajectory_ids():
     a = TabularStatistics.from_dataset(rb, 16, 4)
     b = TabularStatistics.from_dataset(transitions_from_rollout(per_copy.exclude("logits")), 16, 4)
     assert torch.equal(a.index, b.index) and torch.equal(a.count, b.count) and torch.equal(a.start_count, b.start_count)
+
+
+def test_split_trajectories_batch_drops_the_padding():
+    """A Collector with split_trajs=True gives [trajectories, longest] padded with zeros where
+    ('collector', 'mask') is False: the padding is no data (before, 1,604 zero rows of 2,604 were counted
+    as transitions of state 0), and the same frames collected unsplit give the same counts and ETD estimate."""
+    env = frozen_lake()
+    env.set_seed(0)
+    torch.manual_seed(0)
+    collector = Collector(env, uniform_actor(env.action_spec), frames_per_batch=300, total_frames=300,
+                          split_trajs=True)
+    split = next(iter(collector)).clone()
+    collector.shutdown()
+    plain = collector_batches(frozen_lake, 300, 300)[0]  # the same seed: the same frames, unsplit
+    mask = split["collector", "mask"]
+    assert split.batch_size.numel() > 300 and int(mask.sum()) == 300  # padded
+    got = standardize_transitions(split)
+    assert got.batch_size == (300,)
+    assert int(got["is_init"].sum()) == int(plain["is_init"].sum())
+    a, b = TabularStatistics.from_dataset(split, 16, 4), TabularStatistics.from_dataset(plain, 16, 4)
+    assert torch.equal(a.index, b.index) and torch.equal(a.count, b.count) and torch.equal(a.start_count, b.start_count)
+    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+    theta = torch.zeros(1, pop.param_dim)
+
+    def indexed(data):  # GymEnv's one-hot FrozenLake states as indices, for ETD's one-hot features
+        td = standardize_transitions(data)
+        for key in ("observation", ("next", "observation")):
+            td.set(key, td.get(key).argmax(-1))
+        return td
+
+    etd = [OffPolicyEvaluator(indexed(d), pop, OneHotFeatures(16), gamma=0.9)(theta) for d in (split, plain)]
+    torch.testing.assert_close(etd[0]["value"], etd[1]["value"])
+    with pytest.raises(DatasetError, match="mask"):
+        standardize_transitions(split.set(("collector", "mask"), torch.zeros_like(mask)))
