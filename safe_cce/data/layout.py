@@ -15,6 +15,7 @@ actions, ``behaviour_prob`` = mu(a_t|s_t), ``is_init`` at true trajectory starts
   ``("collector", "mask")`` is False, are dropped;
 - collector trajectory ids ``("collector", "traj_ids")``: rows are grouped by trajectory
   (a buffer filled batch after batch interleaves the copies) and a new id opens a segment;
+- a missing ``("next", "terminated")``: ``done`` and not ``truncated`` (refused without ``truncated``);
 - a missing ``is_init``: taken from the previous step's ``done`` (the first row of a copy, whose
   past is not in the data, is taken for a start with a warning: add torchrl's ``InitTracker``).
 
@@ -187,6 +188,15 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
             "entry (e.g. SafetyGymnasiumWrapper's), the cost of the step *into* that row's state, not of the row's "
             "step. Keep the ('next', ...) entries (rollouts and collectors do), or if 'cost' really is each row's "
             "step cost, say so with DatasetKeys(cost='cost').")
+    if ("next", "terminated") not in present and ("next", "done") in present:
+        truncated = _get(td, ("next", "truncated"))
+        if truncated is None:
+            raise DatasetError(
+                "the data hold ('next', 'done') but no ('next', 'terminated'): done alone cannot tell a termination "
+                "(nothing follows, worth 0) from a time limit (the value goes on). Keep the ('next', 'terminated') "
+                "entry torchrl envs write, or ('next', 'truncated') beside done.")
+        done = _get(td, ("next", "done"))
+        changes[("next", "terminated")] = done.bool() & ~truncated.reshape(done.shape).bool()
     cost = changes.get(("next", "cost"), _get(td, ("next", "cost")))
     if cost is not None and not cost.is_floating_point():
         changes[("next", "cost")] = cost.to(torch.float32)

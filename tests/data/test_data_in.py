@@ -124,6 +124,18 @@ def test_missing_is_init_is_derived_from_done(canon):
         _same(_estimates(td.exclude("is_init"), pop, theta), _estimates(td, pop, theta))
 
 
+def test_missing_terminated_is_done_without_truncated(canon):
+    """The canonical data end episodes by the horizon (truncated): terminated = done & ~truncated is the
+    recorded one, and the estimates are those of the data with it; done alone is refused with the fix."""
+    _, td, pop, theta = canon
+    assert td["next", "truncated"].any() and td["next", "done"].any()
+    out = standardize_transitions(td.exclude(("next", "terminated")))
+    assert torch.equal(out["next", "terminated"].reshape(-1), td["next", "terminated"].reshape(-1))
+    _same(_estimates(td.exclude(("next", "terminated")), pop, theta), _estimates(td, pop, theta))
+    with pytest.raises(DatasetError, match="no \\('next', 'terminated'\\).*truncated"):
+        standardize_transitions(td.exclude(("next", "terminated"), ("next", "truncated")))
+
+
 def test_order_breaks_are_named_for_etd_and_fine_for_counts(canon):
     _, td, pop, theta = canon
     # time-major instead of copy-major: copy 0 step 0, copy 1 step 0, ...
