@@ -516,9 +516,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
 
     # a normal approximation's estimate may lie outside the attainable range by its noise (an edge truth)
     slack = None if own_bounds else Z_ATTAINABLE * torch.cat([v_se.reshape(-1, 1), g_se], -1)
-    ok_range = attainable(totals, signal_range, slack=slack)
-    if "attainable" in out.keys():
-        ok_range &= out.get("attainable").reshape(-1).bool()
+    in_range = attainable(totals, signal_range, slack=slack)
+    # the evaluator's own flag: its range, and for a weighted estimate its importance mass within Z_ATTAINABLE of 1
+    flagged = out.get("attainable").reshape(-1).bool() if "attainable" in out.keys() else torch.ones_like(in_range)
+    ok_range = in_range & flagged
 
     def bounds_at(lvl: float) -> torch.Tensor:
         if not own_bounds:
@@ -582,11 +583,13 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
     else:
-        if not bool(ok_range[pick]):
+        if not bool(in_range[pick]):
             why = f"its estimate lies outside the attainable range {signal_range.tolist()}"
-        elif not bool(ok_mass[pick]):
+        elif not bool(ok_mass[pick]) or (not bool(flagged[pick]) and mass is not None):
             why = (f"its held-out importance weights average {float(mass[pick]):.3g} +- {float(mass_se[pick]):.2g}, "
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
+        elif not bool(flagged[pick]):
+            why = "the held-out evaluator flags its estimate as unattainable"
         else:
             why = f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}"
         head = ("no candidate is certified to improve on the fallback, which comes back"
@@ -724,6 +727,10 @@ def run_offline_cce(
     spec = config.evaluator if evaluator is None else evaluator
     td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions,
                              one_hot_states=problem.one_hot_states)
+    num_costs = td.get(("next", "cost")).shape[-1]
+    if problem.thresholds.numel() != num_costs:
+        raise ValueError(f"{problem.thresholds.numel()} threshold(s) {problem.thresholds.tolist()} for data with "
+                         f"{num_costs} cost(s) (('next', 'cost') is [T, {num_costs}]): pass one alpha per cost.")
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
     if theta0 is None:
         theta0 = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)

@@ -207,6 +207,29 @@ def test_an_unattainable_estimate_is_never_certified():
     assert not cert["certified"] and "NOT certified" in cert["message"] and "attainable range" in cert["message"]
 
 
+def test_a_candidate_the_evaluator_flags_is_refused_for_the_reason_it_was_flagged():
+    """In range, but flagged by the held-out evaluator: for its importance mass (0.5 +- 0.05, outside
+    Z_ATTAINABLE of 1, yet the range check passed) the message says so, not 'outside the range'."""
+    class _Flagged(_Fixed):
+        def __call__(self, theta):
+            out = super().__call__(theta)
+            n = theta.shape[0]
+            out.set("attainable", torch.tensor([False, True][:n]))
+            if self.mass:
+                out.set("importance_mass", torch.tensor([0.5, 1.0][:n]))
+                out.set("importance_mass_std", torch.tensor([0.05, 0.0][:n]))
+            return out
+
+    rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
+    for mass, words in ((True, "importance weights average 0.5"), (False, "flags its estimate as unattainable")):
+        ev = _Flagged([12.0, 10.0], [1.0, 1.0])
+        ev.mass = mass
+        cert = certify_parameters({"search": torch.zeros(2)}, ev, torch.tensor([2.0]), confidence=0.95,
+                                  signal_range=rng)
+        assert not cert["certified"] and cert["candidates"][0]["attainable"] is False
+        assert words in cert["message"] and "attainable range" not in cert["message"], cert["message"]
+
+
 def test_the_fallback_is_kept_unless_a_certified_candidate_surely_beats_it():
     rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
     cand = {"search": torch.zeros(2), "fallback": torch.ones(2)}
@@ -311,6 +334,8 @@ class _NoGamma:
     ("actions", ValueError, "the policy family has 3 actions, the env 4"),
     ("gamma", ValueError, "pass gamma="),
     ("thresholds", ValueError, "pass thresholds="),
+    ("num_thresholds", ValueError, "2 threshold(s) [0.0, 1.0] for data with 1 cost(s) (('next', 'cost') is [T, 1]): pass "
+                                   "one alpha per cost."),
     ("keys", DatasetError, "missing keys"),
     ("features", ValueError, "needs value features"),
     ("certify", ValueError, "certify must be in [0.5, 1)"),
@@ -332,6 +357,8 @@ def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_unifor
         args["env"] = _NoGamma(env)
     elif case == "thresholds":
         args.update(env=_NoGamma(env), gamma=0.9)
+    elif case == "num_thresholds":
+        args.update(env=_NoGamma(env), gamma=0.9, thresholds=[0.0, 1.0])
     elif case == "keys":
         args["dataset"] = data.transitions().exclude("behaviour_prob")
     elif case == "features":
