@@ -50,6 +50,14 @@ def run(args) -> dict:
     if args.json:
         print(json.dumps(r, indent=2, default=str))
         return r
+    if r.get("own_env"):
+        print(f"policy {r['policy']} on {r['benchmark']}, an env of your own (alpha {fmt(r['thresholds'])}, "
+              f"gamma {fmt(r['gamma'])})")
+        print(f"  data:         {r['claim']}")
+        print("  not evaluated here: this command cannot build your env. In Python: theta = torch.load(FILE, "
+              "weights_only=False)['theta']; safe_cce.pipelines.episode_returns(your batched env, "
+              "population.actor(theta), gamma=..., steps=...)")
+        return r
     kwargs = r.get("env_kwargs") or {}
     label = " (recipes.vehicle)" if r.get("algorithm") == "recipes.vehicle" else ""
     print(f"policy {r['policy']}{label} on {r['benchmark']} {kwargs if kwargs else ''}".rstrip())

@@ -48,7 +48,10 @@ def evaluate_policy_file(
             evaluate``: the vehicle pipeline is built on this layer, so this layer does not import it).
 
     Returns:
-        dict with ``policy``, ``benchmark``, ``env_kwargs``, ``thresholds``; on finite benchmarks
+        dict with ``policy``, ``benchmark``, ``env_kwargs``, ``thresholds``; for a
+        :func:`~safe_cce.pipelines.offline_cce.run_offline_cce` run on an env of your own (not a library
+        benchmark) ``own_env`` True, ``certified`` and ``claim`` (what the held-out data said) and
+        ``gamma``, nothing evaluated (there is no env here to run it on); on finite benchmarks
         ``value``, ``constraint``, ``feasible``, ``lp_value``, ``optimality_gap``, ...; with Monte
         Carlo ``monte_carlo = {episodes, steps, seed, value, value_sem, constraint, constraint_sem}``
         (``*_sem``: the standard error of the mean over the episodes).
@@ -65,6 +68,13 @@ def evaluate_policy_file(
     if model_file is not None and benchmark is None:  # trained on a user's CMDP: rebuild it from its file
         return _evaluate_on_model_file(file, policy, cfg, model_file, env_kwargs or {}, monte_carlo, episodes, steps,
                                        seed)
+    if name not in envs.BENCHMARKS and benchmark is None and "claim" in policy:
+        # run_offline_cce's run on a TorchRL env of the user's own: no model or env here to run it on, but the
+        # claim the data made of it (certified or not) is the file's to report
+        problem = cfg.get("problem") or {}
+        return {"policy": str(file), "benchmark": name, "own_env": True, "certified": bool(policy.get("certified")),
+                "claim": policy["claim"], "thresholds": problem.get("thresholds"), "gamma": problem.get("gamma"),
+                "env_kwargs": {}}
     if name not in envs.BENCHMARKS:
         raise ValueError(f"unknown benchmark {name!r}; choose one of {sorted(envs.BENCHMARKS)}.")
     if trained_on is not None and benchmark is not None and benchmark != trained_on:

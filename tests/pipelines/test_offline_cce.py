@@ -445,6 +445,12 @@ def test_gym_cartpole_path_with_a_tiny_budget(tmp_path):
         assert "NOT certified" in res["claim"] and torch.equal(res["theta"], theta_b)
     mc = episode_returns(cp.make_env(0.1, num_envs=20), population.actor(theta_b), gamma=0.95, steps=100, seed=0)
     assert 0.0 < mc["value_mean"] <= 20.0 and mc["episodes"] == 20
+    # `safe-cce evaluate` on the run: it cannot build the user's env, so it reports the claim and says how
+    from safe_cce.pipelines.policy_evaluation import evaluate_policy_file
+
+    report = evaluate_policy_file(tmp_path / "run")
+    assert report["own_env"] and report["claim"] == res["claim"] and report["certified"] == res["certified"]
+    assert report["thresholds"] == [2.5] and report["gamma"] == 0.95 and "value" not in report
 
 
 def test_a_closed_serial_env_and_its_collector_batch_go_in_as_they_are(tmp_path):
