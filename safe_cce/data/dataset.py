@@ -98,9 +98,13 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
     # estimators without importance ratios (LSTDQ) need no behaviour probabilities; given ones are still checked
     missing = [k for k in REQUIRED_KEYS if k not in keys and (needs_behaviour or k != "behaviour_prob")]
     if missing:
+        hint = ("; the behaviour's probability of each taken action: collect with a ProbabilisticActor that records "
+                "it (return_log_prob=True writes action_log_prob; population.actor(theta) does), or, for torchrl's "
+                "RandomPolicy over A actions, set it yourself: td.set('behaviour_prob', torch.full(td.shape, 1 / A))"
+                if "behaviour_prob" in missing else "")
         raise DatasetError(
             f"missing keys {missing}; a behaviour dataset needs {list(REQUIRED_KEYS)} "
-            "(collect it with safe_cce.data.dataset.collect)."
+            f"(collect it with safe_cce.data.dataset.collect){hint}."
         )
     for key in keys:
         value = td.get(key)

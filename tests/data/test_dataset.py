@@ -86,8 +86,11 @@ def _td(small_env):
 
 
 def test_missing_key(small_env):
-    with pytest.raises(DatasetError, match="missing keys.*behaviour_prob"):
+    with pytest.raises(DatasetError, match="missing keys.*behaviour_prob.*RandomPolicy over A actions"):
         BehaviourDataset.from_transitions(_td(small_env).exclude("behaviour_prob"))
+    with pytest.raises(DatasetError, match="missing keys") as err:  # no probability hint where none is missing
+        BehaviourDataset.from_transitions(_td(small_env).exclude(("next", "cost")))
+    assert "RandomPolicy" not in str(err.value)
 
 
 def test_nan_reward(small_env):
