@@ -8,8 +8,9 @@
 * :mod:`~safe_cce.certification.search`: all of it on any tabular dataset
   (:func:`certified_tabular_cce`: data in, a certified policy or a said fallback out).
 """
-from safe_cce.certification.behaviour import (RARE_PAIRS, BehaviourAnchoredPopulation, behaviour_parameters, behaviour_start,
-                                             behaviour_table, default_anchor_count, reproduces_behaviour)
+from safe_cce.certification.behaviour import (RARE_PAIRS, BehaviourAnchoredPopulation, behaviour_parameters,
+                                             behaviour_start, behaviour_table, default_anchor_count,
+                                             reproduces_behaviour)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, describe_certificate,
                                                 holm_step_down, mixture_candidates)
@@ -20,7 +21,8 @@ from safe_cce.certification.split import split_trajectories, trajectory_ids
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "anchor_table", "behaviour_start",
            "certify_search_policy", "certify_cross_fitted", "num_candidates", "search_bound",
-           "BehaviourAnchoredPopulation", "behaviour_parameters", "behaviour_table", "reproduces_behaviour", "default_anchor_count", "RARE_PAIRS", "Certificate",
+           "BehaviourAnchoredPopulation", "behaviour_parameters", "behaviour_table", "reproduces_behaviour",
+           "default_anchor_count", "RARE_PAIRS", "Certificate",
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "holm_step_down", "split_trajectories",
            "trajectory_ids"]

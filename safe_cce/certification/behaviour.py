@@ -24,8 +24,8 @@ import torch
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.utils.registry import ANCHOR_RARE
 
-__all__ = ["behaviour_table", "behaviour_start", "behaviour_parameters", "reproduces_behaviour", "BehaviourAnchoredPopulation",
-           "default_anchor_count", "RARE_PAIRS"]
+__all__ = ["behaviour_table", "behaviour_start", "behaviour_parameters", "reproduces_behaviour",
+           "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS"]
 
 # the largest |log pi(a_t|s_t) - log mu_t| at which parameters count as the behaviour: float32 rounding of the
 # same probabilities computed twice (by the collector's actor and again here), far below any real difference
@@ -103,7 +103,7 @@ def reproduces_behaviour(population: PolicyPopulation, data, theta: torch.Tensor
         >>> pop = SoftmaxPopulation(OneHotFeatures(2), 2)
         >>> td = TensorDict({"observation": torch.tensor([0, 1]), "action": torch.tensor([1, 0]),
         ...                  "behaviour_prob": torch.tensor([0.5, 0.5])}, [2])
-        >>> reproduces_behaviour(pop, td, torch.zeros(4)), reproduces_behaviour(pop, td, torch.ones(4) * torch.arange(4))
+        >>> reproduces_behaviour(pop, td, torch.zeros(4)), reproduces_behaviour(pop, td, torch.arange(4.0))
         (True, False)
     """
     if "behaviour_prob" not in data.keys() or data.batch_size[0] == 0:
@@ -151,6 +151,7 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
     """
     from safe_cce.modules.features import OneHotFeatures
     from safe_cce.modules.policies import SoftmaxPopulation
+
     if "behaviour_prob" not in data.keys():
         return None, None
     if theta0 is not None and reproduces_behaviour(population, data, theta0):
@@ -160,7 +161,8 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
             and isinstance(population.features, OneHotFeatures) and population.feature_dim == num_states):
         A = population.num_actions
         pair = data.get("observation").reshape(-1).long() * A + data.get("action").reshape(-1).long()
-        n = torch.zeros(num_states * A, dtype=torch.float64).index_add_(0, pair, torch.ones_like(pair, dtype=torch.float64))
+        n = torch.zeros(num_states * A, dtype=torch.float64).index_add_(0, pair,
+                                                                        torch.ones_like(pair, dtype=torch.float64))
         inv = torch.zeros_like(n).index_add_(0, pair, 1 / data.get("behaviour_prob").reshape(-1).double())
         table = _table(n.reshape(num_states, A), inv.reshape(num_states, A))
         # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
