@@ -61,7 +61,7 @@ from torchrl.data import OneHot
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import behaviour_parameters
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
-from safe_cce.certification.split import split_trajectories
+from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.modules.action_specs import discrete_actions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
@@ -756,6 +756,16 @@ def run_offline_cce(
     search_td, holdout_td = td, None
     if config.certify is not None:
         search_td, holdout_td = split_trajectories(td, config.holdout_fraction, seed=config.seed)
+        # a standard error over trajectories (LSTDQ's bootstrap, the held-out normal approximation) needs two
+        needs_two = {"search": spec in Q_EVALUATORS, "held-out": holdout_bound != "certificate"}
+        for part, part_td in (("search", search_td), ("held-out", holdout_td)):
+            count = int(trajectory_ids(part_td)[-1]) + 1
+            if needs_two[part] and count < 2:
+                raise ValueError(
+                    f"the {part} part holds {count} trajectory of the data's {int(trajectory_ids(td)[-1]) + 1} "
+                    f"(holdout_fraction {config.holdout_fraction}): its standard error is taken over trajectories "
+                    "and needs two or more. Collect more trajectories (more frames, more env copies, or a step limit "
+                    "such as torchrl's StepCounter), or run without certification (certify=None).")
     settings = config.evaluator_settings
     search_settings, bound_key = settings, None
     if config.certify is not None and config.search_bound and spec in ("tabular", *Q_EVALUATORS):

@@ -531,3 +531,35 @@ def test_a_bound_is_built_from_the_estimate_projected_onto_the_attainable_range(
     cert = certify_parameters({"search": torch.zeros(2)}, _WithStd([10.0], [5.0], [1.0]), torch.tensor([11.0]),
                               confidence=0.95, signal_range=rng)
     assert cert["certified"] and abs(cert["constraint_bound"][0] - (5.0 + cert["z"])) < 1e-9
+
+
+def test_a_part_with_one_trajectory_is_refused_before_the_search(tmp_path):
+    """Two trajectories, split in half: the search part's LSTDQ bootstrap (and the held-out normal
+    approximation) would need two; the run says which part, how many, and how to fix it, and writes nothing."""
+    from torchrl.data import Categorical, Composite, Unbounded
+
+    from safe_cce.modules import PolynomialFeatures
+
+    g = torch.Generator().manual_seed(0)
+    T = 40
+    obs = torch.rand(T + 1, 3, generator=g) * 2 - 1
+    init = torch.zeros(T, dtype=torch.bool)
+    init[[0, 20]] = True
+    end = torch.zeros(T, 1, dtype=torch.bool)
+    end[[19, 39]] = True
+    data = TensorDict({"observation": obs[:-1], "action": torch.randint(2, (T,), generator=g), "is_init": init,
+                       "behaviour_prob": torch.full((T,), 0.5),
+                       "next": {"observation": obs[1:], "reward": torch.rand(T, 1, generator=g),
+                                "cost": torch.rand(T, 1, generator=g), "terminated": end, "done": end.clone(),
+                                "truncated": torch.zeros(T, 1, dtype=torch.bool)}}, [T])
+
+    class _Specs:
+        action_spec = Categorical(2)
+        observation_spec = Composite(observation=Unbounded(shape=(3,)))
+
+    feats = PolynomialFeatures(1, low=[-1.0] * 3, high=[1.0] * 3)
+    with pytest.raises(ValueError, match=re.escape("the search part holds 1 trajectory of the data's 2 (holdout_fraction "
+                                                   "0.5)") + ".*Collect more trajectories"):
+        run_offline_cce(_Specs(), data, SoftmaxPopulation(feats, 2), feats, tmp_path / "run",
+                        config=OfflineCCEConfig(iterations=1, samples=12), gamma=0.9, thresholds=[5.0])
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
