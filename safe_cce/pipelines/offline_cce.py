@@ -680,8 +680,9 @@ def run_offline_cce(
         evaluator: overrides ``config.evaluator``: a name or a factory (:func:`make_offline_evaluator`).
         gamma, thresholds, maximize: the problem where the env does not say (a gymnasium env).
         initial_features: ``E_beta[phi(s_0)]`` (default: the mean over the data's trajectory starts).
-        theta0: the search's initial mean (default: the family's own start: the network's
-            parameters, or zeros).
+        theta0: the search's initial mean (default: the behaviour where the data show it in the
+            family, as for ``fallback``; else the family's own start: the network's parameters, or
+            zeros); the summary's ``"theta0"`` says which.
         fallback: parameters returned when nothing is certified (e.g. the behaviour's, when the
             family holds it); also a candidate, with interpolations toward it. Default (with
             ``certify``): the behaviour, where the data show it in the family: ``theta0`` if it gives
@@ -732,8 +733,14 @@ def run_offline_cce(
         raise ValueError(f"{problem.thresholds.numel()} threshold(s) {problem.thresholds.tolist()} for data with "
                          f"{num_costs} cost(s) (('next', 'cost') is [T, {num_costs}]): pass one alpha per cost.")
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
+    theta0_source = "given"
     if theta0 is None:
-        theta0 = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
+        own = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
+        # the search starts from the behaviour where the data show it in the family (safe improvement starts
+        # there: on the data-scarce CMDP at 1000 trajectories a start from the uniform policy certified nothing
+        # better than the behaviour, one from the behaviour 0.92-0.97 of the optimum)
+        found, how = behaviour_parameters(population, td, own, problem.num_states)
+        theta0, theta0_source = (found, how) if found is not None else (own, "the family's own start")
     theta0 = population.check_theta(torch.as_tensor(theta0).float())[0]
     fallback_source = None
     if fallback is not None:
@@ -802,7 +809,7 @@ def run_offline_cce(
         "evaluator": run_config.get("evaluator", str(spec)), "param_dim": population.param_dim,
         "iterations": trainer.iteration, "wall_seconds": elapsed,
         "dataset_transitions": int(td.batch_size[0]), "dataset_trajectories": int(td.get("is_init").sum()),
-        "search_transitions": samples, "fallback": fallback_source,
+        "search_transitions": samples, "theta0": theta0_source, "fallback": fallback_source,
         "final_estimate": {"value": fvalue, "constraint": fconstraint, "attainable": fattainable,
                            "attainable_range": frange.tolist(), "data": "search part"},
     }

@@ -89,7 +89,9 @@ def test_an_uncertified_run_without_a_fallback_returns_the_behaviour(thin_scarce
     env, data, pop = thin_scarce
     cfg = OfflineCCEConfig(iterations=3, samples=30, evaluator="tabular", seed=0)
     res = run_offline_cce(env, data, pop, None, tmp_path / "run", config=cfg)
-    assert res["fallback"] == "the behaviour table the data record"
+    # the search starts from the behaviour table the data record, and that start is the fallback
+    assert res["theta0"] == "the behaviour table the data record"
+    assert res["fallback"] == "theta0, which reproduces the data's behaviour probabilities"
     assert res["returned"] == "fallback" and not res["certified"] and "NOT certified" in res["claim"]
     visited = torch.zeros(env.num_states, env.num_actions, dtype=torch.bool)
     td = data.transitions() if hasattr(data, "transitions") else data
@@ -108,5 +110,26 @@ def test_without_a_behaviour_in_the_family_the_claim_says_how_to_give_one(thin_s
     td = td.exclude("behaviour_probs")  # the full rows would contradict the record
     cfg = OfflineCCEConfig(iterations=3, samples=30, evaluator="tabular", seed=0)
     res = run_offline_cce(env, td, pop, None, tmp_path / "run", config=cfg)
-    assert res["fallback"] is None and res["returned"] == "search" and not res["certified"]
+    assert res["fallback"] is None and res["theta0"] == "the family's own start"
+    assert res["returned"] == "search" and not res["certified"]
     assert "there was no fallback" in res["claim"] and "pass fallback=" in res["claim"]
+
+
+def test_with_plenty_of_data_the_search_from_the_behaviour_certifies_an_improvement(tmp_path):
+    """1,000 trajectories, no theta0 and no fallback: the search starts from the behaviour table the data
+    record and the certified policy beats the behaviour in truth (exact evaluation), feasibly. (From the
+    family's own start, the uniform policy, the same run certified nothing better than the behaviour.)"""
+    from safe_cce.cmdp.exact import evaluate_policy
+
+    env = envs.make("scarce_cmdp", seed=3)
+    data = collect(envs.make("scarce_cmdp", seed=3, batch_size=[1000], horizon=50),
+                   TabularBehaviour(env.behaviour_table), 50, seed=0)
+    pop = SoftmaxPopulation(OneHotFeatures(env.num_states), env.num_actions)
+    res = run_offline_cce(env, data, pop, None, tmp_path / "run",
+                          config=OfflineCCEConfig(iterations=20, samples=100, evaluator="tabular", seed=0))
+    model = env.model.to(dtype=torch.float64)
+    exact = evaluate_policy(model, pop.probs_table(res["theta"][None], env.num_states)[0].double())
+    behaviour = evaluate_policy(model, env.behaviour_table.double())
+    assert res["theta0"] == "the behaviour table the data record" and res["certified"]
+    assert float(exact["constraint"][0]) <= float(env.thresholds[0])
+    assert float(exact["value"]) > float(behaviour["value"]) + 0.01 * abs(float(behaviour["value"]))
