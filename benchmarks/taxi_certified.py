@@ -37,6 +37,7 @@ from safe_cce.cmdp.solvers import solve_cmdp_lp, value_iteration
 from safe_cce.cmdp.toy_text import toy_text_model
 from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
 from safe_cce.pipelines import OfflineCCEConfig, run_offline_cce
+from safe_cce.utils.registry import HOLDOUT_BOUNDS
 
 GAMMA, STATES, ACTIONS = 0.95, 500, 6
 
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     p.add_argument("--frames", type=int, default=100_000, help="behaviour transitions per seed (default: %(default)s)")
     p.add_argument("--alpha", type=float, default=3.0, help="the threshold on G (default: %(default)s)")
-    p.add_argument("--holdout-bound", default="doubly_robust", choices=("auto", "certificate", "guarded", "doubly_robust"),
+    p.add_argument("--holdout-bound", default="doubly_robust", choices=HOLDOUT_BOUNDS,
                    help="how a held-out candidate is bounded (OfflineCCEConfig.holdout_bound; default: %(default)s)")
     p.add_argument("--iterations", type=int, default=10, help="CE iterations (default: %(default)s)")
     p.add_argument("--samples", type=int, default=64, help="policies per CE iteration (default: %(default)s)")

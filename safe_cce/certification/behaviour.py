@@ -25,11 +25,13 @@ from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.utils.registry import ANCHOR_RARE
 
 __all__ = ["behaviour_table", "behaviour_start", "behaviour_parameters", "reproduces_behaviour",
-           "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS"]
+           "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS", "THETA0_IS_BEHAVIOUR"]
 
 # the largest |log pi(a_t|s_t) - log mu_t| at which parameters count as the behaviour: float32 rounding of the
 # same probabilities computed twice (by the collector's actor and again here), far below any real difference
 REPRODUCE_TOLERANCE = 1e-5
+# how behaviour_parameters found the behaviour when theta0 is it
+THETA0_IS_BEHAVIOUR = "theta0, which reproduces the data's behaviour probabilities"
 
 # what the anchored family does with a rare pair: the behaviour's probability, 0, or searched below it
 RARE_PAIRS = ANCHOR_RARE
@@ -63,15 +65,11 @@ def behaviour_table(statistics) -> torch.Tensor:
         statistics: :class:`~safe_cce.prediction.statistics.TabularStatistics` of the data.
     """
     st = statistics
-    return _table(st.pair_count().reshape(st.num_states, st.num_actions),
-                  st.pair_sum(st.inv_mu).reshape(st.num_states, st.num_actions))
-
-
-def _table(n: torch.Tensor, inv: torch.Tensor) -> torch.Tensor:
-    """:func:`behaviour_table` from the visits ``n`` ``[S, A]`` and the sums of ``1 / mu`` over them."""
-    S, A = n.shape
-    # n / sum(1/mu) is mu itself when every visit records the same value
-    mu = torch.where(n > 0, n / inv.clamp_min(1e-300), torch.zeros_like(n))
+    S, A = st.num_states, st.num_actions
+    n = st.pair_count().reshape(-1)
+    # inv_mu sums 1/mu over visits: n / sum(1/mu) is mu itself when every visit records the same value
+    inv = st.pair_sum(st.inv_mu)
+    mu = torch.where(n > 0, n / inv.clamp_min(1e-300), torch.zeros_like(n)).reshape(S, A)
     seen = n.reshape(S, A) > 0
     rest = (1 - mu.sum(-1, keepdim=True)).clamp_min(0)
     unseen = (~seen).sum(-1, keepdim=True)
@@ -138,33 +136,30 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
         (or the data record no probabilities).
 
     Examples:
-        >>> from tensordict import TensorDict
+        >>> import safe_cce_envs as envs
+        >>> from safe_cce.data import TabularBehaviour, collect
         >>> from safe_cce.modules.features import OneHotFeatures
         >>> from safe_cce.modules.policies import SoftmaxPopulation
         >>> pop = SoftmaxPopulation(OneHotFeatures(2), 2)
-        >>> td = TensorDict({"observation": torch.tensor([0, 0, 1]), "action": torch.tensor([0, 1, 1]),
-        ...                  "behaviour_prob": torch.tensor([0.8, 0.2, 0.5])}, [3])
-        >>> theta, how = behaviour_parameters(pop, td, torch.zeros(4), num_states=2)
+        >>> table = torch.tensor([[0.8, 0.2], [0.5, 0.5]])
+        >>> env = envs.make("random_mdp", num_states=2, num_actions=2, batch_size=[8])
+        >>> data = collect(env, TabularBehaviour(table), 20, seed=0).transitions()
+        >>> theta, how = behaviour_parameters(pop, data, torch.zeros(4), num_states=2)
         >>> how, pop.probs_table(theta[None], 2)[0].round(decimals=4)
         ('the behaviour table the data record', tensor([[0.8000, 0.2000],
                 [0.5000, 0.5000]]))
     """
     from safe_cce.modules.features import OneHotFeatures
     from safe_cce.modules.policies import SoftmaxPopulation
+    from safe_cce.prediction.statistics import TabularStatistics
 
     if "behaviour_prob" not in data.keys():
         return None, None
     if theta0 is not None and reproduces_behaviour(population, data, theta0):
-        return torch.as_tensor(theta0, dtype=torch.float32).reshape(-1).clone(), \
-            "theta0, which reproduces the data's behaviour probabilities"
+        return torch.as_tensor(theta0, dtype=torch.float32).reshape(-1).clone(), THETA0_IS_BEHAVIOUR
     if (num_states is not None and type(population) is SoftmaxPopulation
             and isinstance(population.features, OneHotFeatures) and population.feature_dim == num_states):
-        A = population.num_actions
-        pair = data.get("observation").reshape(-1).long() * A + data.get("action").reshape(-1).long()
-        n = torch.zeros(num_states * A, dtype=torch.float64).index_add_(0, pair,
-                                                                        torch.ones_like(pair, dtype=torch.float64))
-        inv = torch.zeros_like(n).index_add_(0, pair, 1 / data.get("behaviour_prob").reshape(-1).double())
-        table = _table(n.reshape(num_states, A), inv.reshape(num_states, A))
+        table = behaviour_table(TabularStatistics.from_dataset(data, num_states, population.num_actions))
         # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
         theta = population.temperature * behaviour_start(table)
         if reproduces_behaviour(population, data, theta):

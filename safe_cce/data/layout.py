@@ -156,6 +156,10 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     present = set(td.keys(include_nested=True, leaves_only=True))
     changes: dict = {}
     B, T = td.batch_size[:-1], td.batch_size[-1]
+    # split_trajs=True: the rows that are real transitions (padding is dropped below, after the per-copy cuts)
+    real = td.get(MASK).reshape(-1).bool() if MASK in present else None
+    if real is not None and not real.any():
+        raise DatasetError("('collector', 'mask') is False on every row: the batch holds no transition.")
     # ----------------------------------------------------------- behaviour probability
     if "behaviour_prob" not in present:
         log_key = next((k for k in LOG_PROB_KEYS if k in present), None)
@@ -171,11 +175,9 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     if action is not None and (action.shape[td.batch_dims:] != () or action.is_floating_point()
                                or action.dtype == torch.bool):
         flat = action.reshape(td.batch_size.numel(), *action.shape[td.batch_dims:])
-        real = _get(td, MASK)
         if real is None:
             changes["action"] = action_indices(flat, flat.shape[0]).reshape(td.batch_size)
         else:  # a padding row's all-zero one-hot action is no action: only the real rows are read
-            real = real.reshape(-1).bool()
             index = torch.zeros(flat.shape[0], dtype=torch.long)
             index[real] = action_indices(flat[real], int(real.sum()))
             changes["action"] = index.reshape(td.batch_size)
@@ -232,10 +234,7 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
         cut[..., 0] = ~init[..., 0]
     out = out.reshape(-1)
     cut = cut.reshape(-1)
-    if MASK in present:  # padding (at each trajectory's end) is no transition: before cuts and ids are read
-        real = out.get(MASK).reshape(-1).bool()
-        if not real.any():
-            raise DatasetError("('collector', 'mask') is False on every row: the batch holds no transition.")
+    if real is not None:  # padding (at each trajectory's end) is no transition: before cuts and ids are read
         out, cut = out[real], cut[real]
     if TRAJ_IDS in present:
         ids = out.get(TRAJ_IDS).reshape(-1)

@@ -59,7 +59,7 @@ from torch import nn
 from torchrl.data import OneHot
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.certification.behaviour import behaviour_parameters
+from safe_cce.certification.behaviour import THETA0_IS_BEHAVIOUR, behaviour_parameters
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
@@ -733,22 +733,26 @@ def run_offline_cce(
         raise ValueError(f"{problem.thresholds.numel()} threshold(s) {problem.thresholds.tolist()} for data with "
                          f"{num_costs} cost(s) (('next', 'cost') is [T, {num_costs}]): pass one alpha per cost.")
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
-    theta0_source = "given"
+    theta0_source, behaviour = "given", None
     if theta0 is None:
         own = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
         # the search starts from the behaviour where the data show it in the family (safe improvement starts
         # there: on the data-scarce CMDP at 1000 trajectories a start from the uniform policy certified nothing
         # better than the behaviour, one from the behaviour 0.92-0.97 of the optimum)
-        found, how = behaviour_parameters(population, td, own, problem.num_states)
-        theta0, theta0_source = (found, how) if found is not None else (own, "the family's own start")
+        behaviour, how = behaviour_parameters(population, td, own, problem.num_states)
+        theta0, theta0_source = (behaviour, how) if behaviour is not None else (own, "the family's own start")
     theta0 = population.check_theta(torch.as_tensor(theta0).float())[0]
     fallback_source = None
     if fallback is not None:
         fallback, fallback_source = population.check_theta(torch.as_tensor(fallback).float())[0], "given"
     elif config.certify is not None:
         # nothing given: the behaviour itself, when the family holds it and the data show it (the fallback
-        # an uncertified run returns must be a policy the data vouch for, not the search's)
-        fallback, fallback_source = behaviour_parameters(population, td, theta0, problem.num_states)
+        # an uncertified run returns must be a policy the data vouch for, not the search's); a default theta0
+        # has been looked for already, and is the behaviour exactly when it was found
+        if theta0_source != "given":
+            fallback, fallback_source = (theta0.clone(), THETA0_IS_BEHAVIOUR) if behaviour is not None else (None, None)
+        else:
+            fallback, fallback_source = behaviour_parameters(population, td, theta0, problem.num_states)
 
     out = Path(out)
     from safe_cce.data.dataset import _digest  # the dataset's content hash: a resume on other data is refused
