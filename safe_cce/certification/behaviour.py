@@ -25,13 +25,16 @@ from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.utils.registry import ANCHOR_RARE
 
 __all__ = ["behaviour_table", "behaviour_start", "behaviour_parameters", "reproduces_behaviour",
-           "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS", "THETA0_IS_BEHAVIOUR"]
+           "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS", "THETA0_IS_BEHAVIOUR",
+           "OWN_START_IS_BEHAVIOUR"]
 
 # the largest |log pi(a_t|s_t) - log mu_t| at which parameters count as the behaviour: float32 rounding of the
 # same probabilities computed twice (by the collector's actor and again here), far below any real difference
 REPRODUCE_TOLERANCE = 1e-5
 # how behaviour_parameters found the behaviour when theta0 is it
 THETA0_IS_BEHAVIOUR = "theta0, which reproduces the data's behaviour probabilities"
+# the same, when no theta0 was given and the family's own start (a ProbabilisticActor's parameters) was tried
+OWN_START_IS_BEHAVIOUR = "the policy's own parameters (no theta0 given), which reproduce the data's behaviour probabilities"
 
 # what the anchored family does with a rare pair: the behaviour's probability, 0, or searched below it
 RARE_PAIRS = ANCHOR_RARE

@@ -14,7 +14,8 @@ def add_parser(sub) -> None:
                        "tensor, or a dict with an 'actor' module. Prints V, G and the LP optimum; Monte Carlo "
                        "returns (mean +- one standard error over the paths) with --monte-carlo or on the vehicle.")
     p.add_argument("policy", metavar="POLICY", help="policy file, or a run folder (its final_policy.pt)")
-    p.add_argument("--benchmark", default=None, help="benchmark (default: the one the policy was trained on)")
+    p.add_argument("--benchmark", default=None, help="benchmark (default: the one the policy was trained on), or a "
+                   "model file FILE.npz / FILE.pt of a finite CMDP to evaluate the policy's table on")
     add_env_arg(p)
     p.add_argument("--monte-carlo", action="store_true", help="also estimate V and G by batched rollouts")
     p.add_argument("--episodes", type=int, default=100, help="Monte Carlo paths (default: %(default)s)")
@@ -32,12 +33,12 @@ def _pm(mean, sem, episodes: int) -> str:
 
 def validate(args) -> None:
     """The torch-free checks, before anything is imported."""
-    None if args.benchmark is None else check_benchmark(args.benchmark, model_file=False)
+    None if args.benchmark is None else check_benchmark(args.benchmark)
 
 
 def run(args) -> dict:
     if args.benchmark is not None:
-        check_benchmark(args.benchmark, model_file=False)  # before torch is imported
+        check_benchmark(args.benchmark)  # before torch is imported
     from safe_cce.pipelines.checks import check_rollout_memory
     from safe_cce.pipelines.policy_evaluation import evaluate_policy_file
     from safe_cce.vehicle.pipeline import vehicle_policy_monte_carlo
@@ -57,6 +58,9 @@ def run(args) -> dict:
         print("  not evaluated here: this command cannot build your env. In Python: theta = torch.load(FILE, "
               "weights_only=False)['theta']; safe_cce.pipelines.episode_returns(your batched env, "
               "population.actor(theta), gamma=..., steps=...)")
+        if args.monte_carlo:
+            print("  --monte-carlo: not run, for the same reason (it needs the env); for a finite env of your own, "
+                  "pass its exact model as --benchmark FILE.npz")
         return r
     kwargs = r.get("env_kwargs") or {}
     label = " (recipes.vehicle)" if r.get("algorithm") == "recipes.vehicle" else ""

@@ -177,11 +177,11 @@ def _checkpoint_iterations(out: Path, default):
     return saved if isinstance(saved, int) else default
 
 
-def _check_fresh_out(out: Path, resume: bool) -> None:
-    """The command line's own words for a used --out (the library says ``resume=True``)."""
-    if not resume and (out / "checkpoint.pt").is_file():
-        raise CLIError(f"{out} already holds a run; pass --resume to continue it (or --resume --iterations N to "
-                       "extend it), or choose another --out.")
+def _cli_words(err: FileExistsError) -> CLIError:
+    """The library's refusal of a used --out in the command line's words (it says ``resume=True``)."""
+    return CLIError(str(err).replace("pass resume=True (--resume) or choose another --out.",
+                                     "pass --resume to continue it (or --resume --iterations N to extend it), or "
+                                     "choose another --out."))
 
 
 def _warn_no_op_cce(config, env) -> None:
@@ -243,7 +243,6 @@ def run(args) -> dict:
     if args.resume:
         check_resume_folder(args.out, checkpoint=True)
     out = Path(args.out)
-    _check_fresh_out(out, args.resume)
     files = ["metrics.csv", "summary.json", "final_policy.pt", "checkpoint.pt", "value_constraint.png"]
     if args.algorithm == "cce":
         from safe_cce.pipelines.config import FiniteCCEConfig
@@ -255,7 +254,10 @@ def run(args) -> dict:
         check_cce_config(config)
         env = make_env(args.benchmark, config.env_kwargs)  # bad env arguments fail here, with context
         _warn_no_op_cce(config, env)
-        summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
+        try:  # the library checks --out first, before anything slow
+            summary = run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
+        except FileExistsError as err:
+            raise _cli_words(err) from None
         _figure(summary, out, "Off-Pol-CCE")
         print_run("cce", summary, out, files + ([] if config.dataset or config.evaluator == "exact" else ["dataset/"]))
         return summary
@@ -266,7 +268,10 @@ def run(args) -> dict:
     make_env(args.benchmark, config.env_kwargs)
     for line in cac_config_warnings(config):
         warn(line)
-    summary = run_finite_cac(config, out, resume=args.resume, progress=not args.no_progress)
+    try:
+        summary = run_finite_cac(config, out, resume=args.resume, progress=not args.no_progress)
+    except FileExistsError as err:
+        raise _cli_words(err) from None
     _figure(summary, out, "CAC")
     print_run("cac", summary, out, files)
     return summary

@@ -37,6 +37,7 @@ __all__ = [
     "PopulationBehaviour",
     "collect",
     "validate_transitions",
+    "nonfinite_error",
     "DatasetError",
 ]
 
@@ -75,6 +76,21 @@ class DatasetError(ValueError):
 
 
 # --------------------------------------------------------------------------- validation
+def nonfinite_error(td: TensorDictBase, key) -> DatasetError | None:
+    """The error for a floating entry of ``td`` (``[T, ...]``) holding NaN or inf, naming its first row; else None.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> str(nonfinite_error(TensorDict({"reward": torch.tensor([0.0, float("nan")])}, [2]), "reward"))
+        "'reward' contains NaN or inf (first at transition 1); clean or re-collect the data."
+    """
+    value = td.get(key)
+    if not value.is_floating_point() or bool(torch.isfinite(value).all()):
+        return None
+    t = (~torch.isfinite(value)).reshape(td.batch_size.numel(), -1).any(-1).nonzero()[0].item()
+    return DatasetError(f"{key!r} contains NaN or inf (first at transition {t}); clean or re-collect the data.")
+
+
 def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, ordered: bool = True,
                          needs_behaviour: bool = True) -> None:
     """Check a transitions TensorDict ``[T]`` against the dataset layout; raise :class:`DatasetError`.
@@ -106,26 +122,27 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
             f"missing keys {missing}; a behaviour dataset needs {list(REQUIRED_KEYS)} "
             f"(collect it with safe_cce.data.dataset.collect){hint}."
         )
-    for key in keys:
-        value = td.get(key)
-        if value.is_floating_point() and not torch.isfinite(value).all():
-            t = (~torch.isfinite(value)).reshape(T, -1).any(-1).nonzero()[0].item()
-            raise DatasetError(f"{key!r} contains NaN or inf (first at transition {t}); clean or re-collect the data.")
-    reward, cost = td.get(("next", "reward")), td.get(("next", "cost"))
-    if reward.shape != (T, 1):
-        raise DatasetError(f"('next', 'reward') must be [T, 1] = [{T}, 1]; got {tuple(reward.shape)}.")
-    if cost.dim() != 2 or cost.shape[0] != T:
-        raise DatasetError(f"('next', 'cost') must be [T, K]; got {tuple(cost.shape)}.")
     prob = td.get("behaviour_prob", None)
     if prob is not None and prob.shape != (T,):
         raise DatasetError(f"'behaviour_prob' must be [T] = [{T}]; got {tuple(prob.shape)}.")
+    # before the NaN/inf scan: a log-probability of -inf (a taken action of probability 0) is this error
     bad = torch.zeros(T, dtype=torch.bool) if prob is None else (prob <= 0) | (prob > 1 + 1e-6)
     if bad.any():
         t = bad.nonzero()[0].item()
         raise DatasetError(
             f"behaviour_prob[{t}] = {prob[t].item():.3g}: the behaviour probability of a taken action must lie in "
-            "(0, 1]; importance ratios pi/mu are undefined otherwise. Record mu(a_t|s_t) of the policy that acted."
+            "(0, 1]; importance ratios pi/mu are undefined otherwise. Record mu(a_t|s_t) of the policy that acted"
+            " (an action_log_prob of -inf is a probability of 0)."
         )
+    for key in keys:
+        error = nonfinite_error(td, key)
+        if error is not None:
+            raise error
+    reward, cost = td.get(("next", "reward")), td.get(("next", "cost"))
+    if reward.shape != (T, 1):
+        raise DatasetError(f"('next', 'reward') must be [T, 1] = [{T}, 1]; got {tuple(reward.shape)}.")
+    if cost.dim() != 2 or cost.shape[0] != T:
+        raise DatasetError(f"('next', 'cost') must be [T, K]; got {tuple(cost.shape)}.")
     action = td.get("action")
     if action.shape != (T,) or action.is_floating_point():
         raise DatasetError(f"'action' must be integer indices [T] = [{T}]; got {action.dtype} {tuple(action.shape)} "

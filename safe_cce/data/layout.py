@@ -28,6 +28,14 @@ With ``ordered=True`` (ETD, PTD: estimators that walk the data in time order) th
 trajectories: ``next observation[t] == observation[t + 1]`` unless row ``t + 1`` opens a segment;
 the first break is named. Counts-only estimators (the tabular statistics) pass ``ordered=False``:
 an unordered, shuffled or wrapped circular buffer is then fine.
+
+A replay buffer's sample (``rb.sample()``, whose rows carry the buffer's ``"index"``: a jump inside
+a trajectory, or one storage position at two steps, :func:`sampled_rows`) is not trajectories:
+torchrl's ``SliceSampler`` also marks each slice's first row ``is_init`` and its last
+``truncated``, so mid-trajectory states would pass for starts (a FrozenLake G bound of 3.31
+against a true 0.137). Ordered reading refuses it; counts-only reading warns. Pass the buffer
+itself or ``rb[:]``. (Slices drawn without replacement look like whole trajectories and are not
+recognised.)
 """
 from __future__ import annotations
 
@@ -36,11 +44,11 @@ import warnings
 import torch
 from tensordict import TensorDictBase
 
-from safe_cce.data.dataset import DatasetError
+from safe_cce.data.dataset import DatasetError, nonfinite_error
 from safe_cce.data.keys import DatasetKeys
 
 __all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
-           "action_indices", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
+           "action_indices", "sampled_rows", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest
@@ -80,6 +88,59 @@ def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tenso
         f"{tuple(action.shape)}" + (" (floating indices: cast them with .long())" if action.shape == (T,) else
                                     "; continuous actions: collect through torchrl's ActionDiscretizer, whose "
                                     "discrete choices the data then hold") + ".")
+
+
+def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str | None:
+    """Where a replay buffer's ``"index"`` shows the rows are a sample, not trajectories of storage rows; else None.
+
+    A sample jumps to another storage position at a row that opens no trajectory (single rows
+    drawn), or holds one position at two different steps of the trajectories it marks
+    (overlapping slices, each opened by an ``is_init`` the sampler wrote). ``rb[:]``, a slice
+    ``rb[a:b]`` and whole trajectories picked out of them (a split, a bootstrap's redraw) do
+    neither. Only a ``[T]`` / ``[T, 1]`` index is read (a multi-dimensional storage writes others).
+
+    Args:
+        td: transitions ``[T]``.
+        starts: ``[T]`` the rows that open a trajectory (default: ``is_init``, when present).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> init = torch.tensor([True, False, True, False])
+        >>> sampled_rows(TensorDict({"index": torch.tensor([4, 5, 4, 5]), "is_init": init}, [4])) is None  # redrawn
+        True
+        >>> sampled_rows(TensorDict({"index": torch.tensor([4, 5, 5, 6]), "is_init": init}, [4]))
+        'storage position 5 is step 1 of one trajectory and step 0 of another'
+        >>> sampled_rows(TensorDict({"index": torch.tensor([4, 7, 9, 10]), "is_init": init}, [4]))
+        "row 1's 'index' is 7 after 4, in the middle of a trajectory"
+    """
+    if td.batch_dims != 1 or "index" not in td.keys():
+        return None
+    index = td.get("index")
+    if index.is_floating_point() or index.shape not in ((td.batch_size[0],), (td.batch_size[0], 1)):
+        return None
+    index = index.reshape(-1)
+    if starts is None:
+        starts = td.get("is_init").reshape(-1).bool() if "is_init" in td.keys() else torch.ones_like(index, dtype=torch.bool)
+    gaps = (index[1:] - index[:-1]) != 1
+    if not gaps.any():
+        return None  # consecutive storage rows (rb[:], rb[a:b]): no sort needed
+    starts = starts.clone()
+    starts[0] = True
+    jump = gaps & ~starts[1:]
+    if jump.any():
+        t = int(jump.nonzero()[0]) + 1
+        return f"row {t}'s 'index' is {int(index[t])} after {int(index[t - 1])}, in the middle of a trajectory"
+    rows = torch.arange(index.numel())
+    first = torch.cummax(torch.where(starts, rows, torch.zeros_like(rows)), 0).values
+    step = rows - first  # each row's step within the trajectory it is marked in
+    order = torch.argsort(index * (index.numel() + 1) + step)
+    same = index[order][1:] == index[order][:-1]
+    differ = same & (step[order][1:] != step[order][:-1])
+    if differ.any():
+        k = int(differ.nonzero()[0])
+        return (f"storage position {int(index[order][k])} is step {int(step[order][k + 1])} of one trajectory and "
+                f"step {int(step[order][k])} of another")
+    return None
 
 
 def segment_starts(td: TensorDictBase) -> torch.Tensor:
@@ -221,6 +282,18 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     elif init.shape != td.batch_size:
         changes["is_init"] = init.reshape(td.batch_size)
     init = changes.get("is_init", init).bool()
+    sample = sampled_rows(td, init.reshape(-1)) if td.batch_dims == 1 else None
+    if sample is not None:
+        what = (f"these rows look like a replay buffer's sample (rb.sample()), not its contents: {sample}. A sampler "
+                "draws rows or slices out of their trajectories, and torchrl's SliceSampler marks every slice's first "
+                "row is_init and its last truncated, so mid-trajectory states pass for starts. Pass the buffer itself "
+                "or rb[:] (whole trajectories in storage order); if these rows are whole trajectories in order, drop "
+                "the entry (td.exclude('index')).")
+        if ordered:
+            raise DatasetError(what)
+        if warn:
+            warnings.warn(what + " Counting them anyway: the start distribution is the sample's.", UserWarning,
+                          stacklevel=2)
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
         if ordered:
             check_continuity(td)
@@ -261,6 +334,10 @@ def check_continuity(td: TensorDictBase) -> None:
     keys = set(td.keys(include_nested=True, leaves_only=True))
     if "observation" not in keys or ("next", "observation") not in keys or td.batch_size[0] < 2:
         return
+    for key in ("observation", ("next", "observation")):  # NaN != NaN: a NaN would read as a break
+        error = nonfinite_error(td, key)
+        if error is not None:
+            raise error
     obs, nxt = td.get("observation"), td.get(("next", "observation"))
     T = obs.shape[0]
     opens = segment_starts(td)

@@ -98,9 +98,9 @@ def run(config: FiniteCCEConfig, out: Path, args) -> dict:
     try:
         with limited_threads(args.threads):
             return run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
-    except FileExistsError:  # the library names its argument (resume=True); a recipe's user has a flag
-        raise FileExistsError(f"{out} already holds a run; pass --resume to continue it, or choose another "
-                              "--out.") from None
+    except FileExistsError as err:  # the library names its argument (resume=True); a recipe's user has a flag
+        raise FileExistsError(str(err).replace("pass resume=True (--resume) or choose", "pass --resume to continue "
+                                               "it, or choose")) from None
     except KeyboardInterrupt:
         hint = (f"the run in {out} resumes from its last finished iteration with --resume"
                 if (out / "checkpoint.pt").is_file() else "no iteration had finished: run the command again")

@@ -25,7 +25,8 @@ candidates first, then (Holm's step-down, ``certify_parameters(procedure="holm")
 ``1 - delta / (M - R)`` once ``R`` have passed. When the observations are state indices (``holdout_bound="auto"``, the default) the
 bound is the tabular certificate of :mod:`safe_cce.certification` (a confidence set of models per
 visited pair, valid at every count), whatever evaluator the search used; otherwise it is
-``G + z SE``, a normal approximation resting on the evaluator's consistency, built from the estimate
+``G + z SE``, a normal approximation (around a built-in evaluator's own estimate, ``"normal"``, it
+rests on that estimate being unbiased and certifies nothing), built from the estimate
 projected onto the attainable range, its quantile corrected for the estimate's skewness, and (for
 the doubly robust check) refused where the candidate's importance mass is not consistent with its
 known mean 1; the improvement on the fallback is then tested on the paired difference. With
@@ -59,7 +60,7 @@ from torch import nn
 from torchrl.data import OneHot
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
-from safe_cce.certification.behaviour import THETA0_IS_BEHAVIOUR, behaviour_parameters
+from safe_cce.certification.behaviour import OWN_START_IS_BEHAVIOUR, THETA0_IS_BEHAVIOUR, behaviour_parameters
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
@@ -127,11 +128,14 @@ class OfflineCCEConfig:
             on the search part: unbiased whatever the features, given the behaviour probabilities the
             data record and a fit the held-out actions did not shape, so only the normal
             approximation of a mean over held-out trajectories remains); ``"normal"``, ``G + z SE`` with the held-out
-            evaluator's own estimate and standard error (resting on the evaluator's consistency:
-            LSTDQ's CartPole G is 131-143% off); ``"auto"`` (default), the certificate when the
-            observations are state indices (a ``Categorical`` observation spec), else the guarded
-            check when the data record behaviour probabilities and there are value features, else
-            the normal approximation.
+            evaluator's own estimate and standard error, which rests on the evaluator's consistency
+            (LSTDQ's CartPole G is 131-143% off; on Acrobot-v1 it passed a policy of true G 1.40 at
+            a bound of 0.86 against alpha 1), so with a built-in evaluator it certifies nothing: the
+            check is recorded (``estimated_feasible``) and the fallback comes back NOT certified (a
+            factory's evaluator is trusted as its own: its claims are certified); ``"auto"``
+            (default), the certificate when the observations are state indices (a ``Categorical``
+            observation spec), else the guarded check when the data record behaviour probabilities
+            and there are value features, else the normal approximation.
     """
 
     seed: int = 0
@@ -197,13 +201,25 @@ class OfflineProblem:
         if spec is None:
             raise TypeError(f"expected a TorchRL env (or an object with its action_spec); got {type(env).__name__}.")
         num_actions = discrete_actions(spec).num_actions
+        given = gamma is not None
         gamma = optional_attribute(env, "gamma") if gamma is None else gamma
-        if gamma is None or not 0.0 < float(gamma) < 1.0:
-            raise ValueError(f"gamma must lie in (0, 1), got {gamma!r}: pass gamma= (the env has none of its own).")
+        if gamma is None:
+            raise ValueError("no discount: pass gamma= in (0, 1) (the env has none of its own).")
+        try:
+            gamma_ok = 0.0 < float(gamma) < 1.0
+        except (TypeError, ValueError):
+            gamma_ok = False
+        if not gamma_ok:
+            whose = "you passed" if given else "the env's own gamma is"
+            raise ValueError(f"gamma must be a number in (0, 1); {whose} {gamma!r}.")
         thresholds = optional_attribute(env, "thresholds") if thresholds is None else thresholds
         if thresholds is None:
             raise ValueError("no constraint thresholds: pass thresholds=[alpha_1, ...] (one per cost).")
-        alpha = torch.as_tensor(thresholds, dtype=torch.float32).reshape(-1)
+        try:  # float64: a threshold of 0.2 is compared as 0.2, not as float32's 0.20000000298
+            alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"thresholds must be numbers, one per cost (e.g. thresholds=[2.5]); got {thresholds!r}.") \
+                from None
         if alpha.numel() == 0 or not torch.isfinite(alpha).all():
             raise ValueError(f"thresholds must be finite numbers, one per cost; got {thresholds!r}.")
         if maximize is None:
@@ -212,7 +228,15 @@ class OfflineProblem:
         num_states, one_hot = None, False
         obs_spec = optional_attribute(env, "observation_spec")
         if obs_spec is not None and "observation" in obs_spec.keys():
-            n = getattr(getattr(obs_spec["observation"], "space", None), "n", None)
+            try:
+                n = getattr(getattr(obs_spec["observation"], "space", None), "n", None)
+            except NotImplementedError:  # torchrl's spec of a gymnasium Tuple space (Blackjack-v1) has no space
+                raise ValueError(
+                    f"the env's observation spec is a {type(obs_spec['observation']).__name__}, which neither this "
+                    "library nor torchrl's rollouts read (a gymnasium Tuple or Dict space). Give the env one tensor "
+                    "observation: a state index with gymnasium's TransformObservation(env, f, Discrete(n)) (the "
+                    "tabular path and its certificate), or a vector with gymnasium's FlattenObservation (value "
+                    "features).") from None
             num_states = None if n is None else int(n)
             one_hot = num_states is not None and isinstance(obs_spec["observation"], OneHot)
         return cls(num_actions, float(gamma), alpha, bool(maximize), num_states, one_hot)
@@ -261,7 +285,7 @@ def _logits_network(policy) -> nn.Module:
                     f"ProbabilisticActor; got {type(policy).__name__}.")
 
 
-def offline_transitions(data, keys=None, *, num_actions: int | None = None,
+def offline_transitions(data, keys=None, *, num_actions: int | None = None, num_states: int | None = None,
                         one_hot_states: bool = False) -> TensorDictBase:
     """The transitions ``[T]`` of any dataset form, in the library's layout, validated.
 
@@ -269,9 +293,22 @@ def offline_transitions(data, keys=None, *, num_actions: int | None = None,
     own layout (``action_log_prob`` or ``logits`` instead of ``behaviour_prob``, time last) goes
     through :func:`~safe_cce.data.torchrl_dataset.transitions_from_rollout` first. With
     ``one_hot_states`` (an env whose observation spec is ``OneHot``) one-hot observation rows
-    ``[T, S]`` become state indices ``[T]``.
+    ``[T, S]`` become state indices ``[T]``; with ``num_states`` the state indices are checked
+    to lie in ``[0, S)``. The rows must hold whole trajectories in order: the pipeline splits
+    them by trajectory, whatever the evaluator.
     """
-    td = as_transitions(data, keys)
+    try:
+        td = as_transitions(data, keys)
+    except DatasetError as err:
+        text = str(err)
+        if not text.startswith("the transitions are not in trajectory order"):
+            raise
+        # the counts-only escape the layout check offers does not apply here: the split needs whole trajectories
+        raise DatasetError(text.split(" Estimators that walk")[0] + " run_offline_cce splits the data into whole "
+                           "trajectories (search and held-out parts), so it needs each trajectory's rows in sequence "
+                           "whatever the evaluator: pass the replay buffer itself or rb[:] (not rb.sample()), keep "
+                           "the Collector's ('collector', 'traj_ids'), pass [*B, T] data of several env copies "
+                           "unflattened, and record starts with torchrl's InitTracker.") from None
     if "behaviour_prob" not in td.keys() and ("action_log_prob" in td.keys() or "logits" in td.keys()):
         from safe_cce.data.torchrl_dataset import transitions_from_rollout
 
@@ -283,10 +320,18 @@ def offline_transitions(data, keys=None, *, num_actions: int | None = None,
         td = td.clone()
         td.set("observation", action_indices(td.get("observation"), T, "'observation'"))
         td.set(("next", "observation"), action_indices(td.get(("next", "observation")), T, "('next', 'observation')"))
-    try:
-        validate_transitions(td, num_actions=num_actions)
-    except DatasetError as err:
-        raise DatasetError(f"{err} (the env has {num_actions} actions)" if num_actions else str(err)) from None
+    validate_transitions(td, num_actions=num_actions)
+    if num_states is not None:
+        for key in ("observation", ("next", "observation")):
+            obs = td.get(key)
+            if obs.is_floating_point() or obs.dim() != 1:
+                continue  # not state indices: the evaluator that needs them says so
+            bad = (obs < 0) | (obs >= num_states)
+            if bad.any():
+                t = int(bad.nonzero()[0])
+                raise DatasetError(f"{key!r}[{t}] = {int(obs[t])}: the env's observation spec has {num_states} "
+                                   f"states, so state indices must lie in [0, {num_states}); the data were collected "
+                                   "on another env, or their observations were transformed.")
     return td
 
 
@@ -311,7 +356,8 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
         if problem.num_states is None:
             raise ValueError(f"the {evaluator!r} evaluator counts state indices; this env's observations are not "
                              "(no Categorical observation spec): choose one of "
-                             f"{list(OFF_POLICY_METHODS)} with value features.")
+                             f"{[*Q_EVALUATORS, *OFF_POLICY_METHODS]} with value features (\"lstdq\", the default, "
+                             "needs no importance products).")
         initial = None if initial_features is None else torch.as_tensor(initial_features, dtype=torch.float64)
         return TabularEvaluator(data, population, gamma=problem.gamma, num_states=problem.num_states,
                                 initial=initial, estimator=TABULAR[evaluator], maximize=problem.maximize, **settings)
@@ -367,7 +413,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                        confidence: float, signal_range: torch.Tensor, maximize: bool = True, strict: bool = True,
                        fallback: str | None = None, replicates: int = 100, seed: int = 0,
                        own_bounds: bool = False, procedure: str = "holm",
-                       evaluator_at: Callable[[float], Any] | None = None, guard: bool = True) -> dict:
+                       evaluator_at: Callable[[float], Any] | None = None, guard: bool = True,
+                       certifies: bool = True) -> dict:
     """Test candidate parameters on held-out data; return the one to use and what may be claimed.
 
     Each candidate ``theta [d]`` is estimated by ``evaluator`` (built on data the search never
@@ -386,7 +433,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     certified, the best pessimistic value ``V - z SE`` wins; but a ``fallback`` (the behaviour,
     say) is kept unless a certified candidate's pessimistic value beats the fallback's estimate,
     so what comes back is, as far as the data can tell, no worse than the fallback (safe policy
-    improvement). When the evaluator offers ``paired_value_difference(theta, reference)`` (LSTDQ's
+    improvement), also when the held-out data do not certify the fallback (then NOT certified, and
+    the claim names the certified candidates it kept it over). When the evaluator offers ``paired_value_difference(theta, reference)`` (LSTDQ's
     doubly robust corrections: the standard error and skewness of the value difference paired over
     the same held-out trajectories) that test is made on the difference instead, ``V - V_fallback -
     z' SE_diff > 0``, and the largest such bound wins: what both estimates share (the start states)
@@ -416,6 +464,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         confidence: the overall level ``1 - delta``.
         signal_range: ``[2, 1 + K]`` attainable totals (lows, highs) of reward and costs.
         fallback: the label of the fallback candidate (or None).
+        certifies: False when the bounds are estimates only (``holdout_bound="normal"`` around a
+            built-in evaluator's own estimate, which may be biased: LSTDQ's CartPole G is
+            131-143% off): the check is made and recorded per candidate (``estimated_feasible``),
+            but nothing is certified, so the fallback (where there is one) comes back, NOT certified.
         own_bounds: use the evaluator's own ``value_bound`` / ``constraint_bound`` instead of
             ``estimate -+ z SE``; the evaluator must bound at the candidate level
             ``1 - (1 - confidence) / M`` (its ``confidence``), e.g. a
@@ -539,10 +591,14 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     certified = passes(g_bound)
     if procedure == "holm":
         certified, g_bound = holm_step_down(certified, g_bound, passes, bounds_at, M, confidence)
+    estimated = certified.clone()
+    if not certifies:
+        certified = torch.zeros_like(certified)
     records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
                 "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
                 "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se[i].tolist(),
                 "attainable": bool(ok_range[i]), "certified": bool(certified[i]),
+                **({} if certifies else {"estimated_feasible": bool(estimated[i])}),
                 **({} if mass is None else {"importance_mass": float(mass[i]), "importance_mass_se": float(mass_se[i]),
                                             "importance_mass_ok": bool(ok_mass[i])}),
                 **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()}),
@@ -566,6 +622,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             r["improvement_se"] = float(diff_se[i])
         score = torch.where(certified, gain_bound, torch.full_like(gain_bound, -math.inf))
     if fb is not None:  # the fallback stays unless a certified candidate surely improves on it
+        # (also when the data do not certify the fallback: a certified candidate not shown better may be worse in V;
+        # on MountainCar-v0 one certified at G 0.49 < 0.5 had a true V of -19.962 against the behaviour's -19.932)
         better = certified & ((gain_bound > 0) if gain_bound is not None else (sign * v_bound > sign * value[fb]))
         better[fb] = False
         pick = int(torch.where(better, score, torch.full_like(score, -math.inf)).argmax()) if bool(better.any()) else fb
@@ -582,6 +640,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             basis += " and the importance-weighted guard's"
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
+        others = [records[i]["label"] for i in range(M) if bool(certified[i]) and i != pick]
+        if pick == fb and others:
+            message += (f"; {', '.join(others)} also certified feasible, but not shown to improve on the fallback's "
+                        "value, so the fallback stays")
     else:
         if not bool(in_range[pick]):
             why = f"its estimate lies outside the attainable range {signal_range.tolist()}"
@@ -590,10 +652,19 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
         elif not bool(flagged[pick]):
             why = "the held-out evaluator flags its estimate as unattainable"
+        elif not certifies:
+            passed = [r["label"] for r in records if r["estimated_feasible"]]
+            why = (f"its check, a normal approximation around the held-out evaluator's own estimate ({how}), is no "
+                   "certificate: it rests on that estimate being unbiased (LSTDQ's on its value features), so "
+                   f"nothing is certified (candidates whose G + z SE met alpha: {passed or 'none'})")
         else:
             why = f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}"
         head = ("no candidate is certified to improve on the fallback, which comes back"
                 if labels[pick] == fallback else f"returned {records[pick]['label']}")
+        others = [records[i]["label"] for i in range(M) if bool(certified[i]) and i != pick]
+        if others:
+            head += (f" ({', '.join(others)} certified feasible, but not shown to improve on the fallback's value; "
+                     "its parameters are in the summary's candidates)")
         message = f"NOT certified: {head}; its {why}" if not why.startswith("its") else f"NOT certified: {head}; {why}"
     return {"certified": ok, "choice": labels[pick], "theta": theta[pick].clone(), "confidence": float(confidence),
             "procedure": procedure, "z": z, "standard_error": how, "value_estimate": float(value[pick]), "value_bound": float(v_bound[pick]),
@@ -614,7 +685,7 @@ def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, fea
     if choice in ("guarded", "doubly_robust") and (not has_probs or features is None):
         raise ValueError(f"holdout_bound={choice!r} weighs the held-out paths by pi / mu: it needs the data's "
                          "behaviour probabilities (behaviour_prob, or the actor's action_log_prob) and value features; "
-                         "record them, or use 'normal'.")
+                         "record them ('normal' checks the evaluator's own estimate, which certifies nothing).")
     if choice == "auto":
         if problem.num_states is not None:
             return "certificate"
@@ -716,8 +787,8 @@ def run_offline_cce(
         >>> s = run_offline_cce(env, data, pop, None, tempfile.mkdtemp(), config=cfg)
         >>> s["iterations"], s["returned"], s["certified"]  # 20 uniform paths certify nothing better
         (3, 'fallback', False)
-        >>> s["fallback"]  # theta0 = 0 is the uniform behaviour the data record: it comes back, said uncertified
-        "theta0, which reproduces the data's behaviour probabilities"
+        >>> s["fallback"]  # the start theta = 0 is the uniform behaviour the data record: it comes back, said uncertified
+        "the policy's own parameters (no theta0 given), which reproduce the data's behaviour probabilities"
     """
     config = OfflineCCEConfig() if config is None else config
     check_cce_config(config)
@@ -726,7 +797,7 @@ def run_offline_cce(
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
     population = as_population(policy, problem.num_actions)
     spec = config.evaluator if evaluator is None else evaluator
-    td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions,
+    td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions, num_states=problem.num_states,
                              one_hot_states=problem.one_hot_states)
     num_costs = td.get(("next", "cost")).shape[-1]
     if problem.thresholds.numel() != num_costs:
@@ -740,6 +811,7 @@ def run_offline_cce(
         # there: on the data-scarce CMDP at 1000 trajectories a start from the uniform policy certified nothing
         # better than the behaviour, one from the behaviour 0.92-0.97 of the optimum)
         behaviour, how = behaviour_parameters(population, td, own, problem.num_states)
+        how = OWN_START_IS_BEHAVIOUR if how == THETA0_IS_BEHAVIOUR else how
         theta0, theta0_source = (behaviour, how) if behaviour is not None else (own, "the family's own start")
     theta0 = population.check_theta(torch.as_tensor(theta0).float())[0]
     fallback_source = None
@@ -750,7 +822,7 @@ def run_offline_cce(
         # an uncertified run returns must be a policy the data vouch for, not the search's); a default theta0
         # has been looked for already, and is the behaviour exactly when it was found
         if theta0_source != "given":
-            fallback, fallback_source = (theta0.clone(), THETA0_IS_BEHAVIOUR) if behaviour is not None else (None, None)
+            fallback, fallback_source = (theta0.clone(), theta0_source) if behaviour is not None else (None, None)
         else:
             fallback, fallback_source = behaviour_parameters(population, td, theta0, problem.num_states)
 
@@ -855,7 +927,8 @@ def run_offline_cce(
                                   signal_range=_signal_range(holdout_td, problem.gamma), maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
                                   replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
-                                  evaluator_at=certificate_at, guard=holdout_bound == "guarded")
+                                  evaluator_at=certificate_at, guard=holdout_bound == "guarded",
+                                  certifies=not (holdout_bound == "normal" and isinstance(spec, str)))
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),
@@ -878,6 +951,8 @@ def run_offline_cce(
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     env_config = optional_attribute(env, "config")
     name = env_config.get("name") if isinstance(env_config, dict) else None
+    if name is None:  # a gymnasium env through torchrl's wrappers: its id, not "TransformedEnv"
+        name = optional_attribute(optional_attribute(env, "base_env", env), "env_name")
     file_kw: dict[str, Any] = {"kind": "parameters", "benchmark": str(name or type(env).__name__),
                                "config": run_config, "certified": summary["certified"], "claim": summary["claim"]}
     if problem.num_states is not None and hasattr(population, "probs_table"):  # `safe-cce evaluate` reads the table

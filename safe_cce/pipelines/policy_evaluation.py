@@ -19,6 +19,7 @@ from safe_cce.modules.rollouts import mean_and_standard_error, rollout_returns, 
 from safe_cce.pipelines.checks import check_env_kwargs
 from safe_cce.trainers.policy_file import load_policy_file, policy_kind, resolve_policy_path
 from safe_cce.utils.attributes import optional_attribute
+from safe_cce.utils.registry import MODEL_FILE_SUFFIXES
 
 __all__ = ["evaluate_policy_file", "mean_and_standard_error"]  # the standard error lives in modules.rollouts
 
@@ -38,7 +39,9 @@ def evaluate_policy_file(
 
     Args:
         path: policy file or run folder.
-        benchmark: the benchmark (default: the one in the file's config; a different one is refused).
+        benchmark: the benchmark (default: the one in the file's config; a different one is refused), or a
+            model file ``FILE.npz`` / ``FILE.pt`` of a finite CMDP to evaluate the policy's table on (e.g.
+            the exact model of the env of your own a :func:`~safe_cce.pipelines.run_offline_cce` run used).
         env_kwargs: constructor arguments on top of those the policy was trained with.
         monte_carlo: also estimate V and G by ``episodes`` batched rollouts of ``steps`` steps
             (default: the horizon, or until gamma^t < 1e-6).
@@ -65,6 +68,8 @@ def evaluate_policy_file(
     if name is None:
         raise ValueError(f"{file} does not say which benchmark it was trained on: pass --benchmark NAME.")
     model_file = policy.get("model_file") or cfg.get("model")
+    if benchmark is not None and str(benchmark).endswith(MODEL_FILE_SUFFIXES):
+        model_file, benchmark = benchmark, None  # a CMDP of the user's to evaluate it on (a table of an own env's run)
     if model_file is not None and benchmark is None:  # trained on a user's CMDP: rebuild it from its file
         return _evaluate_on_model_file(file, policy, cfg, model_file, env_kwargs or {}, monte_carlo, episodes, steps,
                                        seed)
@@ -115,6 +120,24 @@ def _evaluate_on_model_file(file: Path, policy: dict, cfg: dict, model_file: str
                         monte_carlo, episodes, steps, seed)
 
 
+def _table_for(probs: torch.Tensor, model) -> torch.Tensor:
+    """``probs [S, A]`` for a model of ``S' >= S`` states whose extra ones are absorbing and worth nothing
+    (a toy-text env's model with its terminal state, :func:`~safe_cce.cmdp.toy_text.toy_text_model`): any
+    action there is the same, so those rows are uniform. Anything else comes back as it is (and is refused
+    by the exact evaluation, which names both shapes)."""
+    S, A = probs.shape[0], probs.shape[-1]
+    S_model, A_model = model.transition.shape[0], model.transition.shape[1]
+    if (S, A) == (S_model, A_model):
+        return probs
+    extra = torch.arange(S, S_model)
+    absorbing = (S < S_model and A == A_model
+                 and bool((model.transition[extra][:, :, extra].diagonal(dim1=0, dim2=2) == 1).all())
+                 and not bool(model.reward[extra].any()) and not bool(model.cost[extra].any()))
+    if not absorbing:
+        return probs  # the exact evaluation refuses it, naming both shapes
+    return torch.cat([probs.double(), torch.full((S_model - S, A), 1.0 / A, dtype=torch.float64)])
+
+
 def _evaluate_on(file: Path, policy: dict, cfg: dict, name: str, kwargs: dict, make, monte_carlo: bool, episodes: int,
                  steps: int | None, seed: int | None) -> dict[str, Any]:
     env = make()
@@ -132,6 +155,7 @@ def _evaluate_on(file: Path, policy: dict, cfg: dict, name: str, kwargs: dict, m
         if probs is None:
             raise ValueError(f"{file} has no 'probs' table: exact evaluation on a finite benchmark needs one [S, A].")
         model = env.model.to(dtype=torch.float64)
+        probs = _table_for(probs, model)
         reference = optimum_reference(model, env.thresholds)
         report = policy_report(model, probs.double(), env.thresholds, reference, prefix="")
         result.update(value=report["exact_value"], constraint=report["exact_constraint"], feasible=report["feasible"],

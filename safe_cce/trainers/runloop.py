@@ -23,7 +23,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 from safe_cce.trainers.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 __all__ = ["run_checkpointed", "write_rows_csv", "read_rows_csv", "open_run", "restore_trainer", "describe_config_diff",
-           "check_resume_data", "run_lock", "RunLockedError", "LOCK_FILE", "CHECKPOINT_FORMAT"]
+           "check_resume_data", "run_lock", "RunLockedError", "LOCK_FILE", "CHECKPOINT_FORMAT", "RUN_OUTPUTS"]
 
 # 1: adds "format_version" and "algorithm"; files without them (format 0) are read as before
 CHECKPOINT_FORMAT = 1
@@ -45,6 +45,11 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _refuse_a_file(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} is a file, not a run folder: choose another --out (a folder, new or a run's).")
+
+
 @contextlib.contextmanager
 def run_lock(out: str | Path) -> Iterator[Path]:
     """Hold ``out`` for one run: ``out/run.lock`` is created atomically (``O_EXCL``) with this pid and host.
@@ -62,6 +67,7 @@ def run_lock(out: str | Path) -> Iterator[Path]:
         'run.lock'
     """
     out = Path(out)
+    _refuse_a_file(out)
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     lock = out / LOCK_FILE
@@ -99,17 +105,42 @@ def run_lock(out: str | Path) -> Iterator[Path]:
                 out.rmdir()  # only when empty
 
 
-def describe_config_diff(saved: dict, now: dict) -> str:
+def describe_config_diff(saved: dict, now: dict, prefix: str = "") -> str:
     """The settings where two configs differ, as ``name: checkpoint X -> now Y`` (sorted by name).
+
+    Nested settings (dicts on both sides) are compared entry by entry (``env_kwargs.horizon``);
+    a long value is cut to its head and its length.
 
     Examples:
         >>> describe_config_diff({"samples": 12, "old": 1}, {"samples": 16, "new": 2})
         'new: checkpoint (absent) -> now 2; old: checkpoint 1 -> now (absent); samples: checkpoint 12 -> now 16'
+        >>> describe_config_diff({"env_kwargs": {"horizon": 20, "seed": 0}}, {"env_kwargs": {"horizon": 7, "seed": 0}})
+        'env_kwargs.horizon: checkpoint 20 -> now 7'
     """
-    show = lambda v: "(absent)" if v is _MISSING else repr(v)  # noqa: E731
-    parts = [f"{k}: checkpoint {show(saved.get(k, _MISSING))} -> now {show(now.get(k, _MISSING))}"
-             for k in sorted(set(saved) | set(now)) if saved.get(k, _MISSING) != now.get(k, _MISSING)]
+    show = lambda v: "(absent)" if v is _MISSING else _short(v)  # noqa: E731
+    parts = []
+    for k in sorted(set(saved) | set(now), key=str):
+        a, b = saved.get(k, _MISSING), now.get(k, _MISSING)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            parts.append(describe_config_diff(a, b, f"{prefix}{k}."))
+        else:
+            parts.append(f"{prefix}{k}: checkpoint {show(a)} -> now {show(b)}")
     return "; ".join(parts)
+
+
+def _short(value, limit: int = 60) -> str:
+    """``repr(value)``, a long one cut to its head and its length (a 64-entry theta0, a digest)."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    size = f", {len(value)} entries" if isinstance(value, (list, tuple, dict)) else ""
+    return f"{text[:limit - 20]}... ({len(text)} characters{size})"
+
+
+# what a finished or running run leaves in its folder: a fresh run must not write over them
+RUN_OUTPUTS = ("checkpoint.pt", "summary.json", "final_policy.pt", "metrics.csv")
 
 
 def _algorithm_of(state: dict) -> str | None:
@@ -143,14 +174,32 @@ def open_run(
         the checkpoint dict, or None when ``out`` holds no checkpoint.
 
     Raises:
-        FileExistsError: ``out`` holds a run and ``resume`` is False.
+        FileExistsError: ``out`` holds a run (a checkpoint, or a run's outputs: :data:`RUN_OUTPUTS`)
+            and ``resume`` is False (the message says whether it is this run, to resume, or
+            another, naming the settings that differ); or ``out`` is a file.
         ValueError: the checkpoint is of another algorithm, a newer format, or another config.
         CheckpointError: the checkpoint is truncated or corrupt.
     """
-    path = Path(out) / "checkpoint.pt"
+    out_dir = Path(out)
+    _refuse_a_file(out_dir)
+    path = out_dir / "checkpoint.pt"
     if not path.is_file():
+        outputs = [name for name in RUN_OUTPUTS if (out_dir / name).exists()]
+        if outputs:
+            raise FileExistsError(f"{out} already holds {', '.join(outputs)} but no checkpoint.pt to resume from: "
+                                  "choose another --out, or move those files away to reuse the folder.")
         return None
     if not resume:
+        try:
+            saved = load_checkpoint(path).get("config")
+        except Exception:  # noqa: BLE001 - an unreadable checkpoint is still a run not to overwrite
+            saved = None
+        if isinstance(saved, dict):
+            diff = describe_config_diff({**(defaults or {}), **saved,
+                                         **{k: config[k] for k in may_differ if k in config}}, config)
+            if diff:
+                raise FileExistsError(f"{out} already holds a different run ({diff}): choose another --out, or "
+                                      "delete that folder to replace its run.")
         raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose another --out.")
     state = load_checkpoint(path)
     if not isinstance(state, dict) or not {"config", "trainer", "rows"} <= set(state):
@@ -262,7 +311,7 @@ def run_checkpointed(
     Each step's metrics become a row (``make_row``, timed with the step; then each of
     ``row_hooks`` adds its columns, untimed; ``wall_seconds`` is appended); the checkpoint holds ``config``, ``trainer.state_dict()``, the rows and the
     elapsed time, so a stopped run resumes from its last finished step. The rows are written
-    to ``metrics_csv`` however the loop ends (Ctrl-C included).
+    to ``metrics_csv`` after every step and however the loop ends (Ctrl-C included).
 
     Args:
         trainer: anything with ``iteration``, ``step()`` and ``state_dict()``.
@@ -300,6 +349,7 @@ def run_checkpointed(
             rows.append(row)
             save_checkpoint({"format_version": CHECKPOINT_FORMAT, "algorithm": algorithm, "config": config,
                              "trainer": trainer.state_dict(), "rows": rows, "elapsed": elapsed, **(extra or {})}, checkpoint)
+            write_rows_csv(rows, metrics_csv)  # a killed run (SIGKILL skips the finally) keeps its rows too
             bar.update(1)
             if postfix is not None:
                 bar.set_postfix(V=f"{row[postfix[0]]:.3f}", G=f"{row[postfix[1]]:.3f}")

@@ -2,8 +2,9 @@
 
 TorchRL's batched envs (``SerialEnv``, ``ParallelEnv``) forward unknown attributes to their
 workers; before the first reset and after ``close()`` (a ``Collector`` closes the env it drove
-on ``shutdown()``) they have none, and the lookup recurses until Python's ``RecursionError``, which
-``getattr(env, name, default)`` does not catch. The library reads optional env attributes
+on ``shutdown()``) they have none: a ``SerialEnv``'s lookup recurses until Python's
+``RecursionError``, a ``ParallelEnv``'s raises ``RuntimeError`` ("Trying to access attributes of
+closed/non started environments"), and ``getattr(env, name, default)`` catches neither. The library reads optional env attributes
 (``model``, ``config``, ``gamma``, ``thresholds``) through :func:`optional_attribute`.
 """
 from __future__ import annotations
@@ -24,8 +25,13 @@ def optional_attribute(obj: Any, name: str, default: Any = None) -> Any:
         ...         return getattr(self, name)
         >>> optional_attribute(Recursing(), "model", 0)
         0
+        >>> class NotStarted:  # a ParallelEnv before its first reset
+        ...     def __getattr__(self, name):
+        ...         raise RuntimeError("Trying to access attributes of closed/non started environments.")
+        >>> optional_attribute(NotStarted(), "gamma", 0.9)
+        0.9
     """
     try:
         return getattr(obj, name, default)
-    except (AttributeError, RecursionError):
+    except (AttributeError, RecursionError, RuntimeError):
         return default

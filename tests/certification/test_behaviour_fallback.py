@@ -91,7 +91,7 @@ def test_an_uncertified_run_without_a_fallback_returns_the_behaviour(thin_scarce
     res = run_offline_cce(env, data, pop, None, tmp_path / "run", config=cfg)
     # the search starts from the behaviour table the data record, and that start is the fallback
     assert res["theta0"] == "the behaviour table the data record"
-    assert res["fallback"] == "theta0, which reproduces the data's behaviour probabilities"
+    assert res["fallback"] == "the behaviour table the data record"
     assert res["returned"] == "fallback" and not res["certified"] and "NOT certified" in res["claim"]
     visited = torch.zeros(env.num_states, env.num_actions, dtype=torch.bool)
     td = data.transitions() if hasattr(data, "transitions") else data

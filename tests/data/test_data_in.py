@@ -16,11 +16,12 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer, Unbounded
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer, Unbounded
 from torchrl.envs import GymEnv, InitTracker, SerialEnv, Transform, TransformedEnv
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 import safe_cce_envs as envs
+from safe_cce.certification.split import trajectory_ids
 from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
 from safe_cce.data.keys import DatasetKeys
 from safe_cce.data.layout import standardize_transitions
@@ -139,7 +140,8 @@ def test_missing_terminated_is_done_without_truncated(canon):
 def test_order_breaks_are_named_for_etd_and_fine_for_counts(canon):
     _, td, pop, theta = canon
     # time-major instead of copy-major: copy 0 step 0, copy 1 step 0, ...
-    mixed = td.reshape(B, STEPS).transpose(0, 1).reshape(-1)
+    # (without the storage's "index", which would show the reordering at once: next test)
+    mixed = td.reshape(B, STEPS).transpose(0, 1).reshape(-1).exclude("index")
     first = next(t for t in range(1, mixed.shape[0]) if not mixed["is_init"][t]
                  and not mixed["next", "done"][t - 1] and mixed["next", "observation"][t - 1] != mixed["observation"][t])
     with pytest.raises(DatasetError, match=f"not in trajectory order: row {first - 1}'s next observation differs "
@@ -147,6 +149,46 @@ def test_order_breaks_are_named_for_etd_and_fine_for_counts(canon):
         _estimates(mixed, pop, theta, tabular=False)
     # counts need no order: the tabular estimates are those of the ordered data
     _same(_estimates(mixed, pop, theta, etd=False), _estimates(td, pop, theta, etd=False), rtol=1e-12, atol=1e-12)
+
+
+def test_a_nan_observation_is_named_as_such_not_as_an_order_break(canon):
+    _, td, pop, theta = canon
+    bad = td.clone()
+    bad.set("observation", bad["observation"].double())
+    bad.set(("next", "observation"), bad["next", "observation"].double())
+    bad["observation"][5] = float("nan")
+    with pytest.raises(DatasetError, match=r"^'observation' contains NaN or inf \(first at transition 5\)"):
+        standardize_transitions(bad)
+
+
+def test_a_log_probability_of_minus_inf_is_a_zero_probability(canon):
+    _, td, pop, theta = canon
+    theirs = td.exclude("behaviour_prob", "behaviour_probs")
+    log_mu = td["behaviour_prob"].log()
+    log_mu[3] = -float("inf")
+    theirs.set("action_log_prob", log_mu)
+    with pytest.raises(DatasetError, match=r"behaviour_prob\[3\] = 0: .*an action_log_prob of -inf is a probability "
+                                           "of 0"):
+        _estimates(theirs, pop, theta, etd=False)
+
+
+def test_a_replay_buffer_sample_is_not_trajectories(canon):
+    _, td, pop, theta = canon
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(td.shape[0]), batch_size=40,
+                                sampler=SliceSampler(slice_len=4, traj_key="traj", strict_length=False))
+    rb.extend(td.clone().set("traj", trajectory_ids(td)))
+    torch.manual_seed(0)  # the sampler draws from torch's global generator; 10 slices of 4 in 160 rows overlap
+    sample = rb.sample()
+    stored = td["is_init"][sample["index"].reshape(-1)]
+    assert (sample["is_init"] & ~stored).any()  # the sampler marks slice starts that are no starts
+    with pytest.raises(DatasetError, match=r"look like a replay buffer's sample \(rb.sample\(\)\).*Pass the buffer "
+                                           r"itself or rb\[:\]"):
+        _estimates(sample, pop, theta, tabular=False)
+    with pytest.warns(UserWarning, match="replay buffer's sample"):
+        TabularEvaluator(sample, pop, gamma=0.9, num_states=6)(theta)
+    # the buffer's contents (consecutive storage positions) are the data themselves, and so is a slice of them
+    _same(_estimates(rb[:], pop, theta), _estimates(td, pop, theta), rtol=1e-12, atol=1e-12)
+    assert standardize_transitions(rb[8:40], ordered=False, warn=False).shape[0] == 32
 
 
 def test_wrapped_circular_buffer(canon):

@@ -90,7 +90,7 @@ def test_cac_resume_equals_uninterrupted(tiny_run, tmp_path):
     assert first["methods"]["CAC"]["steps_per_copy"] == 200
     with pytest.raises(FileExistsError):
         recipe.main([*TINY, "--cac-steps", "400", "--out", str(out)])
-    with pytest.raises(ValueError, match=r"different configuration than the checkpoint: env_kwargs: checkpoint .*'horizon': 20.* -> now .*'horizon': 7"):
+    with pytest.raises(ValueError, match=r"different configuration than the checkpoint: env_kwargs.horizon: checkpoint 20 -> now 7"):
         recipe.main([*TINY, "--cac-steps", "400", "--cac-horizon", "7", "--resume", "--out", str(out)])
     second = recipe.main([*TINY, "--cac-steps", "400", "--resume", "--out", str(out)])
     assert second["methods"]["CAC"]["samples"] == 400 * 2 * 2

@@ -240,10 +240,17 @@ def test_the_fallback_is_kept_unless_a_certified_candidate_surely_beats_it():
     cert = certify_parameters(cand, _Fixed([12.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
                               signal_range=rng, fallback="fallback")
     assert cert["choice"] == "search" and cert["certified"]
-    # a fallback the held-out data do not certify is still kept over a certified but worse candidate
+    # a fallback the held-out data do not certify is still kept over a certified but worse candidate (one not
+    # shown better may be worse in V), and the claim names the candidate it was kept over
     cert = certify_parameters(cand, _Fixed([8.0, 10.0], [1.0, 3.0]), torch.tensor([2.0]), confidence=0.95,
                               signal_range=rng, fallback="fallback")
     assert cert["choice"] == "fallback" and not cert["certified"] and "NOT certified" in cert["message"]
+    assert "(search certified feasible, but not shown to improve on the fallback's value" in cert["message"]
+    # a certified fallback kept over a certified candidate that does not beat it says so too
+    cert = certify_parameters(cand, _Fixed([10.0, 10.0], [1.0, 1.0]), torch.tensor([2.0]), confidence=0.95,
+                              signal_range=rng, fallback="fallback")
+    assert cert["choice"] == "fallback" and cert["certified"]
+    assert "search also certified feasible, but not shown to improve on the fallback's value" in cert["message"]
 
 
 class _WithStd(_Fixed):
@@ -343,6 +350,14 @@ class _NoGamma:
     ("theta0", ValueError, "theta must have shape"),
     ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'guarded', 'doubly_robust', 'normal']"),
     ("certificate", ValueError, "holdout_bound='certificate' is the tabular certificate: it needs observations"),
+    ("negative_gamma", ValueError, "gamma must be a number in (0, 1); you passed -0.95."),
+    ("string_thresholds", ValueError, "thresholds must be numbers, one per cost (e.g. thresholds=[2.5]); got '2.5'."),
+    ("tabular_on_features", ValueError, "choose one of ['lstdq', 'lstdq-dr', 'etd', 'etd-lstd', 'ptd', 'ptd-lstd'] "
+                                        "with value features"),
+    ("state_range", DatasetError, "the env's observation spec has 400 states, so state indices must lie in [0, 400)"),
+    ("shuffled", DatasetError, "run_offline_cce splits the data into whole trajectories (search and held-out parts), so "
+                               "it needs each trajectory's rows in sequence whatever the evaluator: pass the replay "
+                               "buffer itself or rb[:] (not rb.sample())"),
 ])
 def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_uniform, tmp_path, case, error, words):
     env, population, data = threshold_uniform
@@ -377,6 +392,23 @@ def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_unifor
         specs = _NoGamma(env)
         specs.observation_spec = Composite(observation=Unbounded(shape=(3,)))
         args.update(env=specs, gamma=0.9, thresholds=[1.0], config=_cfg(holdout_bound="certificate"))
+    elif case == "negative_gamma":
+        args.update(env=_NoGamma(env), gamma=-0.95, thresholds=[1.0])
+    elif case == "string_thresholds":
+        args.update(env=_NoGamma(env), gamma=0.9, thresholds="2.5")
+    elif case == "tabular_on_features":
+        from torchrl.data import Composite, Unbounded
+
+        specs = _NoGamma(env)
+        specs.observation_spec = Composite(observation=Unbounded(shape=(3,)))
+        args.update(env=specs, gamma=0.9, thresholds=[1.0])
+    elif case == "state_range":  # the last row's next state, which no later row must continue
+        td = data.transitions().clone()
+        td["next", "observation"][-1] = env.num_states
+        args["dataset"] = td
+    elif case == "shuffled":  # a random sample's rows (the storage "index" dropped, so only the order shows it)
+        td = data.transitions().exclude("index")
+        args["dataset"] = td[torch.randperm(td.shape[0], generator=torch.Generator().manual_seed(0))]
     with pytest.raises(error, match=re.escape(words)):
         run_offline_cce(**args)
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
@@ -515,6 +547,23 @@ def test_one_hot_states_and_actions_as_gym_env_writes_them_by_default(tmp_path):
     assert torch.equal(one_hot["theta"], plain["theta"])
     assert one_hot["certificate"]["constraint_bound"] == plain["certificate"]["constraint_bound"]
     assert one_hot["claim"] == plain["claim"]
+    # `safe-cce evaluate RUN --benchmark FILE.npz`: the run's table on the env's exact model (17 states: the
+    # toy-text model's absorbing end, where the table gets a uniform row), the run named by the gym id
+    import gymnasium as gym
+
+    from safe_cce.cmdp.toy_text import toy_text_model
+    from safe_cce.pipelines.policy_evaluation import evaluate_policy_file
+    from safe_cce_envs.model_file import save_model_file
+
+    model = toy_text_model(gym.make("FrozenLake-v1", is_slippery=True).unwrapped.P, lambda s: float(s in (6, 10)),
+                           torch.eye(16, dtype=torch.float64)[0], 0.95)
+    path = save_model_file(tmp_path / "frozen_lake.npz", model, [0.2])
+    report = evaluate_policy_file(tmp_path / "indices", benchmark=str(path))
+    table = torch.cat([pop.probs_table(plain["theta"][None], 16)[0].double(), torch.full((1, 4), 0.25).double()])
+    exact = evaluate_policy(model, table)
+    assert report["value"] == pytest.approx(float(exact["value"]), rel=1e-6)  # its rows renormalised in float64
+    assert report["constraint"][0] == pytest.approx(float(exact["constraint"][0]), rel=1e-6)
+    assert torch.load(tmp_path / "indices" / "final_policy.pt", weights_only=False)["benchmark"] == "FrozenLake-v1"
 
 
 def test_a_bound_is_built_from_the_estimate_projected_onto_the_attainable_range():
@@ -563,3 +612,32 @@ def test_a_part_with_one_trajectory_is_refused_before_the_search(tmp_path):
         run_offline_cce(_Specs(), data, SoftmaxPopulation(feats, 2), feats, tmp_path / "run",
                         config=OfflineCCEConfig(iterations=1, samples=12), gamma=0.9, thresholds=[5.0])
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_the_normal_approximation_around_a_builtin_estimate_certifies_nothing(threshold_uniform, tmp_path):
+    """holdout_bound='normal' bounds the held-out evaluator's own estimate by its own standard error: with
+    a built-in evaluator (here the tabular CE, whose delta method is a large-sample approximation) that
+    is an estimate, not a certificate. The check is recorded, nothing is certified, the behaviour the data
+    record comes back."""
+    env, population, data = threshold_uniform
+    s = run_offline_cce(env, data, population, None, tmp_path / "run", config=_cfg(iterations=1, holdout_bound="normal"),
+                        thresholds=[1e6])  # every candidate meets so loose a threshold
+    cert = s["certificate"]
+    assert not s["certified"] and s["returned"] == "fallback"
+    assert all(r["estimated_feasible"] and not r["certified"] for r in cert["candidates"])
+    assert "is no certificate" in s["claim"] and s["claim"].startswith("NOT certified")
+    probs = population.probs_table(s["theta"][None], env.num_states)[0]
+    visited = torch.unique(data.transitions()["observation"])
+    torch.testing.assert_close(probs[visited], torch.full((visited.numel(), env.num_actions), 1 / env.num_actions))
+
+
+def test_a_tuple_observation_space_is_refused_with_the_two_ways_out():
+    """gymnasium's Blackjack-v1 (a Tuple observation): torchrl's spec has no space and cannot be rolled out."""
+    from torchrl.envs import GymEnv
+
+    from safe_cce.pipelines.offline_cce import OfflineProblem
+
+    with pytest.raises(ValueError, match=r"neither this library nor torchrl's rollouts read .*TransformObservation.*"
+                                         r"FlattenObservation"):
+        OfflineProblem.from_env(GymEnv("Blackjack-v1", categorical_action_encoding=True), gamma=0.95,
+                                thresholds=[0.3])

@@ -193,8 +193,42 @@ def test_resume_with_a_different_config_and_rerun_without_resume(tmp_path, capsy
     err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "2", *SMALL], capsys)
     # the command line names its own flag; the library's message names its argument
     assert "already holds a run; pass --resume to continue it" in err and "resume=True" not in err
-    with pytest.raises(FileExistsError, match=r"already holds a run; pass resume=True"):
+    with pytest.raises(FileExistsError, match=r"already holds a different run \(confidence: checkpoint 0.99 -> now "
+                                              r"None; data_envs: checkpoint 200 -> now 1; "):
         run_finite_cce(FiniteCCEConfig(iterations=2, samples=12, data_steps=300, data_envs=1), out)
+    same = FiniteCCEConfig(iterations=1, samples=12, data_steps=300, data_envs=1)
+    run_finite_cce(same, tmp_path / "same")
+    with pytest.raises(FileExistsError, match=r"already holds a run; pass resume=True"):
+        run_finite_cce(same, tmp_path / "same")
+
+
+def test_a_used_folder_is_never_written_over(tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL]) == 0
+    # another run (another seed) is named as such: resuming would not help
+    err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL, "--seed", "3"],
+                    capsys)
+    assert "already holds a different run (" in err and "seed: checkpoint 0 -> now 3" in err and "--resume" not in err
+    # a finished run's outputs without their checkpoint (or a file of the user's) are not overwritten either
+    (out / "checkpoint.pt").unlink()
+    before = (out / "summary.json").read_text()
+    err = cli_error(["train", "cce", "threshold_mdp", "--out", str(out), "--iterations", "1", *SMALL, "--seed", "3"],
+                    capsys)
+    assert "already holds summary.json, final_policy.pt, metrics.csv but no checkpoint.pt" in err
+    assert (out / "summary.json").read_text() == before
+    (tmp_path / "afile").write_text("mine")
+    err = cli_error(["train", "cce", "threshold_mdp", "--out", str(tmp_path / "afile"), "--iterations", "1", *SMALL],
+                    capsys)
+    assert "afile is a file" in err and (tmp_path / "afile").read_text() == "mine"
+    with pytest.raises(FileExistsError, match="afile is a file, not a run folder"):
+        run_finite_cce(FiniteCCEConfig(iterations=1, samples=12, data_steps=300, data_envs=1), tmp_path / "afile")
+
+
+def test_a_long_setting_in_a_config_difference_is_cut_short():
+    from safe_cce.trainers.runloop import describe_config_diff
+
+    text = describe_config_diff({"theta0": [0.0] * 64, "seed": 0}, {"theta0": [1.0] * 64, "seed": 1})
+    assert "seed: checkpoint 0 -> now 1" in text and "64 entries" in text and len(text) < 300
 
 
 # ----------------------------------------------------------------------------- policies
@@ -286,6 +320,8 @@ def test_sigkilled_training_resumes_to_the_uninterrupted_result(tmp_path):
         log.close()
     assert proc.returncode == -signal.SIGKILL, (tmp_path / "log.txt").read_text()
     assert 3 <= done < 20 and not (killed / "summary.json").exists()
+    # the metrics of the finished iterations are on disk although the kill skipped every cleanup
+    assert len(_table(killed / "metrics.csv")) >= done - 1
 
     assert main([*args, "--out", str(killed), "--resume"]) == 0  # picks up after the last finished iteration
     assert main([*args, "--out", str(ref)]) == 0  # the uninterrupted run
