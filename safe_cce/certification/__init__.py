@@ -10,7 +10,7 @@
 """
 from safe_cce.certification.behaviour import (RARE_PAIRS, BehaviourAnchoredPopulation, behaviour_parameters,
                                              behaviour_start, behaviour_table, default_anchor_count,
-                                             reproduces_behaviour)
+                                             reproduces_behaviour, solve_linear_behaviour)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, describe_certificate,
                                                 holm_step_down, mixture_candidates)
@@ -22,6 +22,7 @@ from safe_cce.certification.split import split_trajectories, trajectory_ids
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "anchor_table", "behaviour_start",
            "certify_search_policy", "certify_cross_fitted", "num_candidates", "search_bound",
            "BehaviourAnchoredPopulation", "behaviour_parameters", "behaviour_table", "reproduces_behaviour",
+           "solve_linear_behaviour",
            "default_anchor_count", "RARE_PAIRS", "Certificate",
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "holm_step_down", "split_trajectories",

@@ -26,13 +26,15 @@ from safe_cce.utils.registry import ANCHOR_RARE
 
 __all__ = ["behaviour_table", "behaviour_start", "behaviour_parameters", "reproduces_behaviour",
            "BehaviourAnchoredPopulation", "default_anchor_count", "RARE_PAIRS", "THETA0_IS_BEHAVIOUR",
-           "OWN_START_IS_BEHAVIOUR"]
+           "OWN_START_IS_BEHAVIOUR", "LINEAR_BEHAVIOUR", "solve_linear_behaviour"]
 
 # the largest |log pi(a_t|s_t) - log mu_t| at which parameters count as the behaviour: float32 rounding of the
 # same probabilities computed twice (by the collector's actor and again here), far below any real difference
 REPRODUCE_TOLERANCE = 1e-5
 # how behaviour_parameters found the behaviour when theta0 is it
 THETA0_IS_BEHAVIOUR = "theta0, which reproduces the data's behaviour probabilities"
+# found by solving the linear softmax for the recorded probabilities (no theta0 needed)
+LINEAR_BEHAVIOUR = "the linear softmax the data's behaviour probabilities solve for"
 # the same, when no theta0 was given and the family's own start (a ProbabilisticActor's parameters) was tried
 OWN_START_IS_BEHAVIOUR = "the policy's own parameters (no theta0 given), which reproduce the data's behaviour probabilities"
 
@@ -125,7 +127,8 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
     with it: the network a collector ran, or the parameters a user started the search from); else,
     for the tabular softmax (one-hot state features over ``num_states`` indices), the table the data
     record (:func:`behaviour_table`) as logits, when it reproduces every recorded probability (a
-    stationary behaviour). Either is checked on every transition (:func:`reproduces_behaviour`): a
+    stationary behaviour); else, for a linear softmax over other features, the parameters the
+    recorded probabilities solve for (:func:`solve_linear_behaviour`). Either is checked on every transition (:func:`reproduces_behaviour`): a
     fallback is only what the data vouch for.
 
     Args:
@@ -167,7 +170,76 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
         theta = population.temperature * behaviour_start(table)
         if reproduces_behaviour(population, data, theta):
             return theta, "the behaviour table the data record"
+    if type(population) is SoftmaxPopulation and not isinstance(population.features, OneHotFeatures):
+        theta = solve_linear_behaviour(population, data)
+        if theta is not None and reproduces_behaviour(population, data, theta):
+            return theta, LINEAR_BEHAVIOUR
     return None, None
+
+
+def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iterations: int = 50) -> torch.Tensor | None:
+    """The linear softmax parameters whose probabilities of the taken actions are the recorded ones, or None.
+
+    Solves ``log pi_theta(a_t|s_t) = log mu_t`` over (at most ``max_rows`` of) the transitions by
+    Gauss-Newton with a halving step, in float64, from the uniform policy: when the behaviour is a member
+    of the family the residual is zero there, and the minimum-norm steps (the softmax is invariant
+    to a shift shared by every action) converge to it quadratically. Whether the result is the
+    behaviour on every transition is for :func:`reproduces_behaviour` to say.
+
+    Args:
+        population: a :class:`~safe_cce.modules.policies.SoftmaxPopulation` over state features.
+        data: transitions ``[T]`` with ``observation``, ``action`` and ``behaviour_prob``.
+
+    Returns:
+        ``[d]`` float32 parameters, or None when the fit does not reach a zero residual.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from safe_cce.modules.features import PolynomialFeatures
+        >>> from safe_cce.modules.policies import SoftmaxPopulation
+        >>> pop = SoftmaxPopulation(PolynomialFeatures(1, low=[-1.0], high=[1.0]), 2)
+        >>> obs = torch.linspace(-1, 1, 50)[:, None]
+        >>> true = torch.tensor([0.0, 2.0, 0.5, -1.0])
+        >>> act = torch.arange(50) % 2
+        >>> mu = pop.log_probs_of_actions(true[None], pop.preprocess(obs), act)[0].exp()
+        >>> theta = solve_linear_behaviour(pop, TensorDict(observation=obs, action=act, behaviour_prob=mu, batch_size=[50]))
+        >>> reproduces_behaviour(pop, TensorDict(observation=obs, action=act, behaviour_prob=mu, batch_size=[50]), theta)
+        True
+    """
+    d = population.param_dim
+    n = min(int(data.batch_size[0]), int(max_rows), 20_000_000 // max(d, 1))  # the Jacobian [n, d] within ~160 MB
+    if n < 2 * d:
+        return None  # too few rows (or too many parameters) to pin the parameters down
+    with torch.no_grad():
+        F = population.preprocess(data.get("observation")[:n]).double().reshape(n, -1)
+        a = data.get("action").reshape(-1)[:n].long()
+        y = data.get("behaviour_prob").reshape(-1)[:n].double().log()
+        A, tau = population.num_actions, float(population.temperature)
+        rows = torch.arange(n)
+
+        def residual(w: torch.Tensor) -> torch.Tensor:
+            return torch.log_softmax(F @ w.T / tau, -1)[rows, a] - y
+
+        w = torch.zeros(A, F.shape[1], dtype=torch.float64)
+        r = residual(w)
+        for _ in range(iterations):
+            if float(r.abs().max()) < 1e-10:
+                break
+            grad = (torch.nn.functional.one_hot(a, A).double() - torch.softmax(F @ w.T / tau, -1)) / tau  # [n, A]
+            J = (grad[:, :, None] * F[:, None, :]).reshape(n, -1)
+            step = torch.linalg.lstsq(J, -r[:, None], driver="gelsd").solution.reshape(A, -1)
+            size = 1.0
+            while size > 1e-4:  # halve until the squared residual falls (Gauss-Newton may overshoot far away)
+                trial = residual(w + size * step)
+                if float((trial ** 2).sum()) < float((r ** 2).sum()):
+                    w, r = w + size * step, trial
+                    break
+                size /= 2
+            else:
+                break  # no step helps: the float32 rounding of the recorded probabilities, or no member fits
+        if not bool(torch.isfinite(w).all()) or float(r.abs().max()) > 1e-6:
+            return None
+    return w.reshape(-1).float()
 
 
 class BehaviourAnchoredPopulation(PolicyPopulation):

@@ -49,6 +49,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -89,6 +90,9 @@ __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_populati
 OFFLINE_EVALUATORS = (*TABULAR, *Q_EVALUATORS, *OFF_POLICY_METHODS)
 # the search policy's share in the candidates tried between it and the fallback
 INTERPOLATIONS = (1.0, 0.5, 0.25)
+# an LSTDQ system size d = A x F past which a run is warned it will be slow (Acrobot-v1 with an RBF 3^6 grid:
+# d = 2190, not one CE iteration of 40 policies in 6 minutes)
+LARGE_Q_SYSTEM = 1000
 
 
 @dataclass
@@ -369,6 +373,13 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
             raise ValueError("LSTDQ averages over start states, not their mean features: drop initial_features "
                              "(the data's trajectory starts are used), or pass evaluator_settings / a factory "
                              "with LSTDQEvaluator's initial_observations and initial_weights.")
+        d = problem.num_actions * int(features.dim)
+        if d > LARGE_Q_SYSTEM and not isinstance(features, OneHotFeatures):  # one-hot solves S x S systems instead
+            warnings.warn(f"LSTDQ solves a d x d system per policy, d = {problem.num_actions} actions x {features.dim} "
+                          f"value features = {d}: about {d ** 3 / 3e9:.1f} GFLOP and {8 * d * d / 1e6:.0f} MB for each "
+                          "policy evaluated, so a CE iteration may take minutes. Use fewer value features (an RBF "
+                          "grid of k per dimension over D dimensions has k^D + 1: RadialBasisFeatures(2) over 6 has "
+                          "65).", UserWarning, stacklevel=3)
         return LSTDQEvaluator(data, population, features, gamma=problem.gamma, maximize=problem.maximize,
                               **{"seed": seed, "correction": Q_EVALUATORS[evaluator], **settings})
     if evaluator in OFF_POLICY_METHODS:

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 import safe_cce_envs as envs
 from safe_cce.certification import behaviour_parameters, reproduces_behaviour
+from safe_cce.certification.behaviour import LINEAR_BEHAVIOUR
 from safe_cce.data import TabularBehaviour, collect
 from safe_cce.modules import OneHotFeatures, PolynomialFeatures, SoftmaxPopulation
 from safe_cce.pipelines.offline_cce import OfflineCCEConfig, run_offline_cce
@@ -47,8 +48,28 @@ def test_the_parameters_that_collected_the_data_are_found_and_others_are_not():
     nudged = theta_b.clone()
     nudged[4] += 1e-3
     assert not reproduces_behaviour(pop, td, nudged)
-    assert behaviour_parameters(pop, td, nudged) == (None, None)  # not tabular: nothing else to try
     assert behaviour_parameters(pop, td.exclude("behaviour_prob"), theta_b) == (None, None)
+    # with a wrong theta0 the recorded probabilities are solved for: the collecting softmax, on fresh states too
+    theta, how = behaviour_parameters(pop, td, nudged)
+    assert how == LINEAR_BEHAVIOUR
+    fresh = torch.cat([torch.ones(50, 1), torch.rand(50, 2, generator=torch.Generator().manual_seed(9)) * 2 - 1], 1)
+    truth = torch.softmax(fresh.double() @ theta_b.double().reshape(3, 3).T, -1)
+    torch.testing.assert_close(torch.softmax(fresh.double() @ theta.double().reshape(3, 3).T, -1), truth,
+                               rtol=0, atol=1e-5)
+
+
+def test_a_behaviour_outside_the_linear_family_is_not_solved_for():
+    """Actions drawn from a softmax of (1, x1, x2, x1^2): no linear member of (1, x1, x2) gives every
+    taken action its probability, so nothing is claimed to be the behaviour."""
+    g = torch.Generator().manual_seed(2)
+    obs = torch.rand(400, 2, generator=g) * 2 - 1
+    f = torch.cat([torch.ones(400, 1), obs, obs[:, :1] ** 2], 1).double()
+    w = torch.tensor([[0.0, 1.0, 0.0, 3.0], [0.5, 0.0, -1.0, 0.0], [0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    probs = torch.softmax(f @ w.T, -1)
+    action = torch.multinomial(probs, 1, generator=g)[:, 0]
+    td = _transitions(obs, action, probs[torch.arange(400), action])
+    pop = SoftmaxPopulation(PolynomialFeatures(1, low=[-1.0, -1.0], high=[1.0, 1.0]), 3)
+    assert behaviour_parameters(pop, td, torch.zeros(pop.param_dim)) == (None, None)
 
 
 def test_the_tabular_behaviour_is_read_back_from_the_data():

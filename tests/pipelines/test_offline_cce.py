@@ -641,3 +641,20 @@ def test_a_tuple_observation_space_is_refused_with_the_two_ways_out():
                                          r"FlattenObservation"):
         OfflineProblem.from_env(GymEnv("Blackjack-v1", categorical_action_encoding=True), gamma=0.95,
                                 thresholds=[0.3])
+
+
+def test_an_lstdq_system_too_large_to_be_quick_is_warned_of(threshold_uniform):
+    """An RBF 3^6 grid on Acrobot-v1 (d = 3 x 730) ran for minutes without a word: d > 1000 is said up front."""
+    from safe_cce.modules.features import StateFeatures
+    from safe_cce.pipelines.offline_cce import OfflineProblem, make_offline_evaluator
+
+    class Wide(StateFeatures):  # 300 features of a state index: with 4 actions, d = 1200
+        dim = 300
+
+        def features(self, obs):
+            return torch.nn.functional.one_hot(obs.long() % 300, 300).float()
+
+    env, population, data = threshold_uniform
+    problem = OfflineProblem.from_env(env)
+    with pytest.warns(UserWarning, match=r"d = 4 actions x 300 value features = 1200: about 0.6 GFLOP"):
+        make_offline_evaluator("lstdq", data, population, Wide(), problem)

@@ -75,6 +75,8 @@ def test_offline_cce_block(tmp_path, monkeypatch, capsys):
     out = _exec(block, tmp_path, monkeypatch, capsys)
     claim = re.search(r"returned the (\S+) policy: (.*)", out)
     assert claim, out
+    # no theta0 in the block: the behaviour that collected the data is solved for from its probabilities
+    assert "the fallback and the search's start: the linear softmax the data's behaviour probabilities solve for" in out
     mc = dict(re.findall(r"(returned|behaviour)\s+Monte Carlo V = ([-\d.]+ \+- [\d.]+, G = [-\d.]+ \+- [\d.]+)", out))
     assert set(mc) == {"returned", "behaviour"}, out
     if claim.group(2).startswith("NOT certified"):
