@@ -128,7 +128,8 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
     for the tabular softmax (one-hot state features over ``num_states`` indices), the table the data
     record (:func:`behaviour_table`) as logits, when it reproduces every recorded probability (a
     stationary behaviour); else, for a linear softmax over other features, the parameters the
-    recorded probabilities solve for (:func:`solve_linear_behaviour`). Either is checked on every transition (:func:`reproduces_behaviour`): a
+    recorded probabilities solve for (:func:`solve_linear_behaviour`). Each is checked on every
+    transition (:func:`reproduces_behaviour`): a
     fallback is only what the data vouch for.
 
     Args:
@@ -180,7 +181,7 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
 def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iterations: int = 50) -> torch.Tensor | None:
     """The linear softmax parameters whose probabilities of the taken actions are the recorded ones, or None.
 
-    Solves ``log pi_theta(a_t|s_t) = log mu_t`` over (at most ``max_rows`` of) the transitions by
+    Solves ``log pi_theta(a_t|s_t) = log mu_t`` over (at most ``max_rows``, spread over) the transitions by
     Gauss-Newton with a halving step, in float64, from the uniform policy: when the behaviour is a member
     of the family the residual is zero there, and the minimum-norm steps (the softmax is invariant
     to a shift shared by every action) converge to it quadratically. Whether the result is the
@@ -210,10 +211,11 @@ def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iteration
     n = min(int(data.batch_size[0]), int(max_rows), 20_000_000 // max(d, 1))  # the Jacobian [n, d] within ~160 MB
     if n < 2 * d:
         return None  # too few rows (or too many parameters) to pin the parameters down
+    pick = torch.linspace(0, int(data.batch_size[0]) - 1, n).round().long()  # spread over the data, not its head
     with torch.no_grad():
-        F = population.preprocess(data.get("observation")[:n]).double().reshape(n, -1)
-        a = data.get("action").reshape(-1)[:n].long()
-        y = data.get("behaviour_prob").reshape(-1)[:n].double().log()
+        F = population.preprocess(data.get("observation")[pick]).double().reshape(n, -1)
+        a = data.get("action").reshape(-1)[pick].long()
+        y = data.get("behaviour_prob").reshape(-1)[pick].double().log()
         A, tau = population.num_actions, float(population.temperature)
         rows = torch.arange(n)
 

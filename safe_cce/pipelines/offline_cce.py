@@ -643,6 +643,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     else:
         pick = 0
     ok = bool(certified[pick])
+    others = [records[i]["label"] for i in range(M) if bool(certified[i]) and i != pick]  # certified, not returned
     overall = f"{100 * confidence:g}%"
     alphas = [round(a, 6) for a in alpha.tolist()]  # float32 thresholds print as 0.20000000298023224
     if ok:
@@ -651,7 +652,6 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             basis += " and the importance-weighted guard's"
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
-        others = [records[i]["label"] for i in range(M) if bool(certified[i]) and i != pick]
         if pick == fb and others:
             message += (f"; {', '.join(others)} also certified feasible, but not shown to improve on the fallback's "
                         "value, so the fallback stays")
@@ -666,16 +666,14 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         elif not certifies:
             passed = [r["label"] for r in records if r["estimated_feasible"]]
             why = (f"its check, a normal approximation around the held-out evaluator's own estimate ({how}), is no "
-                   "certificate: it rests on that estimate being unbiased (LSTDQ's on its value features), so "
+                   "certificate: it rests on that estimate being unbiased (LSTDQ's: on its value features), so "
                    f"nothing is certified (candidates whose G + z SE met alpha: {passed or 'none'})")
         else:
             why = f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}"
         head = ("no candidate is certified to improve on the fallback, which comes back"
                 if labels[pick] == fallback else f"returned {records[pick]['label']}")
-        others = [records[i]["label"] for i in range(M) if bool(certified[i]) and i != pick]
         if others:
-            head += (f" ({', '.join(others)} certified feasible, but not shown to improve on the fallback's value; "
-                     "its parameters are in the summary's candidates)")
+            head += f" ({', '.join(others)} certified feasible, but not shown to improve on the fallback's value)"
         message = f"NOT certified: {head}; its {why}" if not why.startswith("its") else f"NOT certified: {head}; {why}"
     return {"certified": ok, "choice": labels[pick], "theta": theta[pick].clone(), "confidence": float(confidence),
             "procedure": procedure, "z": z, "standard_error": how, "value_estimate": float(value[pick]), "value_bound": float(v_bound[pick]),
