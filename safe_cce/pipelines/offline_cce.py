@@ -84,7 +84,8 @@ from safe_cce.utils.attributes import optional_attribute
 from safe_cce.utils.registry import HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
-           "make_offline_evaluator", "make_cce_trainer", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS"]
+           "make_offline_evaluator", "make_cce_trainer", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS",
+           "resolve_evaluator"]
 
 # the evaluator names run_offline_cce builds itself (a callable factory is the extension point)
 OFFLINE_EVALUATORS = (*TABULAR, *Q_EVALUATORS, *OFF_POLICY_METHODS)
@@ -105,11 +106,13 @@ class OfflineCCEConfig:
         init_std, min_std, smoothing, std_smoothing, covariance: the search distribution.
         weighting, infeasible_rank, strict: elite selection (``strict``: feasible is ``G < alpha``).
         margin: CEM selects against ``alpha - margin``.
-        evaluator: a name of :data:`OFFLINE_EVALUATORS` (a factory passed to
-            :func:`run_offline_cce` replaces it); default ``"lstdq"``, the action-value
+        evaluator: a name of :data:`OFFLINE_EVALUATORS` or ``"auto"`` (a factory passed to
+            :func:`run_offline_cce` replaces it); ``"lstdq"``, the action-value
             evaluator without importance products (:class:`~safe_cce.prediction.LSTDQEvaluator`);
             ``"lstdq-dr"``, its fit as the control variate of the doubly robust estimate
             (``correction="doubly_robust"``: unbiased whatever the features, at the ratios' variance);
+            ``"auto"`` (default, :func:`resolve_evaluator`): ``"lstdq-dr"`` when the observations
+            are not state indices and the data record behaviour probabilities, else ``"lstdq"``;
             evaluator_settings: its own settings (e.g. ``{"lam": 0.1, "ridge": 1e-3}`` for ETD).
         certify: the level of the held-out check (None: no hold-out, nothing certified).
         holdout_fraction: the share of trajectories held out, in ``(0, 1)``.
@@ -155,7 +158,7 @@ class OfflineCCEConfig:
     infeasible_rank: str = "objective"
     strict: bool = True
     margin: float = 0.0
-    evaluator: str = "lstdq"
+    evaluator: str = "auto"
     evaluator_settings: dict = field(default_factory=dict)
     certify: float | None = 0.95
     holdout_fraction: float = 0.5
@@ -339,6 +342,29 @@ def offline_transitions(data, keys=None, *, num_actions: int | None = None, num_
     return td
 
 
+def resolve_evaluator(name, problem: OfflineProblem, data: TensorDictBase):
+    """What ``evaluator="auto"`` means for this problem and data (any other name or a factory as it is).
+
+    ``"lstdq-dr"`` when the observations are not state indices and the data record behaviour
+    probabilities: unbiased whatever the value features, where LSTDQ alone rests on them (CartPole's
+    G 131-143% high; the CartPole recipe, searching on it, returned Monte Carlo V 15.09 / 18.23 / 17.27 /
+    17.71 / 19.12 in seeds 0-4 against LSTDQ's 16.84 / 16.57 / 14.97 / 15.26 / 16.36, all feasible).
+    Else ``"lstdq"``: with state indices (one-hot features) LSTDQ is the certainty-equivalent estimate,
+    with no bias for the correction to remove, only the ratios' variance to add.
+
+    Examples:
+        >>> import safe_cce_envs as envs
+        >>> from safe_cce.data import UniformBehaviour, collect
+        >>> env = envs.make("chain_walk", batch_size=[2])
+        >>> td = collect(env, UniformBehaviour(2), 10, seed=0).transitions()
+        >>> resolve_evaluator("auto", OfflineProblem.from_env(env), td), resolve_evaluator("etd", None, td)
+        ('lstdq', 'etd')
+    """
+    if not (isinstance(name, str) and name == "auto"):
+        return name
+    return "lstdq-dr" if problem.num_states is None and "behaviour_prob" in data.keys() else "lstdq"
+
+
 def make_offline_evaluator(evaluator, data, population: PolicyPopulation, features: StateFeatures | None,
                            problem: OfflineProblem, *, initial_features: torch.Tensor | None = None,
                            settings: dict | None = None, seed: int = 0):
@@ -346,7 +372,8 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
 
     Args:
         evaluator: a name of :data:`OFFLINE_EVALUATORS` (a TabularEvaluator for the tabular names,
-            needing state indices; LSTDQ for ``"lstdq"``, doubly robust for ``"lstdq-dr"``; the paper's ETD / PTD for the others) or a factory
+            needing state indices; LSTDQ for ``"lstdq"``, doubly robust for ``"lstdq-dr"``; the paper's ETD /
+            PTD for the others), ``"auto"`` (:func:`resolve_evaluator`), or a factory
             ``(data, population, features, *, gamma, initial_features) -> evaluator`` (the
             extension point: any callable ``theta [N, d] -> TensorDict`` with ``value`` and
             ``constraint``, e.g. a :class:`~safe_cce.prediction.reliable.ReliableEvaluator`).
@@ -354,6 +381,9 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
         seed: the seed of an evaluator that draws (LSTDQ's bootstrap).
     """
     settings = dict(settings or {})
+    if isinstance(evaluator, str) and evaluator == "auto":
+        evaluator = resolve_evaluator(evaluator, problem, data if isinstance(data, TensorDictBase)
+                                      else as_transitions(data))
     if callable(evaluator) and not isinstance(evaluator, str):
         return evaluator(data, population, features, gamma=problem.gamma, initial_features=initial_features)
     if evaluator in TABULAR:
@@ -387,7 +417,7 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
             raise ValueError(f"the {evaluator!r} evaluator needs value features phi(s) (a StateFeatures).")
         return make_estimator(evaluator, data, population, features, gamma=problem.gamma,
                               initial_features=initial_features, **settings)
-    raise ValueError(f"evaluator must be one of {list(OFFLINE_EVALUATORS)} or a factory "
+    raise ValueError(f"evaluator must be one of {['auto', *OFFLINE_EVALUATORS]} or a factory "
                      f"(data, population, features, *, gamma, initial_features) -> evaluator; got {evaluator!r}.")
 
 
@@ -404,6 +434,19 @@ def _signal_range(td: TensorDictBase, gamma: float) -> torch.Tensor:
     signals = torch.cat([td.get(("next", "reward")).double(), td.get(("next", "cost")).double()], -1)
     lo, hi = value_range(signals.amin(0), signals.amax(0), gamma, terminal=bool(td.get(("next", "terminated")).any()))
     return torch.stack([lo, hi])
+
+
+def _uncertifiable(td: TensorDictBase, holdout_bound: str, spec, how_bounded) -> str | None:
+    """Why the held-out check of this run can certify nothing, or None."""
+    cost = td.get(("next", "cost")).double()
+    flat = [k for k in range(cost.shape[-1]) if float(cost[:, k].amax() - cost[:, k].amin()) == 0.0]
+    if flat:  # every bound takes the data's range as the signal's: a cost never seen to vary has none to take
+        return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(cost[0, flat[0]]):g}), so no "
+                "bound can tell what they are where the data did not go: collect data in which the cost occurs")
+    if holdout_bound == "normal" and isinstance(spec, str):
+        return (f"its check, a normal approximation around the held-out {type(how_bounded).__name__}'s own estimate, "
+                "is no certificate: it rests on that estimate being unbiased (LSTDQ's: on its value features)")
+    return None
 
 
 def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, str]:
@@ -425,7 +468,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                        fallback: str | None = None, replicates: int = 100, seed: int = 0,
                        own_bounds: bool = False, procedure: str = "holm",
                        evaluator_at: Callable[[float], Any] | None = None, guard: bool = True,
-                       certifies: bool = True) -> dict:
+                       uncertifiable: str | None = None) -> dict:
     """Test candidate parameters on held-out data; return the one to use and what may be claimed.
 
     Each candidate ``theta [d]`` is estimated by ``evaluator`` (built on data the search never
@@ -475,10 +518,11 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         confidence: the overall level ``1 - delta``.
         signal_range: ``[2, 1 + K]`` attainable totals (lows, highs) of reward and costs.
         fallback: the label of the fallback candidate (or None).
-        certifies: False when the bounds are estimates only (``holdout_bound="normal"`` around a
-            built-in evaluator's own estimate, which may be biased: LSTDQ's CartPole G is
-            131-143% off): the check is made and recorded per candidate (``estimated_feasible``),
-            but nothing is certified, so the fallback (where there is one) comes back, NOT certified.
+        uncertifiable: why nothing can be certified here, or None: the check is still made and
+            recorded per candidate (``estimated_feasible``), but no candidate is certified, so the
+            fallback (where there is one) comes back, NOT certified, with this reason (e.g.
+            ``holdout_bound="normal"`` around a built-in evaluator's own, possibly biased, estimate:
+            LSTDQ's CartPole G is 131-143% off; or a cost the data never show varying).
         own_bounds: use the evaluator's own ``value_bound`` / ``constraint_bound`` instead of
             ``estimate -+ z SE``; the evaluator must bound at the candidate level
             ``1 - (1 - confidence) / M`` (its ``confidence``), e.g. a
@@ -603,13 +647,13 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     if procedure == "holm":
         certified, g_bound = holm_step_down(certified, g_bound, passes, bounds_at, M, confidence)
     estimated = certified.clone()
-    if not certifies:
+    if uncertifiable is not None:
         certified = torch.zeros_like(certified)
     records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
                 "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
                 "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se[i].tolist(),
                 "attainable": bool(ok_range[i]), "certified": bool(certified[i]),
-                **({} if certifies else {"estimated_feasible": bool(estimated[i])}),
+                **({} if uncertifiable is None else {"estimated_feasible": bool(estimated[i])}),
                 **({} if mass is None else {"importance_mass": float(mass[i]), "importance_mass_se": float(mass_se[i]),
                                             "importance_mass_ok": bool(ok_mass[i])}),
                 **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()}),
@@ -663,11 +707,9 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
         elif not bool(flagged[pick]):
             why = "the held-out evaluator flags its estimate as unattainable"
-        elif not certifies:
+        elif uncertifiable is not None:
             passed = [r["label"] for r in records if r["estimated_feasible"]]
-            why = (f"its check, a normal approximation around the held-out evaluator's own estimate ({how}), is no "
-                   "certificate: it rests on that estimate being unbiased (LSTDQ's: on its value features), so "
-                   f"nothing is certified (candidates whose G + z SE met alpha: {passed or 'none'})")
+            why = f"{uncertifiable}, so nothing is certified (candidates whose bounds met alpha: {passed or 'none'})"
         else:
             why = f"G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}"
         head = ("no candidate is certified to improve on the fallback, which comes back"
@@ -808,6 +850,7 @@ def run_offline_cce(
     spec = config.evaluator if evaluator is None else evaluator
     td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions, num_states=problem.num_states,
                              one_hot_states=problem.one_hot_states)
+    spec = resolve_evaluator(spec, problem, td)
     num_costs = td.get(("next", "cost")).shape[-1]
     if problem.thresholds.numel() != num_costs:
         raise ValueError(f"{problem.thresholds.numel()} threshold(s) {problem.thresholds.tolist()} for data with "
@@ -908,12 +951,18 @@ def run_offline_cce(
         own_bounds = holdout_bound == "certificate"
         certificate_at = None
         if own_bounds:  # the tabular certificate at each candidate's level, whatever the search's evaluator
+            # the one-step signals' range from all the data: the held-out part alone can miss a rare cost (FrozenLake,
+            # a cost on entering cell 3, 1,000 frames: 7 costs in the data, none held out, and every candidate was
+            # certified at a G bound of 0 against a true G of 0.051)
+            signals = torch.cat([td.get(("next", "reward")).double(), td.get(("next", "cost")).double()], -1)
+            full_range = (signals.amin(0), signals.amax(0))
+
             def certificate_at(level: float) -> TabularEvaluator:
                 return TabularEvaluator(
                     holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
                     initial=None if initial_features is None or spec not in TABULAR
                     else torch.as_tensor(initial_features, dtype=torch.float64),
-                    maximize=problem.maximize, bound="certificate", confidence=level)
+                    maximize=problem.maximize, bound="certificate", confidence=level, signal_range=full_range)
 
             holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
         elif holdout_bound in ("guarded", "doubly_robust"):
@@ -933,11 +982,11 @@ def run_offline_cce(
                                                   initial_features=initial_features, settings=settings,
                                                   seed=config.seed)
         cert = certify_parameters(candidates, holdout_eval, problem.thresholds, confidence=config.certify,
-                                  signal_range=_signal_range(holdout_td, problem.gamma), maximize=problem.maximize,
+                                  signal_range=_signal_range(td, problem.gamma), maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
                                   replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
                                   evaluator_at=certificate_at, guard=holdout_bound == "guarded",
-                                  certifies=not (holdout_bound == "normal" and isinstance(spec, str)))
+                                  uncertifiable=_uncertifiable(td, holdout_bound, spec, how_bounded=holdout_eval))
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),

@@ -658,3 +658,61 @@ def test_an_lstdq_system_too_large_to_be_quick_is_warned_of(threshold_uniform):
     problem = OfflineProblem.from_env(env)
     with pytest.warns(UserWarning, match=r"d = 4 actions x 300 value features = 1200: about 0.6 GFLOP"):
         make_offline_evaluator("lstdq", data, population, Wide(), problem)
+
+
+def test_a_rare_cost_the_held_out_part_missed_is_still_bounded(tmp_path):
+    """FrozenLake-v1, a cost on entering cell 3 (rare), 1,000 frames: the held-out part of this split holds
+    none of the data's costs. Its own range ([0, 0]) had certified every candidate at a G bound of 0
+    against a true G of 0.051; the bound now takes the range of all the data, and whatever it claims holds
+    in truth (exact evaluation of gymnasium's table)."""
+    import gymnasium as gym
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTransform
+
+    from safe_cce.certification.split import split_trajectories
+    from safe_cce.cmdp.solvers import value_iteration
+    from safe_cce.cmdp.toy_text import toy_text_model
+    from safe_cce.pipelines.offline_cce import offline_transitions
+
+    model = toy_text_model(gym.make("FrozenLake-v1").unwrapped.P, lambda s: float(s == 3),
+                           torch.eye(16, dtype=torch.float64)[0], 0.95)
+    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+    best = value_iteration(model, model.reward).policy[:16].argmax(-1)
+    theta_b = torch.zeros(4, 16)
+    theta_b[best, torch.arange(16)] = 2.5
+    theta_b = theta_b.reshape(-1)
+
+    def exact(theta):
+        table = torch.cat([pop.probs_table(theta[None].float(), 16)[0].double(), torch.full((1, 4), 0.25).double()])
+        return evaluate_policy(model, table)
+
+    g_b = float(exact(theta_b)["constraint"][0])
+    alpha = 0.95 * g_b  # the behaviour is infeasible: certifying it would be false
+    make = lambda: TransformedEnv(GymEnv("FrozenLake-v1", categorical_action_encoding=True), Compose(  # noqa: E731
+        InitTracker(), UnaryTransform(in_keys=["observation"], out_keys=["cost"],
+                                      fn=lambda o: (o == 3).float().unsqueeze(-1))))
+    env = make()
+    env.set_seed(5)
+    torch.manual_seed(5)
+    collector = Collector(env, pop.actor(theta_b), frames_per_batch=1000, total_frames=1000)
+    data = next(iter(collector))
+    collector.shutdown()
+    td = offline_transitions(data, num_actions=4, num_states=16)
+    _, holdout = split_trajectories(td, 0.5, seed=5)
+    assert td["next", "cost"].sum() > 0 and holdout["next", "cost"].sum() == 0  # the case itself
+    s = run_offline_cce(make(), data, pop, OneHotFeatures(16), tmp_path / "run", gamma=0.95, thresholds=[alpha],
+                        config=OfflineCCEConfig(iterations=8, samples=40, seed=5), progress=False)
+    truth = exact(s["theta"])
+    assert not s["certified"] or float(truth["constraint"][0]) <= alpha
+    assert all(r["constraint_bound"][0] > 0 for r in s["certificate"]["candidates"])
+
+
+def test_a_cost_the_data_never_show_varying_certifies_nothing(threshold_uniform, tmp_path):
+    """Every step's cost 0 in the data: no range to bound the cost where the data did not go, so no
+    claim of feasibility, whatever the threshold."""
+    env, population, data = threshold_uniform
+    td = data.transitions().clone()
+    td["next", "cost"].zero_()
+    s = run_offline_cce(env, td, population, None, tmp_path / "run", config=_cfg(iterations=1), thresholds=[0.5])
+    assert not s["certified"] and "never vary in the data" in s["claim"]
+    assert all(not r["certified"] for r in s["certificate"]["candidates"])
