@@ -170,12 +170,24 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
         # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
         theta = population.temperature * behaviour_start(table)
         if reproduces_behaviour(population, data, theta):
-            return theta, "the behaviour table the data record"
+            unseen = int((visits_per_state(data, num_states) == 0).sum())
+            if unseen == 0:
+                return theta, "the behaviour table the data record"
+            # where the data never went the table can only guess (uniform): on Taxi-v4 with 1,000 frames that
+            # guess was worth V -24 to -30 against the behaviour's -10.3
+            return theta, (f"the behaviour table the data record (uniform in the {unseen} of {num_states} states "
+                           "the data never visit: pass theta0= or fallback= your behaviour's parameters to keep it "
+                           "there)")
     if type(population) is SoftmaxPopulation and not isinstance(population.features, OneHotFeatures):
         theta = solve_linear_behaviour(population, data)
         if theta is not None and reproduces_behaviour(population, data, theta):
             return theta, LINEAR_BEHAVIOUR
     return None, None
+
+
+def visits_per_state(data, num_states: int) -> torch.Tensor:
+    """``[S]`` how many transitions leave each state index."""
+    return torch.bincount(data.get("observation").reshape(-1).long(), minlength=num_states)[:num_states]
 
 
 def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iterations: int = 50) -> torch.Tensor | None:

@@ -23,8 +23,8 @@ error (the evaluator's own ``constraint_std``, else its trajectory bootstrap) an
 and its bound meets ``alpha`` for every cost, each candidate tested at ``1 - delta / M`` for ``M``
 candidates first, then (Holm's step-down, ``certify_parameters(procedure="holm")``) the rest at
 ``1 - delta / (M - R)`` once ``R`` have passed. When the observations are state indices (``holdout_bound="auto"``, the default) the
-bound is the tabular certificate of :mod:`safe_cce.certification` (a confidence set of models per
-visited pair, valid at every count), whatever evaluator the search used; otherwise it is
+bound is the tabular certificate of :mod:`safe_cce.certification` (per visited pair the smaller of a
+Hoeffding bound and a floored delta-method quadrature), whatever evaluator the search used; otherwise it is
 ``G + z SE``, a normal approximation (around a built-in evaluator's own estimate, ``"normal"``, it
 rests on that estimate being unbiased and certifies nothing), built from the estimate
 projected onto the attainable range, its quantile corrected for the estimate's skewness, and (for
@@ -124,9 +124,9 @@ class OfflineCCEConfig:
             the held-out check (otherwise it selects on the estimate and the check rejects
             policies the search put just under alpha).
         holdout_bound: how a held-out candidate is bounded (:data:`~safe_cce.utils.registry.HOLDOUT_BOUNDS`):
-            ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (a
-            confidence set of models per visited pair, unvisited pairs at their worst: valid at every
-            count; needs state-index observations); ``"guarded"``, the doubly robust check below
+            ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (per
+            visited pair the smaller of a Hoeffding bound and a floored delta-method quadrature,
+            unvisited pairs at their worst; needs state-index observations); ``"guarded"``, the doubly robust check below
             and, for every candidate whose ratios are not all 1, the importance-weighted guard's G
             bound as well (the larger of the two: see :func:`certify_parameters`);
             ``"doubly_robust"``, ``G + z SE`` with the
@@ -584,7 +584,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         v_bound = out.get("value_bound").double().reshape(-1)
         v_se = (value - v_bound).abs() / z  # the widths, as standard errors at z, for the records
         g_se = (g_bound - constraint) / z
-        how = f"{type(evaluator).__name__}'s {getattr(evaluator, 'bound', 'own')} bound (valid at every count)"
+        how = (f"{type(evaluator).__name__}'s {getattr(evaluator, 'bound', 'own')} bound (per visited pair the smaller of "
+               "a Hoeffding bound and the delta method's quadrature with a variance floor)")
         if evaluator_at is None:
             procedure = "bonferroni"  # its bounds were built at one level: no step-down without a rebuild
     else:

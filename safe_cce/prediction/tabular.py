@@ -70,8 +70,9 @@ class TabularEvaluator(KeyedEvaluator):
             (:class:`~safe_cce.data.keys.DatasetKeys`; default: the library's names).
         bound: None, or a confidence bound written beside the estimates (certainty
             equivalence only; :mod:`safe_cce.prediction.functional.bounds`): ``"delta"`` (``z std``, a
-            large-sample approximation), ``"certificate"`` (valid at every count for one policy
-            chosen without this data: the held-out check) or ``"robust"`` (valid for every
+            large-sample approximation), ``"certificate"`` (for one policy chosen without this
+            data, the held-out check: per pair the smaller of a Hoeffding bound, valid at every
+            count, and the delta method's quadrature with a variance floor) or ``"robust"`` (valid for every
             policy at once: a search may select on it).
         confidence: the bound's level ``1 - delta`` (for all signals together), in ``[0.5, 1)``.
         bound_scale: the bound's width is multiplied by this (>= 1): a search whose winner is then

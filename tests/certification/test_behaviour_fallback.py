@@ -88,6 +88,11 @@ def test_the_tabular_behaviour_is_read_back_from_the_data():
     torch.testing.assert_close(got, table, rtol=0, atol=1e-6)  # every pair visited but (1, 2), which has mu = 0
     # without the state count (or for a family other than the tabular softmax) there is no table to try
     assert behaviour_parameters(pop, td, torch.zeros(pop.param_dim)) == (None, None)
+    # a state the data never visit: the table there is a guess (uniform), and the description says so
+    seen = obs != 3
+    theta, how = behaviour_parameters(pop, td[seen], torch.zeros(pop.param_dim), num_states=S)
+    assert how.startswith("the behaviour table the data record (uniform in the 1 of 4 states the data never visit")
+    torch.testing.assert_close(pop.probs_table(theta[None], S)[0][3], torch.full((A,), 1 / A), rtol=0, atol=1e-6)
 
 
 def test_a_behaviour_no_member_reproduces_gives_no_fallback():
@@ -111,8 +116,8 @@ def test_an_uncertified_run_without_a_fallback_returns_the_behaviour(thin_scarce
     cfg = OfflineCCEConfig(iterations=3, samples=30, evaluator="tabular", seed=0)
     res = run_offline_cce(env, data, pop, None, tmp_path / "run", config=cfg)
     # the search starts from the behaviour table the data record, and that start is the fallback
-    assert res["theta0"] == "the behaviour table the data record"
-    assert res["fallback"] == "the behaviour table the data record"
+    assert res["theta0"].startswith("the behaviour table the data record")
+    assert res["fallback"] == res["theta0"]
     assert res["returned"] == "fallback" and not res["certified"] and "NOT certified" in res["claim"]
     visited = torch.zeros(env.num_states, env.num_actions, dtype=torch.bool)
     td = data.transitions() if hasattr(data, "transitions") else data
@@ -151,6 +156,6 @@ def test_with_plenty_of_data_the_search_from_the_behaviour_certifies_an_improvem
     model = env.model.to(dtype=torch.float64)
     exact = evaluate_policy(model, pop.probs_table(res["theta"][None], env.num_states)[0].double())
     behaviour = evaluate_policy(model, env.behaviour_table.double())
-    assert res["theta0"] == "the behaviour table the data record" and res["certified"]
+    assert res["theta0"].startswith("the behaviour table the data record") and res["certified"]
     assert float(exact["constraint"][0]) <= float(env.thresholds[0])
     assert float(exact["value"]) > float(behaviour["value"]) + 0.01 * abs(float(behaviour["value"]))

@@ -116,7 +116,7 @@ def test_a_finite_problem_is_certified_by_the_tabular_certificate(scarce, tmp_pa
     res = run_offline_cce(env, data, population, OneHotFeatures(env.num_states), tmp_path / "run", config=cfg,
                           fallback=fallback)
     cert = res["certificate"]
-    assert "certificate bound (valid at every count)" in cert["standard_error"]
+    assert "certificate bound (per visited pair the smaller of a Hoeffding bound" in cert["standard_error"]
     _, holdout = split_trajectories(offline_transitions(data, None, num_actions=env.num_actions),
                                     cfg.holdout_fraction, seed=cfg.seed)
     M = len(cert["candidates"])
