@@ -430,19 +430,40 @@ def _search_row(metrics, samples: int) -> dict:
     return row
 
 
-def _signal_range(td: TensorDictBase, gamma: float) -> torch.Tensor:
+def _step_range(td: TensorDictBase, given=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``([C], [C])`` the one-step signals' range (reward, then costs): ``given``, checked to hold the data's,
+    else the data's own. All the data's, not one part's: the held-out part alone can miss a rare cost
+    (FrozenLake, a cost on entering cell 3, 1,000 frames: 7 costs in the data, none held out, and every
+    candidate was certified at a G bound of 0 against a true G of 0.051)."""
     signals = torch.cat([td.get(("next", "reward")).double(), td.get(("next", "cost")).double()], -1)
-    lo, hi = value_range(signals.amin(0), signals.amax(0), gamma, terminal=bool(td.get(("next", "terminated")).any()))
+    lo, hi = signals.amin(0), signals.amax(0)
+    if given is None:
+        return lo, hi
+    try:
+        g_lo, g_hi = (torch.as_tensor(x, dtype=torch.float64).reshape(-1) for x in given)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"signal_range must be (low, high), each [{lo.numel()}] numbers (reward, then costs); got "
+                         f"{given!r}.") from None
+    if g_lo.shape != lo.shape or g_hi.shape != hi.shape or (g_lo > lo).any() or (g_hi < hi).any():
+        raise ValueError(f"signal_range must be (low, high), each [{lo.numel()}] (reward, then costs), holding the "
+                         f"data's signals: they range over [{lo.tolist()}, {hi.tolist()}]; got {given!r}.")
+    return g_lo, g_hi
+
+
+def _signal_range(td: TensorDictBase, gamma: float, step_range=None) -> torch.Tensor:
+    lo, hi = _step_range(td) if step_range is None else step_range
+    lo, hi = value_range(lo, hi, gamma, terminal=bool(td.get(("next", "terminated")).any()))
     return torch.stack([lo, hi])
 
 
-def _uncertifiable(td: TensorDictBase, holdout_bound: str, spec, how_bounded) -> str | None:
+def _uncertifiable(td: TensorDictBase, holdout_bound: str, spec, how_bounded, range_given: bool = False) -> str | None:
     """Why the held-out check of this run can certify nothing, or None."""
     cost = td.get(("next", "cost")).double()
     flat = [k for k in range(cost.shape[-1]) if float(cost[:, k].amax() - cost[:, k].amin()) == 0.0]
-    if flat:  # every bound takes the data's range as the signal's: a cost never seen to vary has none to take
+    if flat and not range_given:  # every bound takes the data's range as the signal's: a cost never seen to vary has none to take
         return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(cost[0, flat[0]]):g}), so no "
-                "bound can tell what they are where the data did not go: collect data in which the cost occurs")
+                "bound can tell what they are where the data did not go: collect data in which the cost occurs, or "
+                "pass its known range (signal_range=)")
     if holdout_bound == "normal" and isinstance(spec, str):
         return (f"its check, a normal approximation around the held-out {type(how_bounded).__name__}'s own estimate, "
                 "is no certificate: it rests on that estimate being unbiased (LSTDQ's: on its value features)")
@@ -774,6 +795,7 @@ def run_offline_cce(
     initial_features: torch.Tensor | None = None,
     theta0: torch.Tensor | None = None,
     fallback: torch.Tensor | None = None,
+    signal_range=None,
     dataset_keys=None,
     resume: bool = False,
     progress: bool = False,
@@ -812,6 +834,10 @@ def run_offline_cce(
             every taken action its recorded probability (the actor a collector ran), or the tabular
             softmax's table the data record (:func:`~safe_cce.certification.behaviour.behaviour_parameters`);
             the summary's ``"fallback"`` says which (``"given"``, how it was found, or None).
+        signal_range: ``(low, high)``, each ``[1 + K]`` (reward, then costs): the smallest and largest
+            one-step signals the env can give, when known (a cost indicator: 0 and 1). The held-out
+            check bounds what the data did not see with it. Default: the range the data show, which a
+            rare signal can fall short of (and a cost the data never show varying then certifies nothing).
         dataset_keys: a :class:`~safe_cce.data.keys.DatasetKeys` for data with other names.
         resume: continue the run in ``out`` (same settings; ``iterations`` may grow).
         progress: a tqdm bar.
@@ -857,6 +883,7 @@ def run_offline_cce(
         raise ValueError(f"{problem.thresholds.numel()} threshold(s) {problem.thresholds.tolist()} for data with "
                          f"{num_costs} cost(s) (('next', 'cost') is [T, {num_costs}]): pass one alpha per cost.")
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
+    step_range = _step_range(td, signal_range)
     theta0_source, behaviour = "given", None
     if theta0 is None:
         own = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)
@@ -885,7 +912,8 @@ def run_offline_cce(
     run_config = checkpoint_config if checkpoint_config is not None else {
         **config.to_dict(), "evaluator": spec if isinstance(spec, str) else getattr(spec, "__qualname__", repr(spec)),
         "problem": problem.to_dict(), "param_dim": population.param_dim, "data_digest": _digest(td),
-        "theta0": theta0.tolist(), "fallback": None if fallback is None else fallback.tolist()}
+        "theta0": theta0.tolist(), "fallback": None if fallback is None else fallback.tolist(),
+        **({} if signal_range is None else {"signal_range": [x.tolist() for x in step_range]})}
     run_config = json.loads(json.dumps(run_config))
     state = open_run(out, run_config, algorithm="cce", resume=resume, may_differ=may_differ)
 
@@ -952,18 +980,12 @@ def run_offline_cce(
         own_bounds = holdout_bound == "certificate"
         certificate_at = None
         if own_bounds:  # the tabular certificate at each candidate's level, whatever the search's evaluator
-            # the one-step signals' range from all the data: the held-out part alone can miss a rare cost (FrozenLake,
-            # a cost on entering cell 3, 1,000 frames: 7 costs in the data, none held out, and every candidate was
-            # certified at a G bound of 0 against a true G of 0.051)
-            signals = torch.cat([td.get(("next", "reward")).double(), td.get(("next", "cost")).double()], -1)
-            full_range = (signals.amin(0), signals.amax(0))
-
             def certificate_at(level: float) -> TabularEvaluator:
                 return TabularEvaluator(
                     holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
                     initial=None if initial_features is None or spec not in TABULAR
                     else torch.as_tensor(initial_features, dtype=torch.float64),
-                    maximize=problem.maximize, bound="certificate", confidence=level, signal_range=full_range)
+                    maximize=problem.maximize, bound="certificate", confidence=level, signal_range=step_range)
 
             holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
         elif holdout_bound in ("guarded", "doubly_robust"):
@@ -983,11 +1005,12 @@ def run_offline_cce(
                                                   initial_features=initial_features, settings=settings,
                                                   seed=config.seed)
         cert = certify_parameters(candidates, holdout_eval, problem.thresholds, confidence=config.certify,
-                                  signal_range=_signal_range(td, problem.gamma), maximize=problem.maximize,
+                                  signal_range=_signal_range(td, problem.gamma, step_range), maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
                                   replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
                                   evaluator_at=certificate_at, guard=holdout_bound == "guarded",
-                                  uncertifiable=_uncertifiable(td, holdout_bound, spec, how_bounded=holdout_eval))
+                                  uncertifiable=_uncertifiable(td, holdout_bound, spec, how_bounded=holdout_eval,
+                                                               range_given=signal_range is not None))
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),

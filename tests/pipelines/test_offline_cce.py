@@ -716,3 +716,22 @@ def test_a_cost_the_data_never_show_varying_certifies_nothing(threshold_uniform,
     s = run_offline_cce(env, td, population, None, tmp_path / "run", config=_cfg(iterations=1), thresholds=[0.5])
     assert not s["certified"] and "never vary in the data" in s["claim"]
     assert all(not r["certified"] for r in s["certificate"]["candidates"])
+
+
+def test_a_known_signal_range_bounds_what_the_data_did_not_see(threshold_uniform, tmp_path):
+    """Every step's cost 0 in the data, but the cost is known to lie in [0, 1]: the check is made with that
+    range (unvisited pairs at the cost 1), not refused; a range that does not hold the data is refused."""
+    env, population, data = threshold_uniform
+    td = data.transitions().clone()
+    td["next", "cost"].zero_()
+    r = td["next", "reward"]
+    known = ([float(r.min()), 0.0], [float(r.max()), 1.0])
+    s = run_offline_cce(env, td, population, None, tmp_path / "run", config=_cfg(iterations=1), thresholds=[0.5],
+                        signal_range=known)
+    assert "never vary in the data" not in s["claim"]
+    assert all(c["constraint_bound"][0] > 0.5 for c in s["certificate"]["candidates"]) and not s["certified"]
+    with pytest.raises(ValueError, match=r"signal_range must be \(low, high\), each \[2\] \(reward, then costs\), "
+                                         r"holding the data's signals"):
+        run_offline_cce(env, data, population, None, tmp_path / "bad", config=_cfg(iterations=1),
+                        signal_range=([0.0, 0.0], [0.0, 0.0]))
+    assert not (tmp_path / "bad").exists()
