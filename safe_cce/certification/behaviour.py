@@ -166,11 +166,11 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
         return torch.as_tensor(theta0, dtype=torch.float32).reshape(-1).clone(), THETA0_IS_BEHAVIOUR
     if (num_states is not None and type(population) is SoftmaxPopulation
             and isinstance(population.features, OneHotFeatures) and population.feature_dim == num_states):
-        table = behaviour_table(TabularStatistics.from_dataset(data, num_states, population.num_actions))
+        stats = TabularStatistics.from_dataset(data, num_states, population.num_actions)
         # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
-        theta = population.temperature * behaviour_start(table)
+        theta = population.temperature * behaviour_start(behaviour_table(stats))
         if reproduces_behaviour(population, data, theta):
-            unseen = int((visits_per_state(data, num_states) == 0).sum())
+            unseen = int((stats.pair_count().sum(-1) == 0).sum())
             if unseen == 0:
                 return theta, "the behaviour table the data record"
             # where the data never went the table can only guess (uniform): on Taxi-v4 with 1,000 frames that
@@ -183,11 +183,6 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
         if theta is not None and reproduces_behaviour(population, data, theta):
             return theta, LINEAR_BEHAVIOUR
     return None, None
-
-
-def visits_per_state(data, num_states: int) -> torch.Tensor:
-    """``[S]`` how many transitions leave each state index."""
-    return torch.bincount(data.get("observation").reshape(-1).long(), minlength=num_states)[:num_states]
 
 
 def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iterations: int = 50) -> torch.Tensor | None:
@@ -231,22 +226,24 @@ def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iteration
         A, tau = population.num_actions, float(population.temperature)
         rows = torch.arange(n)
 
-        def residual(w: torch.Tensor) -> torch.Tensor:
-            return torch.log_softmax(F @ w.T / tau, -1)[rows, a] - y
+        def residual(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            log_pi = torch.log_softmax(F @ w.T / tau, -1)
+            return log_pi[rows, a] - y, log_pi
 
+        one_hot = torch.nn.functional.one_hot(a, A).double()
         w = torch.zeros(A, F.shape[1], dtype=torch.float64)
-        r = residual(w)
+        r, log_pi = residual(w)
         for _ in range(iterations):
             if float(r.abs().max()) < 1e-10:
                 break
-            grad = (torch.nn.functional.one_hot(a, A).double() - torch.softmax(F @ w.T / tau, -1)) / tau  # [n, A]
+            grad = (one_hot - log_pi.exp()) / tau  # [n, A]: d log pi(a_t) / d logits
             J = (grad[:, :, None] * F[:, None, :]).reshape(n, -1)
             step = torch.linalg.lstsq(J, -r[:, None], driver="gelsd").solution.reshape(A, -1)
             size = 1.0
             while size > 1e-4:  # halve until the squared residual falls (Gauss-Newton may overshoot far away)
-                trial = residual(w + size * step)
+                trial, trial_log_pi = residual(w + size * step)
                 if float((trial ** 2).sum()) < float((r ** 2).sum()):
-                    w, r = w + size * step, trial
+                    w, r, log_pi = w + size * step, trial, trial_log_pi
                     break
                 size /= 2
             else:

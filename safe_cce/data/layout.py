@@ -101,7 +101,7 @@ def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str 
 
     Args:
         td: transitions ``[T]``.
-        starts: ``[T]`` the rows that open a trajectory (default: ``is_init``, when present).
+        starts: ``[T]`` the rows that open a trajectory (default: ``is_init``).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -119,12 +119,10 @@ def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str 
     if index.is_floating_point() or index.shape not in ((td.batch_size[0],), (td.batch_size[0], 1)):
         return None
     index = index.reshape(-1)
-    if starts is None:
-        starts = td.get("is_init").reshape(-1).bool() if "is_init" in td.keys() else torch.ones_like(index, dtype=torch.bool)
     gaps = (index[1:] - index[:-1]) != 1
     if not gaps.any():
         return None  # consecutive storage rows (rb[:], rb[a:b]): no sort needed
-    starts = starts.clone()
+    starts = (td.get("is_init") if starts is None else starts).reshape(-1).bool().clone()
     starts[0] = True
     jump = gaps & ~starts[1:]
     if jump.any():

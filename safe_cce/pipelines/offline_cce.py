@@ -456,12 +456,12 @@ def _signal_range(td: TensorDictBase, gamma: float, step_range=None) -> torch.Te
     return torch.stack([lo, hi])
 
 
-def _uncertifiable(td: TensorDictBase, holdout_bound: str, spec, how_bounded, range_given: bool = False) -> str | None:
-    """Why the held-out check of this run can certify nothing, or None."""
-    cost = td.get(("next", "cost")).double()
-    flat = [k for k in range(cost.shape[-1]) if float(cost[:, k].amax() - cost[:, k].amin()) == 0.0]
-    if flat and not range_given:  # every bound takes the data's range as the signal's: a cost never seen to vary has none to take
-        return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(cost[0, flat[0]]):g}), so no "
+def _uncertifiable(step_range: tuple[torch.Tensor, torch.Tensor], holdout_bound: str, spec, how_bounded) -> str | None:
+    """Why the held-out check of this run can certify nothing, or None (``step_range``: :func:`_step_range`)."""
+    lo, hi = step_range
+    flat = [k for k in range(lo.numel() - 1) if float(hi[1 + k] - lo[1 + k]) == 0.0]
+    if flat:  # every bound takes this range as the signal's: a cost never seen to vary (nor given a range) has none
+        return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(lo[1 + flat[0]]):g}), so no "
                 "bound can tell what they are where the data did not go: collect data in which the cost occurs, or "
                 "pass its known range (signal_range=)")
     if holdout_bound == "normal" and isinstance(spec, str):
@@ -1009,8 +1009,7 @@ def run_offline_cce(
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
                                   replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
                                   evaluator_at=certificate_at, guard=holdout_bound == "guarded",
-                                  uncertifiable=_uncertifiable(td, holdout_bound, spec, how_bounded=holdout_eval,
-                                                               range_given=signal_range is not None))
+                                  uncertifiable=_uncertifiable(step_range, holdout_bound, spec, holdout_eval))
         theta = cert.pop("theta")
         cert["data"] = {"holdout_transitions": int(holdout_td.batch_size[0]),
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),
@@ -1018,8 +1017,9 @@ def run_offline_cce(
                         "search_trajectories": int(search_td.get("is_init").sum()),
                         "holdout_fraction": config.holdout_fraction, "split_seed": config.seed}
         if fallback is None and not cert["certified"]:
-            cert["message"] += ("; there was no fallback (none given, and neither theta0 nor the data's table "
-                                "reproduces the recorded behaviour probabilities): pass fallback= the behaviour's "
+            cert["message"] += ("; there was no fallback (none given, and no member of the family that theta0, the "
+                                "data's table or a linear solve offered reproduces the recorded behaviour "
+                                "probabilities): pass fallback= the behaviour's "
                                 "parameters to have an uncertified run return the behaviour")
         summary["certificate"] = cert
         summary["claim"] = cert["message"]

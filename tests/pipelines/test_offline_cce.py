@@ -559,10 +559,13 @@ def test_one_hot_states_and_actions_as_gym_env_writes_them_by_default(tmp_path):
                            torch.eye(16, dtype=torch.float64)[0], 0.95)
     path = save_model_file(tmp_path / "frozen_lake.npz", model, [0.2])
     report = evaluate_policy_file(tmp_path / "indices", benchmark=str(path))
+    # the truth by hand: the policy's linear system on the 17-state model (the absorbing state's row uniform)
     table = torch.cat([pop.probs_table(plain["theta"][None], 16)[0].double(), torch.full((1, 4), 0.25).double()])
-    exact = evaluate_policy(model, table)
-    assert report["value"] == pytest.approx(float(exact["value"]), rel=1e-6)  # its rows renormalised in float64
-    assert report["constraint"][0] == pytest.approx(float(exact["constraint"][0]), rel=1e-6)
+    P = torch.einsum("sa,sat->st", table, model.transition)
+    r, c = (table * model.reward).sum(-1), (table * model.cost[..., 0]).sum(-1)
+    V, G = torch.linalg.solve(torch.eye(17, dtype=torch.float64) - 0.95 * P, torch.stack([r, c], -1))[0]
+    assert report["value"] == pytest.approx(float(V), rel=1e-6)  # its rows renormalised in float64
+    assert report["constraint"][0] == pytest.approx(float(G), rel=1e-6)
     assert torch.load(tmp_path / "indices" / "final_policy.pt", weights_only=False)["benchmark"] == "FrozenLake-v1"
 
 
