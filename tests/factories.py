@@ -135,3 +135,53 @@ def path_mdp(seed: int, S: int = 3, A: int = 2, L: int = 4) -> dict:
             "step": torch.cat([torch.arange(len(a)) for _, _, a in paths]),
             "s_of": torch.tensor([s for _, st, a in paths for s in st[: len(a)]]),
             "a_of": torch.tensor([x for _, _, a in paths for x in a]), "g": g}
+
+
+def frozen_lake_rare_cost(seed: int, frames: int, cell: int = 3):
+    """FrozenLake-v1 (4x4, slippery) with a cost of 1 on entering ``cell`` (rare under the near-greedy
+    behaviour), as a TorchRL user builds it (``GymEnv``, a ``UnaryTransform`` cost), and ``frames``
+    transitions of that behaviour from torchrl's ``Collector`` (env and torch seeded with ``seed``).
+
+    Returns:
+        a namespace: ``model`` (gymnasium's exact table, start in cell 0, gamma 0.95), ``population``
+        (softmax over one-hot states), ``theta`` (the behaviour's parameters), ``behaviour`` ([16, 4]),
+        ``make_env`` (a fresh env), ``data`` (the collector's batch) and ``exact`` (``[16, 4]`` table ->
+        :func:`~safe_cce.cmdp.exact.evaluate_policy` of it, the absorbing state uniform).
+    """
+    from types import SimpleNamespace
+
+    import gymnasium as gym
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTransform
+
+    from safe_cce.cmdp.exact import evaluate_policy
+    from safe_cce.cmdp.solvers import value_iteration
+    from safe_cce.cmdp.toy_text import toy_text_model
+    from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
+
+    model = toy_text_model(gym.make("FrozenLake-v1").unwrapped.P, lambda s: float(s == cell),
+                           torch.eye(16, dtype=F64)[0], 0.95)
+    population = SoftmaxPopulation(OneHotFeatures(16), 4)
+    best = value_iteration(model, model.reward).policy[:16].argmax(-1)
+    theta = torch.zeros(4, 16)
+    theta[best, torch.arange(16)] = 2.5
+    theta = theta.reshape(-1)
+
+    def make_env():
+        return TransformedEnv(GymEnv("FrozenLake-v1", categorical_action_encoding=True), Compose(
+            InitTracker(), UnaryTransform(in_keys=["observation"], out_keys=["cost"],
+                                          fn=lambda o: (o == cell).float().unsqueeze(-1))))
+
+    env = make_env()
+    env.set_seed(seed)
+    torch.manual_seed(seed)
+    collector = Collector(env, population.actor(theta), frames_per_batch=frames, total_frames=frames)
+    data = next(iter(collector))
+    collector.shutdown()
+
+    def exact(table16: torch.Tensor):
+        return evaluate_policy(model, torch.cat([table16.double(), torch.full((1, 4), 0.25, dtype=F64)]))
+
+    return SimpleNamespace(model=model, population=population, theta=theta,
+                           behaviour=population.probs_table(theta[None], 16)[0].double(), make_env=make_env,
+                           data=data, exact=exact)

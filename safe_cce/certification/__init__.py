@@ -5,6 +5,8 @@
   search space anchored to it where data are thin;
 * :mod:`~safe_cce.certification.certificate`: the held-out certificate of the candidates and
   the fallback when none holds, and of several cross-fitted folds at one level;
+* :mod:`~safe_cce.certification.signal_range`: the one-step signal range every bound takes (all
+  the data's, or a known one), and when a cost that never varies certifies nothing;
 * :mod:`~safe_cce.certification.search`: all of it on any tabular dataset
   (:func:`certified_tabular_cce`: data in, a certified policy or a said fallback out).
 """
@@ -17,6 +19,7 @@ from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Cer
 from safe_cce.certification.search import (CertifiedResult, anchor_table, anchored_population,
                                            certified_tabular_cce, certify_cross_fitted, certify_search_policy,
                                            num_candidates, search_bound)
+from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "anchor_table", "behaviour_start",
@@ -26,4 +29,4 @@ __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "a
            "default_anchor_count", "RARE_PAIRS", "Certificate",
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "holm_step_down", "split_trajectories",
-           "trajectory_ids"]
+           "trajectory_ids", "checked_signal_range", "flat_cost_reason"]

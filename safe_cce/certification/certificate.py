@@ -100,6 +100,10 @@ def describe_certificate(cert: dict | None) -> str:
     g = ", ".join(f"{b:.4g}" for b in cert["constraint_bound"])
     a = ", ".join(f"{x:.4g}" for x in cert["thresholds"])
     held = (cert.get("data") or {}).get("holdout_transitions")
+    why = (cert.get("data") or {}).get("uncertifiable")
+    if why:
+        return (f"NOT certified: {why}; returned the {cert['choice'].removeprefix('fallback: ')} instead (its bound "
+                f"G <= [{g}]): do not treat it as feasible")
     if cert["certified"]:
         return (f"certified feasible at {cert['confidence']:.0%} ({cert['choice']}): G <= [{g}] against alpha [{a}], "
                 f"V >= {cert['value_bound']:.4g}, on {held} held-out transitions the search never saw")
@@ -214,7 +218,8 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
                    initial: torch.Tensor | None, maximize: bool = True, confidence: float = 0.99,
                    strict: bool = False, fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy",
                    signal_range=None, data_info: dict | None = None,
-                   reference: bool = False, procedure: str = "holm") -> tuple[torch.Tensor, Certificate]:
+                   reference: bool = False, procedure: str = "holm",
+                   uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
     """Certify candidate policy tables on held-out statistics; return the chosen table and its certificate.
 
     Two ways to share ``delta`` between the ``M`` candidates (``procedure``), both valid whichever
@@ -252,6 +257,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
             count in the split of ``delta`` (:func:`behaviour_is_candidate` says when the
             behaviour is hopeless on the search part).
         procedure: ``"holm"`` or ``"bonferroni"`` (:data:`PROCEDURES`, above).
+        uncertifiable: why these data can certify nothing, or None
+            (:func:`~safe_cce.certification.signal_range.flat_cost_reason`). The bounds are still computed and reported, but no candidate is certified and
+            the reason is the certificate's ``data["uncertifiable"]``.
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -293,7 +301,7 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         ok = ((bound < alpha) if strict else (bound <= alpha)).all(-1)
         if reference:
             ok[-1] = False
-        return ok
+        return ok & (uncertifiable is None)
 
     ok = passes(g_bound)
     if procedure == "holm":
@@ -336,8 +344,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
                fb_row["constraint_bound"].tolist())
     else:
         row = (float(out["value"][m]), float(value_bound[m]), out["constraint"][m].tolist(), g_bound[m].tolist())
-    cert = Certificate(certified, choice, float(confidence), "certificate", alpha.tolist(), *row,
-                       {**dict(data_info or {}), "procedure": procedure}, records)
+    info = {**dict(data_info or {}), "procedure": procedure,
+            **({} if uncertifiable is None else {"uncertifiable": uncertifiable})}
+    cert = Certificate(certified, choice, float(confidence), "certificate", alpha.tolist(), *row, info, records)
     return chosen, cert
 
 
@@ -346,7 +355,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                   fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy", signal_range=None,
                   data_info: Sequence[dict] | None = None,
                   references: Sequence[bool] | None = None,
-                  procedure: str = "holm") -> tuple[torch.Tensor, Certificate]:
+                  procedure: str = "holm", uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
     """Certify several candidate sets, each on its own held-out statistics, with one overall level.
 
     Fold ``f`` holds ``M_f`` candidates chosen without its held-out data (a search on the other
@@ -362,7 +371,8 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
         thresholds: ``[K]`` alpha.
 
     Keyword Args:
-        gamma, initial, maximize, strict, fallback, fallback_label, signal_range: as :func:`certify_tables`.
+        gamma, initial, maximize, strict, fallback, fallback_label, signal_range, uncertifiable: as
+            :func:`certify_tables`.
         confidence: the overall level ``1 - delta``.
         data_info: per fold, the sizes of its data parts; the returned fold's go into the
             certificate's ``data`` (with ``fold`` and ``folds``).
@@ -399,7 +409,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                                      maximize=maximize, confidence=per_fold, strict=strict, fallback=fallback,
                                      fallback_label=fallback_label, signal_range=signal_range,
                                      data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f],
-                                     procedure=procedure)
+                                     procedure=procedure, uncertifiable=uncertifiable)
         results.append((table, cert))
     sign = 1.0 if maximize else -1.0
     certified = [f for f, (_, c) in enumerate(results) if c.certified]

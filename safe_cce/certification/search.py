@@ -19,6 +19,7 @@ from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behav
                                              default_anchor_count)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, mixture_candidates)
+from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -56,7 +57,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                           iterations: int = 100,
                           samples: int = 200, elite_fraction: float = 0.1, seed: int = 0,
                           fallback: torch.Tensor | None = None, keys=None, cross_fit: bool = False,
-                          **cem_kwargs) -> CertifiedResult:
+                          signal_range=None, **cem_kwargs) -> CertifiedResult:
     """Search on part of the trajectories, certify on the rest, and return a certified policy or the fallback.
 
     Args:
@@ -85,6 +86,11 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
             fold whose search part estimates the behaviour (as the family holds it) infeasible
             tests its search's policy alone (:func:`~safe_cce.certification.behaviour_is_candidate`),
             so the level is not spent on hopeless mixtures.
+        signal_range: ``(low, high)``, each ``[1 + K]`` (reward, then costs): the one-step signals'
+            range known beforehand (a cost indicator's 0 and 1), checked to hold the data's. Default:
+            the range of ALL the data, which the search and the certificate both take for what the
+            data did not see (:mod:`~safe_cce.certification.signal_range`); a cost the data never
+            show varying then certifies nothing.
 
     Returns:
         :class:`CertifiedResult`.
@@ -106,7 +112,9 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
     alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
     if initial is not None:
         initial = torch.as_tensor(initial, dtype=torch.float64)
-    behaviour = behaviour_table(parts[0].merge(parts[1]))
+    full = parts[0].merge(parts[1])
+    signals = checked_signal_range(full.signal_min, full.signal_max, signal_range)
+    behaviour = behaviour_table(full)
     num_folds = 2 if cross_fit else 1
     folds, certify = [], []
     for f in range(num_folds):  # fold f searches on part f and is certified on the other part
@@ -117,7 +125,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         with_behaviour = behaviour_is_candidate(search, behaviour if anchor is None else anchor, alpha,
                                                 gamma=gamma, initial=initial, maximize=maximize)
         evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
-                                     **search_bound(search, holdout, confidence,
+                                     signal_range=signals, **search_bound(search, holdout, confidence,
                                                     num_folds * num_candidates(anchor, with_behaviour)))
         trainer = ConstrainedCEM(evaluator, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
                                  alpha.float(), num_samples=samples, elite_fraction=elite_fraction, maximize=maximize,
@@ -131,7 +139,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                          "holdout_fraction": holdout_fraction if f == 0 else 1 - holdout_fraction,
                          "split_seed": seed}))
     policy, cert = certify_cross_fitted(certify, behaviour, alpha, gamma=gamma, initial=initial, maximize=maximize,
-                                        confidence=confidence, fallback=fallback)
+                                        confidence=confidence, fallback=fallback, signal_range=signals,
+                                        uncertifiable=flat_cost_reason(*signals) if signal_range is None else None)
     search_policy, trainer = folds[0]
     return CertifiedResult(policy, cert, search_policy, trainer, folds if cross_fit else [])
 
@@ -192,17 +201,21 @@ def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, 
                           thresholds, *, gamma: float, initial: torch.Tensor | None, maximize: bool,
                           confidence: float, strict: bool = False, fallback: torch.Tensor | None = None,
                           data_info: dict | None = None, anchor: torch.Tensor | None = None,
-                          with_behaviour: bool = True) -> tuple[torch.Tensor, Certificate]:
+                          with_behaviour: bool = True, signal_range=None,
+                          uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
     """Certify the search's policy, its mixtures with the behaviour (or with ``anchor``, the behaviour
     as the anchored family holds it, :func:`anchor_table`), ``anchor`` and the behaviour on the held-out
     part (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``.
     With ``with_behaviour`` False the search's policy is the only candidate and the behaviour a
-    reference (:func:`~safe_cce.certification.behaviour_is_candidate`)."""
+    reference (:func:`~safe_cce.certification.behaviour_is_candidate`). ``signal_range`` and
+    ``uncertifiable``: as :func:`~safe_cce.certification.certify_tables` (the range of all the data,
+    :mod:`~safe_cce.certification.signal_range`)."""
     tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
     return certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                           confidence=confidence, strict=strict, fallback=fallback,
                           fallback_label="behaviour policy" if fallback is None else "your fallback policy",
-                          data_info=data_info, reference=not with_behaviour)
+                          data_info=data_info, reference=not with_behaviour, signal_range=signal_range,
+                          uncertifiable=uncertifiable)
 
 
 def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):
@@ -213,7 +226,8 @@ def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):
 
 def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: float, initial: torch.Tensor | None,
                          maximize: bool, confidence: float, strict: bool = False,
-                         fallback: torch.Tensor | None = None) -> tuple[torch.Tensor, Certificate]:
+                         fallback: torch.Tensor | None = None, signal_range=None,
+                         uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
     """:func:`certify_search_policy` of several searches at one overall level (:func:`~safe_cce.certification.certify_folds`).
 
     Args:
@@ -222,8 +236,8 @@ def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: f
             behaviour as its anchored family holds it (:func:`anchor_table`), whether the behaviour
             and its mixtures are candidates (:func:`~safe_cce.certification.behaviour_is_candidate`
             on the search part) and the sizes of its parts.
-        behaviour, thresholds, gamma, initial, maximize, confidence, strict, fallback: as
-            :func:`certify_search_policy`.
+        behaviour, thresholds, gamma, initial, maximize, confidence, strict, fallback, signal_range,
+            uncertifiable: as :func:`certify_search_policy`.
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -237,4 +251,5 @@ def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: f
     return certify_folds(candidates, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                          confidence=confidence, strict=strict, fallback=fallback,
                          fallback_label="behaviour policy" if fallback is None else "your fallback policy",
-                         data_info=infos, references=references)
+                         data_info=infos, references=references, signal_range=signal_range,
+                         uncertifiable=uncertifiable)

@@ -40,7 +40,8 @@ from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction.statistics import TabularStatistics
 from safe_cce.certification import (anchor_table, anchored_population, behaviour_is_candidate, behaviour_start,
-                                    behaviour_table, certify_cross_fitted, num_candidates, search_bound, split_trajectories)
+                                    behaviour_table, certify_cross_fitted, flat_cost_reason, num_candidates,
+                                    search_bound, split_trajectories)
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
@@ -138,7 +139,10 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     tds = (search_td, holdout_td)
     stats = [TabularStatistics.from_dataset(td, S, env.num_actions) for td in tds]
     behaviour = behaviour_table(full)
-    parts.update(statistics=full, behaviour=behaviour)
+    # the search and the certificate both take the signals' range of ALL the data for what a part did
+    # not see (safe_cce.certification.signal_range): the held-out part alone can miss a rare cost
+    signals = (full.signal_min.double(), full.signal_max.double())
+    parts.update(statistics=full, behaviour=behaviour, signal_range=signals)
     num_folds = 2 if config.cross_fit else 1
     for f in range(num_folds):
         search_stats, holdout = stats[f], stats[1 - f]
@@ -150,8 +154,8 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         with_behaviour = behaviour_is_candidate(
             search_stats, behaviour if anchor is None else anchor, env.thresholds.double(), gamma=env.gamma,
             initial=env.model.initial.double(), maximize=env.model.maximize, strict=config.strict)
-        bound = search_bound(search_stats, holdout, config.confidence or config.certify,
-                             num_folds * num_candidates(anchor, with_behaviour))
+        bound = {**search_bound(search_stats, holdout, config.confidence or config.certify,
+                                num_folds * num_candidates(anchor, with_behaviour)), "signal_range": signals}
         evaluator = _evaluator(config, env, fold_pop, tds[f], lambda: search_stats, bound)
         tabular = config.evaluator in TABULAR
         start = behaviour_start(behaviour) if config.policy_features == "onehot" else None  # start at the behaviour
@@ -412,4 +416,6 @@ def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torc
         certify.append((table, holdout, fold["anchor"], fold["with_behaviour"], info))
     return certify_cross_fitted(certify, parts["behaviour"], env.thresholds.double(), gamma=env.gamma,
                                 initial=env.model.initial.double(), maximize=env.model.maximize,
-                                confidence=config.certify, strict=config.strict, fallback=fallback)
+                                confidence=config.certify, strict=config.strict, fallback=fallback,
+                                signal_range=parts["signal_range"],
+                                uncertifiable=flat_cost_reason(*parts["signal_range"]))

@@ -63,6 +63,7 @@ from torchrl.data import OneHot
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import OWN_START_IS_BEHAVIOUR, THETA0_IS_BEHAVIOUR, behaviour_parameters
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
+from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.modules.action_specs import discrete_actions
@@ -431,23 +432,10 @@ def _search_row(metrics, samples: int) -> dict:
 
 
 def _step_range(td: TensorDictBase, given=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """``([C], [C])`` the one-step signals' range (reward, then costs): ``given``, checked to hold the data's,
-    else the data's own. All the data's, not one part's: the held-out part alone can miss a rare cost
-    (FrozenLake, a cost on entering cell 3, 1,000 frames: 7 costs in the data, none held out, and every
-    candidate was certified at a G bound of 0 against a true G of 0.051)."""
+    """``([C], [C])`` the one-step signals' range (reward, then costs) of ALL the data, not one part's
+    (:mod:`~safe_cce.certification.signal_range`), or ``given``, checked to hold it."""
     signals = torch.cat([td.get(("next", "reward")).double(), td.get(("next", "cost")).double()], -1)
-    lo, hi = signals.amin(0), signals.amax(0)
-    if given is None:
-        return lo, hi
-    try:
-        g_lo, g_hi = (torch.as_tensor(x, dtype=torch.float64).reshape(-1) for x in given)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(f"signal_range must be (low, high), each [{lo.numel()}] numbers (reward, then costs); got "
-                         f"{given!r}.") from None
-    if g_lo.shape != lo.shape or g_hi.shape != hi.shape or (g_lo > lo).any() or (g_hi < hi).any():
-        raise ValueError(f"signal_range must be (low, high), each [{lo.numel()}] (reward, then costs), holding the "
-                         f"data's signals: they range over [{lo.tolist()}, {hi.tolist()}]; got {given!r}.")
-    return g_lo, g_hi
+    return checked_signal_range(signals.amin(0), signals.amax(0), given)
 
 
 def _signal_range(td: TensorDictBase, gamma: float, step_range=None) -> torch.Tensor:
@@ -458,12 +446,9 @@ def _signal_range(td: TensorDictBase, gamma: float, step_range=None) -> torch.Te
 
 def _uncertifiable(step_range: tuple[torch.Tensor, torch.Tensor], holdout_bound: str, spec, how_bounded) -> str | None:
     """Why the held-out check of this run can certify nothing, or None (``step_range``: :func:`_step_range`)."""
-    lo, hi = step_range
-    flat = [k for k in range(lo.numel() - 1) if float(hi[1 + k] - lo[1 + k]) == 0.0]
-    if flat:  # every bound takes this range as the signal's: a cost never seen to vary (nor given a range) has none
-        return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(lo[1 + flat[0]]):g}), so no "
-                "bound can tell what they are where the data did not go: collect data in which the cost occurs, or "
-                "pass its known range (signal_range=)")
+    flat = flat_cost_reason(*step_range)
+    if flat is not None:  # every bound takes this range as the signal's
+        return flat
     if holdout_bound == "normal" and isinstance(spec, str):
         return (f"its check, a normal approximation around the held-out {type(how_bounded).__name__}'s own estimate, "
                 "is no certificate: it rests on that estimate being unbiased (LSTDQ's: on its value features)")

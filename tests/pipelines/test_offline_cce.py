@@ -668,38 +668,19 @@ def test_a_rare_cost_the_held_out_part_missed_is_still_bounded(tmp_path):
     none of the data's costs. Its own range ([0, 0]) had certified every candidate at a G bound of 0
     against a true G of 0.051; the bound now takes the range of all the data, and whatever it claims holds
     in truth (exact evaluation of gymnasium's table)."""
-    import gymnasium as gym
-    from torchrl.collectors import Collector
-    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTransform
+    from factories import frozen_lake_rare_cost
 
     from safe_cce.certification.split import split_trajectories
-    from safe_cce.cmdp.solvers import value_iteration
-    from safe_cce.cmdp.toy_text import toy_text_model
     from safe_cce.pipelines.offline_cce import offline_transitions
 
-    model = toy_text_model(gym.make("FrozenLake-v1").unwrapped.P, lambda s: float(s == 3),
-                           torch.eye(16, dtype=torch.float64)[0], 0.95)
-    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
-    best = value_iteration(model, model.reward).policy[:16].argmax(-1)
-    theta_b = torch.zeros(4, 16)
-    theta_b[best, torch.arange(16)] = 2.5
-    theta_b = theta_b.reshape(-1)
+    case = frozen_lake_rare_cost(5, 1000)
+    pop, make, data = case.population, case.make_env, case.data
 
     def exact(theta):
-        table = torch.cat([pop.probs_table(theta[None].float(), 16)[0].double(), torch.full((1, 4), 0.25).double()])
-        return evaluate_policy(model, table)
+        return case.exact(pop.probs_table(theta[None].float(), 16)[0])
 
-    g_b = float(exact(theta_b)["constraint"][0])
-    alpha = 0.95 * g_b  # the behaviour is infeasible: certifying it would be false
-    make = lambda: TransformedEnv(GymEnv("FrozenLake-v1", categorical_action_encoding=True), Compose(  # noqa: E731
-        InitTracker(), UnaryTransform(in_keys=["observation"], out_keys=["cost"],
-                                      fn=lambda o: (o == 3).float().unsqueeze(-1))))
-    env = make()
-    env.set_seed(5)
-    torch.manual_seed(5)
-    collector = Collector(env, pop.actor(theta_b), frames_per_batch=1000, total_frames=1000)
-    data = next(iter(collector))
-    collector.shutdown()
+    # the behaviour is infeasible: certifying it would be false
+    alpha = 0.95 * float(case.exact(case.behaviour)["constraint"][0])
     td = offline_transitions(data, num_actions=4, num_states=16)
     _, holdout = split_trajectories(td, 0.5, seed=5)
     assert td["next", "cost"].sum() > 0 and holdout["next", "cost"].sum() == 0  # the case itself

@@ -1,0 +1,64 @@
+"""The one-step signal range a certificate takes, and when it can take none.
+
+Every bound of :mod:`safe_cce.prediction.functional.bounds` values what the data did not see
+(unvisited pairs, unseen successors, the Hoeffding ranges) at the ends of the one-step signals'
+range. That range must come from ALL the data, or from the user: the held-out part alone can miss a
+rare cost (FrozenLake-v1, a cost on entering cell 3, 1,000 frames: 7 costs in the data, none held
+out, and every candidate was certified at a G bound of 0 against a true G of 0.051). A cost the data
+never show varying gives no range at all, so it certifies nothing unless its range is given.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["checked_signal_range", "flat_cost_reason"]
+
+
+def checked_signal_range(low: torch.Tensor, high: torch.Tensor, given=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``([C], [C])`` the range to certify with: ``given`` (checked to hold the data's), else the data's.
+
+    Args:
+        low, high: ``[C]`` the smallest and largest one-step signal in all the data (reward, then costs).
+        given: None, or ``(low, high)``, each ``[C]``: a range known beforehand (a cost indicator's 0 and 1).
+
+    Returns:
+        ``(low, high)`` float64.
+
+    Raises:
+        ValueError: ``given`` is malformed or does not hold the data's signals.
+
+    Examples:
+        >>> lo, hi = checked_signal_range(torch.tensor([1.0, 0.0]), torch.tensor([1.0, 0.0]), ([0, 0], [1, 1]))
+        >>> lo.tolist(), hi.tolist()
+        ([0.0, 0.0], [1.0, 1.0])
+    """
+    lo, hi = (torch.as_tensor(x, dtype=torch.float64).reshape(-1) for x in (low, high))
+    if given is None:
+        return lo, hi
+    try:
+        g_lo, g_hi = (torch.as_tensor(x, dtype=torch.float64).reshape(-1) for x in given)
+    except (TypeError, ValueError, RuntimeError):
+        raise ValueError(f"signal_range must be (low, high), each [{lo.numel()}] numbers (reward, then costs); got "
+                         f"{given!r}.") from None
+    if g_lo.shape != lo.shape or g_hi.shape != hi.shape or (g_lo > lo).any() or (g_hi < hi).any():
+        raise ValueError(f"signal_range must be (low, high), each [{lo.numel()}] (reward, then costs), holding the "
+                         f"data's signals: they range over [{lo.tolist()}, {hi.tolist()}]; got {given!r}.")
+    return g_lo, g_hi
+
+
+def flat_cost_reason(low: torch.Tensor, high: torch.Tensor) -> str | None:
+    """Why a certificate with this ``[C]`` range (reward, then costs) can certify nothing, or None.
+
+    Examples:
+        >>> flat_cost_reason(torch.tensor([0.0, 0.0]), torch.tensor([1.0, 0.0]))[:40]
+        'its cost(s) [0] never vary in the data ('
+        >>> flat_cost_reason(torch.tensor([0.0, 0.0]), torch.tensor([1.0, 1.0])) is None
+        True
+    """
+    lo, hi = torch.as_tensor(low).reshape(-1), torch.as_tensor(high).reshape(-1)
+    flat = [k for k in range(lo.numel() - 1) if float(hi[1 + k] - lo[1 + k]) == 0.0]
+    if not flat:
+        return None
+    return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(lo[1 + flat[0]]):g}), so no "
+            "bound can tell what they are where the data did not go: collect data in which the cost occurs, or "
+            "pass its known range (signal_range=)")
