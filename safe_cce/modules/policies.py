@@ -262,6 +262,10 @@ class NeuralPopulation(PolicyPopulation):
         num_actions: A.
         temperature: tau > 0.
         obs_scale: optional ``(low, high)`` bounds; observations are scaled to ``[-1, 1]``.
+        num_states: S when the observations are state indices ``[...]`` but the network reads them
+            one-hot ``[..., S]`` (the library's encoding of an env whose observation spec is
+            ``OneHot``, as ``GymEnv`` writes a ``Discrete`` space, is the index): each index is
+            turned back into the float one-hot row the network was written for.
 
     Examples:
         >>> net = nn.Sequential(nn.Linear(3, 8), nn.Tanh(), nn.Linear(8, 2))
@@ -271,9 +275,13 @@ class NeuralPopulation(PolicyPopulation):
         torch.Size([5, 7, 2])
     """
 
-    def __init__(self, network: nn.Module, num_actions: int, temperature: float = 1.0, obs_scale=None) -> None:
+    def __init__(self, network: nn.Module, num_actions: int, temperature: float = 1.0, obs_scale=None,
+                 num_states: int | None = None) -> None:
         super().__init__(num_actions, temperature)
+        if num_states is not None and obs_scale is not None:
+            raise ValueError("obs_scale scales vector observations; num_states reads state indices one-hot: pass one.")
         self.network = network
+        self.num_states = None if num_states is None else int(num_states)
         params = TensorDict.from_module(network).detach()
         # only parameters are searched over; buffers (running statistics, integer counters) stay
         # the network's own and are shared by every member
@@ -314,6 +322,11 @@ class NeuralPopulation(PolicyPopulation):
         return out
 
     def preprocess(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.num_states is not None:
+            if obs.is_floating_point() or (obs.numel() and (obs.min() < 0 or obs.max() >= self.num_states)):
+                raise ValueError(f"this population reads state indices in [0, {self.num_states}) (num_states="
+                                 f"{self.num_states}); got {obs.dtype} {tuple(obs.shape)}.")
+            return torch.nn.functional.one_hot(obs.long(), self.num_states).float()
         x = obs.float()
         if self.obs_low is not None:
             x = (2 * (x - self.obs_low) / (self.obs_high - self.obs_low) - 1).clamp(-1, 1)

@@ -254,11 +254,16 @@ class OfflineProblem:
                 "maximize": self.maximize, "num_states": self.num_states}
 
 
-def as_population(policy, num_actions: int) -> PolicyPopulation:
+def as_population(policy, num_actions: int, one_hot_states: int | None = None) -> PolicyPopulation:
     """The searchable family of ``policy``: a :class:`~safe_cce.modules.policies.PolicyPopulation`
     as is; an ``nn.Module`` producing logits, or a TorchRL ``ProbabilisticActor`` whose first
     module writes ``"logits"`` from ``"observation"`` (``population.actor(theta)``, your own
     actor), as a :class:`~safe_cce.modules.policies.NeuralPopulation` over its parameters.
+
+    ``one_hot_states``: S when the env writes its states one-hot (``GymEnv``'s ``Discrete`` spaces),
+    which the library reads as state indices: a network, written for the env's one-hot rows, then
+    gets them back (``NeuralPopulation(num_states=S)``); a population must read the indices
+    (checked on every state, with a message that says so).
 
     Examples:
         >>> pop = as_population(nn.Linear(4, 2), 2)
@@ -269,10 +274,32 @@ def as_population(policy, num_actions: int) -> PolicyPopulation:
         population = policy
     else:
         network = _logits_network(policy)
-        population = NeuralPopulation(network, num_actions)
+        population = NeuralPopulation(network, num_actions, num_states=one_hot_states)
     if population.num_actions != num_actions:
         raise ValueError(f"the policy family has {population.num_actions} actions, the env {num_actions}.")
+    if one_hot_states is not None and isinstance(policy, PolicyPopulation):
+        _check_reads_indices(type(population).__name__, one_hot_states,
+                             lambda x: population.log_probs(torch.zeros(1, population.param_dim), x)[0], num_actions,
+                             "build it over OneHotFeatures({S}), or pass the network or ProbabilisticActor itself (it "
+                             "gets the one-hot rows back)")
     return population
+
+
+def _check_reads_indices(name: str, num_states: int, read, width: int, fix: str) -> None:
+    """Refuse, saying how to fix it, a map that cannot read the ``num_states`` state indices the library
+    makes of an env's one-hot states (``read``: indices ``[S + 1]`` -> ``[S + 1, width]``)."""
+    S = int(num_states)
+    states = torch.arange(S + 1) % S  # S + 1 rows: a map reading a [S] vector as one observation cannot pass by length
+    try:
+        with torch.no_grad():
+            out = read(states)
+        problem = None if tuple(out.shape) == (S + 1, width) else f"{S + 1} states gave shape {tuple(out.shape)}"
+    except (ValueError, RuntimeError, IndexError) as err:
+        problem = str(err).rstrip(".")
+    if problem is not None:
+        raise ValueError(f"the env writes its {S} states one-hot, which this library reads as state indices [T] (as "
+                         f"the tabular evaluators and certificate need), but {name} fails on them ({problem}): "
+                         f"{fix.format(S=S)}.")
 
 
 def _logits_network(policy) -> nn.Module:
@@ -858,7 +885,11 @@ def run_offline_cce(
     if config.bootstrap < 2:
         raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
-    population = as_population(policy, problem.num_actions)
+    population = as_population(policy, problem.num_actions, problem.num_states if problem.one_hot_states else None)
+    if problem.one_hot_states and features is not None:
+        _check_reads_indices(f"the value features {type(features).__name__}", problem.num_states, features.features,
+                             features.dim,
+                             "pass OneHotFeatures({S}) (or features of the state index)")
     spec = config.evaluator if evaluator is None else evaluator
     td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions, num_states=problem.num_states,
                              one_hot_states=problem.one_hot_states)
@@ -1022,8 +1053,11 @@ def run_offline_cce(
         name = optional_attribute(optional_attribute(env, "base_env", env), "env_name")
     file_kw: dict[str, Any] = {"kind": "parameters", "benchmark": str(name or type(env).__name__),
                                "config": run_config, "certified": summary["certified"], "claim": summary["claim"]}
-    if problem.num_states is not None and hasattr(population, "probs_table"):  # `safe-cce evaluate` reads the table
-        file_kw.update(kind="table", probs=population.probs_table(theta[None], problem.num_states)[0])
+    reads_indices = hasattr(population, "probs_table") or getattr(population, "num_states", None) is not None
+    if problem.num_states is not None and reads_indices:  # `safe-cce evaluate` reads the table
+        with torch.no_grad():
+            probs = population.log_probs(theta[None], torch.arange(problem.num_states)).exp()[0]
+        file_kw.update(kind="table", probs=probs)
     save_policy_file(out, algorithm="cce", theta=theta, **(file_kw if policy_file is None else policy_file))
     return {**summary, "theta": theta, "search_theta": search_theta, "population": population, "history": rows,
             "trainer": trainer}

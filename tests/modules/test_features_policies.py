@@ -157,3 +157,19 @@ def test_neural_population_searches_parameters_only_and_keeps_buffers():
 def test_neural_population_without_parameters_is_rejected():
     with pytest.raises(ValueError, match="no parameters"):
         NeuralPopulation(nn.Identity(), num_actions=2)
+
+
+def test_neural_population_over_state_indices_feeds_the_network_one_hot_rows():
+    """num_states: the population reads indices, the network gets the float one-hot rows (by hand)."""
+    net = nn.Linear(3, 2)
+    pop = NeuralPopulation(net, 2, num_states=3)
+    theta = pop.initial_theta()
+    with torch.no_grad():
+        by_hand = torch.log_softmax(net(torch.eye(3)[[2, 0, 2]]), -1)
+        assert torch.allclose(pop.log_probs(theta, torch.tensor([2, 0, 2]))[0], by_hand)
+    with pytest.raises(ValueError, match=r"reads state indices in \[0, 3\)"):
+        pop.log_probs(theta, torch.tensor([3]))
+    with pytest.raises(ValueError, match="reads state indices"):
+        pop.log_probs(theta, torch.eye(3))
+    with pytest.raises(ValueError, match="pass one"):
+        NeuralPopulation(net, 2, num_states=3, obs_scale=([0.0], [1.0]))

@@ -569,6 +569,83 @@ def test_one_hot_states_and_actions_as_gym_env_writes_them_by_default(tmp_path):
     assert torch.load(tmp_path / "indices" / "final_policy.pt", weights_only=False)["benchmark"] == "FrozenLake-v1"
 
 
+def test_a_network_actor_on_one_hot_states_gets_them_back_one_hot(tmp_path):
+    """A user's MLP ProbabilisticActor on GymEnv("FrozenLake-v1")'s default one-hot states: the library reads
+    the states as indices, and the network, written for the env's one-hot rows, gets those rows back (before,
+    the run failed inside torch's vmap on a [T] batch of indices). Its population's probabilities are the
+    network's own on the one-hot rows, and what the run claims holds in truth (gymnasium's exact table)."""
+    import gymnasium as gym
+    from tensordict.nn import TensorDictModule
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTransform
+    from torchrl.modules import ProbabilisticActor
+    from torchrl.modules.distributions import OneHotCategorical
+
+    from safe_cce.cmdp.toy_text import toy_text_model
+
+    def make():
+        return TransformedEnv(GymEnv("FrozenLake-v1"), Compose(InitTracker(), UnaryTransform(
+            in_keys=["observation"], out_keys=["cost"], fn=lambda o: o[..., [6, 10]].sum(-1, keepdim=True).float())))
+
+    class Logits(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = nn.Sequential(nn.Linear(16, 8), nn.Tanh(), nn.Linear(8, 4))
+
+        def forward(self, obs):  # the env's one-hot rows (int64)
+            return self.net(obs.float())
+
+    torch.manual_seed(0)
+    env = make()
+    env.set_seed(0)
+    actor = ProbabilisticActor(TensorDictModule(Logits(), in_keys=["observation"], out_keys=["logits"]),
+                               in_keys=["logits"], distribution_class=OneHotCategorical, return_log_prob=True,
+                               spec=env.action_spec)
+    collector = Collector(env, actor, frames_per_batch=3000, total_frames=3000)
+    batch = next(iter(collector))
+    collector.shutdown()
+    pop = as_population(actor, 4, one_hot_states=16)
+    net = actor.module[0].module
+    with torch.no_grad():
+        by_hand = torch.log_softmax(net(torch.eye(16, dtype=torch.int64)), -1)
+        assert torch.allclose(pop.log_probs(pop.initial_theta(), torch.arange(16))[0], by_hand, atol=1e-6)
+    s = run_offline_cce(make(), batch, actor, OneHotFeatures(16), tmp_path / "run", gamma=0.95, thresholds=[0.3],
+                        config=OfflineCCEConfig(iterations=3, samples=12, seed=0), progress=False)
+    model = toy_text_model(gym.make("FrozenLake-v1").unwrapped.P, lambda c: float(c in (6, 10)),
+                           torch.eye(16, dtype=torch.float64)[0], 0.95)
+    with torch.no_grad():
+        table = pop.log_probs(torch.as_tensor(s["theta"])[None], torch.arange(16))[0].exp().double()
+    truth = evaluate_policy(model, torch.cat([table / table.sum(-1, keepdim=True), torch.full((1, 4), 0.25).double()]))
+    assert not s["certified"] or float(truth["constraint"][0]) <= 0.3
+    # `safe-cce evaluate` reads the returned policy's table from the run's policy file
+    from safe_cce.trainers.policy_file import load_policy_file
+
+    saved = load_policy_file(tmp_path / "run")
+    assert saved["kind"] == "table" and torch.allclose(torch.as_tensor(saved["probs"]).double(), table, atol=1e-6)
+
+
+def test_a_map_that_cannot_read_state_indices_is_refused_with_the_fix(tmp_path):
+    """The env writes one-hot states; a population or value features built for [S] vectors cannot read the
+    indices the library makes of them: refused before anything runs, naming OneHotFeatures(S)."""
+    from torchrl.envs import GymEnv
+
+    from safe_cce.modules.features import StateFeatures
+
+    class Raw(StateFeatures):  # the one-hot row itself
+        dim = 16
+
+        def features(self, obs):
+            return obs.float()
+
+    with pytest.raises(ValueError, match=r"reads as state indices .* build it over OneHotFeatures\(16\)"):
+        as_population(SoftmaxPopulation(Raw(), 4), 4, one_hot_states=16)
+    assert as_population(SoftmaxPopulation(OneHotFeatures(16), 4), 4, one_hot_states=16) is not None
+    data = torch.zeros(1)  # never read: the features are refused first
+    with pytest.raises(ValueError, match=r"the value features Raw fails on them .* pass OneHotFeatures\(16\)"):
+        run_offline_cce(GymEnv("FrozenLake-v1"), data, SoftmaxPopulation(OneHotFeatures(16), 4), Raw(),
+                        tmp_path / "run", gamma=0.95, thresholds=[0.3])
+
+
 def test_a_bound_is_built_from_the_estimate_projected_onto_the_attainable_range():
     # G in [0, 20]: an estimate of -77.5 with standard error 26 is within 4.75 se of the range (attainable by its
     # noise) but its bound -77.5 + z 26 < 0 claims less than any policy can have; projected, the bound is 0 + z 26
