@@ -181,8 +181,25 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
     if type(population) is SoftmaxPopulation and not isinstance(population.features, OneHotFeatures):
         theta = solve_linear_behaviour(population, data)
         if theta is not None and reproduces_behaviour(population, data, theta):
-            return theta, LINEAR_BEHAVIOUR
+            rank, dim = _feature_span(population, data)
+            if rank == dim:
+                return theta, LINEAR_BEHAVIOUR
+            # the minimum-norm solve puts 0 along the directions the data's features never take: on FrozenLake-v1
+            # with one-hot float observations and 2,000 frames in 3 of 16 states, that guess (uniform elsewhere) was
+            # worth V 0.022 against the behaviour's 0.070
+            return theta, (f"{LINEAR_BEHAVIOUR} (the data's features span {rank} of their {dim} directions: along "
+                           "the others, where the data never went, it is a guess at 0: pass theta0= or fallback= your "
+                           "behaviour's parameters to keep it there)")
     return None, None
+
+
+def _feature_span(population, data, max_rows: int = 20000) -> tuple[int, int]:
+    """``(rank, dim)`` of the state features over (at most ``max_rows``, spread over) the data."""
+    T = int(data.batch_size[0])
+    pick = torch.linspace(0, T - 1, min(T, int(max_rows))).round().long()
+    with torch.no_grad():
+        F = population.preprocess(data.get("observation")[pick]).double().reshape(pick.numel(), -1)
+    return int(torch.linalg.matrix_rank(F)), int(F.shape[1])
 
 
 def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iterations: int = 50) -> torch.Tensor | None:

@@ -72,6 +72,33 @@ def test_a_behaviour_outside_the_linear_family_is_not_solved_for():
     assert behaviour_parameters(pop, td, torch.zeros(pop.param_dim)) == (None, None)
 
 
+def test_a_linear_behaviour_solved_where_the_features_do_not_span_says_it_is_a_guess_elsewhere():
+    """One-hot float observations of 4 states, data in states 0 and 1 only: the solve reproduces the two
+    visited rows (by hand) and says that along the 2 directions the data never take it is a guess at 0."""
+    from safe_cce.modules.features import StateFeatures
+
+    class Raw(StateFeatures):
+        dim = 4
+
+        def features(self, obs):
+            return obs.float()
+
+    pop = SoftmaxPopulation(Raw(), 2)
+    theta_b = torch.tensor([1.0, -0.5, 2.0, 0.3, 0.0, 0.5, -1.0, 0.7])
+    g = torch.Generator().manual_seed(0)
+    states = torch.randint(0, 2, (200,), generator=g)
+    obs = torch.eye(4)[states]
+    probs = torch.softmax(obs.double() @ theta_b.double().reshape(2, 4).T, -1)
+    action = torch.multinomial(probs, 1, generator=g)[:, 0]
+    td = _transitions(obs, action, probs[torch.arange(200), action])
+    theta, how = behaviour_parameters(pop, td, torch.zeros(8))
+    assert how.startswith(LINEAR_BEHAVIOUR) and "span 2 of their 4 directions" in how and "theta0=" in how
+    solved = torch.softmax(torch.eye(4).double() @ theta.double().reshape(2, 4).T, -1)
+    truth = torch.softmax(torch.eye(4).double() @ theta_b.double().reshape(2, 4).T, -1)
+    torch.testing.assert_close(solved[:2], truth[:2], rtol=0, atol=1e-5)
+    torch.testing.assert_close(solved[2:], torch.full((2, 2), 0.5, dtype=torch.float64), rtol=0, atol=1e-6)
+
+
 def test_the_tabular_behaviour_is_read_back_from_the_data():
     """A table with a zero (action 2 in state 1) drew the actions: the parameters found give every visited
     pair its probability; theta0 = 0 (uniform) is not the behaviour, so the table is what comes back."""
