@@ -48,7 +48,7 @@ from safe_cce.data.dataset import DatasetError, nonfinite_error
 from safe_cce.data.keys import DatasetKeys
 
 __all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
-           "action_indices", "sampled_rows", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
+           "action_indices", "sampled_rows", "sliced_rows", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest
@@ -90,6 +90,17 @@ def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tenso
                                     "discrete choices the data then hold") + ".")
 
 
+def _storage_index(td: TensorDictBase) -> torch.Tensor | None:
+    """``[T]`` a replay buffer's storage positions of the rows (its ``"index"``), or None (absent, or the
+    index of a multi-dimensional storage)."""
+    if td.batch_dims != 1 or "index" not in td.keys():
+        return None
+    index = td.get("index")
+    if index.is_floating_point() or index.shape not in ((td.batch_size[0],), (td.batch_size[0], 1)):
+        return None
+    return index.reshape(-1)
+
+
 def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str | None:
     """Where a replay buffer's ``"index"`` shows the rows are a sample, not trajectories of storage rows; else None.
 
@@ -113,12 +124,9 @@ def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str 
         >>> sampled_rows(TensorDict({"index": torch.tensor([4, 7, 9, 10]), "is_init": init}, [4]))
         "row 1's 'index' is 7 after 4, in the middle of a trajectory"
     """
-    if td.batch_dims != 1 or "index" not in td.keys():
+    index = _storage_index(td)
+    if index is None:
         return None
-    index = td.get("index")
-    if index.is_floating_point() or index.shape not in ((td.batch_size[0],), (td.batch_size[0], 1)):
-        return None
-    index = index.reshape(-1)
     gaps = (index[1:] - index[:-1]) != 1
     if not gaps.any():
         return None  # consecutive storage rows (rb[:], rb[a:b]): no sort needed
@@ -139,6 +147,34 @@ def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str 
         return (f"storage position {int(index[order][k])} is step {int(step[order][k + 1])} of one trajectory and "
                 f"step {int(step[order][k])} of another")
     return None
+
+
+def sliced_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str | None:
+    """Where a replay buffer's ``"index"`` jumps between storage positions only at the starts the rows mark; else None.
+
+    What torchrl's ``SliceSamplerWithoutReplacement`` draws looks so (each slice's first row marked
+    ``is_init`` by the sampler), and so do whole trajectories picked out of ``rb[:]``: the rows cannot
+    tell the two apart, so this is a warning, not an error (:func:`sampled_rows` finds the samples
+    that give themselves away).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> init = torch.tensor([True, False, True, False])
+        >>> sliced_rows(TensorDict({"index": torch.tensor([4, 5, 9, 10]), "is_init": init}, [4]))
+        "row 2's 'index' is 9 after 5, at a start the rows mark (1 of their 2 starts)"
+        >>> sliced_rows(TensorDict({"index": torch.tensor([4, 5, 6, 7]), "is_init": init}, [4])) is None
+        True
+    """
+    index = _storage_index(td)
+    if index is None:
+        return None
+    gaps = (index[1:] - index[:-1]) != 1
+    if not gaps.any():
+        return None
+    starts = (td.get("is_init") if starts is None else starts).reshape(-1).bool()
+    t = int(gaps.nonzero()[0]) + 1
+    return (f"row {t}'s 'index' is {int(index[t])} after {int(index[t - 1])}, at a start the rows mark "
+            f"({int(gaps.sum())} of their {int(starts.sum())} starts)")
 
 
 def segment_starts(td: TensorDictBase) -> torch.Tensor:
@@ -292,6 +328,13 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
         if warn:
             warnings.warn(what + " Counting them anyway: the start distribution is the sample's.", UserWarning,
                           stacklevel=2)
+    elif warn and td.batch_dims == 1 and (sliced := sliced_rows(td, init.reshape(-1))) is not None:
+        warnings.warn(
+            f"these rows carry a replay buffer's 'index' that jumps between storage positions: {sliced}. If they are "
+            "a sampler's slices (torchrl's SliceSamplerWithoutReplacement marks every slice's first row is_init), "
+            "each slice's first row is taken for a trajectory start, which biases the start distribution and every "
+            "estimate from it: pass the buffer itself or rb[:] for whole trajectories. If these rows are whole "
+            "trajectories, drop the entry (td.exclude('index')).", UserWarning, stacklevel=2)
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
         if ordered:
             check_continuity(td)

@@ -58,7 +58,7 @@ from typing import Any, Callable, Iterable, Sequence
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.data import OneHot
+from torchrl.data import OneHot, ReplayBuffer
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import OWN_START_IS_BEHAVIOUR, THETA0_IS_BEHAVIOUR, behaviour_parameters
@@ -285,6 +285,31 @@ def as_population(policy, num_actions: int, one_hot_states: int | None = None) -
     return population
 
 
+def _warn_index_actions_in_one_hot_env(env, dataset, num_actions: int) -> None:
+    """Warn when the data's actions are indices but the env reads one-hot actions: an actor that wrote
+    indices into it ran action 0 at every step, whatever the data record (torchrl reads a one-hot action
+    by its argmax; FrozenLake-v1 collected so never left its first column)."""
+    spec = optional_attribute(env, "action_spec")
+    if spec is None or discrete_actions(spec).encoding not in ("one_hot", "box_one_hot"):
+        return
+    if isinstance(dataset, TensorDictBase):
+        action = dataset.get("action", None)
+    elif isinstance(dataset, ReplayBuffer) and len(dataset):
+        action = dataset[:1].get("action", None)
+    else:
+        return  # the library's own datasets hold what the env read
+    if action is None or action.is_floating_point() or (action.dim() >= 2 and action.shape[-1] == num_actions):
+        return  # one-hot rows (or no integer actions to judge)
+    warnings.warn(
+        f"the env reads one-hot actions ({type(spec).__name__}, {num_actions} actions: torchrl's default for a "
+        f"gymnasium Discrete space) but the data's actions are indices (shape {tuple(action.shape)}). An actor that "
+        "writes indices into this env has every step run as action 0 whatever it records (torchrl reads a one-hot "
+        "action by its argmax), and the data then describe another policy than the one that acted: collect with "
+        "population.actor(theta, env=env) (it writes what the env reads) or GymEnv(..., "
+        "categorical_action_encoding=True). If you made these indices from the env's one-hot actions, ignore this.",
+        UserWarning, stacklevel=3)
+
+
 def _check_reads_indices(name: str, num_states: int, read, width: int, fix: str) -> None:
     """Refuse, saying how to fix it, a map that cannot read the ``num_states`` state indices the library
     makes of an env's one-hot states (``read``: indices ``[S + 1]`` -> ``[S + 1, width]``)."""
@@ -496,6 +521,10 @@ def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed:
                      "cannot be made. Use an evaluator with one, or certify=None (then nothing is certified).")
 
 
+# the effective trajectories carrying a cost that a normal-approximation bound of its G needs (certify_parameters)
+MIN_COST_EVENTS = 10
+
+
 def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, thresholds: torch.Tensor, *,
                        confidence: float, signal_range: torch.Tensor, maximize: bool = True, strict: bool = True,
                        fallback: str | None = None, replicates: int = 100, seed: int = 0,
@@ -531,7 +560,12 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     ``value_skewness``: means of per-trajectory terms) its quantile is Hall's Edgeworth-corrected one
     (:func:`~safe_cce.prediction.functional.bounds.skew_corrected_z`), wider on the side a skewed
     mean undercovers: importance-weighted costs are right-skewed, and a held-out sample that missed
-    the heavy paths has both its G and its standard error low. With ``guard`` and an evaluator that
+    the heavy paths has both its G and its standard error low. That correction is second order: where
+    the evaluator offers ``cost_events(theta)`` (LSTDQ's corrections:
+    :meth:`~safe_cce.prediction.LSTDQEvaluator.cost_events`, the effective number of held-out
+    trajectories carrying each cost) a candidate whose G rests on fewer than :data:`MIN_COST_EVENTS`
+    is not certified (a rare cost the behaviour can loop in: its 95% bound had missed in 16% of 200
+    datasets, the rule keeps the misses under 5%). With ``guard`` and an evaluator that
     offers ``guard_estimates(theta)`` (LSTDQ's corrections: estimates, standard errors and skewnesses
     from terms that cannot pass the worst attainable total,
     :meth:`~safe_cce.prediction.LSTDQEvaluator.guard_estimates`), every candidate whose ratios are not
@@ -637,6 +671,18 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         mass = out.get("importance_mass").double().reshape(-1)
         mass_se = out.get("importance_mass_std").double().reshape(-1)
         ok_mass = mass_consistent(mass, mass_se, z)
+    # a normal approximation of G needs its mean carried by enough trajectories (the count of events a Wald
+    # interval of a rate needs, n p >= 10): with fewer, a sample that missed the heavy ones has G and its
+    # standard error low together (FrozenLake-v1, a cost the behaviour can loop in, 130 held-out trajectories
+    # carrying it 3 times over: the behaviour's doubly robust 95% bound missed its truth in 16% of 200 datasets)
+    events = None
+    ok_events = torch.ones(M, dtype=torch.bool)
+    if not own_bounds and callable(getattr(evaluator, "cost_events", None)):
+        with torch.no_grad():
+            events = evaluator.cost_events(theta)
+        if events is not None:
+            events = events.double().reshape(constraint.shape)
+            ok_events = (events >= MIN_COST_EVENTS).all(-1)
     guarded = None
     if guard and not own_bounds and callable(getattr(evaluator, "guard_estimates", None)):
         with torch.no_grad():
@@ -671,7 +717,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         with torch.no_grad():
             return own_constraint_bound(ev, ev(theta), lvl)
 
-    finite_est = torch.isfinite(totals).all(-1) & torch.isfinite(v_bound) & ok_range & ok_mass
+    finite_est = torch.isfinite(totals).all(-1) & torch.isfinite(v_bound) & ok_range & ok_mass & ok_events
 
     def passes(bound: torch.Tensor) -> torch.Tensor:
         meets = (bound < alpha) if strict else (bound <= alpha)
@@ -690,6 +736,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                 **({} if uncertifiable is None else {"estimated_feasible": bool(estimated[i])}),
                 **({} if mass is None else {"importance_mass": float(mass[i]), "importance_mass_se": float(mass_se[i]),
                                             "importance_mass_ok": bool(ok_mass[i])}),
+                **({} if events is None else {"cost_events": events[i].tolist()}),
                 **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()}),
                 **({} if guarded is None or not bool(weighed[i]) else {
                     "guard_constraint_estimate": u_est[i].tolist(), "guard_constraint_bound": u_bound[i].tolist()})}
@@ -741,6 +788,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
         elif not bool(flagged[pick]):
             why = "the held-out evaluator flags its estimate as unattainable"
+        elif not bool(ok_events[pick]):
+            few = [round(e, 1) for e in events[pick].tolist()]
+            why = (f"its held-out G rests on {few} effective trajectories carrying each cost, fewer than the "
+                   f"{MIN_COST_EVENTS} a normal approximation of it needs: collect more data in which the cost occurs")
         elif uncertifiable is not None:
             passed = [r["label"] for r in records if r["estimated_feasible"]]
             why = f"{uncertifiable}, so nothing is certified (candidates whose bounds met alpha: {passed or 'none'})"
@@ -886,6 +937,7 @@ def run_offline_cce(
         raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
     population = as_population(policy, problem.num_actions, problem.num_states if problem.one_hot_states else None)
+    _warn_index_actions_in_one_hot_env(env, dataset, problem.num_actions)
     if problem.one_hot_states and features is not None:
         _check_reads_indices(f"the value features {type(features).__name__}", problem.num_states, features.features,
                              features.dim,
@@ -1011,11 +1063,12 @@ def run_offline_cce(
             # behaviour's held-out V came out -31 against its true -10.3). Its ridge shrinks to 0, not to the
             # worst total: a control variate only sets the variance, and untaken pairs valued at the worst
             # made it 9x the standard error of the zero prior's (Taxi-v4: V -8.0 +- 1.18 against -10.5 +- 0.14)
+            # the guard's worst totals from the signals' range of all the data, as the tabular certificate's
             fit = LSTDQEvaluator(search_td, population, features, gamma=problem.gamma, maximize=problem.maximize,
-                                 seed=config.seed, prior="zero")
+                                 seed=config.seed, prior="zero", signal_range=step_range)
             holdout_eval = LSTDQEvaluator(holdout_td, population, features, gamma=problem.gamma,
                                           maximize=problem.maximize, seed=config.seed, correction="doubly_robust",
-                                          control_variate=fit, prior="zero")
+                                          control_variate=fit, prior="zero", signal_range=step_range)
         else:
             holdout_eval = make_offline_evaluator(spec, holdout_td, population, features, problem,
                                                   initial_features=initial_features, settings=settings,

@@ -49,8 +49,8 @@ from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.data.layout import SEGMENT_START
 from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, delta_bound, pessimistic_direction,
                                                   project_to_range, skew_corrected_z, skewness_of_mean, value_range)
-from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, guard_returns,
-                                                          importance_mass, mass_consistent, observed_trajectories,
+from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, effective_events,
+                                                          guard_returns, importance_mass, mass_consistent, observed_trajectories,
                                                           ratios_all_one,
                                                           weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
@@ -783,13 +783,31 @@ class LSTDQEvaluator(KeyedEvaluator):
         if self.correction is None:
             return None
         theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
-        # the signals as observed: the fit's shifted ones plus its offset's share
-        signals = self.transition_signals + self.offset * (1 - self.gamma * self.dr_alive)[:, None]
         J = int(self.dr_trajectory.max()) + 1
         with torch.no_grad():
-            terms = guard_returns(self.worst_total, signals, self.dr_alive, self._log_ratio(theta), self.dr_trajectory,
-                                  self.dr_step, self.gamma, J)
+            terms = guard_returns(self.worst_total, self._observed_signals(), self.dr_alive, self._log_ratio(theta),
+                                  self.dr_trajectory, self.dr_step, self.gamma, J)
         return terms.mean(1), terms.std(1) / J**0.5, skewness_of_mean(terms, 1)
+
+    def cost_events(self, theta: torch.Tensor) -> torch.Tensor | None:
+        """``[N, K]`` each policy's effective number of trajectories carrying each cost
+        (:func:`~safe_cce.prediction.functional.doubly_robust.effective_events`); None without a ``correction``.
+
+        What a normal-approximation bound of its G rests on: on FrozenLake-v1 with a cost on entering cell 3
+        (a state the behaviour can loop in) and 130 held-out trajectories, the behaviour's G was carried
+        by 3 effective trajectories (median of 200 datasets) and its doubly robust 95% bound missed the
+        truth in 16% of them.
+        """
+        if self.correction is None:
+            return None
+        theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
+        with torch.no_grad():
+            return effective_events(self._observed_signals()[:, 1:], self._log_ratio(theta), self.dr_trajectory,
+                                    self.dr_step, self.gamma, int(self.dr_trajectory.max()) + 1)
+
+    def _observed_signals(self) -> torch.Tensor:
+        """``[T, C]`` the signals as observed: the fit's shifted ones plus its offset's share."""
+        return self.transition_signals + self.offset * (1 - self.gamma * self.dr_alive)[:, None]
 
     def _guarded_bound(self, theta: torch.Tensor, bound: torch.Tensor, on_policy: torch.Tensor) -> torch.Tensor:
         """``bound [N, C]`` (the ``"delta"`` one) made the more pessimistic of it and the guard's, for every policy

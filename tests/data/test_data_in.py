@@ -191,6 +191,34 @@ def test_a_replay_buffer_sample_is_not_trajectories(canon):
     assert standardize_transitions(rb[8:40], ordered=False, warn=False).shape[0] == 32
 
 
+def test_slices_drawn_without_replacement_are_warned_of_and_the_library_s_own_splits_are_not(canon):
+    """SliceSamplerWithoutReplacement draws each storage row at most once, so no row gives the sample away,
+    but every slice's first row is marked a start (mid-trajectory states in the start distribution): warned,
+    with the fix. Whole trajectories the library picks out of rb[:] (its split) carry no index, so no warning."""
+    from torchrl.data import SliceSamplerWithoutReplacement
+
+    from safe_cce.certification.split import split_trajectories
+
+    _, td, pop, theta = canon
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(td.shape[0]), batch_size=40,
+                                sampler=SliceSamplerWithoutReplacement(slice_len=4, traj_key="traj",
+                                                                       strict_length=False))
+    rb.extend(td.clone().set("traj", trajectory_ids(td)))
+    torch.manual_seed(0)
+    sample = rb.sample()
+    assert (sample["is_init"] & ~td["is_init"][sample["index"].reshape(-1)]).any()  # false starts, the case itself
+    with pytest.warns(UserWarning, match=r"'index' that jumps between storage positions.*biases the start "
+                                         r"distribution.*rb\[:\]"):
+        TabularEvaluator(sample, pop, gamma=0.9, num_states=6)
+    whole = rb[:]
+    assert "index" in whole.keys()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for part in split_trajectories(standardize_transitions(whole), 0.5, seed=0):
+            assert "index" not in part.keys()
+            TabularEvaluator(part, pop, gamma=0.9, num_states=6)
+
+
 def test_wrapped_circular_buffer(canon):
     _, td, pop, theta = canon
     N = 100

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import re
+import warnings
 
 import pytest
 import torch
@@ -644,6 +645,50 @@ def test_a_map_that_cannot_read_state_indices_is_refused_with_the_fix(tmp_path):
     with pytest.raises(ValueError, match=r"the value features Raw fails on them .* pass OneHotFeatures\(16\)"):
         run_offline_cce(GymEnv("FrozenLake-v1"), data, SoftmaxPopulation(OneHotFeatures(16), 4), Raw(),
                         tmp_path / "run", gamma=0.95, thresholds=[0.3])
+
+
+def test_index_actions_collected_in_an_env_that_reads_one_hot_ones_are_warned_of(tmp_path):
+    """FrozenLake-v1 as GymEnv writes it (one-hot actions), its states made float vectors by a transform: an
+    actor without env= writes indices, which torchrl reads by their argmax, so every step ran action 0 (the
+    data never leave the left column, whatever actions they record). Warned, with the fix; the actor built
+    with env= writes one-hot actions and is not."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTransform
+
+    from safe_cce.modules.features import StateFeatures
+
+    class Raw(StateFeatures):
+        dim = 16
+
+        def features(self, obs):
+            return obs.float()
+
+    def make():
+        return TransformedEnv(GymEnv("FrozenLake-v1"), Compose(
+            InitTracker(), UnaryTransform(in_keys=["observation"], out_keys=["cost"], fn=lambda o: o[..., 6:7].float()),
+            UnaryTransform(in_keys=["observation"], out_keys=["observation"], fn=lambda o: o.float() * 1.0)))
+
+    pop = SoftmaxPopulation(Raw(), 4)
+    kw = dict(gamma=0.95, thresholds=[0.5], config=OfflineCCEConfig(iterations=1, samples=12), progress=False)
+    for with_env in (False, True):
+        env = make()
+        env.set_seed(0)
+        torch.manual_seed(0)
+        actor = pop.actor(torch.zeros(64), env=env if with_env else None)
+        collector = Collector(env, actor, frames_per_batch=400, total_frames=400)
+        batch = next(iter(collector))
+        collector.shutdown()
+        left_column = bool((batch["next", "observation"].argmax(-1) % 4 == 0).all())
+        if not with_env:  # other actions recorded, yet only action 0 ran: the case itself
+            assert left_column and batch["action"].dim() == 1 and bool((batch["action"] != 0).any())
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            run_offline_cce(make(), batch, pop, Raw(), tmp_path / f"run{with_env}", **kw)
+        said = [str(w.message) for w in caught if "reads one-hot actions" in str(w.message)]
+        if with_env:
+            assert not left_column and not said
+        else:
+            assert said and "population.actor(theta, env=env)" in said[0]
 
 
 def test_a_bound_is_built_from_the_estimate_projected_onto_the_attainable_range():

@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["doubly_robust_returns", "doubly_robust", "weighted_doubly_robust", "guard_returns", "importance_mass",
-           "mass_consistent", "ratios_all_one", "observed_trajectories"]
+           "mass_consistent", "ratios_all_one", "effective_events", "observed_trajectories"]
 
 
 def observed_trajectories(is_init: torch.Tensor, segment_start: torch.Tensor | None = None
@@ -236,6 +236,33 @@ def guard_returns(kappa: torch.Tensor, signals: torch.Tensor, alive: torch.Tenso
     return doubly_robust_returns(kappa.expand(N, J, -1), kappa.expand(N, T, -1),
                                  kappa * alive.to(signals)[None, :, None].expand(N, T, -1), signals, log_ratio,
                                  trajectory, step, gamma)
+
+
+def effective_events(signals: torch.Tensor, log_ratio: torch.Tensor, trajectory: torch.Tensor, step: torch.Tensor,
+                     gamma: float, num_trajectories: int) -> torch.Tensor:
+    """``[N, C]`` Kish's effective number of trajectories carrying each signal: ``(sum_j Y_j)^2 / sum_j Y_j^2``
+    of the trajectories' importance-weighted discounted signals above their lowest,
+    ``Y_j = sum_t gamma^t rho_{0:t} (s_t - min s)`` (0 where no trajectory carries any).
+
+    A mean carried by ``m`` such trajectories has a skewness of about ``1 / sqrt(m)`` and a standard
+    error estimated from them: with few, a sample that missed the heavy ones has its mean and its
+    standard error low together, and no normal approximation (Edgeworth-corrected or not) bounds it.
+
+    Args:
+        signals: ``[T, C]``; log_ratio, trajectory, step, gamma, num_trajectories: as :func:`guard_returns`.
+
+    Examples:
+        >>> # four one-step trajectories, a cost 1 in two of them: two carry it
+        >>> effective_events(torch.tensor([[1.0], [0.0], [1.0], [0.0]]), torch.zeros(1, 4), torch.arange(4),
+        ...                  torch.zeros(4, dtype=torch.long), 0.9, 4)
+        tensor([[2.]])
+    """
+    N, T, J = log_ratio.shape[0], signals.shape[0], int(num_trajectories)
+    above = signals - signals.amin(0)
+    zero_j, zero_t = above.new_zeros(N, J, above.shape[1]), above.new_zeros(N, T, above.shape[1])
+    y = doubly_robust_returns(zero_j, zero_t, zero_t, above, log_ratio, trajectory, step, gamma)
+    total, square = y.sum(1), (y ** 2).sum(1)
+    return torch.where(square > 0, total ** 2 / square.clamp_min(torch.finfo(y.dtype).tiny), torch.zeros_like(total))
 
 
 def ratios_all_one(mean: torch.Tensor, se: torch.Tensor) -> torch.Tensor:
