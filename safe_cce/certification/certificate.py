@@ -258,8 +258,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
             behaviour is hopeless on the search part).
         procedure: ``"holm"`` or ``"bonferroni"`` (:data:`PROCEDURES`, above).
         uncertifiable: why these data can certify nothing, or None
-            (:func:`~safe_cce.certification.signal_range.flat_cost_reason`). The bounds are still computed and reported, but no candidate is certified and
-            the reason is the certificate's ``data["uncertifiable"]``.
+            (:func:`~safe_cce.certification.signal_range.flat_cost_reason`). The bounds are still
+            computed and reported, but no candidate is certified and the reason is the
+            certificate's ``data["uncertifiable"]``.
 
     Returns:
         ``(table [S, A], certificate)``.

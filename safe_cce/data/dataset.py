@@ -254,8 +254,11 @@ class BehaviourDataset(BaseDatasetExperienceReplay):
         return self
 
     def transitions(self) -> TensorDict:
-        """All transitions ``[T]`` in stored (time) order, whatever the sampler."""
-        return self.storage[:]
+        """All transitions ``[T]`` in stored (time) order, whatever the sampler (without the buffer's
+        ``"index"``: the storage's bookkeeping, by which trajectories picked out of these rows would read
+        as a sampler's slices, :func:`~safe_cce.data.layout.sliced_rows`)."""
+        td = self.storage[:]
+        return td.exclude("index") if "index" in td.keys() else td
 
     @property
     def num_constraints(self) -> int:

@@ -150,12 +150,13 @@ def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str 
 
 
 def sliced_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str | None:
-    """Where a replay buffer's ``"index"`` jumps between storage positions only at the starts the rows mark; else None.
+    """Where a replay buffer's ``"index"`` jumps between storage positions; else None.
 
-    What torchrl's ``SliceSamplerWithoutReplacement`` draws looks so (each slice's first row marked
-    ``is_init`` by the sampler), and so do whole trajectories picked out of ``rb[:]``: the rows cannot
-    tell the two apart, so this is a warning, not an error (:func:`sampled_rows` finds the samples
-    that give themselves away).
+    Read after :func:`sampled_rows` (which finds the samples that give themselves away) found
+    nothing, so every jump is at a start the rows mark. What torchrl's
+    ``SliceSamplerWithoutReplacement`` draws looks so (each slice's first row marked ``is_init`` by
+    the sampler), and so do whole trajectories picked out of ``rb[:]``: the rows cannot tell the
+    two apart, so this is a warning, not an error.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -335,6 +336,8 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
             "each slice's first row is taken for a trajectory start, which biases the start distribution and every "
             "estimate from it: pass the buffer itself or rb[:] for whole trajectories. If these rows are whole "
             "trajectories, drop the entry (td.exclude('index')).", UserWarning, stacklevel=2)
+    if "index" in td.keys():  # the storage's bookkeeping, read above: trajectories picked out later would read as slices
+        td = td.exclude("index")
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
         if ordered:
             check_continuity(td)

@@ -50,8 +50,8 @@ from safe_cce.data.layout import SEGMENT_START
 from safe_cce.prediction.functional.bounds import (Z_ATTAINABLE, attainable, delta_bound, pessimistic_direction,
                                                   project_to_range, skew_corrected_z, skewness_of_mean, value_range)
 from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_robust_returns, effective_events,
-                                                          guard_returns, importance_mass, mass_consistent, observed_trajectories,
-                                                          ratios_all_one,
+                                                          guard_returns, importance_mass, mass_consistent,
+                                                          observed_trajectories, ratios_all_one,
                                                           weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
