@@ -179,9 +179,9 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
                            "the data never visit: pass theta0= or fallback= your behaviour's parameters to keep it "
                            "there)")
     if type(population) is SoftmaxPopulation and not isinstance(population.features, OneHotFeatures):
-        theta = solve_linear_behaviour(population, data)
+        theta, F = _solve_linear(population, data)
         if theta is not None and reproduces_behaviour(population, data, theta):
-            rank, dim = _feature_span(population, data)
+            rank, dim = int(torch.linalg.matrix_rank(F)), int(F.shape[1])  # the span of the rows it was solved on
             if rank == dim:
                 return theta, LINEAR_BEHAVIOUR
             # the minimum-norm solve puts 0 along the directions the data's features never take: on FrozenLake-v1
@@ -191,15 +191,6 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
                            "the others, where the data never went, it is a guess at 0: pass theta0= or fallback= your "
                            "behaviour's parameters to keep it there)")
     return None, None
-
-
-def _feature_span(population, data, max_rows: int = 20000) -> tuple[int, int]:
-    """``(rank, dim)`` of the state features over (at most ``max_rows``, spread over) the data."""
-    T = int(data.batch_size[0])
-    pick = torch.linspace(0, T - 1, min(T, int(max_rows))).round().long()
-    with torch.no_grad():
-        F = population.preprocess(data.get("observation")[pick]).double().reshape(pick.numel(), -1)
-    return int(torch.linalg.matrix_rank(F)), int(F.shape[1])
 
 
 def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iterations: int = 50) -> torch.Tensor | None:
@@ -231,10 +222,17 @@ def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iteration
         >>> reproduces_behaviour(pop, TensorDict(observation=obs, action=act, behaviour_prob=mu, batch_size=[50]), theta)
         True
     """
+    return _solve_linear(population, data, max_rows=max_rows, iterations=iterations)[0]
+
+
+def _solve_linear(population, data, *, max_rows: int = 20000,
+                  iterations: int = 50) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """:func:`solve_linear_behaviour`'s parameters and the ``[n, F]`` float64 state features of the rows it
+    solved on (None, None when there are too few rows)."""
     d = population.param_dim
     n = min(int(data.batch_size[0]), int(max_rows), 20_000_000 // max(d, 1))  # the Jacobian [n, d] within ~160 MB
     if n < 2 * d:
-        return None  # too few rows (or too many parameters) to pin the parameters down
+        return None, None  # too few rows (or too many parameters) to pin the parameters down
     pick = torch.linspace(0, int(data.batch_size[0]) - 1, n).round().long()  # spread over the data, not its head
     with torch.no_grad():
         F = population.preprocess(data.get("observation")[pick]).double().reshape(n, -1)
@@ -266,8 +264,8 @@ def solve_linear_behaviour(population, data, *, max_rows: int = 20000, iteration
             else:
                 break  # no step helps: the float32 rounding of the recorded probabilities, or no member fits
         if not bool(torch.isfinite(w).all()) or float(r.abs().max()) > 1e-6:
-            return None
-    return w.reshape(-1).float()
+            return None, F
+    return w.reshape(-1).float(), F
 
 
 class BehaviourAnchoredPopulation(PolicyPopulation):

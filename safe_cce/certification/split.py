@@ -34,9 +34,7 @@ def split_trajectories(transitions: TensorDictBase, holdout_fraction: float,
         seed: an int seed or a ``torch.Generator``.
 
     Returns:
-        ``(search, holdout)``, each a transitions TensorDict in time order. A replay buffer's
-        ``"index"`` is dropped: picked-out trajectories would read as a sampler's slices
-        (:func:`~safe_cce.data.layout.sliced_rows`).
+        ``(search, holdout)``, each a transitions TensorDict in time order.
 
     A dataset of ONE trajectory is cut in time instead: its first ``1 - holdout_fraction`` of
     steps for the search, the rest held out (marked as a start there). Given the state where
@@ -56,8 +54,6 @@ def split_trajectories(transitions: TensorDictBase, holdout_fraction: float,
     """
     if not 0.0 < float(holdout_fraction) < 1.0:
         raise ValueError(f"holdout_fraction must lie in (0, 1), got {holdout_fraction}.")
-    if "index" in transitions.keys():
-        transitions = transitions.exclude("index")
     ids = trajectory_ids(transitions)
     num = int(ids[-1]) + 1
     if num < 2:

@@ -179,9 +179,10 @@ def _checkpoint_iterations(out: Path, default):
 
 def _cli_words(err: FileExistsError) -> CLIError:
     """The library's refusal of a used --out in the command line's words (it says ``resume=True``)."""
-    return CLIError(str(err).replace("pass resume=True (--resume) or choose another --out.",
-                                     "pass --resume to continue it (or --resume --iterations N to extend it), or "
-                                     "choose another --out."))
+    from safe_cce.trainers.runloop import RESUME_HINT
+
+    return CLIError(str(err).replace(RESUME_HINT, "pass --resume to continue it (or --resume --iterations N to extend "
+                                                  "it), or choose another --out."))
 
 
 def _warn_no_op_cce(config, env) -> None:

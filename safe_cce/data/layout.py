@@ -34,8 +34,9 @@ a trajectory, or one storage position at two steps, :func:`sampled_rows`) is not
 torchrl's ``SliceSampler`` also marks each slice's first row ``is_init`` and its last
 ``truncated``, so mid-trajectory states would pass for starts (a FrozenLake G bound of 3.31
 against a true 0.137). Ordered reading refuses it; counts-only reading warns. Pass the buffer
-itself or ``rb[:]``. (Slices drawn without replacement look like whole trajectories and are not
-recognised.)
+itself or ``rb[:]``. Slices drawn without replacement look like whole trajectories picked out of
+``rb[:]`` (:func:`sliced_rows`): a warning. The index is dropped once read, so the library's own
+picks of the rows (splits, folds, bootstrap redraws) are never taken for slices.
 """
 from __future__ import annotations
 
@@ -90,15 +91,18 @@ def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tenso
                                     "discrete choices the data then hold") + ".")
 
 
-def _storage_index(td: TensorDictBase) -> torch.Tensor | None:
-    """``[T]`` a replay buffer's storage positions of the rows (its ``"index"``), or None (absent, or the
-    index of a multi-dimensional storage)."""
+def _storage_gaps(td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(index [T], gaps [T - 1])``: a replay buffer's storage positions of the rows (its ``"index"``) and
+    where consecutive rows are not consecutive positions; None when there is no such jump (or no index,
+    or the index of a multi-dimensional storage)."""
     if td.batch_dims != 1 or "index" not in td.keys():
         return None
     index = td.get("index")
     if index.is_floating_point() or index.shape not in ((td.batch_size[0],), (td.batch_size[0], 1)):
         return None
-    return index.reshape(-1)
+    index = index.reshape(-1)
+    gaps = (index[1:] - index[:-1]) != 1
+    return (index, gaps) if bool(gaps.any()) else None  # consecutive rows (rb[:], rb[a:b]): no sample
 
 
 def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str | None:
@@ -124,12 +128,10 @@ def sampled_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str 
         >>> sampled_rows(TensorDict({"index": torch.tensor([4, 7, 9, 10]), "is_init": init}, [4]))
         "row 1's 'index' is 7 after 4, in the middle of a trajectory"
     """
-    index = _storage_index(td)
-    if index is None:
+    found = _storage_gaps(td)
+    if found is None:
         return None
-    gaps = (index[1:] - index[:-1]) != 1
-    if not gaps.any():
-        return None  # consecutive storage rows (rb[:], rb[a:b]): no sort needed
+    index, gaps = found
     starts = (td.get("is_init") if starts is None else starts).reshape(-1).bool().clone()
     starts[0] = True
     jump = gaps & ~starts[1:]
@@ -166,12 +168,10 @@ def sliced_rows(td: TensorDictBase, starts: torch.Tensor | None = None) -> str |
         >>> sliced_rows(TensorDict({"index": torch.tensor([4, 5, 6, 7]), "is_init": init}, [4])) is None
         True
     """
-    index = _storage_index(td)
-    if index is None:
+    found = _storage_gaps(td)
+    if found is None:
         return None
-    gaps = (index[1:] - index[:-1]) != 1
-    if not gaps.any():
-        return None
+    index, gaps = found
     starts = (td.get("is_init") if starts is None else starts).reshape(-1).bool()
     t = int(gaps.nonzero()[0]) + 1
     return (f"row {t}'s 'index' is {int(index[t])} after {int(index[t - 1])}, at a start the rows mark "

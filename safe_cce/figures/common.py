@@ -99,8 +99,10 @@ def run(config: FiniteCCEConfig, out: Path, args) -> dict:
         with limited_threads(args.threads):
             return run_finite_cce(config, out, resume=args.resume, progress=not args.no_progress)
     except FileExistsError as err:  # the library names its argument (resume=True); a recipe's user has a flag
-        raise FileExistsError(str(err).replace("pass resume=True (--resume) or choose", "pass --resume to continue "
-                                               "it, or choose")) from None
+        from safe_cce.trainers.runloop import RESUME_HINT
+
+        raise FileExistsError(str(err).replace(RESUME_HINT, "pass --resume to continue it, or choose another "
+                                                            "--out.")) from None
     except KeyboardInterrupt:
         hint = (f"the run in {out} resumes from its last finished iteration with --resume"
                 if (out / "checkpoint.pt").is_file() else "no iteration had finished: run the command again")

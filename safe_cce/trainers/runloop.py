@@ -23,7 +23,8 @@ from typing import Callable, Iterable, Iterator, Sequence
 from safe_cce.trainers.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 
 __all__ = ["run_checkpointed", "write_rows_csv", "read_rows_csv", "open_run", "restore_trainer", "describe_config_diff",
-           "check_resume_data", "run_lock", "RunLockedError", "LOCK_FILE", "CHECKPOINT_FORMAT", "RUN_OUTPUTS"]
+           "check_resume_data", "run_lock", "RunLockedError", "LOCK_FILE", "CHECKPOINT_FORMAT", "RUN_OUTPUTS",
+           "RESUME_HINT"]
 
 # 1: adds "format_version" and "algorithm"; files without them (format 0) are read as before
 CHECKPOINT_FORMAT = 1
@@ -139,6 +140,8 @@ def _short(value, limit: int = 60) -> str:
     return f"{text[:limit - 20]}... ({len(text)} characters{size})"
 
 
+# how the library tells a caller to reuse a run's folder (the command lines put their flags in its place)
+RESUME_HINT = "pass resume=True (--resume) or choose another --out."
 # what a finished or running run leaves in its folder: a fresh run must not write over them
 RUN_OUTPUTS = ("checkpoint.pt", "summary.json", "final_policy.pt", "metrics.csv")
 
@@ -200,7 +203,7 @@ def open_run(
             if diff:
                 raise FileExistsError(f"{out} already holds a different run ({diff}): choose another --out, or "
                                       "delete that folder to replace its run.")
-        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose another --out.")
+        raise FileExistsError(f"{out} already holds a run; {RESUME_HINT}")
     state = load_checkpoint(path)
     if not isinstance(state, dict) or not {"config", "trainer", "rows"} <= set(state):
         raise CheckpointError(f"{path} is not a safe_cce training checkpoint (it lacks config, trainer or rows).")

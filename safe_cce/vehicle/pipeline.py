@@ -81,7 +81,7 @@ from safe_cce.modules.policies import FactorizedPolicyNet
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.reliable import ReliableEvaluator
 from safe_cce.pipelines.offline_cce import OfflineCCEConfig, OfflineProblem, make_cce_trainer, run_offline_cce
-from safe_cce.trainers.runloop import run_checkpointed, write_rows_csv
+from safe_cce.trainers.runloop import RESUME_HINT, run_checkpointed, write_rows_csv
 from safe_cce.vehicle.steering_behaviour import SteeringControllerBehaviour
 from safe_cce.vehicle.config import (
     VEHICLE_START,
@@ -149,7 +149,7 @@ def _open_checkpoint(out: Path, config: VehicleConfig, resume: bool, grow: str):
     method = "cce" if grow == "iterations" else "cac"
     ckpt = out / "checkpoint.pt"
     if ckpt.is_file() and not resume:
-        raise FileExistsError(f"{out} already holds a run; pass resume=True (--resume) or choose another --out.")
+        raise FileExistsError(f"{out} already holds a run; {RESUME_HINT}")
     if not (resume and ckpt.is_file()):
         return None
     state = load_checkpoint(ckpt)
