@@ -170,14 +170,24 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
         # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
         theta = population.temperature * behaviour_start(behaviour_table(stats))
         if reproduces_behaviour(population, data, theta):
-            unseen = int((stats.pair_count().sum(-1) == 0).sum())
-            if unseen == 0:
+            counts = stats.pair_count()
+            unseen = int((counts.sum(-1) == 0).sum())
+            # a visited state with two or more actions never taken: the mass the behaviour left there is spread
+            # evenly over them, a guess as much as the uniform rows (one such action gets exactly what is left)
+            # (FrozenLake8x8-v1, 40,000 frames: 2 such states)
+            untaken = counts == 0
+            left = (behaviour_table(stats) * untaken).sum(-1)
+            guessed = (counts.sum(-1) > 0) & (untaken.sum(-1) >= 2) & (left > 1e-9)
+            partly = int(guessed.sum())
+            if unseen == 0 and partly == 0:
                 return theta, "the behaviour table the data record"
             # where the data never went the table can only guess (uniform): on Taxi-v4 with 1,000 frames that
             # guess was worth V -24 to -30 against the behaviour's -10.3
-            return theta, (f"the behaviour table the data record (uniform in the {unseen} of {num_states} states "
-                           "the data never visit: pass theta0= or fallback= your behaviour's parameters to keep it "
-                           "there)")
+            where = [f"uniform in the {unseen} of {num_states} states the data never visit"] if unseen else []
+            if partly:
+                where.append(f"in {partly} visited state{'s' * (partly > 1)} spread evenly over the actions never taken")
+            return theta, (f"the behaviour table the data record ({'; '.join(where)}: pass theta0= or fallback= your "
+                           "behaviour's parameters to keep it there)")
     if type(population) is SoftmaxPopulation and not isinstance(population.features, OneHotFeatures):
         theta, F = _solve_linear(population, data)
         if theta is not None and reproduces_behaviour(population, data, theta):

@@ -20,7 +20,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.data.layout import TRAJ_IDS, action_indices, standardize_transitions
 
-__all__ = ["TabularStatistics", "as_transitions", "STATISTICS_FILE"]
+__all__ = ["TabularStatistics", "as_transitions", "joined_batches", "STATISTICS_FILE"]
 
 STATISTICS_FILE = "tabular_statistics.pt"
 _FORMAT_VERSION = 1
@@ -32,8 +32,9 @@ def as_transitions(dataset, keys: DatasetKeys | None = None, *, ordered: bool = 
     """The transitions ``[T]`` of any dataset form this library reads, in the dataset layout.
 
     Accepts a :class:`~safe_cce.data.dataset.BehaviourDataset`, the TorchRL dataset class
-    (:class:`~safe_cce.data.torchrl_dataset.SafeCCEOfflineDataset`), any TorchRL replay buffer, or a
-    transitions TensorDict itself (``[T]`` or ``[*B, T]``); ``keys`` (a
+    (:class:`~safe_cce.data.torchrl_dataset.SafeCCEOfflineDataset`), any TorchRL replay buffer, a
+    transitions TensorDict itself (``[T]`` or ``[*B, T]``), or a list of a collector's batches in
+    the order it gave them (:func:`joined_batches`); ``keys`` (a
     :class:`~safe_cce.data.keys.DatasetKeys`) says where a dataset with other names keeps each entry,
     and :func:`~safe_cce.data.layout.standardize_transitions` reads TorchRL's forms of the entries
     (``action_log_prob``, one-hot actions, ``[T]`` costs, collector trajectory ids, a missing
@@ -44,6 +45,8 @@ def as_transitions(dataset, keys: DatasetKeys | None = None, *, ordered: bool = 
             sequence, and a wrapped circular buffer without trajectory ids is refused. False for
             estimators that only count transitions.
     """
+    if isinstance(dataset, (list, tuple)):
+        dataset = joined_batches(dataset)
     if isinstance(dataset, TensorDictBase):
         td = dataset
     elif hasattr(dataset, "transitions"):
@@ -58,9 +61,37 @@ def as_transitions(dataset, keys: DatasetKeys | None = None, *, ordered: bool = 
                 "storage that holds all of it, or use a counts-only (tabular) estimator, which reads it as is.")
     else:
         raise TypeError(
-            f"expected a BehaviourDataset, a TorchRL replay buffer or a transitions TensorDict; got {type(dataset).__name__}."
+            f"expected a BehaviourDataset, a TorchRL replay buffer, a transitions TensorDict or a list of collector "
+            f"batches; got {type(dataset).__name__}."
         )
     return standardize_transitions(td, keys, ordered=ordered)
+
+
+def joined_batches(batches) -> TensorDictBase:
+    """Collector batches kept in a list, in the order the collector gave them, as one TensorDict.
+
+    Each batch is ``[T_i]`` or ``[*B, T_i]`` (one row of ``B`` per env copy); they are joined along time,
+    so a copy's trajectory that runs on from one batch into the next stays one trajectory (the layout's
+    continuity check names the first row where a join does not run on: batches of different collectors,
+    or out of order).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> joined_batches([TensorDict({"x": torch.zeros(2, 3)}, [2, 3]), TensorDict({"x": torch.ones(2, 1)}, [2, 1])]).batch_size
+        torch.Size([2, 4])
+    """
+    batches = list(batches)
+    if not batches or not all(isinstance(b, TensorDictBase) for b in batches):
+        kinds = sorted({type(b).__name__ for b in batches}) or ["nothing"]
+        raise TypeError(f"a list of data must hold the collector's TensorDict batches; got {', '.join(kinds)}. Pass "
+                        "one TensorDict (torch.cat the batches along time), a replay buffer or a BehaviourDataset.")
+    lead = {tuple(b.batch_size[:-1]) for b in batches if b.batch_dims}
+    if len(lead) > 1 or any(b.batch_dims == 0 for b in batches):
+        shapes = ", ".join(str(tuple(b.batch_size)) for b in batches[:4])
+        raise ValueError(f"the collector batches have different env batch shapes ({shapes}...): batches of one "
+                         "collector are [*B, T] with the same B; join the others yourself or pass them as "
+                         "separate datasets.")
+    return batches[0] if len(batches) == 1 else torch.cat(batches, dim=-1)
 
 
 def _wrapped(buffer: ReplayBuffer) -> bool:

@@ -120,6 +120,16 @@ def test_the_tabular_behaviour_is_read_back_from_the_data():
     theta, how = behaviour_parameters(pop, td[seen], torch.zeros(pop.param_dim), num_states=S)
     assert how.startswith("the behaviour table the data record (uniform in the 1 of 4 states the data never visit")
     torch.testing.assert_close(pop.probs_table(theta[None], S)[0][3], torch.full((A,), 1 / A), rtol=0, atol=1e-6)
+    # state 2 seen with one action missing: what is left is exactly that action's, no guess; with two missing
+    # (state 0 taking only action 0) the 0.4 left is split evenly, a guess, and the description says so too
+    exact_rest = ~((obs == 2) & (action == 2))
+    assert behaviour_parameters(pop, td[exact_rest], torch.zeros(pop.param_dim), num_states=S)[1] == (
+        "the behaviour table the data record")
+    partial = seen & ~((obs == 0) & (action != 0))
+    theta, how = behaviour_parameters(pop, td[partial], torch.zeros(pop.param_dim), num_states=S)
+    assert how.startswith("the behaviour table the data record (uniform in the 1 of 4 states the data never visit; "
+                          "in 1 visited state spread evenly over the actions never taken: pass theta0=")
+    torch.testing.assert_close(pop.probs_table(theta[None], S)[0][0], torch.tensor([0.6, 0.2, 0.2]), rtol=0, atol=1e-6)
 
 
 def test_a_behaviour_no_member_reproduces_gives_no_fallback():

@@ -29,7 +29,7 @@ from safe_cce.data.torchrl_dataset import transitions_from_rollout
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction import OffPolicyEvaluator, TabularEvaluator
-from safe_cce.prediction.statistics import TabularStatistics
+from safe_cce.prediction.statistics import TabularStatistics, as_transitions
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -373,6 +373,34 @@ def test_collector_over_several_envs_grouped_by_trajectory_ids():
     a = TabularStatistics.from_dataset(rb, 16, 4)
     b = TabularStatistics.from_dataset(transitions_from_rollout(per_copy.exclude("logits")), 16, 4)
     assert torch.equal(a.index, b.index) and torch.equal(a.count, b.count) and torch.equal(a.start_count, b.start_count)
+
+
+def test_a_list_of_collector_batches_is_the_batches_joined_along_time():
+    """A user who keeps the collector's batches in a list passes the list: [2, 30] SerialEnv batches
+    joined along time give the counts of each copy's series in time order; batches out of order are named
+    at the row where they do not run on."""
+    batches = collector_batches(lambda: SerialEnv(2, frozen_lake), 60, 240)
+    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+    got = TabularStatistics.from_dataset(batches, 16, 4)
+    per_copy = torch.cat([torch.cat([b[i] for b in batches]) for i in range(2)])
+    want = TabularStatistics.from_dataset(transitions_from_rollout(per_copy.exclude("logits")), 16, 4)
+    assert torch.equal(got.index, want.index) and torch.equal(got.count, want.count)
+    assert torch.equal(got.start_count, want.start_count)
+    theta = torch.zeros(1, pop.param_dim)
+    a, b = (TabularEvaluator(d, pop, gamma=0.95, num_states=16)(theta) for d in (batches, torch.cat(batches, -1)))
+    assert torch.equal(a["value"], b["value"]) and torch.equal(a["constraint"], b["constraint"])
+    # a batch of another collector starts afresh (is_init), so it joins as new trajectories; batches out of
+    # order do not run on, and the first such row is named
+    other = collector_batches(lambda: SerialEnv(2, frozen_lake), 60, 60, seed=1)
+    fresh = as_transitions(batches[:1] + other)
+    assert int(fresh["is_init"].sum()) == int(batches[0]["is_init"].sum() + other[0]["is_init"].sum())
+    swapped = [b.exclude(("collector", "traj_ids")) for b in (batches[3], batches[1])]
+    with pytest.raises(DatasetError, match="next observation differs"):
+        as_transitions(swapped)
+    with pytest.raises(TypeError, match="collector's TensorDict batches; got dict"):
+        as_transitions([{"observation": torch.zeros(3)}])
+    with pytest.raises(ValueError, match="different env batch shapes"):
+        as_transitions([batches[0], batches[1][0]])
 
 
 def test_split_trajectories_batch_drops_the_padding():
