@@ -40,6 +40,7 @@ picks of the rows (splits, folds, bootstrap redraws) are never taken for slices.
 """
 from __future__ import annotations
 
+import math
 import warnings
 
 import torch
@@ -49,7 +50,7 @@ from safe_cce.data.dataset import DatasetError, nonfinite_error
 from safe_cce.data.keys import DatasetKeys
 
 __all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
-           "action_indices", "sampled_rows", "sliced_rows", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
+           "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest
@@ -78,11 +79,17 @@ def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tenso
         one_hot = (ones | zeros).all(-1) & (ones.sum(-1) == 1)
         if not one_hot.all():
             t = int((~one_hot).nonzero()[0])
+            # a 0/1 row with several 1s is what torchrl's OneHotCategorical writes as its mode where actions tie
+            tied = bool((ones | zeros)[t].all() and ones[t].sum() > 1)
             raise DatasetError(
                 f"{name} of shape {tuple(action.shape)} ({action.dtype}) is read as one-hot rows [T, A], but row {t} "
-                f"is {action[t].tolist()}, not one 1 and the rest 0. Store discrete actions as indices [T] (int64) "
-                "or one-hot rows; for continuous actions collect through torchrl's ActionDiscretizer (the data then "
-                "hold the discrete choices).")
+                f"is {action[t].tolist()}, not one 1 and the rest 0. "
+                + ("Several 1s are a torchrl OneHotCategorical actor's mode where its probabilities tie: it played "
+                   "its mode, as actors do outside set_exploration_type(ExplorationType.RANDOM) (e.g. in "
+                   "env.rollout(n, actor)); collect again inside `with set_exploration_type(ExplorationType.RANDOM):` "
+                   "or with a Collector, which samples." if tied else
+                   "Store discrete actions as indices [T] (int64) or one-hot rows; for continuous actions collect "
+                   "through torchrl's ActionDiscretizer (the data then hold the discrete choices)."))
         return action.to(torch.int64).argmax(-1)
     raise DatasetError(
         f"{name} must be integer indices [T] = [{T}] or one-hot rows [T, A]; got {action.dtype} "
@@ -336,6 +343,7 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
             "each slice's first row is taken for a trajectory start, which biases the start distribution and every "
             "estimate from it: pass the buffer itself or rb[:] for whole trajectories. If these rows are whole "
             "trajectories, drop the entry (td.exclude('index')).", UserWarning, stacklevel=2)
+    check_actions_were_drawn(td, changes.get("action", action), real)
     if "index" in td.keys():  # the storage's bookkeeping, read above: trajectories picked out later would read as slices
         td = td.exclude("index")
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
@@ -367,6 +375,62 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     if ordered:
         check_continuity(out)
     return out
+
+
+# the chance under the recorded probabilities below which "every action is its row's mode" is taken for a
+# deterministic run (a test of the data against the behaviour they claim, at level 1e-6)
+MODE_RUN_LEVEL = 1e-6
+
+
+def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, real: torch.Tensor | None = None) -> None:
+    """Refuse data whose actions are every row's most likely one under the recorded ``logits``, when the recorded
+    probabilities give that run a chance under :data:`MODE_RUN_LEVEL`.
+
+    A torchrl ``ProbabilisticActor`` plays its distribution's mode outside
+    ``set_exploration_type(ExplorationType.RANDOM)`` (``env.rollout(n, actor)`` sets none; a ``Collector`` does)
+    and still records the log-probability of the action it played: the data then claim a stochastic behaviour
+    that never ran (FrozenLake-v1, a uniform actor, ``env.rollout(3000, actor)``: action 0 at every step, each
+    recorded at probability 0.25). Importance ratios, the behaviour read back from the data and every
+    estimate resting on them are then wrong. Under the recorded probabilities the chance that every action is
+    its row's first most likely one (``logits.argmax``, the mode torchrl plays) is ``prod_t max_a mu(a|s_t)``,
+    so the test cannot fire on a behaviour that did sample from its probabilities more often than 1 in 10^6;
+    a truly deterministic behaviour (probability 1) passes.
+
+    Args:
+        td: the transitions (``[*B, T]``), with ``"logits"`` ``[*B, T, A]`` when the actor wrote them.
+        action: ``[*B, T]`` integer actions (None: nothing to check).
+        real: ``[prod(B) T]`` the rows that are transitions (a ``split_trajs`` batch's mask), or None.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"logits": torch.zeros(20, 4)}, [20])
+        >>> check_actions_were_drawn(td, torch.randint(4, (20,), generator=torch.Generator().manual_seed(0)))
+        >>> check_actions_were_drawn(td, torch.zeros(20, dtype=torch.long))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        safe_cce.data.dataset.DatasetError: every one of the 20 actions is its row's most likely one under the recorded logits...
+    """
+    logits = _get(td, "logits")
+    if action is None or logits is None or not logits.is_floating_point() or logits.dim() != td.batch_dims + 1:
+        return
+    logits, action = logits.reshape(-1, logits.shape[-1]), action.reshape(-1)
+    if real is not None:
+        logits, action = logits[real], action[real]
+    if logits.shape[0] != action.shape[0] or not logits.shape[0]:
+        return
+    log_p = torch.log_softmax(logits.double(), -1)
+    mode = log_p.argmax(-1)
+    if not torch.equal(mode, action.long()):
+        return
+    log_chance = float(log_p.gather(-1, mode[:, None]).sum())
+    if log_chance < math.log(MODE_RUN_LEVEL):
+        raise DatasetError(
+            f"every one of the {action.numel()} actions is its row's most likely one under the recorded logits, a run "
+            f"the recorded probabilities give a chance of 10^{log_chance / math.log(10):.0f}: the actor played its mode "
+            "(a torchrl ProbabilisticActor does outside set_exploration_type(ExplorationType.RANDOM), e.g. in "
+            "env.rollout(n, actor)), so the recorded behaviour probabilities are not the policy that acted. Collect "
+            "again inside `with set_exploration_type(ExplorationType.RANDOM):` (torchrl.envs.utils) or with a "
+            "Collector, which samples.")
 
 
 def check_continuity(td: TensorDictBase) -> None:

@@ -18,13 +18,14 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer, Unbounded
 from torchrl.envs import GymEnv, InitTracker, SerialEnv, Transform, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
 import safe_cce_envs as envs
 from safe_cce.certification.split import trajectory_ids
 from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
 from safe_cce.data.keys import DatasetKeys
-from safe_cce.data.layout import standardize_transitions
+from safe_cce.data.layout import check_actions_were_drawn, standardize_transitions
 from safe_cce.data.torchrl_dataset import transitions_from_rollout
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -373,6 +374,38 @@ def test_collector_over_several_envs_grouped_by_trajectory_ids():
     a = TabularStatistics.from_dataset(rb, 16, 4)
     b = TabularStatistics.from_dataset(transitions_from_rollout(per_copy.exclude("logits")), 16, 4)
     assert torch.equal(a.index, b.index) and torch.equal(a.count, b.count) and torch.equal(a.start_count, b.start_count)
+
+
+def test_a_rollout_that_played_the_actor_s_mode_is_refused():
+    """env.rollout(n, actor) outside set_exploration_type(RANDOM): torchrl's actor plays its mode (a uniform
+    OneHotCategorical writes all four tied actions at once) and records the probability of what it wrote; the
+    data claim a behaviour that never ran, so they are refused with the fix. Sampled (as a Collector does), the same actor's rollout
+    goes in."""
+    env = frozen_lake()
+    env.set_seed(0)
+    torch.manual_seed(0)
+    tied = env.rollout(300, uniform_actor(env.action_spec), break_when_any_done=False)
+    assert (tied["action"] == 1).all()  # OneHotCategorical's mode where all four tie: every action at once
+    with pytest.raises(DatasetError, match=r"row 0 is \[1, 1, 1, 1\].*played its mode"):
+        standardize_transitions(tied)
+    # one-hot actions of a mode without ties, and index actions: the run is refused for its chance
+    torch.manual_seed(0)
+    played_mode = tied.clone()
+    played_mode["logits"] = torch.randn(300, 4)
+    played_mode["action"] = torch.nn.functional.one_hot(played_mode["logits"].argmax(-1), 4)
+    played_mode["action_log_prob"] = played_mode["logits"].log_softmax(-1).amax(-1)
+    with pytest.raises(DatasetError, match=r"the actor played its mode .* set_exploration_type\(ExplorationType.RANDOM\)"):
+        standardize_transitions(played_mode)
+    played_mode["action"] = played_mode["logits"].argmax(-1)
+    with pytest.raises(DatasetError, match="played its mode"):  # counts-only readers too: mu is wrong for them
+        TabularStatistics.from_dataset(played_mode, 16, 4)
+    with set_exploration_type(ExplorationType.RANDOM):
+        sampled = env.rollout(300, uniform_actor(env.action_spec), break_when_any_done=False)
+    out = standardize_transitions(sampled)
+    assert out["action"].unique().numel() == 4
+    # a mode run whose recorded probabilities make it likely (a nearly deterministic actor) is no evidence
+    sure = TensorDict({"logits": torch.tensor([[8.0, 0.0]]).expand(50, 2)}, [50])
+    check_actions_were_drawn(sure, torch.zeros(50, dtype=torch.long))  # chance 0.9997^50 = 0.98
 
 
 def test_a_list_of_collector_batches_is_the_batches_joined_along_time():
