@@ -162,11 +162,12 @@ def add_env_arg(p: argparse.ArgumentParser) -> None:
 
 def print_run(name: str, summary: dict, out: Path, files: Sequence[str]) -> None:
     """The headline lines of a finished training run."""
+    from safe_cce.pipelines.summary import describe_lp
+
     print(
         f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = {fmt(summary['final_exact_constraint'])} "
-        f"(alpha {fmt(summary['thresholds'])}, feasible: {fmt(summary['final_feasible'])}); LP optimum "
-        f"V* = {fmt(summary['lp_value'])}, gap {fmt(summary['optimality_gap'])}; "
-        f"{summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
+        f"(alpha {fmt(summary['thresholds'])}, feasible: {fmt(summary['final_feasible'])}); "
+        f"{describe_lp(summary, fmt)}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
     if "certificate" in summary or (name == "cce" and "config" in summary):
         from safe_cce.certification import describe_certificate

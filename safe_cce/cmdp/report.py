@@ -46,6 +46,7 @@ def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, pre
         f"{prefix}exact_constraint": constraint,
         f"{prefix}feasible": all(c <= a + 1e-9 for c, a in zip(constraint, alpha)),
         "lp_value": lp.value,
+        "lp_status": lp.status,
         "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
         "worst_value": worst,
         "optimality_gap": value - lp.value if lp.feasible else math.nan,

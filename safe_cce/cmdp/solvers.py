@@ -209,6 +209,24 @@ def _thresholds(thresholds: Any, K: int) -> np.ndarray:
 _STATUS = {0: "optimal", 2: "infeasible", 3: "unbounded"}
 
 
+def _least_violation(A_eq, beta: np.ndarray, A_ub, b_ub: np.ndarray) -> float | None:
+    """``min_rho max_k (G_k(rho) - alpha_k)`` over the occupation measures (phase one), or None if it fails.
+
+    The policy that comes closest to meeting every threshold: positive when none meets them all.
+    """
+    n, K = A_eq.shape[1], A_ub.shape[0]
+    objective = np.zeros(n + 1)
+    objective[-1] = 1.0  # minimise t with G_k - alpha_k <= t
+    ub = sparse.hstack([A_ub, sparse.csr_matrix(-np.ones((K, 1)))]).tocsr()
+    eq = sparse.hstack([A_eq, sparse.csr_matrix((A_eq.shape[0], 1))]).tocsr()
+    try:
+        res = linprog(objective, A_ub=ub, b_ub=b_ub, A_eq=eq, b_eq=beta, bounds=[(0, None)] * n + [(None, None)],
+                      method="highs")
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    return float(res.x[-1]) if res.status == 0 and res.x is not None else None
+
+
 def solve_cmdp_lp(
     model: CMDPModel,
     thresholds: Sequence[float] | torch.Tensor | float | None,
@@ -289,6 +307,17 @@ def solve_cmdp_lp(
     except (ValueError, np.linalg.LinAlgError) as exc:  # scipy rejects malformed problems with these
         return fail("error", f"linprog failed: {exc}")
     status = _STATUS.get(res.status, "error")
+    if status == "error" and active.any():
+        # HiGHS can end an infeasible problem with model status Unknown (random MDP, alpha = -3, far below any
+        # policy's G): decide feasibility by the phase-one LP, which always has a solution
+        least = _least_violation(A_eq, beta, A_ub, b_ub)
+        if least is not None and least > 1e-9:
+            return fail("infeasible", f"no policy meets the thresholds: the least achievable largest excess of G over "
+                                      f"alpha is {least:.6g} (phase-one LP; HiGHS said: {res.message})")
+        if least is not None:  # feasible: solve again without presolve, whose reductions failed
+            res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=beta, bounds=(0, None), method="highs",
+                          options={"presolve": False})
+            status = _STATUS.get(res.status, "error")
     if status != "optimal" or res.x is None:
         return fail(status, str(res.message))
 

@@ -13,7 +13,7 @@ from safe_cce.cli.common import CCE_CHOICES, CCE_HELP, add_no_certify_flag
 from safe_cce.utils.flags import add_config_flags, config_kwargs
 from safe_cce.pipelines.config import FiniteCCEConfig, has_standard_error
 from safe_cce.pipelines.finite_cce import run_finite_cce
-from safe_cce.pipelines.summary import describe_final_estimate
+from safe_cce.pipelines.summary import describe_final_estimate, describe_lp
 from safe_cce.utils.plotting import value_constraint_panels as curves_panels  # noqa: F401 (Figs. 3/4/6/7; train cce)
 from safe_cce.pipelines.checks import CheckedArgumentParser
 from safe_cce.utils.formatting import fmt as fmt_number
@@ -116,8 +116,8 @@ def report(name: str, summary: dict, out: Path) -> None:
     print(
         f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = "
         f"{[round(g, 4) for g in summary['final_exact_constraint']]} (alpha {fmt_number(summary['thresholds'], 6)}, "
-        f"feasible: {summary['final_feasible']}); LP optimum V* = {fmt(summary['lp_value'])}, "
-        f"gap {fmt(summary['optimality_gap'])}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
+        f"feasible: {summary['final_feasible']}); {describe_lp(summary, fmt)}; "
+        f"{summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
     print(f"[{name}] {fmt_fraction(summary)} of the LP optimum (V/V*; (V_worst - V)/(V_worst - V*) when minimised)")
     if "certificate" in summary or summary.get("config", {}).get("certify") is None:

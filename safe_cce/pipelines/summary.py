@@ -20,7 +20,7 @@ from safe_cce.prediction.evaluators import OffPolicyEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 
-__all__ = ["metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_after_first",
+__all__ = ["describe_lp", "metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_after_first",
            "describe_final_estimate"]
 
 
@@ -108,6 +108,18 @@ def final_estimate(evaluator, theta: torch.Tensor, config: FiniteCCEConfig) -> d
                    constraint_sd=[float(c) for c in boot["constraint"][:, 0].std(0)], margin=config.margin,
                    sd_method="bootstrap")
     return est
+
+
+def describe_lp(summary: dict, fmt) -> str:
+    """The LP optimum and the run's gap to it, or that the LP is infeasible (then no policy meets alpha).
+
+    Examples:
+        >>> describe_lp({"lp_status": "infeasible", "lp_value": float("nan")}, str)
+        'the LP is infeasible: no policy meets alpha, so nothing can be feasible'
+    """
+    if summary.get("lp_status", "optimal") != "optimal":
+        return f"the LP is {summary['lp_status']}: no policy meets alpha, so nothing can be feasible"
+    return f"LP optimum V* = {fmt(summary['lp_value'])}, gap {fmt(summary['optimality_gap'])}"
 
 
 def describe_final_estimate(summary: dict) -> str | None:

@@ -161,6 +161,20 @@ def test_infeasible_and_boundary_thresholds():
     assert solve_cmdp_lp(m, [g_min + 1e-6], strict_margin=0.01).status == "infeasible"
 
 
+def test_a_threshold_far_below_every_policy_is_infeasible_with_the_least_excess():
+    """The random MDP at alpha = -3 (G >= -1.785 for every policy): HiGHS ends with model status Unknown;
+    the phase-one LP says infeasible, by the minimum of G (value iteration on the cost) minus alpha."""
+    import safe_cce_envs as envs
+    from safe_cce.cmdp.solvers import _least_violation  # noqa: F401 (the phase one this test reaches)
+
+    m = envs.make("random_mdp").model
+    g_min = value_iteration(m, m.cost[..., 0], maximize=False).value.item()
+    bad = solve_cmdp_lp(m, [-3.0])
+    assert bad.status == "infeasible" and not bad.feasible and math.isnan(bad.value)
+    excess = float(bad.message.split("alpha is ")[1].split(" ")[0])
+    assert excess == pytest.approx(g_min + 3.0, rel=1e-5)
+
+
 def test_two_constraints():
     m = _random_model(10, 3, 2, 0.9, seed=6)
     pis = _random_policies(64, 10, 3, seed=7)
