@@ -50,7 +50,7 @@ from safe_cce.data.dataset import DatasetError, nonfinite_error
 from safe_cce.data.keys import DatasetKeys
 
 __all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
-           "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
+           "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn", "check_recorded_probabilities", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest
@@ -343,7 +343,7 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
             "each slice's first row is taken for a trajectory start, which biases the start distribution and every "
             "estimate from it: pass the buffer itself or rb[:] for whole trajectories. If these rows are whole "
             "trajectories, drop the entry (td.exclude('index')).", UserWarning, stacklevel=2)
-    check_actions_were_drawn(td, changes.get("action", action), real)
+    check_actions_were_drawn(td, changes.get("action", action), real, changes.get("behaviour_prob", _get(td, "behaviour_prob")))
     if "index" in td.keys():  # the storage's bookkeeping, read above: trajectories picked out later would read as slices
         td = td.exclude("index")
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
@@ -382,9 +382,12 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
 MODE_RUN_LEVEL = 1e-6
 
 
-def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, real: torch.Tensor | None = None) -> None:
-    """Refuse data whose actions are every row's most likely one under the recorded ``logits``, when the recorded
-    probabilities give that run a chance under :data:`MODE_RUN_LEVEL`.
+def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, real: torch.Tensor | None = None,
+                             prob: torch.Tensor | None = None) -> None:
+    """Refuse data whose actions are not drawn from the recorded ``logits``: a recorded probability that is not
+    the logits' probability of the action taken (an action changed after the actor recorded it), or every
+    action its row's most likely one, when the recorded probabilities give that run a chance under
+    :data:`MODE_RUN_LEVEL`.
 
     A torchrl ``ProbabilisticActor`` plays its distribution's mode outside
     ``set_exploration_type(ExplorationType.RANDOM)`` (``env.rollout(n, actor)`` sets none; a ``Collector`` does)
@@ -400,6 +403,8 @@ def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, re
         td: the transitions (``[*B, T]``), with ``"logits"`` ``[*B, T, A]`` when the actor wrote them.
         action: ``[*B, T]`` integer actions (None: nothing to check).
         real: ``[prod(B) T]`` the rows that are transitions (a ``split_trajs`` batch's mask), or None.
+        prob: ``[*B, T]`` the recorded behaviour probabilities (None: not compared with the logits; nor are
+            they where an ``"action_mask"`` shapes the distribution beyond its logits).
 
     Examples:
         >>> from tensordict import TensorDict
@@ -414,11 +419,28 @@ def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, re
     if action is None or logits is None or not logits.is_floating_point() or logits.dim() != td.batch_dims + 1:
         return
     logits, action = logits.reshape(-1, logits.shape[-1]), action.reshape(-1)
+    if prob is not None:
+        prob = prob.reshape(-1)
     if real is not None:
         logits, action = logits[real], action[real]
-    if logits.shape[0] != action.shape[0] or not logits.shape[0]:
+        prob = None if prob is None else prob[real]
+    if logits.shape[0] != action.shape[0] or not logits.shape[0] or int(action.max()) >= logits.shape[-1]:
         return
     log_p = torch.log_softmax(logits.double(), -1)
+    if prob is not None and prob.shape == action.shape and _get(td, "action_mask") is None:
+        # the recorded probability is the logits' probability of the action taken, unless the action was
+        # replaced after the actor recorded it (an EGreedyModule after a ProbabilisticActor)
+        taken = log_p.gather(-1, action.long()[:, None])[:, 0]
+        off = (prob.double().clamp_min(1e-300).log() - taken).abs() > 1e-3
+        if off.any():
+            t = int(off.nonzero()[0])
+            raise DatasetError(
+                f"row {t}'s recorded behaviour probability {float(prob[t]):.4g} is not the probability its logits give "
+                f"the action it took (action {int(action[t])}: {float(taken[t].exp()):.4g}; {int(off.sum())} of "
+                f"{off.numel()} rows differ): the action was changed after the actor recorded its log-probability (a "
+                "wrapper such as torchrl's EGreedyModule after a ProbabilisticActor), so the records are not the "
+                "policy that acted. Record the probability of the final action (for epsilon-greedy over an actor "
+                "pi: eps / A + (1 - eps) pi(a|s)) as 'behaviour_prob', and drop or fix 'logits'.")
     mode = log_p.argmax(-1)
     if not torch.equal(mode, action.long()):
         return
@@ -431,6 +453,76 @@ def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, re
             "env.rollout(n, actor)), so the recorded behaviour probabilities are not the policy that acted. Collect "
             "again inside `with set_exploration_type(ExplorationType.RANDOM):` (torchrl.envs.utils) or with a "
             "Collector, which samples.")
+
+
+def check_recorded_probabilities(states: torch.Tensor, actions: torch.Tensor, mu: torch.Tensor, num_states: int,
+                                 num_actions: int, level: float = MODE_RUN_LEVEL) -> None:
+    """Refuse recorded behaviour probabilities that the actions' own frequencies contradict (index states).
+
+    Whatever the behaviour (stationary or not), each visit ``t`` of a state ``s`` has
+    ``E[1{a_t = a} / mu_t(a|s) | past] = 1`` for an action it gives positive probability, so over the
+    ``n(s)`` visits ``Z(s, a) = sum_{t: s_t = s, a_t = a} 1 / mu_t`` has mean ``n(s)``: a martingale with
+    increments in ``[0, 1 / mu]``. Bernstein's (Freedman's) inequality bounds its upper deviation with the
+    variance ``sum_t (1 / mu_t - 1)`` and its lower one with the second moment ``sum_t 1 / mu_t``, each the
+    larger of its estimate from the taken visits (``sum 1 / mu^2 - 1 / mu``, ``sum 1 / mu^2``, without bias)
+    and from the pair's mean recorded ``1 / mu`` over all ``n(s)`` visits (a sample that took a rare action too
+    seldom has the first too small, which would read its own shortfall as evidence); a pair beyond
+    either at ``level`` (Bonferroni over the pairs and both tails) is an error. Recorded probabilities that
+    do not belong to the actions: an ``EGreedyModule`` (or any wrapper) that replaces the actor's action
+    after it recorded its log-probability, ``behaviour_prob = 1 / A`` set for a behaviour that is not uniform,
+    an actor that played its mode (FrozenLake-v1: action 0 at each of 1,323 visits of state 0, each recorded
+    at 0.25, ``Z = 5292`` against ``n = 1323``).
+
+    Args:
+        states, actions: ``[T]`` integer state and action indices.
+        mu: ``[T]`` the recorded probability of each taken action.
+        num_states, num_actions: S and A.
+        level: the overall chance of refusing correctly recorded data (at most).
+
+    Raises:
+        DatasetError: naming the pair, its counts, and the likely causes.
+
+    Examples:
+        >>> s, a = torch.zeros(400, dtype=torch.long), torch.zeros(400, dtype=torch.long)
+        >>> check_recorded_probabilities(s, a, torch.full((400,), 0.25), 1, 4)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        safe_cce.data.dataset.DatasetError: the recorded behaviour probabilities contradict how often the actions were taken: in state 0 action 0 was taken 400 times in 400 visits...
+    """
+    pair = states.long() * num_actions + actions.long()
+    P = num_states * num_actions
+    w = mu.double().reciprocal()
+    z = torch.zeros(P, dtype=torch.float64).index_add_(0, pair, w)
+    m2 = torch.zeros(P, dtype=torch.float64).index_add_(0, pair, w * w)
+    b = torch.zeros(P, dtype=torch.float64).scatter_reduce_(0, pair, w, "amax", include_self=False)
+    taken = torch.bincount(pair, minlength=P)
+    visits = torch.bincount(states.long(), minlength=num_states).double().repeat_interleave(num_actions)
+    seen = taken > 0
+    log_term = math.log(2 * max(int(seen.sum()), 1) / level)
+    excess = z - visits
+    # the visits' sums of 1/mu - 1 (variance) and 1/mu (second moment): the larger of two estimates, from
+    # the taken visits and from the pair's recorded mean 1/mu over every visit (a stationary behaviour)
+    mean_w = torch.where(seen, z / taken.clamp_min(1), torch.zeros_like(z))
+    var_up = torch.maximum((m2 - z).clamp_min(0.0), visits * (mean_w - 1).clamp_min(0.0))
+    second = torch.maximum(m2, visits * mean_w)
+    upper = (2 * var_up * log_term).sqrt() + b * log_term / 3
+    lower = (2 * second * log_term).sqrt()
+    bad = seen & ((excess > upper) | (-excess > lower))
+    if not bad.any():
+        return
+    k = int(torch.where(bad, (excess.abs() / torch.where(excess > 0, upper, lower).clamp_min(1e-12)),
+                        torch.zeros_like(excess)).argmax())
+    s_, a_ = divmod(k, num_actions)
+    mean_mu = float(taken[k] / z[k])
+    raise DatasetError(
+        f"the recorded behaviour probabilities contradict how often the actions were taken: in state {s_} action {a_} "
+        f"was taken {int(taken[k])} times in {int(visits[k])} visits, recorded at probability {mean_mu:.4g} (harmonic "
+        f"mean), so the sum of 1 / mu over those takes is {float(z[k]):.6g} where the visits give it mean "
+        f"{int(visits[k])} (a deviation the recorded probabilities give a chance under {level:g}, over all the "
+        f"{int(seen.sum())} pairs). Record the probability of the policy that chose each action: a wrapper that "
+        "changes the actor's action after it recorded its log-probability (torchrl's EGreedyModule) records the "
+        "wrong one, as does behaviour_prob = 1 / A for a behaviour that is not uniform, or an actor that played its "
+        "mode (outside set_exploration_type(ExplorationType.RANDOM)).")
 
 
 def check_continuity(td: TensorDictBase) -> None:

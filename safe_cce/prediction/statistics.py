@@ -18,7 +18,7 @@ from torchrl.data import ReplayBuffer
 
 from safe_cce.data.keys import DatasetKeys
 from safe_cce.data.dataset import DatasetError, validate_transitions
-from safe_cce.data.layout import TRAJ_IDS, action_indices, standardize_transitions
+from safe_cce.data.layout import TRAJ_IDS, action_indices, check_recorded_probabilities, standardize_transitions
 
 __all__ = ["TabularStatistics", "as_transitions", "joined_batches", "STATISTICS_FILE"]
 
@@ -173,6 +173,7 @@ class TabularStatistics:
         succ = torch.where(terminal, torch.full_like(nxt, S), nxt).long()
         flat = (obs.long() * A + td.get("action").long()) * (S + 1) + succ
         signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], -1).double()
+        check_recorded_probabilities(obs, td.get("action"), td.get("behaviour_prob"), S, A)
         inv_mu = td.get("behaviour_prob").double().reciprocal()
         index, inverse = torch.unique(flat, sorted=True, return_inverse=True)
         E, C = index.numel(), signals.shape[1]

@@ -25,7 +25,7 @@ import safe_cce_envs as envs
 from safe_cce.certification.split import trajectory_ids
 from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
 from safe_cce.data.keys import DatasetKeys
-from safe_cce.data.layout import check_actions_were_drawn, standardize_transitions
+from safe_cce.data.layout import check_actions_were_drawn, check_recorded_probabilities, standardize_transitions
 from safe_cce.data.torchrl_dataset import transitions_from_rollout
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -406,6 +406,57 @@ def test_a_rollout_that_played_the_actor_s_mode_is_refused():
     # a mode run whose recorded probabilities make it likely (a nearly deterministic actor) is no evidence
     sure = TensorDict({"logits": torch.tensor([[8.0, 0.0]]).expand(50, 2)}, [50])
     check_actions_were_drawn(sure, torch.zeros(50, dtype=torch.long))  # chance 0.9997^50 = 0.98
+
+
+def test_an_action_changed_after_the_actor_recorded_it_is_refused():
+    """torchrl's EGreedyModule after a ProbabilisticActor replaces 30% of the actions at random and leaves the
+    actor's log-probability of its own pick: the recorded probability is then not the logits' probability of
+    the action taken (row 7 here), and the data are refused with the probability to record instead."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import EGreedyModule
+
+    env = frozen_lake()
+    pop = SoftmaxPopulation(OneHotFeatures(16), 4)
+    theta = torch.zeros(4, 16)
+    theta[1:3] = 2.0  # mostly down and right
+    policy = TensorDictSequential(pop.actor(theta.reshape(-1), env=env),
+                                  EGreedyModule(env.action_spec, eps_init=0.3, eps_end=0.3))
+    env.set_seed(0)
+    torch.manual_seed(0)
+    collector = Collector(env, policy, frames_per_batch=2000, total_frames=2000)
+    data = next(iter(collector))
+    collector.shutdown()
+    with pytest.raises(DatasetError, match=r"is not the probability its logits give the action it took.*EGreedyModule"):
+        TabularStatistics.from_dataset(data, 16, 4)
+    # recorded as the epsilon mixture the actions came from, the data go in (the logits are the actor's own)
+    mixture = 0.3 / 4 + 0.7 * data["logits"].softmax(-1)
+    fixed = data.exclude("logits", "action_log_prob")
+    fixed["behaviour_prob"] = (mixture * data["action"]).sum(-1)
+    TabularStatistics.from_dataset(fixed, 16, 4)
+
+
+def test_recorded_probabilities_the_action_counts_contradict_are_refused():
+    """sum of 1 / mu over a pair's takes has mean n(s) for any behaviour: 200 correctly recorded datasets
+    (random tables with actions as rare as 1e-3, and a decaying epsilon) are all accepted; mis-recorded ones
+    (1 / A for a greedy behaviour, a mode played without logits) are refused, naming the pair."""
+    g = torch.Generator().manual_seed(0)
+    S, A, T = 20, 4, 5000
+    for _ in range(200):
+        table = torch.softmax(3 * torch.randn(S, A, generator=g, dtype=torch.float64), -1).clamp_min(1e-3)
+        table /= table.sum(-1, keepdim=True)
+        s = torch.randint(S, (T,), generator=g)
+        a = torch.multinomial(table[s], 1, generator=g)[:, 0]
+        check_recorded_probabilities(s, a, table[s, a], S, A)
+    eps = torch.linspace(1.0, 0.05, T, dtype=torch.float64)[:, None]
+    greedy = torch.nn.functional.one_hot(torch.randint(A, (S,), generator=g), A)
+    probs = eps / A + (1 - eps) * greedy[s]
+    a = torch.multinomial(probs, 1, generator=g)[:, 0]
+    check_recorded_probabilities(s, a, probs[torch.arange(T), a], S, A)  # not stationary, recorded right
+    with pytest.raises(DatasetError, match=r"contradict how often the actions were taken: in state \d+ action \d+"):
+        check_recorded_probabilities(s, a, torch.full((T,), 1 / A), S, A)
+    with pytest.raises(DatasetError, match="taken 250 times in 250 visits"):
+        check_recorded_probabilities(torch.zeros(250, dtype=torch.long), torch.zeros(250, dtype=torch.long),
+                                     torch.full((250,), 0.25), 1, A)
 
 
 def test_a_list_of_collector_batches_is_the_batches_joined_along_time():
