@@ -49,7 +49,7 @@ from tensordict import TensorDictBase
 from safe_cce.data.dataset import DatasetError, nonfinite_error
 from safe_cce.data.keys import DatasetKeys
 
-__all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
+__all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity", "TrajectoryOrderError",
            "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn", "check_recorded_probabilities", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
@@ -548,10 +548,22 @@ def check_continuity(td: TensorDictBase) -> None:
     broken = ~same & ~opens[1:]
     if broken.any():
         t = int(broken.nonzero()[0]) + 1
-        raise DatasetError(
+        raise TrajectoryOrderError(
             f"the transitions are not in trajectory order: row {t - 1}'s next observation differs from row {t}'s "
-            f"observation, and row {t} does not open a trajectory (is_init False). Estimators that walk the data in "
-            "time order (ETD, PTD) need each trajectory's rows in sequence. Fix: keep the ('collector', 'traj_ids') "
-            "the Collector writes (rows are then grouped by trajectory), pass [*B, T] data of several env copies "
-            "unflattened, record starts with torchrl's InitTracker, read a wrapped circular buffer in write order; "
-            "or use a counts-only estimator (the tabular ones), which needs no order.")
+            f"observation, and row {t} does not open a trajectory (is_init False).",
+            "Estimators that walk the data in time order (ETD, PTD) need each trajectory's rows in sequence. Fix: keep "
+            "the ('collector', 'traj_ids') the Collector writes (rows are then grouped by trajectory), pass [*B, T] "
+            "data of several env copies unflattened, record starts with torchrl's InitTracker, read a wrapped "
+            "circular buffer in write order; or use a counts-only estimator (the tabular ones), which needs no order.")
+
+
+class TrajectoryOrderError(DatasetError):
+    """The rows break a trajectory (:func:`check_continuity`): ``where`` names the first break, ``fix`` what to do.
+
+    A caller with other needs (a pipeline that splits by trajectory whatever its estimator) keeps ``where`` and
+    says its own fix.
+    """
+
+    def __init__(self, where: str, fix: str) -> None:
+        super().__init__(f"{where} {fix}")
+        self.where, self.fix = where, fix

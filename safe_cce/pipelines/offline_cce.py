@@ -66,6 +66,7 @@ from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm
 from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
+from safe_cce.data.layout import TrajectoryOrderError
 from safe_cce.modules.action_specs import discrete_actions
 from safe_cce.modules.features import OneHotFeatures, StateFeatures
 from safe_cce.modules.policies import NeuralPopulation, PolicyPopulation
@@ -359,12 +360,9 @@ def offline_transitions(data, keys=None, *, num_actions: int | None = None, num_
     """
     try:
         td = as_transitions(data, keys)
-    except DatasetError as err:
-        text = str(err)
-        if not text.startswith("the transitions are not in trajectory order"):
-            raise
+    except TrajectoryOrderError as err:
         # the counts-only escape the layout check offers does not apply here: the split needs whole trajectories
-        raise DatasetError(text.split(" Estimators that walk")[0] + " run_offline_cce splits the data into whole "
+        raise DatasetError(err.where + " run_offline_cce splits the data into whole "
                            "trajectories (search and held-out parts), so it needs each trajectory's rows in sequence "
                            "whatever the evaluator: pass the replay buffer itself or rb[:] (not rb.sample()), keep "
                            "the Collector's ('collector', 'traj_ids'), pass [*B, T] data of several env copies "
