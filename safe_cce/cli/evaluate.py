@@ -70,6 +70,8 @@ def run(args) -> dict:
         from safe_cce.certification import describe_certificate
 
         print(f"  data:         {describe_certificate(r['certificate'])}")
+    elif "claim" in r:  # run_offline_cce's run, on the exact model of its env
+        print(f"  data:         {r['claim']}")
     if "value" in r:
         sense = "max" if r["maximize"] else "min"
         print(f"  exact:        V = {fmt(r['value'])}   G = {fmt(r['constraint'])}   (alpha {fmt(alpha)}, feasible: "

@@ -15,18 +15,23 @@ __all__ = ["optimum_reference", "policy_report"]
 
 
 def optimum_reference(model64, thresholds) -> dict:
-    """The LP optimum and, for a minimised objective, the worst unconstrained value (the scale of V/V*)."""
+    """The LP optimum and, where V/V* does not order policies (a minimised objective, or a maximised one whose
+    optimum is not positive), the worst unconstrained value that scales the share instead."""
     lp = solve_cmdp_lp(model64, torch.as_tensor(thresholds).double())
-    worst = None if model64.maximize else float(value_iteration(model64, maximize=True).value)
+    worst = None
+    if not model64.maximize or not (lp.feasible and lp.value > 0):
+        worst = float(value_iteration(model64, maximize=not model64.maximize).value)
     return {"lp": lp, "worst_value": worst}
 
 
 def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, prefix: str = "final_") -> dict:
     """Exact V and G of a policy table, its feasibility and its distance to the LP optimum.
 
-    ``fraction_of_lp_optimum`` is ``V / V*`` for a maximised objective and
-    ``(V_worst - V) / (V_worst - V*)`` for a minimised one (``V_worst`` the unconstrained
-    maximum of the cost-to-go), so 1 is optimal either way.
+    ``fraction_of_lp_optimum`` is ``V / V*`` for a maximised objective with ``V* > 0`` and
+    ``(V_worst - V) / (V_worst - V*)`` otherwise (``V_worst`` the unconstrained worst value: the
+    maximum of a cost-to-go, the minimum of a value), so 1 is optimal either way and a worse
+    policy always scores less. ``V / V*`` with ``V* <= 0`` would not: on CliffWalking-v1 (every
+    reward negative, V* = -10.41) a policy worth -23.44 read as 2.25.
     """
     exact = evaluate_policy(model64, table)
     lp, worst = reference["lp"], reference["worst_value"]
@@ -35,8 +40,8 @@ def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, pre
     alpha = torch.as_tensor(thresholds).tolist()
     if not lp.feasible:
         fraction = math.nan
-    elif model64.maximize:
-        fraction = value / lp.value if lp.value else math.nan
+    elif model64.maximize and worst is None:
+        fraction = value / lp.value
     else:
         fraction = (worst - value) / (worst - lp.value) if worst != lp.value else math.nan
     return {

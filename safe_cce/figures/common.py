@@ -119,7 +119,7 @@ def report(name: str, summary: dict, out: Path) -> None:
         f"feasible: {summary['final_feasible']}); {describe_lp(summary, fmt)}; "
         f"{summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
-    print(f"[{name}] {fmt_fraction(summary)} of the LP optimum (V/V*; (V_worst - V)/(V_worst - V*) when minimised)")
+    print(f"[{name}] {fmt_fraction(summary)} of the LP optimum (V/V*; (V_worst - V)/(V_worst - V*) when minimised or V* <= 0)")
     if "certificate" in summary or summary.get("config", {}).get("certify") is None:
         print(f"[{name}] {describe_certificate(summary.get('certificate'))}")
     line = describe_final_estimate(summary)

@@ -146,7 +146,10 @@ def _evaluate_on(file: Path, policy: dict, cfg: dict, name: str, kwargs: dict, m
                               "algorithm": policy.get("algorithm", "cce" if cfg else None),
                               "thresholds": env.thresholds.tolist(), "finite": finite,
                               "maximize": bool(getattr(optional_attribute(env, "model"), "maximize", True))}
-    if policy.get("algorithm") == "cce" and isinstance(policy.get("config"), dict) and "certify" in policy["config"]:
+    if "claim" in policy and policy.get("certificate") is None:
+        # run_offline_cce's file (a user's env, evaluated here on its exact model): the claim it made
+        result.update(claim=policy["claim"], certified=bool(policy.get("certified")))
+    elif policy.get("algorithm") == "cce" and isinstance(policy.get("config"), dict) and "certify" in policy["config"]:
         result["certificate"] = policy.get("certificate")  # None: trained without one (certify=None)
     probs = policy.get("probs")
     if probs is not None and not isinstance(probs, torch.Tensor):

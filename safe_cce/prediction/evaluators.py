@@ -22,7 +22,7 @@ from safe_cce.modules.features import StateFeatures
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional.emphatic import emphatic_lstd, emphatic_td
 from safe_cce.prediction.functional.lstdq import trajectory_draws
-from safe_cce.prediction.statistics import as_transitions
+from safe_cce.prediction.statistics import as_transitions, states_for
 from safe_cce.prediction.functional.bounds import attainable, value_range
 from safe_cce.prediction.keys import KeyedEvaluator
 from safe_cce.utils.registry import OFF_POLICY_METHODS
@@ -118,12 +118,12 @@ class OffPolicyEvaluator(KeyedEvaluator):
         self._init_keys()
 
         obs, next_obs = td.get("observation"), td.get(("next", "observation"))
-        phi = features.features(obs).to(dtype)
+        phi = features.features(states_for(features, obs)).to(dtype)  # one-hot rows, for index features: indices
         if phi.dim() != 2:
             raise ValueError(f"features must map T observations to [T, m]; got {tuple(phi.shape)}.")
         # a terminal next state has value 0, whatever its features say
         alive = (~td.get(("next", "terminated")).reshape(-1, 1)).to(dtype)
-        next_phi = features.features(next_obs).to(dtype) * alive
+        next_phi = features.features(states_for(features, next_obs)).to(dtype) * alive
         if initial_features is None:  # true starts only: a batch cut is no sample of the start distribution
             starts = td.get("is_init").reshape(-1)
             if not starts.any():
@@ -158,7 +158,7 @@ class OffPolicyEvaluator(KeyedEvaluator):
         self.register_buffer("starts", segment_starts(td))
         self.register_buffer("actions", td.get("action").long())
         self.register_buffer("log_mu", td.get("behaviour_prob").to(dtype).log())
-        self.register_buffer("policy_inputs", population.preprocess(obs))
+        self.register_buffer("policy_inputs", population.preprocess(states_for(population, obs)))
         if "behaviour_probs" in td.keys():
             uncovered = td.get("behaviour_probs") <= 0
             self.register_buffer("uncovered", uncovered if uncovered.any() else None)

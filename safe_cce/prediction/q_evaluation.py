@@ -55,7 +55,7 @@ from safe_cce.prediction.functional.doubly_robust import (doubly_robust, doubly_
                                                           weighted_doubly_robust)
 from safe_cce.prediction.functional.lstdq import default_ridge, lstdq, trajectory_draws, trajectory_ids
 from safe_cce.prediction.keys import EstimateKeys, KeyedEvaluator
-from safe_cce.prediction.statistics import as_transitions
+from safe_cce.prediction.statistics import as_transitions, states_for
 from safe_cce.utils.linalg import cpu_lapack_guard
 from safe_cce.utils.seeding import make_generator
 
@@ -294,7 +294,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         self.num_features = A * f.shape[1]
         phi = (torch.nn.functional.one_hot(td.get("action").long(), A).to(dtype)[:, :, None] * f[:, None]).reshape(T, -1)
         f_next = f_next * (~terminated)[:, None].to(dtype)  # a terminal next state has value 0
-        next_inputs = population.preprocess(next_obs)
+        # one-hot rows (GymEnv's Discrete states) for a population that reads state indices: the indices
+        next_inputs = population.preprocess(states_for(population, next_obs))
         signals = torch.cat([td.get(("next", "reward")), td.get(("next", "cost"))], -1).to(dtype)
         self.num_constraints = signals.shape[1] - 1
         if signal_range is None:
@@ -361,7 +362,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             raise ValueError(f"initial_weights must be [J] = [{start_obs.shape[0]}] non-negative weights of the "
                              f"start observations with a positive sum; got {tuple(initial_weights.shape)}.")
         # repeated start states enter once, with their total weight
-        start_f, start_inputs = self._state_features(features, start_obs), population.preprocess(start_obs)
+        start_f, start_inputs = self._state_features(features, start_obs), population.preprocess(states_for(population, start_obs))
         _, start_row = torch.unique(torch.cat([start_f, start_inputs.reshape(len(start_f), -1).to(dtype)], 1), dim=0,
                                     return_inverse=True)
         J = int(start_row.max()) + 1
@@ -458,14 +459,14 @@ class LSTDQEvaluator(KeyedEvaluator):
             dr_traj, dr_step = observed_trajectories(starts, td.get(SEGMENT_START) if SEGMENT_START in td.keys() else None)
             self.register_buffer("dr_trajectory", dr_traj)
             self.register_buffer("dr_step", dr_step)
-            self.register_buffer("dr_inputs", population.preprocess(obs))
+            self.register_buffer("dr_inputs", population.preprocess(states_for(population, obs)))
             self.register_buffer("dr_action", td.get("action").long().reshape(-1))
             self.register_buffer("dr_log_mu", td.get("behaviour_prob").reshape(-1).to(dtype).log())
             self.register_buffer("dr_alive", alive)  # [T]: a fit with another offset shifts the signals by it
         self._init_keys()
 
     def _state_features(self, features: StateFeatures, obs: torch.Tensor) -> torch.Tensor:
-        f = features.features(obs).to(self.dtype)
+        f = features.features(states_for(features, obs)).to(self.dtype)
         if f.dim() != 2 or f.shape[0] != obs.shape[0] or f.shape[1] != features.dim:
             raise ValueError(f"features must map {obs.shape[0]} observations to [{obs.shape[0]}, {features.dim}]; "
                              f"got {tuple(f.shape)}. Pass a StateFeatures for this observation "

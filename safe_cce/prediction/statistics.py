@@ -20,7 +20,7 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.data.layout import TRAJ_IDS, action_indices, check_recorded_probabilities, standardize_transitions
 
-__all__ = ["TabularStatistics", "as_transitions", "joined_batches", "STATISTICS_FILE"]
+__all__ = ["TabularStatistics", "as_transitions", "joined_batches", "states_for", "index_state_count", "STATISTICS_FILE"]
 
 STATISTICS_FILE = "tabular_statistics.pt"
 _FORMAT_VERSION = 1
@@ -92,6 +92,36 @@ def joined_batches(batches) -> TensorDictBase:
                          "collector are [*B, T] with the same B; join the others yourself or pass them as "
                          "separate datasets.")
     return batches[0] if len(batches) == 1 else torch.cat(batches, dim=-1)
+
+
+def index_state_count(reader) -> int | None:
+    """S when ``reader`` (value features or a policy population) reads state indices in ``[0, S)``, else None."""
+    from safe_cce.modules.features import OneHotFeatures
+    from safe_cce.modules.policies import SoftmaxPopulation
+
+    if isinstance(reader, OneHotFeatures):
+        return reader.num_states
+    if isinstance(reader, SoftmaxPopulation) and isinstance(reader.features, OneHotFeatures):
+        return reader.feature_dim
+    return getattr(reader, "num_states", None) if not isinstance(reader, SoftmaxPopulation) else None
+
+
+def states_for(reader, obs: torch.Tensor) -> torch.Tensor:
+    """``obs`` as ``reader`` reads it: one-hot rows ``[T, S]`` (``GymEnv``'s default for a ``Discrete`` space)
+    become state indices ``[T]`` when ``reader`` reads indices of ``S`` states; anything else is unchanged.
+
+    A ``[T, S]`` observation cannot be one state index per row, so the rows are read as one-hot (and refused,
+    naming the row, when one is not); :class:`TabularStatistics` reads them the same way.
+
+    Examples:
+        >>> from safe_cce.modules.features import OneHotFeatures
+        >>> states_for(OneHotFeatures(3), torch.tensor([[0, 0, 1], [1, 0, 0]]))
+        tensor([2, 0])
+    """
+    S = index_state_count(reader)
+    if S is None or obs.dim() != 2 or obs.shape[1] != S:
+        return obs
+    return action_indices(obs, obs.shape[0], "'observation'")
 
 
 def _wrapped(buffer: ReplayBuffer) -> bool:

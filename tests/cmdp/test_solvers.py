@@ -252,3 +252,26 @@ def test_policy_from_occupation():
     torch.testing.assert_close(pi[0, 1], torch.full((3,), 1 / 3))
     torch.testing.assert_close(pi[1, 0], torch.tensor([0.0, 1.0, 0.0]))
     torch.testing.assert_close(pi[1, 1], torch.tensor([0.75, 0.25, 0.0]))
+
+
+def test_the_share_of_the_optimum_orders_policies_when_every_value_is_negative():
+    """V / V* with V* < 0 rises as V falls (CliffWalking-v1: -23.44 against -10.41 read as 2.25); the share is
+    then (V - V_min) / (V* - V_min), V_min the unconstrained worst (value iteration), and V / V* where V* > 0."""
+    from safe_cce.cmdp.report import optimum_reference, policy_report
+
+    m = _random_model(6, 3, 1, 0.9, seed=3)
+    negative = CMDPModel(m.transition, m.reward - 2.0, m.cost, m.initial, m.gamma)  # every reward < 0
+    pis = _random_policies(20, 6, 3, seed=4)
+    for model, ratio in ((m, True), (negative, False)):
+        alpha = evaluate_policy(model, pis)["constraint"][:, 0].median().item()
+        ref = optimum_reference(model, [alpha])
+        v_star, v_min = ref["lp"].value, value_iteration(model, maximize=False).value.item()
+        shares = []
+        for pi in pis:
+            rep = policy_report(model, pi, [alpha], ref, prefix="")
+            expected = rep["exact_value"] / v_star if ratio else (rep["exact_value"] - v_min) / (v_star - v_min)
+            assert rep["fraction_of_lp_optimum"] == pytest.approx(expected, rel=1e-9)
+            shares.append((rep["exact_value"], rep["fraction_of_lp_optimum"]))
+        values, fractions = map(torch.tensor, zip(*shares))
+        order = values.argsort()
+        assert (fractions[order].diff() >= -1e-12).all()  # a worse policy never scores more

@@ -568,6 +568,9 @@ def test_one_hot_states_and_actions_as_gym_env_writes_them_by_default(tmp_path):
     assert report["value"] == pytest.approx(float(V), rel=1e-6)  # its rows renormalised in float64
     assert report["constraint"][0] == pytest.approx(float(G), rel=1e-6)
     assert torch.load(tmp_path / "indices" / "final_policy.pt", weights_only=False)["benchmark"] == "FrozenLake-v1"
+    # the claim the run made comes back beside the exact check (before: 'not certified ... certify=None')
+    assert report["claim"] == plain["claim"] and report["certified"] == plain["certified"]
+    assert "certificate" not in report
 
 
 def test_a_network_actor_on_one_hot_states_gets_them_back_one_hot(tmp_path):

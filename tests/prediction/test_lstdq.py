@@ -92,6 +92,37 @@ def test_tabular_features_give_the_empirical_model_exactly():
     assert ((out["value_std"] / tab["value_std"] - 1).abs() < 0.25).all()
 
 
+def test_one_hot_state_rows_are_read_as_the_indices_they_encode():
+    """GymEnv writes a Discrete state one-hot ([T, S] rows): an evaluator over OneHotFeatures(S) (and a tabular
+    softmax) reads them as the indices they encode, giving the index data's estimates exactly (before, the
+    features made [T, S, S] and the call failed); a network written for the rows keeps getting the rows."""
+    from safe_cce.modules.policies import NeuralPopulation
+    from safe_cce.prediction import OffPolicyEvaluator
+
+    S, A, gamma = 4, 2, 0.9
+    td = random_cmdp_data(S, A)
+    rows = td.clone()
+    rows["observation"] = torch.nn.functional.one_hot(td["observation"], S)
+    rows["next", "observation"] = torch.nn.functional.one_hot(td["next", "observation"], S)
+    pop = SoftmaxPopulation(OneHotFeatures(S), A)
+    theta = torch.randn(3, pop.param_dim, generator=torch.Generator().manual_seed(2))
+    for make in (lambda d: LSTDQEvaluator(d, pop, OneHotFeatures(S), gamma=gamma),
+                 lambda d: LSTDQEvaluator(d, pop, OneHotFeatures(S), gamma=gamma, correction="doubly_robust"),
+                 lambda d: OffPolicyEvaluator(d, pop, OneHotFeatures(S), gamma=gamma, method="etd-lstd")):
+        a, b = make(td)(theta), make(rows)(theta)
+        torch.testing.assert_close(b["value"], a["value"], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(b["constraint"], a["constraint"], rtol=1e-12, atol=1e-12)
+    # a network that reads the one-hot rows, with index value features: each gets what it reads
+    net = NeuralPopulation(torch.nn.Linear(S, A), A)
+    out = LSTDQEvaluator(rows, net, OneHotFeatures(S), gamma=gamma)(torch.zeros(1, net.param_dim))
+    uniform = LSTDQEvaluator(td, pop, OneHotFeatures(S), gamma=gamma)(torch.zeros(1, pop.param_dim))
+    torch.testing.assert_close(out["value"], uniform["value"], rtol=1e-9, atol=1e-9)  # zero weights: uniform too
+    bad = rows.clone()
+    bad["observation"][5] = 1
+    with pytest.raises(DatasetError, match="'observation' of shape .* row 5 is \\[1, 1, 1, 1\\]"):
+        LSTDQEvaluator(bad, pop, OneHotFeatures(S), gamma=gamma)
+
+
 def two_state_data(terminal_next=1):
     """s0 -a0-> s1 (r 1), s0 -a1-> end (c 1), s1 -a0-> s0, s1 -a1-> end (r 2, c 1); every pair seen once or twice."""
     return transitions(
