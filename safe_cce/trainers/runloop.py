@@ -273,16 +273,23 @@ def restore_trainer(trainer, state: dict, path: str | Path = "the checkpoint") -
 
 
 def write_rows_csv(rows: list[dict], path: str | Path) -> None:
-    """Write rows (dicts) as CSV; the header is the union of their keys in first-seen order."""
+    """Write rows (dicts) as CSV; the header is the union of their keys in first-seen order.
+
+    Written to a temporary file beside ``path`` and renamed over it: a run killed while the file is
+    rewritten (SIGKILL after every iteration's rewrite) keeps the previous rows, never an empty file.
+    """
     if not rows:
         return
     keys: list[str] = []
     for r in rows:
         keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as f:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=keys, restval="")
         writer.writeheader()
         writer.writerows(rows)
+    os.replace(tmp, path)
 
 
 def read_rows_csv(path: str | Path) -> list[dict]:
