@@ -36,8 +36,9 @@ import torch
 from tensordict import TensorDict
 
 from safe_cce.prediction.tabular import TabularEvaluator
+from safe_cce.utils.registry import CERTIFICATE_BOUNDS
 
-__all__ = ["Certificate", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds", "PROCEDURES",
+__all__ = ["Certificate", "CERTIFICATE_BOUNDS", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds", "PROCEDURES",
            "holm_step_down",
            "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
@@ -59,7 +60,7 @@ class Certificate:
         confidence: the overall level ``1 - delta``; each candidate was tested at
             ``1 - delta / len(candidates)`` first (then higher, :func:`certify_tables`' Holm
             procedure; ``data["procedure"]``).
-        bound: the evaluator bound used (``"certificate"``).
+        bound: the held-out bound used (``"certificate"`` or ``"robust"``, :data:`CERTIFICATE_BOUNDS`).
         thresholds: ``[K]`` alpha.
         value_estimate, value_bound: the returned policy's held-out estimate and pessimistic bound.
         constraint_estimate, constraint_bound: ``[K]`` likewise for the constraints.
@@ -219,7 +220,7 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
                    strict: bool = False, fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy",
                    signal_range=None, data_info: dict | None = None,
                    reference: bool = False, procedure: str = "holm",
-                   uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
+                   uncertifiable: str | None = None, bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
     """Certify candidate policy tables on held-out statistics; return the chosen table and its certificate.
 
     Two ways to share ``delta`` between the ``M`` candidates (``procedure``), both valid whichever
@@ -261,6 +262,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
             (:func:`~safe_cce.certification.signal_range.flat_cost_reason`). The bounds are still
             computed and reported, but no candidate is certified and the reason is the
             certificate's ``data["uncertifiable"]``.
+        bound: the held-out bound (:data:`CERTIFICATE_BOUNDS`): ``"certificate"`` (default; a normal
+            approximation that a rare transition the held-out part never shows can break, README "a known
+            limit") or ``"robust"`` (valid at every count, far wider).
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -285,11 +289,13 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         raise ValueError("reference=True needs a candidate before the reference table (the last one).")
     if procedure not in PROCEDURES:
         raise ValueError(f"procedure must be one of {PROCEDURES}, got {procedure!r}.")
+    if bound not in CERTIFICATE_BOUNDS:
+        raise ValueError(f"bound must be one of {CERTIFICATE_BOUNDS}, got {bound!r}.")
     num = M - 1 if reference else M
     value_level = candidate_level(confidence, num)  # Bonferroni over the candidates
 
     def evaluate(level: float, policy: torch.Tensor) -> TensorDict:
-        ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound="certificate",
+        ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound=bound,
                               confidence=level, signal_range=signal_range)
         return ev.evaluate_tables(policy)
 
@@ -347,7 +353,7 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         row = (float(out["value"][m]), float(value_bound[m]), out["constraint"][m].tolist(), g_bound[m].tolist())
     info = {**dict(data_info or {}), "procedure": procedure,
             **({} if uncertifiable is None else {"uncertifiable": uncertifiable})}
-    cert = Certificate(certified, choice, float(confidence), "certificate", alpha.tolist(), *row, info, records)
+    cert = Certificate(certified, choice, float(confidence), bound, alpha.tolist(), *row, info, records)
     return chosen, cert
 
 
@@ -356,7 +362,8 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                   fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy", signal_range=None,
                   data_info: Sequence[dict] | None = None,
                   references: Sequence[bool] | None = None,
-                  procedure: str = "holm", uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
+                  procedure: str = "holm", uncertifiable: str | None = None,
+                  bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
     """Certify several candidate sets, each on its own held-out statistics, with one overall level.
 
     Fold ``f`` holds ``M_f`` candidates chosen without its held-out data (a search on the other
@@ -379,6 +386,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
             certificate's ``data`` (with ``fold`` and ``folds``).
         references: per fold, whether its last table is a reference only (:func:`certify_tables`).
         procedure: how each fold shares its level between its candidates (:func:`certify_tables`).
+        bound: the held-out bound (:func:`certify_tables`).
 
     Returns:
         ``(table [S, A], certificate)``; each candidate record names its ``fold``, and a
@@ -410,7 +418,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                                      maximize=maximize, confidence=per_fold, strict=strict, fallback=fallback,
                                      fallback_label=fallback_label, signal_range=signal_range,
                                      data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f],
-                                     procedure=procedure, uncertifiable=uncertifiable)
+                                     procedure=procedure, uncertifiable=uncertifiable, bound=bound)
         results.append((table, cert))
     sign = 1.0 if maximize else -1.0
     certified = [f for f, (_, c) in enumerate(results) if c.certified]

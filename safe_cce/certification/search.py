@@ -175,7 +175,7 @@ def anchor_table(population, behaviour: torch.Tensor) -> torch.Tensor | None:
 
 
 def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float,
-                 num_candidates: int = len(MIXTURE_WEIGHTS) + 1) -> dict:
+                 num_candidates: int = len(MIXTURE_WEIGHTS) + 1, bound: str = "certificate") -> dict:
     """The :class:`~safe_cce.prediction.TabularEvaluator` settings of a search that predicts the
     held-out test: the certificate's bound at the level the search's policy is first tested at
     (Bonferroni's; Holm's step-down, :func:`~safe_cce.certification.certify_tables`, may test it
@@ -183,9 +183,10 @@ def search_bound(search: TabularStatistics, holdout: TabularStatistics, confiden
     width scales as ``1 / sqrt(T)``, and half as much again for the optimism of a selection).
     Predicting Holm's last step instead (the whole level) moved the threshold MDP's seeds 0-4 from
     99.0 / 99.1 / 99.1 / 99.0 / 99.1% to 98.5 / 99.2 / 99.2 / 99.1 / 99.2% of the optimum and the
-    data-scarce benchmark at 1000 trajectories (seeds 0-9) from 0.974 to 0.973 of V*: no gain."""
+    data-scarce benchmark at 1000 trajectories (seeds 0-9) from 0.974 to 0.973 of V*: no gain. ``bound``: the
+    held-out bound the prediction is of (:data:`~safe_cce.certification.certificate.CERTIFICATE_BOUNDS`)."""
     scale = max(1.0, 1.5 * math.sqrt(search.num_transitions / holdout.num_transitions))
-    return dict(bound="certificate", confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
+    return dict(bound=bound, confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
 
 
 def num_candidates(anchor: torch.Tensor | None, with_behaviour: bool = True) -> int:
@@ -202,20 +203,20 @@ def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, 
                           confidence: float, strict: bool = False, fallback: torch.Tensor | None = None,
                           data_info: dict | None = None, anchor: torch.Tensor | None = None,
                           with_behaviour: bool = True, signal_range=None,
-                          uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
+                          uncertifiable: str | None = None, bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
     """Certify the search's policy, its mixtures with the behaviour (or with ``anchor``, the behaviour
     as the anchored family holds it, :func:`anchor_table`), ``anchor`` and the behaviour on the held-out
     part (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``.
     With ``with_behaviour`` False the search's policy is the only candidate and the behaviour a
     reference (:func:`~safe_cce.certification.behaviour_is_candidate`). ``signal_range`` and
     ``uncertifiable``: as :func:`~safe_cce.certification.certify_tables` (the range of all the data,
-    :mod:`~safe_cce.certification.signal_range`)."""
+    :mod:`~safe_cce.certification.signal_range`); ``bound``: the held-out bound, as there."""
     tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
     return certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                           confidence=confidence, strict=strict, fallback=fallback,
                           fallback_label="behaviour policy" if fallback is None else "your fallback policy",
                           data_info=data_info, reference=not with_behaviour, signal_range=signal_range,
-                          uncertifiable=uncertifiable)
+                          uncertifiable=uncertifiable, bound=bound)
 
 
 def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):
@@ -227,7 +228,7 @@ def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):
 def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: float, initial: torch.Tensor | None,
                          maximize: bool, confidence: float, strict: bool = False,
                          fallback: torch.Tensor | None = None, signal_range=None,
-                         uncertifiable: str | None = None) -> tuple[torch.Tensor, Certificate]:
+                         uncertifiable: str | None = None, bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
     """:func:`certify_search_policy` of several searches at one overall level (:func:`~safe_cce.certification.certify_folds`).
 
     Args:
@@ -237,7 +238,7 @@ def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: f
             and its mixtures are candidates (:func:`~safe_cce.certification.behaviour_is_candidate`
             on the search part) and the sizes of its parts.
         behaviour, thresholds, gamma, initial, maximize, confidence, strict, fallback, signal_range,
-            uncertifiable: as :func:`certify_search_policy`.
+            uncertifiable, bound: as :func:`certify_search_policy`.
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -252,4 +253,4 @@ def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: f
                          confidence=confidence, strict=strict, fallback=fallback,
                          fallback_label="behaviour policy" if fallback is None else "your fallback policy",
                          data_info=infos, references=references, signal_range=signal_range,
-                         uncertifiable=uncertifiable)
+                         uncertifiable=uncertifiable, bound=bound)

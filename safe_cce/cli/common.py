@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 # the one registry; it imports nothing, so a mistyped benchmark is answered before torch is loaded
-from safe_cce.utils.registry import ANCHOR_RARE, BENCHMARK_NAMES, EVALUATORS, FINITE_NAMES, MODEL_FILE_SUFFIXES
+from safe_cce.utils.registry import ANCHOR_RARE, CERTIFICATE_BOUNDS, BENCHMARK_NAMES, EVALUATORS, FINITE_NAMES, MODEL_FILE_SUFFIXES
 from safe_cce.utils.formatting import fmt
 
 __all__ = ["add_no_certify_flag", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "CCE_CHOICES", "CCE_HELP", "fmt", "env_args", "check_benchmark",
@@ -19,7 +19,7 @@ __all__ = ["add_no_certify_flag", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES",
 CCE_CHOICES = {"evaluator": EVALUATORS, "behaviour": ("uniform", "lp-mixture", "benchmark"),
                "policy_features": ("onehot", "chebyshev"), "covariance": ("identity", "diagonal"),
                "weighting": ("uniform", "value", "rank"), "infeasible_rank": ("objective", "violation"),
-               "anchor_rare": ANCHOR_RARE}
+               "anchor_rare": ANCHOR_RARE, "certificate_bound": CERTIFICATE_BOUNDS}
 CCE_HELP = {
     "samples": "policy samples per CE iteration n_j",
     "elite_fraction": "rho, the elite fraction, in (0, 1]",

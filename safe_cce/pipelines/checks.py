@@ -26,7 +26,7 @@ import os
 from pathlib import Path
 from typing import Any, Callable
 
-from safe_cce.utils.registry import ANCHOR_RARE
+from safe_cce.utils.registry import ANCHOR_RARE, CERTIFICATE_BOUNDS
 
 __all__ = ["RANGES", "CheckedArgumentParser", "check_range", "check_device", "check_output_folder",
            "check_dataset_folder", "check_resume_folder", "check_cce_config", "check_cac_config",
@@ -92,6 +92,8 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "confidence": _real(0.5, 1.0, high_open=True), "certify": _real(0.5, 1.0, high_open=True),
     "holdout_fraction": _real(0.0, 1.0, low_open=True, high_open=True), "anchor_count": _NONNEG_INT,
     "anchor_rare": lambda v: None if v in ANCHOR_RARE else f"must be one of {ANCHOR_RARE}, got {v!r}",
+    "certificate_bound": lambda v: (None if v in CERTIFICATE_BOUNDS
+                                    else f"must be one of {CERTIFICATE_BOUNDS}, got {v!r}"),
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,

@@ -66,6 +66,10 @@ class FiniteCCEConfig:
             ``confidence`` when set, else ``certify``). None
             (``--no-certify``): no hold-out and no certificate (the paper's pipeline).
         holdout_fraction: the share of trajectories held out for the certificate, in ``(0, 1)``.
+        certificate_bound: the held-out bound the certificate rests on (and the search predicts):
+            ``"certificate"`` (tight; a large-sample approximation that a rare transition into a far-off
+            value, unseen in the held-out part, can break: README "a known limit") or ``"robust"`` (an L1
+            ball of models per pair, valid at every count, far wider).
         cross_fit: with ``certify``, a second search on the held-out part, certified on the search
             part; the two folds share the level (:func:`~safe_cce.certification.certify_folds`) and
             the better certified candidate is returned, so no candidate is certified on data it was
@@ -116,6 +120,7 @@ class FiniteCCEConfig:
     confidence: float | None = None
     certify: float | None = 0.99
     holdout_fraction: float = 0.5
+    certificate_bound: str = "certificate"
     cross_fit: bool = False
     anchor_count: int | None = None
     anchor_rare: str = "keep"

@@ -155,7 +155,8 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
             search_stats, behaviour if anchor is None else anchor, env.thresholds.double(), gamma=env.gamma,
             initial=env.model.initial.double(), maximize=env.model.maximize, strict=config.strict)
         bound = {**search_bound(search_stats, holdout, config.confidence or config.certify,
-                                num_folds * num_candidates(anchor, with_behaviour)), "signal_range": signals}
+                                num_folds * num_candidates(anchor, with_behaviour), config.certificate_bound),
+                 "signal_range": signals}
         evaluator = _evaluator(config, env, fold_pop, tds[f], lambda: search_stats, bound)
         tabular = config.evaluator in TABULAR
         start = behaviour_start(behaviour) if config.policy_features == "onehot" else None  # start at the behaviour
@@ -418,4 +419,4 @@ def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torc
                                 initial=env.model.initial.double(), maximize=env.model.maximize,
                                 confidence=config.certify, strict=config.strict, fallback=fallback,
                                 signal_range=parts["signal_range"],
-                                uncertifiable=flat_cost_reason(*parts["signal_range"]))
+                                uncertifiable=flat_cost_reason(*parts["signal_range"]), bound=config.certificate_bound)

@@ -13,7 +13,7 @@ Examples:
 """
 from __future__ import annotations
 
-__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "ANCHOR_RARE", "HOLDOUT_BOUNDS", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
+__all__ = ["OFF_POLICY_METHODS", "OWN_SETTINGS", "ANCHOR_RARE", "CERTIFICATE_BOUNDS", "HOLDOUT_BOUNDS", "TABULAR", "Q_EVALUATORS", "EVALUATORS", "has_standard_error", "BENCHMARK_NAMES",
            "FINITE_NAMES", "MODEL_FILE_SUFFIXES"]
 
 # the benchmarks of envs.BENCHMARKS (tests check the two agree), kept here so that the command line
@@ -37,6 +37,10 @@ TABULAR = {"tabular": "certainty-equivalence", "tabular-td0": "td0"}
 Q_EVALUATORS = {"lstdq": None, "lstdq-dr": "doubly_robust"}
 # what SPIBB's anchored family does with a rare pair (BehaviourAnchoredPopulation's ``rare``)
 ANCHOR_RARE = ("keep", "drop", "at_most")
+# the held-out bounds a finite certificate can rest on (FiniteCCEConfig.certificate_bound): the fixed-policy
+# certificate (a large-sample quadrature with a variance floor, tight) or the robust one (an L1 ball of models
+# per pair: valid at every count, also for a rare transition the held-out part never shows; far wider)
+CERTIFICATE_BOUNDS = ("certificate", "robust")
 # how run_offline_cce bounds a held-out candidate (OfflineCCEConfig.holdout_bound)
 HOLDOUT_BOUNDS = ("auto", "certificate", "guarded", "doubly_robust", "normal")
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)

@@ -1,0 +1,96 @@
+"""Where the held-out certificate is known not to hold at its level: a rare transition into a costly trap.
+
+The certificate's quadrature (safe_cce/prediction/functional/bounds.py) floors each pair's variance at
+what a successor of mass 1 / (64 n) at the range's end adds: a large-sample approximation. A successor
+rarer than about 1 / n that the held-out visits never show is not covered, and a trap (an absorbing
+state that costs every step) entered with probability 0.01 from a pair visited about 50 times is that
+case. The test below measures it and is marked as a known failure (strict: it fails the suite the day
+the certificate covers this case, so the mark is removed with the fix); see README "Safe means
+certified", the known limit.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from safe_cce.cmdp.exact import evaluate_policy
+from safe_cce.cmdp.model import CMDPModel
+from safe_cce.prediction import TabularEvaluator
+from safe_cce.prediction.statistics import TabularStatistics
+
+F64 = torch.float64
+P_TRAP, GAMMA = 0.01, 0.9
+
+
+def trap_model() -> CMDPModel:
+    """State 0: action 0 stays (cost 1), action 1 (reward 1, cost 0) falls into the trap with chance 0.01;
+    the trap (state 1) is absorbing and costs 1 every step."""
+    P = torch.zeros(2, 2, 2, dtype=F64)
+    P[0, 0, 0], P[0, 1, 0], P[0, 1, 1], P[1, :, 1] = 1.0, 1 - P_TRAP, P_TRAP, 1.0
+    R = torch.tensor([[0.0, 1.0], [0.0, 0.0]], dtype=F64)
+    C = torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=F64)[..., None]
+    return CMDPModel(P, R, C, torch.tensor([1.0, 0.0], dtype=F64), GAMMA)
+
+
+def uniform_episodes(model: CMDPModel, episodes: int, steps: int, g: torch.Generator) -> TensorDict:
+    """``episodes`` uniform-behaviour trajectories of ``steps`` from state 0, in the dataset layout."""
+    s = torch.zeros(episodes, dtype=torch.long)
+    rows = []
+    for t in range(steps):
+        a = torch.randint(2, (episodes,), generator=g)
+        s2 = torch.multinomial(model.transition[s, a], 1, generator=g)[:, 0]
+        rows.append((s, a, s2, model.reward[s, a], model.cost[s, a, 0], torch.full((episodes,), t == 0)))
+        s = s2
+    obs, act, nxt, rew, cost, init = (torch.stack(x, 1).reshape(-1) for x in zip(*rows))
+    T = obs.numel()
+    return TensorDict({"observation": obs, "action": act, "behaviour_prob": torch.full((T,), 0.5), "is_init": init,
+                       "next": {"observation": nxt, "reward": rew[:, None].float(), "cost": cost[:, None].float(),
+                                "terminated": torch.zeros(T, 1, dtype=torch.bool)}}, [T])
+
+
+@pytest.mark.xfail(strict=True, reason="known limit: the certificate's variance floor does not cover a successor "
+                                       "rarer than about 1/n that the held-out visits never show (a trap)")
+def test_a_rare_trap_the_held_out_part_never_shows_is_covered_at_the_level():
+    """A nearly-always-risky policy (true G 0.994), 5 held-out trajectories of 20 steps: its 99% certificate
+    bound should lie below the truth in at most 1% of datasets (plus a binomial slack: at most 6 of 200);
+    it does in about 60% (the trap unseen in the ~50 visits of the risky pair)."""
+    model = trap_model()
+    policy = torch.tensor([[0.02, 0.98], [0.5, 0.5]], dtype=F64)
+    truth = float(evaluate_policy(model, policy[None])["constraint"][0, 0])
+    g = torch.Generator().manual_seed(0)
+    known = (torch.tensor([0.0, 0.0]), torch.tensor([1.0, 1.0]))  # the signals' true range: no range excuse
+    below = 0
+    for _ in range(200):
+        stats = TabularStatistics.from_dataset(uniform_episodes(model, 5, 20, g), 2, 2)
+        ev = TabularEvaluator(stats, None, gamma=GAMMA, bound="certificate", confidence=0.99,
+                              initial=model.initial, signal_range=known)
+        below += float(ev.evaluate_tables(policy[None])["constraint_bound"][0, 0]) < truth
+    assert below <= 6, f"the 99% bound lay below the true G {truth:.3f} in {below} of 200 datasets"
+
+
+def test_the_distribution_free_bound_covers_the_trap():
+    """The robust bound (an L1 ball of models per pair, valid for every policy at every count) covers the same
+    case in every dataset: valid, and here uninformative (the trap's worst total, 10)."""
+    model = trap_model()
+    policy = torch.tensor([[0.02, 0.98], [0.5, 0.5]], dtype=F64)
+    truth = float(evaluate_policy(model, policy[None])["constraint"][0, 0])
+    g = torch.Generator().manual_seed(0)
+    for _ in range(50):
+        stats = TabularStatistics.from_dataset(uniform_episodes(model, 5, 20, g), 2, 2)
+        ev = TabularEvaluator(stats, None, gamma=GAMMA, bound="robust", confidence=0.99, initial=model.initial,
+                              signal_range=(torch.tensor([0.0, 0.0]), torch.tensor([1.0, 1.0])))
+        assert float(ev.evaluate_tables(policy[None])["constraint_bound"][0, 0]) >= truth
+
+
+def test_a_finite_run_resting_on_the_robust_bound_makes_no_claim_on_the_trap(tmp_path):
+    """run_finite_cce with certificate_bound="robust": seeds 2, 3 and 5 of the trap at alpha 0.7 (no policy
+    meets it), which the default certificate claims feasible, return NOT certified, and say which bound."""
+    from safe_cce.pipelines import FiniteCCEConfig, run_finite_cce
+
+    for seed in (2, 3, 5):
+        cfg = FiniteCCEConfig(benchmark="trap", env_kwargs={"alpha": [0.7]}, iterations=20, samples=100, data_envs=10,
+                              data_steps=20, seed=seed, bootstrap=0, certificate_bound="robust")
+        s = run_finite_cce(cfg, tmp_path / f"s{seed}", model=trap_model(), progress=False)
+        assert not s["certificate"]["certified"] and s["certificate"]["bound"] == "robust"
+        assert s["lp_status"] == "infeasible"
