@@ -128,7 +128,9 @@ class OfflineCCEConfig:
         holdout_bound: how a held-out candidate is bounded (:data:`~safe_cce.utils.registry.HOLDOUT_BOUNDS`):
             ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (per
             visited pair the smaller of a Hoeffding bound and a floored delta-method quadrature,
-            unvisited pairs at their worst; needs state-index observations); ``"guarded"``, the doubly robust check below
+            unvisited pairs at their worst; needs state-index observations: a large-sample approximation that a rare
+            transition the held-out part never shows can break, README "a known limit"); ``"robust"``, the tabular
+            evaluator's L1-ball bound (valid at every count, far wider; state indices); ``"guarded"``, the doubly robust check below
             and, for every candidate whose ratios are not all 1, the importance-weighted guard's G
             bound as well (the larger of the two: see :func:`certify_parameters`);
             ``"doubly_robust"``, ``G + z SE`` with the
@@ -649,8 +651,12 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         v_bound = out.get("value_bound").double().reshape(-1)
         v_se = (value - v_bound).abs() / z  # the widths, as standard errors at z, for the records
         g_se = (g_bound - constraint) / z
-        how = (f"{type(evaluator).__name__}'s {getattr(evaluator, 'bound', 'own')} bound (per visited pair the smaller of "
-               "a Hoeffding bound and the delta method's quadrature with a variance floor)")
+        kind = getattr(evaluator, "bound", "own")
+        how = f"{type(evaluator).__name__}'s {kind} bound " + (
+            "(per visited pair the smaller of a Hoeffding bound and the delta method's quadrature with a variance floor)"
+            if kind == "certificate" else
+            "(an L1 ball of models per visited pair and Hoeffding intervals of the signals: valid at every count)"
+            if kind == "robust" else "")
         if evaluator_at is None:
             procedure = "bonferroni"  # its bounds were built at one level: no step-down without a rebuild
     else:
@@ -807,14 +813,19 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             "message": message}
 
 
+# the held-out bounds computed by the tabular evaluator on state indices: the certificate (tight, a large-sample
+# approximation a rare unseen transition can break) and the robust L1-ball bound (valid at every count)
+TABULAR_HOLDOUT_BOUNDS = ("certificate", "robust")
+
+
 def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, features) -> str:
-    """``"certificate"``, ``"guarded"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
+    """``"certificate"``, ``"robust"``, ``"guarded"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
     means for this problem and data."""
     if choice not in HOLDOUT_BOUNDS:
         raise ValueError(f"holdout_bound must be one of {list(HOLDOUT_BOUNDS)}, got {choice!r}.")
-    if choice == "certificate" and problem.num_states is None:
-        raise ValueError("holdout_bound='certificate' is the tabular certificate: it needs observations that are state "
-                         "indices (a Categorical observation spec); use 'doubly_robust', 'normal' or 'auto' for this env.")
+    if choice in TABULAR_HOLDOUT_BOUNDS and problem.num_states is None:
+        raise ValueError(f"holdout_bound={choice!r} is a tabular bound: it needs observations that are state indices (a "
+                         "Categorical observation spec); use 'doubly_robust', 'normal' or 'auto' for this env.")
     has_probs = "behaviour_prob" in td.keys()
     if choice in ("guarded", "doubly_robust") and (not has_probs or features is None):
         raise ValueError(f"holdout_bound={choice!r} weighs the held-out paths by pi / mu: it needs the data's "
@@ -987,7 +998,7 @@ def run_offline_cce(
     if config.certify is not None:
         search_td, holdout_td = split_trajectories(td, config.holdout_fraction, seed=config.seed)
         # a standard error over trajectories (LSTDQ's bootstrap, the held-out normal approximation) needs two
-        needs_two = {"search": spec in Q_EVALUATORS, "held-out": holdout_bound != "certificate"}
+        needs_two = {"search": spec in Q_EVALUATORS, "held-out": holdout_bound not in TABULAR_HOLDOUT_BOUNDS}
         for part, part_td in (("search", search_td), ("held-out", holdout_td)):
             count = int(trajectory_ids(part_td)[-1]) + 1
             if needs_two[part] and count < 2:
@@ -1043,15 +1054,15 @@ def run_offline_cce(
             for w in INTERPOLATIONS[1:]:
                 candidates[f"interpolation {w:g}"] = fallback + w * (search_theta.to(fallback) - fallback)
             candidates["fallback"] = fallback
-        own_bounds = holdout_bound == "certificate"
+        own_bounds = holdout_bound in TABULAR_HOLDOUT_BOUNDS
         certificate_at = None
-        if own_bounds:  # the tabular certificate at each candidate's level, whatever the search's evaluator
+        if own_bounds:  # the tabular bound at each candidate's level, whatever the search's evaluator
             def certificate_at(level: float) -> TabularEvaluator:
                 return TabularEvaluator(
                     holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
                     initial=None if initial_features is None or spec not in TABULAR
                     else torch.as_tensor(initial_features, dtype=torch.float64),
-                    maximize=problem.maximize, bound="certificate", confidence=level, signal_range=step_range)
+                    maximize=problem.maximize, bound=holdout_bound, confidence=level, signal_range=step_range)
 
             holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
         elif holdout_bound in ("guarded", "doubly_robust"):

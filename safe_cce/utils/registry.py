@@ -42,7 +42,7 @@ ANCHOR_RARE = ("keep", "drop", "at_most")
 # per pair: valid at every count, also for a rare transition the held-out part never shows; far wider)
 CERTIFICATE_BOUNDS = ("certificate", "robust")
 # how run_offline_cce bounds a held-out candidate (OfflineCCEConfig.holdout_bound)
-HOLDOUT_BOUNDS = ("auto", "certificate", "guarded", "doubly_robust", "normal")
+HOLDOUT_BOUNDS = ("auto", "certificate", "robust", "guarded", "doubly_robust", "normal")
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)
 EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, *Q_EVALUATORS, "exact")
 

@@ -94,3 +94,21 @@ def test_a_finite_run_resting_on_the_robust_bound_makes_no_claim_on_the_trap(tmp
         s = run_finite_cce(cfg, tmp_path / f"s{seed}", model=trap_model(), progress=False)
         assert not s["certificate"]["certified"] and s["certificate"]["bound"] == "robust"
         assert s["lp_status"] == "infeasible"
+
+
+def test_run_offline_cce_with_the_robust_held_out_bound_makes_no_claim_on_the_trap(tmp_path):
+    """run_offline_cce on the trap as a TorchRL env (FiniteCMDPEnv, index states), 10 uniform trajectories of 20
+    steps: holdout_bound="robust" certifies nothing (the trap's worst total bounds G), and says which bound."""
+    from safe_cce.data import UniformBehaviour, collect
+    from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
+    from safe_cce.pipelines import OfflineCCEConfig, run_offline_cce
+    from safe_cce_envs.finite import FiniteCMDPEnv
+
+    env = FiniteCMDPEnv(trap_model(), thresholds=[0.7], horizon=20, batch_size=(10,), seed=0)
+    data = collect(env, UniformBehaviour(2), 20, seed=0)
+    pop = SoftmaxPopulation(OneHotFeatures(2), 2)
+    s = run_offline_cce(FiniteCMDPEnv(trap_model(), thresholds=[0.7], horizon=20), data, pop, OneHotFeatures(2),
+                        tmp_path / "run", config=OfflineCCEConfig(iterations=3, samples=16, holdout_bound="robust"),
+                        gamma=GAMMA, progress=False)
+    assert not s["certified"] and "robust bound" in s["certificate"]["standard_error"]
+    assert s["certificate"]["constraint_bound"][0] >= 0.99 / (1 - GAMMA) - 1e-6  # the worst total, 10

@@ -349,8 +349,8 @@ class _NoGamma:
     ("certify", ValueError, "certify must be in [0.5, 1)"),
     ("samples", ValueError, "samples"),
     ("theta0", ValueError, "theta must have shape"),
-    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'guarded', 'doubly_robust', 'normal']"),
-    ("certificate", ValueError, "holdout_bound='certificate' is the tabular certificate: it needs observations"),
+    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'robust', 'guarded', 'doubly_robust', 'normal']"),
+    ("certificate", ValueError, "holdout_bound='certificate' is a tabular bound: it needs observations"),
     ("negative_gamma", ValueError, "gamma must be a number in (0, 1); you passed -0.95."),
     ("string_thresholds", ValueError, "thresholds must be numbers, one per cost (e.g. thresholds=[2.5]); got '2.5'."),
     ("tabular_on_features", ValueError, "choose one of ['lstdq', 'lstdq-dr', 'etd', 'etd-lstd', 'ptd', 'ptd-lstd'] "
