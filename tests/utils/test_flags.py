@@ -148,8 +148,8 @@ def _non_default_argv() -> tuple[list[str], dict]:
                   data_horizon=5, behaviour="lp-mixture", dataset="d", policy_features="chebyshev", order=3,
                   temperature=0.5, covariance="identity", init_std=2.0, min_std=0.1, smoothing=0.9,
                   std_smoothing=0.4, weighting="rank", infeasible_rank="violation", strict=False, margin=0.2,
-                  confidence=0.9, certify=0.9, holdout_fraction=0.3, cross_fit=True, anchor_count=4, anchor_rare="drop",
-                  device="cuda", bootstrap=0)
+                  confidence=0.9, certify=0.9, holdout_fraction=0.3, certificate_bound="robust", cross_fit=True,
+                  anchor_count=4, anchor_rare="drop", device="cuda", bootstrap=0)
     argv = []
     for name, value in values.items():
         if isinstance(value, bool):
