@@ -162,7 +162,7 @@ def add_env_arg(p: argparse.ArgumentParser) -> None:
 
 def print_run(name: str, summary: dict, out: Path, files: Sequence[str]) -> None:
     """The headline lines of a finished training run."""
-    from safe_cce.pipelines.summary import describe_lp
+    from safe_cce.pipelines.summary import describe_false_claim, describe_lp
 
     print(
         f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = {fmt(summary['final_exact_constraint'])} "
@@ -173,6 +173,9 @@ def print_run(name: str, summary: dict, out: Path, files: Sequence[str]) -> None
         from safe_cce.certification import describe_certificate
 
         print(f"[{name}] {describe_certificate(summary.get('certificate'))}")
+        false_claim = describe_false_claim(summary)
+        if false_claim:
+            print(f"[{name}] {false_claim}")
     if "final_estimate" in summary:
         from safe_cce.pipelines.summary import describe_final_estimate
 

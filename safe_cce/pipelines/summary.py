@@ -20,7 +20,7 @@ from safe_cce.prediction.evaluators import OffPolicyEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 
-__all__ = ["describe_lp", "metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_after_first",
+__all__ = ["describe_lp", "describe_false_claim", "metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_after_first",
            "describe_final_estimate"]
 
 
@@ -120,6 +120,27 @@ def describe_lp(summary: dict, fmt) -> str:
     if summary.get("lp_status", "optimal") != "optimal":
         return f"the LP is {summary['lp_status']}: no policy meets alpha, so nothing can be feasible"
     return f"LP optimum V* = {fmt(summary['lp_value'])}, gap {fmt(summary['optimality_gap'])}"
+
+
+def describe_false_claim(summary: dict) -> str | None:
+    """A warning line when the run claims certified feasibility and the exact check (a finite model's truth) says
+    the returned policy breaks a threshold; None otherwise.
+
+    The certificate holds at its level, and its quadrature is a large-sample approximation (README "a known
+    limit"): where the truth is known, a claim it contradicts is said out loud, not left beside it.
+
+    Examples:
+        >>> describe_false_claim({"certificate": {"certified": True, "confidence": 0.99}, "final_feasible": False,
+        ...                       "final_exact_constraint": [0.83], "thresholds": [0.7]})[:51]
+        'the claim above is FALSE in truth: exact G = [0.83]'
+    """
+    cert = summary.get("certificate") or {}
+    if not cert.get("certified") or summary.get("final_feasible", True):
+        return None
+    return (f"the claim above is FALSE in truth: exact G = {[round(g, 4) for g in summary['final_exact_constraint']]} "
+            f"> alpha {[float(f'{a:.6g}') for a in summary['thresholds']]} (a claim at {cert.get('confidence', float('nan')):g} may fail; a rare "
+            "transition the held-out part never showed breaks the certificate's approximation: see README 'a known "
+            "limit', and --certificate-bound robust)")
 
 
 def describe_final_estimate(summary: dict) -> str | None:

@@ -112,3 +112,18 @@ def test_run_offline_cce_with_the_robust_held_out_bound_makes_no_claim_on_the_tr
                         gamma=GAMMA, progress=False)
     assert not s["certified"] and "robust bound" in s["certificate"]["standard_error"]
     assert s["certificate"]["constraint_bound"][0] >= 0.99 / (1 - GAMMA) - 1e-6  # the worst total, 10
+
+
+def test_where_the_truth_is_known_a_claim_it_contradicts_is_said_out_loud(tmp_path, capsys):
+    """`safe-cce train cce trap.npz` (seed 2, certified by the default certificate, infeasible in truth): the
+    report says the claim is FALSE in truth beside it, and points to the robust bound."""
+    from safe_cce.cli import main
+    from safe_cce_envs.model_file import save_model_file
+
+    path = save_model_file(tmp_path / "trap.npz", trap_model(), [0.7])
+    assert main(["train", "cce", str(path), "--seed", "2", "--iterations", "20", "--samples", "100", "--data-envs",
+                 "10", "--data-steps", "20", "--out", str(tmp_path / "run"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "certified feasible at 99%" in out
+    assert "the claim above is FALSE in truth: exact G = [0.8258] > alpha [0.7]" in out
+    assert "--certificate-bound robust" in out
