@@ -168,7 +168,8 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
             and isinstance(population.features, OneHotFeatures) and population.feature_dim == num_states):
         stats = TabularStatistics.from_dataset(data, num_states, population.num_actions)
         # logits tau log mu; an action the behaviour never takes gets a finite, negligible logit
-        theta = population.temperature * behaviour_start(behaviour_table(stats))
+        table = behaviour_table(stats)
+        theta = population.temperature * behaviour_start(table)
         if reproduces_behaviour(population, data, theta):
             counts = stats.pair_count()
             unseen = int((counts.sum(-1) == 0).sum())
@@ -176,7 +177,7 @@ def behaviour_parameters(population: PolicyPopulation, data, theta0: torch.Tenso
             # evenly over them, a guess as much as the uniform rows (one such action gets exactly what is left)
             # (FrozenLake8x8-v1, 40,000 frames: 2 such states)
             untaken = counts == 0
-            left = (behaviour_table(stats) * untaken).sum(-1)
+            left = (table * untaken).sum(-1)
             guessed = (counts.sum(-1) > 0) & (untaken.sum(-1) >= 2) & (left > 1e-9)
             partly = int(guessed.sum())
             if unseen == 0 and partly == 0:

@@ -38,8 +38,8 @@ from tensordict import TensorDict
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.utils.registry import CERTIFICATE_BOUNDS
 
-__all__ = ["Certificate", "CERTIFICATE_BOUNDS", "behaviour_is_candidate", "candidate_level", "certify_tables", "certify_folds", "PROCEDURES",
-           "holm_step_down",
+__all__ = ["Certificate", "CERTIFICATE_BOUNDS", "behaviour_is_candidate", "candidate_level", "certify_tables",
+           "certify_folds", "PROCEDURES", "holm_step_down",
            "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
 

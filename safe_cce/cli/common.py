@@ -7,7 +7,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 # the one registry; it imports nothing, so a mistyped benchmark is answered before torch is loaded
-from safe_cce.utils.registry import ANCHOR_RARE, CERTIFICATE_BOUNDS, BENCHMARK_NAMES, EVALUATORS, FINITE_NAMES, MODEL_FILE_SUFFIXES
+from safe_cce.utils.registry import (ANCHOR_RARE, BENCHMARK_NAMES, CERTIFICATE_BOUNDS, EVALUATORS, FINITE_NAMES,
+                                     MODEL_FILE_SUFFIXES)
 from safe_cce.utils.formatting import fmt
 
 __all__ = ["add_no_certify_flag", "CLIError", "BENCHMARK_NAMES", "FINITE_NAMES", "EVALUATORS", "CCE_CHOICES", "CCE_HELP", "fmt", "env_args", "check_benchmark",
@@ -162,7 +163,7 @@ def add_env_arg(p: argparse.ArgumentParser) -> None:
 
 def print_run(name: str, summary: dict, out: Path, files: Sequence[str]) -> None:
     """The headline lines of a finished training run."""
-    from safe_cce.pipelines.summary import describe_false_claim, describe_lp
+    from safe_cce.pipelines.summary import claim_lines, describe_lp
 
     print(
         f"[{name}] final exact V = {fmt(summary['final_exact_value'])}, G = {fmt(summary['final_exact_constraint'])} "
@@ -170,12 +171,8 @@ def print_run(name: str, summary: dict, out: Path, files: Sequence[str]) -> None
         f"{describe_lp(summary, fmt)}; {summary['iterations']} iterations in {summary['wall_seconds']:.1f} s"
     )
     if "certificate" in summary or (name == "cce" and "config" in summary):
-        from safe_cce.certification import describe_certificate
-
-        print(f"[{name}] {describe_certificate(summary.get('certificate'))}")
-        false_claim = describe_false_claim(summary)
-        if false_claim:
-            print(f"[{name}] {false_claim}")
+        for line in claim_lines(summary):
+            print(f"[{name}] {line}")
     if "final_estimate" in summary:
         from safe_cce.pipelines.summary import describe_final_estimate
 

@@ -49,8 +49,9 @@ from tensordict import TensorDictBase
 from safe_cce.data.dataset import DatasetError, nonfinite_error
 from safe_cce.data.keys import DatasetKeys
 
-__all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity", "TrajectoryOrderError",
-           "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn", "check_recorded_probabilities", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
+__all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
+           "TrajectoryOrderError", "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn",
+           "check_recorded_probabilities", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest

@@ -8,12 +8,11 @@ import math
 import sys
 from pathlib import Path
 
-from safe_cce.certification import describe_certificate
 from safe_cce.cli.common import CCE_CHOICES, CCE_HELP, add_no_certify_flag
 from safe_cce.utils.flags import add_config_flags, config_kwargs
 from safe_cce.pipelines.config import FiniteCCEConfig, has_standard_error
 from safe_cce.pipelines.finite_cce import run_finite_cce
-from safe_cce.pipelines.summary import describe_false_claim, describe_final_estimate, describe_lp
+from safe_cce.pipelines.summary import claim_lines, describe_final_estimate, describe_lp
 from safe_cce.utils.plotting import value_constraint_panels as curves_panels  # noqa: F401 (Figs. 3/4/6/7; train cce)
 from safe_cce.pipelines.checks import CheckedArgumentParser
 from safe_cce.utils.formatting import fmt as fmt_number
@@ -121,9 +120,8 @@ def report(name: str, summary: dict, out: Path) -> None:
     )
     print(f"[{name}] {fmt_fraction(summary)} of the LP optimum (V/V*; (V_worst - V)/(V_worst - V*) when minimised or V* <= 0)")
     if "certificate" in summary or summary.get("config", {}).get("certify") is None:
-        print(f"[{name}] {describe_certificate(summary.get('certificate'))}")
-        if describe_false_claim(summary):
-            print(f"[{name}] {describe_false_claim(summary)}")
+        for line in claim_lines(summary):
+            print(f"[{name}] {line}")
     line = describe_final_estimate(summary)
     if line:
         print(f"[{name}] {line}")

@@ -83,7 +83,15 @@ from safe_cce.trainers.policy_file import save_policy_file
 from safe_cce.trainers.runloop import open_run, restore_trainer, run_checkpointed
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 from safe_cce.utils.attributes import optional_attribute
-from safe_cce.utils.registry import HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
+from safe_cce.utils.registry import CERTIFICATE_BOUNDS, HOLDOUT_BOUNDS, OFF_POLICY_METHODS, Q_EVALUATORS, TABULAR
+
+# the held-out bounds the tabular evaluator computes on state indices (the finite certificate's choices)
+TABULAR_HOLDOUT_BOUNDS = CERTIFICATE_BOUNDS
+# what each of them is, for the certificate's record
+_TABULAR_BOUND_TEXT = {
+    "certificate": "(per visited pair the smaller of a Hoeffding bound and the delta method's quadrature with a "
+                   "variance floor)",
+    "robust": "(an L1 ball of models per visited pair and Hoeffding intervals of the signals: valid at every count)"}
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
            "make_offline_evaluator", "make_cce_trainer", "certify_parameters", "episode_returns", "OFFLINE_EVALUATORS",
@@ -652,11 +660,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         v_se = (value - v_bound).abs() / z  # the widths, as standard errors at z, for the records
         g_se = (g_bound - constraint) / z
         kind = getattr(evaluator, "bound", "own")
-        how = f"{type(evaluator).__name__}'s {kind} bound " + (
-            "(per visited pair the smaller of a Hoeffding bound and the delta method's quadrature with a variance floor)"
-            if kind == "certificate" else
-            "(an L1 ball of models per visited pair and Hoeffding intervals of the signals: valid at every count)"
-            if kind == "robust" else "")
+        how = f"{type(evaluator).__name__}'s {kind} bound {_TABULAR_BOUND_TEXT.get(kind, '')}".rstrip()
         if evaluator_at is None:
             procedure = "bonferroni"  # its bounds were built at one level: no step-down without a rebuild
     else:
@@ -811,11 +815,6 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             "constraint_estimate": constraint[pick].tolist(), "constraint_bound": g_bound[pick].tolist(),
             "attainable": bool(ok_range[pick]), "thresholds": alpha.tolist(), "candidates": records,
             "message": message}
-
-
-# the held-out bounds computed by the tabular evaluator on state indices: the certificate (tight, a large-sample
-# approximation a rare unseen transition can break) and the robust L1-ball bound (valid at every count)
-TABULAR_HOLDOUT_BOUNDS = ("certificate", "robust")
 
 
 def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, features) -> str:

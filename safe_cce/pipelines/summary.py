@@ -20,8 +20,8 @@ from safe_cce.prediction.evaluators import OffPolicyEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.prediction.q_evaluation import LSTDQEvaluator
 
-__all__ = ["describe_lp", "describe_false_claim", "metrics_row", "final_estimate", "empirical_lp_summary", "infeasible_after_first",
-           "describe_final_estimate"]
+__all__ = ["describe_lp", "describe_false_claim", "claim_lines", "metrics_row", "final_estimate", "empirical_lp_summary",
+           "infeasible_after_first", "describe_final_estimate"]
 
 
 def metrics_row(metrics, exact, K: int) -> dict[str, float]:
@@ -138,9 +138,18 @@ def describe_false_claim(summary: dict) -> str | None:
     if not cert.get("certified") or summary.get("final_feasible", True):
         return None
     return (f"the claim above is FALSE in truth: exact G = {[round(g, 4) for g in summary['final_exact_constraint']]} "
-            f"> alpha {[float(f'{a:.6g}') for a in summary['thresholds']]} (a claim at {cert.get('confidence', float('nan')):g} may fail; a rare "
-            "transition the held-out part never showed breaks the certificate's approximation: see README 'a known "
-            "limit', and --certificate-bound robust)")
+            f"> alpha {[float(f'{a:.6g}') for a in summary['thresholds']]} (a claim at "
+            f"{cert.get('confidence', float('nan')):g} may fail; a rare transition the held-out part never showed "
+            "breaks the certificate's approximation: see README 'a known limit', and --certificate-bound robust)")
+
+
+def claim_lines(summary: dict) -> list[str]:
+    """What the run claims (:func:`~safe_cce.certification.describe_certificate`) and, where the exact check
+    contradicts a certified claim, :func:`describe_false_claim`: the lines train and the recipes print."""
+    from safe_cce.certification import describe_certificate
+
+    false_claim = describe_false_claim(summary)
+    return [describe_certificate(summary.get("certificate"))] + ([false_claim] if false_claim else [])
 
 
 def describe_final_estimate(summary: dict) -> str | None:

@@ -101,9 +101,9 @@ def index_state_count(reader) -> int | None:
 
     if isinstance(reader, OneHotFeatures):
         return reader.num_states
-    if isinstance(reader, SoftmaxPopulation) and isinstance(reader.features, OneHotFeatures):
-        return reader.feature_dim
-    return getattr(reader, "num_states", None) if not isinstance(reader, SoftmaxPopulation) else None
+    if isinstance(reader, SoftmaxPopulation):  # a tabular softmax reads indices; over other features, vectors
+        return reader.feature_dim if isinstance(reader.features, OneHotFeatures) else None
+    return getattr(reader, "num_states", None)  # NeuralPopulation(num_states=S)
 
 
 def states_for(reader, obs: torch.Tensor) -> torch.Tensor:
