@@ -3,7 +3,8 @@
     python benchmarks/bound_speed.py        # chain walk and random MDP, N = 400
 
 The pessimistic evaluations (``bound="certificate"``: the held-out test and the certified
-search; ``"robust"``: valid for every policy at once) beside the plain certainty-equivalence
+search; ``"bernstein"``: the same test valid at every count; ``"robust"``: valid for every policy at
+once) beside the plain certainty-equivalence
 call (which already computes the delta-method std), on the recipes' data sizes, alternating
 1 thread and torch's default threads call by call (A B A B ...); prints medians and the ratio
 to the plain call at the same thread count.
@@ -22,7 +23,7 @@ from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
 from safe_cce.prediction import TabularEvaluator, TabularStatistics
 
-BOUNDS = (None, "certificate", "robust")
+BOUNDS = (None, "certificate", "bernstein", "robust")
 
 
 def _median_seconds(fns: dict, repeats: int, default_threads: int) -> dict:

@@ -43,6 +43,13 @@ __all__ = ["Certificate", "CERTIFICATE_BOUNDS", "behaviour_is_candidate", "candi
            "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
 
+# what a claim by each held-out bound rests on, said beside the claim
+BOUND_BASIS = {
+    "certificate": ("by the large-sample certificate: it assumes no successor rarer than about 1/n of a pair's n "
+                    "held-out visits hides a far-off value (README 'a known limit')"),
+    "bernstein": "by the empirical Bernstein certificate, valid at every count for this policy",
+    "robust": "by the robust bound, valid at every count for every policy",
+}
 # the search policy's share in the candidates tried between it and the behaviour
 MIXTURE_WEIGHTS = (1.0, 0.5, 0.25)
 # how certify_tables shares delta between its candidates (Holm's step-down is uniformly more powerful)
@@ -60,11 +67,13 @@ class Certificate:
         confidence: the overall level ``1 - delta``; each candidate was tested at
             ``1 - delta / len(candidates)`` first (then higher, :func:`certify_tables`' Holm
             procedure; ``data["procedure"]``).
-        bound: the held-out bound used (``"certificate"`` or ``"robust"``, :data:`CERTIFICATE_BOUNDS`).
+        bound: the held-out bound used (``"certificate"``, ``"bernstein"`` or ``"robust"``, :data:`CERTIFICATE_BOUNDS`).
         thresholds: ``[K]`` alpha.
         value_estimate, value_bound: the returned policy's held-out estimate and pessimistic bound.
         constraint_estimate, constraint_bound: ``[K]`` likewise for the constraints.
-        data: transitions and trajectories of the search and held-out parts.
+        data: transitions and trajectories of the search and held-out parts; for a claim by the
+            ``"certificate"`` bound, ``valid_check``: the returned policy's empirical Bernstein bound
+            (valid at every count) at the candidates' level, and whether it too meets alpha.
         candidates: one record per candidate (label, estimates, bounds, certified).
     """
 
@@ -106,8 +115,16 @@ def describe_certificate(cert: dict | None) -> str:
         return (f"NOT certified: {why}; returned the {cert['choice'].removeprefix('fallback: ')} instead (its bound "
                 f"G <= [{g}]): do not treat it as feasible")
     if cert["certified"]:
+        basis = BOUND_BASIS.get(cert.get("bound"))
+        check = (cert.get("data") or {}).get("valid_check")
+        if check:
+            valid_g = ", ".join(f"{b:.4g}" for b in check["constraint_bound"])
+            basis = (f"by the large-sample certificate; the empirical Bernstein bound, valid at every count, agrees: "
+                     f"G <= [{valid_g}]") if check["meets_alpha"] else (
+                f"{basis}; the empirical Bernstein bound, valid at every count, says only G <= [{valid_g}]")
         return (f"certified feasible at {cert['confidence']:.0%} ({cert['choice']}): G <= [{g}] against alpha [{a}], "
-                f"V >= {cert['value_bound']:.4g}, on {held} held-out transitions the search never saw")
+                f"V >= {cert['value_bound']:.4g}, on {held} held-out transitions the search never saw"
+                + (f"; {basis}" if basis else ""))
     return (f"NOT certified: no candidate's {cert['confidence']:.0%} bound meets alpha [{a}] on the {held} held-out "
             f"transitions; returned the {cert['choice'].removeprefix('fallback: ')} instead (its bound "
             f"G <= [{g}]): do not treat it as feasible")
@@ -264,7 +281,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
             certificate's ``data["uncertifiable"]``.
         bound: the held-out bound (:data:`CERTIFICATE_BOUNDS`): ``"certificate"`` (default; a normal
             approximation that a rare transition the held-out part never shows can break, README "a known
-            limit") or ``"robust"`` (valid at every count, far wider).
+            limit"), ``"bernstein"`` (an empirical Bernstein bound that charges a successor the data never
+            show: valid at every count for the returned policy, wider) or ``"robust"`` (valid at every count
+            for every policy, far wider).
 
     Returns:
         ``(table [S, A], certificate)``.
@@ -353,6 +372,13 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         row = (float(out["value"][m]), float(value_bound[m]), out["constraint"][m].tolist(), g_bound[m].tolist())
     info = {**dict(data_info or {}), "procedure": procedure,
             **({} if uncertifiable is None else {"uncertifiable": uncertifiable})}
+    if certified and bound == "certificate":  # say whether a bound valid at every count agrees with the claim
+        check = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound="bernstein",
+                                 confidence=value_level, signal_range=signal_range).evaluate_tables(chosen[None])[0]
+        g_valid = check["constraint_bound"]
+        info["valid_check"] = {"bound": "bernstein", "confidence": value_level, "value_bound": float(check["value_bound"]),
+                               "constraint_bound": g_valid.tolist(),
+                               "meets_alpha": bool(((g_valid < alpha) if strict else (g_valid <= alpha)).all())}
     cert = Certificate(certified, choice, float(confidence), bound, alpha.tolist(), *row, info, records)
     return chosen, cert
 

@@ -34,6 +34,7 @@ import torch
 
 from safe_cce.pipelines.checks import CheckedArgumentParser
 from safe_cce.pipelines.presets import QUICK_ARGS, cce_preset
+from safe_cce.utils.registry import CERTIFICATE_BOUNDS
 from safe_cce.utils.threads import add_threads_argument, limited_threads
 
 __all__ = ["main", "collect_scarce_dataset", "METHODS", "SIZES", "DEFAULTS"]
@@ -54,6 +55,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None, help="CE iterations (default: the scarce_cmdp preset's)")
     p.add_argument("--samples", type=int, default=None, help="CE samples per iteration (default: the preset's)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS), help="methods (default: all)")
+    p.add_argument("--certificate-bound", choices=CERTIFICATE_BOUNDS, default="certificate",
+                   help="the held-out bound cce-certified rests on (FiniteCCEConfig.certificate_bound; default: "
+                        "%(default)s; bernstein: valid at every count, wider)")
     p.add_argument("--quick", action="store_true", help="a smoke run: " + " ".join(QUICK_ARGS["scarce_cmdp"])
                    + " (safe_cce.pipelines.presets.QUICK_ARGS), before your flags: yours win")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -70,7 +74,7 @@ def _cce_config(seed: int, n: int, args, certified: bool):
     if args.samples is not None:
         preset["samples"] = args.samples
     preset.update(data_envs=n, data_steps=50, behaviour="benchmark", confidence=args.confidence,
-                  certify=args.confidence if certified else None)
+                  certify=args.confidence if certified else None, certificate_bound=args.certificate_bound)
     # the data seed differs per (model, n); both CCE runs of one cell share it, so they see the same data
     return FiniteCCEConfig(benchmark="scarce_cmdp", env_kwargs={"seed": seed}, **{**preset, "seed": 1000 * seed + n})
 
@@ -108,10 +112,15 @@ def _cell(seed: int, n: int, args, methods) -> list[dict]:
     for method, certified in (("cce", False), ("cce-certified", True)):
         if method in methods or (method == "cce" and {"lp-plain", "lp-bounded"} & set(methods)):
             out = args.out / "runs" / f"seed{seed}-n{n}" / method
+            cfg = _cce_config(seed, n, args, certified)
             if (out / "summary.json").is_file():
                 summaries[method] = json.loads((out / "summary.json").read_text())
+                done = summaries[method].get("config", {}).get("certificate_bound", "certificate")
+                if certified and done != cfg.certificate_bound:
+                    raise SystemExit(f"{out} holds a finished run with certificate_bound={done!r}, not "
+                                     f"{cfg.certificate_bound!r}: pass another --out, or remove that folder.")
             else:
-                summaries[method] = run_finite_cce(_cce_config(seed, n, args, certified), out,
+                summaries[method] = run_finite_cce(cfg, out,
                                                    resume=(out / "checkpoint.pt").is_file(),
                                                    fallback=env.behaviour_table if certified else None)
             if method in methods:

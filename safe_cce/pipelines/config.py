@@ -68,8 +68,10 @@ class FiniteCCEConfig:
         holdout_fraction: the share of trajectories held out for the certificate, in ``(0, 1)``.
         certificate_bound: the held-out bound the certificate rests on (and the search predicts):
             ``"certificate"`` (tight; a large-sample approximation that a rare transition into a far-off
-            value, unseen in the held-out part, can break: README "a known limit") or ``"robust"`` (an L1
-            ball of models per pair, valid at every count, far wider).
+            value, unseen in the held-out part, can break: README "a known limit"), ``"bernstein"`` (an
+            empirical Bernstein bound of the same held-out check, which charges a successor the data never
+            show: valid at every count, wider) or ``"robust"`` (an L1 ball of models per pair, valid for
+            every policy at every count, far wider).
         cross_fit: with ``certify``, a second search on the held-out part, certified on the search
             part; the two folds share the level (:func:`~safe_cce.certification.certify_folds`) and
             the better certified candidate is returned, so no candidate is certified on data it was

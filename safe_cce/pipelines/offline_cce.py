@@ -90,7 +90,9 @@ TABULAR_HOLDOUT_BOUNDS = CERTIFICATE_BOUNDS
 # what each of them is, for the certificate's record
 _TABULAR_BOUND_TEXT = {
     "certificate": "(per visited pair the smaller of a Hoeffding bound and the delta method's quadrature with a "
-                   "variance floor)",
+                   "variance floor: a large-sample approximation, README 'a known limit')",
+    "bernstein": "(the smaller of a Hoeffding bound per visited pair and an empirical Bernstein bound of the "
+                 "weighted sum: valid at every count for this policy)",
     "robust": "(an L1 ball of models per visited pair and Hoeffding intervals of the signals: valid at every count)"}
 
 __all__ = ["OfflineCCEConfig", "OfflineProblem", "run_offline_cce", "as_population", "offline_transitions",
@@ -137,7 +139,9 @@ class OfflineCCEConfig:
             ``"certificate"``, the tabular certificate of :mod:`safe_cce.certification` (per
             visited pair the smaller of a Hoeffding bound and a floored delta-method quadrature,
             unvisited pairs at their worst; needs state-index observations: a large-sample approximation that a rare
-            transition the held-out part never shows can break, README "a known limit"); ``"robust"``, the tabular
+            transition the held-out part never shows can break, README "a known limit"); ``"bernstein"``, the same
+            check with an empirical Bernstein bound in place of the floored quadrature (valid at every count, wider;
+            state indices); ``"robust"``, the tabular
             evaluator's L1-ball bound (valid at every count, far wider; state indices); ``"guarded"``, the doubly robust check below
             and, for every candidate whose ratios are not all 1, the importance-weighted guard's G
             bound as well (the larger of the two: see :func:`certify_parameters`);
@@ -818,7 +822,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
 
 
 def _holdout_bound(choice: str, problem: OfflineProblem, td: TensorDictBase, features) -> str:
-    """``"certificate"``, ``"robust"``, ``"guarded"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
+    """``"certificate"``, ``"bernstein"``, ``"robust"``, ``"guarded"``, ``"doubly_robust"`` or ``"normal"``: what ``OfflineCCEConfig.holdout_bound``
     means for this problem and data."""
     if choice not in HOLDOUT_BOUNDS:
         raise ValueError(f"holdout_bound must be one of {list(HOLDOUT_BOUNDS)}, got {choice!r}.")

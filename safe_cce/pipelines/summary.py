@@ -140,7 +140,7 @@ def describe_false_claim(summary: dict) -> str | None:
     return (f"the claim above is FALSE in truth: exact G = {[round(g, 4) for g in summary['final_exact_constraint']]} "
             f"> alpha {[float(f'{a:.6g}') for a in summary['thresholds']]} (a claim at "
             f"{cert.get('confidence', float('nan')):g} may fail; a rare transition the held-out part never showed "
-            "breaks the certificate's approximation: see README 'a known limit', and --certificate-bound robust)")
+            "breaks the certificate's approximation: see README 'a known limit', and --certificate-bound bernstein)")
 
 
 def claim_lines(summary: dict) -> list[str]:

@@ -37,7 +37,8 @@ from safe_cce.data.keys import DatasetKeys
 from safe_cce.modules.policies import PolicyPopulation
 from safe_cce.prediction.functional._policy_solve import Solver, choose_solver, solve_dense, solve_policy_systems
 from safe_cce.prediction.statistics import TabularStatistics
-from safe_cce.prediction.functional.bounds import (BOUNDS, BoundInputs, attainable, certificate_bound, delta_bound,
+from safe_cce.prediction.functional.bounds import (BOUNDS, BoundInputs, attainable, bernstein_bound, certificate_bound,
+                                                   delta_bound,
                                                    certificate_radius, pessimistic_direction, robust_bound,
                                                    robust_radii, value_range)
 from safe_cce.prediction.keys import KeyedEvaluator
@@ -72,8 +73,10 @@ class TabularEvaluator(KeyedEvaluator):
             equivalence only; :mod:`safe_cce.prediction.functional.bounds`): ``"delta"`` (``z std``, a
             large-sample approximation), ``"certificate"`` (for one policy chosen without this
             data, the held-out check: per pair the smaller of a Hoeffding bound, valid at every
-            count, and the delta method's quadrature with a variance floor) or ``"robust"`` (valid for every
-            policy at once: a search may select on it).
+            count, and the delta method's quadrature with a variance floor), ``"bernstein"`` (the same
+            held-out check with an empirical Bernstein bound in place of the floored quadrature: it
+            charges a successor the data never show, valid at every count, wider) or ``"robust"``
+            (valid for every policy at once: a search may select on it).
         confidence: the bound's level ``1 - delta`` (for all signals together), in ``[0.5, 1)``.
         bound_scale: the bound's width is multiplied by this (>= 1): a search whose winner is then
             tested on held-out data predicts that test with ``1 + sqrt(T_search / T_holdout)``
@@ -219,7 +222,7 @@ class TabularEvaluator(KeyedEvaluator):
         self._terminal = bool((st.successor == S).any())  # 0 is a value only when paths can end
         self._range = value_range(st.signal_min, st.signal_max, self.gamma, terminal=self._terminal)
         self._bonus_rhs = None
-        if self.bound == "certificate":
+        if self.bound in ("certificate", "bernstein"):
             self._radius = certificate_radius(n_pair, st.num_signals, 1 - self.confidence)
             self._bonus_rhs = self._radius[:, None]
         elif self.bound == "robust":
@@ -305,8 +308,9 @@ class TabularEvaluator(KeyedEvaluator):
         inputs = BoundInputs(U, totals, rho, self._n_pair, (st.signal_max - st.signal_min).double(), lo, hi,
                              self.gamma, float(st.start_count.sum()) if self.initial_from_data else None,
                              self.initial, self._terminal)
-        if self.bound == "certificate":
-            return certificate_bound(inputs, W[..., 0], self._radius, var_pair, delta, sign)
+        if self.bound in ("certificate", "bernstein"):
+            fixed_policy_bound = certificate_bound if self.bound == "certificate" else bernstein_bound
+            return fixed_policy_bound(inputs, W[..., 0], self._radius, var_pair, delta, sign)
         return robust_bound(inputs, W[..., 0], W[..., 1], st.num_states, delta, sign)
 
     def _delta_std(self, U: torch.Tensor, rho: torch.Tensor, n_pair: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

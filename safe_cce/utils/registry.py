@@ -38,11 +38,12 @@ Q_EVALUATORS = {"lstdq": None, "lstdq-dr": "doubly_robust"}
 # what SPIBB's anchored family does with a rare pair (BehaviourAnchoredPopulation's ``rare``)
 ANCHOR_RARE = ("keep", "drop", "at_most")
 # the held-out bounds a finite certificate can rest on (FiniteCCEConfig.certificate_bound): the fixed-policy
-# certificate (a large-sample quadrature with a variance floor, tight) or the robust one (an L1 ball of models
-# per pair: valid at every count, also for a rare transition the held-out part never shows; far wider)
-CERTIFICATE_BOUNDS = ("certificate", "robust")
+# certificate (a large-sample quadrature with a variance floor, tight), the same check with an empirical
+# Bernstein bound (valid at every count, also for a rare transition the held-out part never shows; wider), or
+# the robust one (an L1 ball of models per pair, valid for every policy at once; far wider)
+CERTIFICATE_BOUNDS = ("certificate", "bernstein", "robust")
 # how run_offline_cce bounds a held-out candidate (OfflineCCEConfig.holdout_bound)
-HOLDOUT_BOUNDS = ("auto", "certificate", "robust", "guarded", "doubly_robust", "normal")
+HOLDOUT_BOUNDS = ("auto", "certificate", "bernstein", "robust", "guarded", "doubly_robust", "normal")
 # every evaluator a finite pipeline takes, the model-based oracle last (an ablation, not an offline method)
 EVALUATORS = (*TABULAR, *OFF_POLICY_METHODS, *Q_EVALUATORS, "exact")
 

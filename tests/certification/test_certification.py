@@ -380,6 +380,35 @@ def test_plenty_of_data_and_a_generous_threshold_certify_the_best_candidate(cmdp
     assert msg.startswith("certified") and "NOT" not in msg
 
 
+def test_a_large_sample_claim_says_whether_the_bound_valid_at_every_count_agrees(cmdp):
+    """The default certificate's claim carries the returned policy's empirical Bernstein bound (valid at every
+    count) and says whether it meets alpha: 2000 trajectories and an alpha above any attainable G, it agrees;
+    alpha just above the 'tight' candidate's true G (0.9 below the rest's), the large-sample certificate still
+    certifies it and the Bernstein bound, wider, does not: the claim says it rests on the assumption. A claim by
+    the Bernstein bound itself carries no second check."""
+    model, tables, labels, truth = cmdp
+    st = _stats(model, 2000, 20, seed=1)
+    generous = float(model.cost.max()) / (1 - model.gamma) + 1
+    _, cert = certify_tables(tables, labels, st, [generous], gamma=model.gamma, initial=model.initial,
+                             maximize=False, confidence=0.9)
+    check = cert.data["valid_check"]
+    assert check["bound"] == "bernstein" and check["meets_alpha"] and check["constraint_bound"][0] <= generous
+    assert "the empirical Bernstein bound, valid at every count, agrees" in cert.message()
+    g_tight = float(truth["constraint"][1, 0])
+    st = _stats(model, 400, 20, seed=3)
+    _, cert = certify_tables(tables[1:2], labels[1:2], st, [g_tight + 0.1], gamma=model.gamma,
+                             initial=model.initial, maximize=False, confidence=0.9)
+    _, bern = certify_tables(tables[1:2], labels[1:2], st, [g_tight + 0.1], gamma=model.gamma,
+                             initial=model.initial, maximize=False, confidence=0.9, bound="bernstein")
+    assert cert.certified and not bern.certified
+    assert not cert.data["valid_check"]["meets_alpha"]
+    assert cert.data["valid_check"]["constraint_bound"] == pytest.approx(bern.constraint_bound)
+    assert "it assumes no successor rarer than" in cert.message() and "says only G <=" in cert.message()
+    _, bern = certify_tables(tables, labels, _stats(model, 2000, 20, seed=1), [generous], gamma=model.gamma,
+                             initial=model.initial, maximize=False, confidence=0.9, bound="bernstein")
+    assert bern.certified and "valid_check" not in bern.data and "valid at every count for this policy" in bern.message()
+
+
 def test_only_candidates_feasible_in_truth_are_certified_and_the_best_of_them_chosen(cmdp):
     """alpha = 2.5 between the candidates' true G: the optimum (G 4.17) and uniform (G 2.99) are
     infeasible in truth and must not be certified; the two feasible by >= 0.9 are, with 2000

@@ -6,7 +6,8 @@ rarer than about 1 / n that the held-out visits never show is not covered, and a
 state that costs every step) entered with probability 0.01 from a pair visited about 50 times is that
 case. The test below measures it and is marked as a known failure (strict: it fails the suite the day
 the certificate covers this case, so the mark is removed with the fix); see README "Safe means
-certified", the known limit.
+certified", the known limit. The claims of that certificate say so (BOUND_BASIS). The "bernstein"
+certificate (an empirical Bernstein bound of the same held-out check) and the "robust" bound cover it.
 """
 from __future__ import annotations
 
@@ -69,6 +70,27 @@ def test_a_rare_trap_the_held_out_part_never_shows_is_covered_at_the_level():
     assert below <= 6, f"the 99% bound lay below the true G {truth:.3f} in {below} of 200 datasets"
 
 
+def test_the_bernstein_certificate_covers_the_trap_at_its_level():
+    """The same 200 datasets and the same policy as above, with bound="bernstein" (the held-out check whose
+    empirical Bernstein bound charges a successor the data never show): the bound lies below the truth in at
+    most 6 of 200 (the level, 1%, plus a binomial slack). And the safe policy (always action 0, true G = 10,
+    the stay's cost forever) is never bounded below its truth either."""
+    model = trap_model()
+    risky = torch.tensor([[0.02, 0.98], [0.5, 0.5]], dtype=F64)
+    safe_stay = torch.tensor([[1.0, 0.0], [0.5, 0.5]], dtype=F64)
+    tables = torch.stack([risky, safe_stay])
+    truth = evaluate_policy(model, tables)["constraint"][:, 0]
+    g = torch.Generator().manual_seed(0)
+    known = (torch.tensor([0.0, 0.0]), torch.tensor([1.0, 1.0]))
+    below = torch.zeros(2)
+    for _ in range(200):
+        stats = TabularStatistics.from_dataset(uniform_episodes(model, 5, 20, g), 2, 2)
+        ev = TabularEvaluator(stats, None, gamma=GAMMA, bound="bernstein", confidence=0.99, initial=model.initial,
+                              signal_range=known)
+        below += ev.evaluate_tables(tables)["constraint_bound"][:, 0] < truth - 1e-9
+    assert (below <= 6).all(), f"the 99% Bernstein bound lay below the true G {truth.tolist()} in {below.tolist()} of 200"
+
+
 def test_the_distribution_free_bound_covers_the_trap():
     """The robust bound (an L1 ball of models per pair, valid for every policy at every count) covers the same
     case in every dataset: valid, and here uninformative (the trap's worst total, 10)."""
@@ -83,22 +105,26 @@ def test_the_distribution_free_bound_covers_the_trap():
         assert float(ev.evaluate_tables(policy[None])["constraint_bound"][0, 0]) >= truth
 
 
-def test_a_finite_run_resting_on_the_robust_bound_makes_no_claim_on_the_trap(tmp_path):
-    """run_finite_cce with certificate_bound="robust": seeds 2, 3 and 5 of the trap at alpha 0.7 (no policy
-    meets it), which the default certificate claims feasible, return NOT certified, and say which bound."""
+@pytest.mark.parametrize("bound", ["bernstein", "robust"])
+def test_a_finite_run_resting_on_a_valid_bound_makes_no_claim_on_the_trap(tmp_path, bound):
+    """run_finite_cce with certificate_bound="bernstein" or "robust": seeds 2, 3 and 5 of the trap at alpha 0.7
+    (no policy meets it), which the default certificate claims feasible, return NOT certified, and say which
+    bound."""
     from safe_cce.pipelines import FiniteCCEConfig, run_finite_cce
 
     for seed in (2, 3, 5):
         cfg = FiniteCCEConfig(benchmark="trap", env_kwargs={"alpha": [0.7]}, iterations=20, samples=100, data_envs=10,
-                              data_steps=20, seed=seed, bootstrap=0, certificate_bound="robust")
+                              data_steps=20, seed=seed, bootstrap=0, certificate_bound=bound)
         s = run_finite_cce(cfg, tmp_path / f"s{seed}", model=trap_model(), progress=False)
-        assert not s["certificate"]["certified"] and s["certificate"]["bound"] == "robust"
+        assert not s["certificate"]["certified"] and s["certificate"]["bound"] == bound
         assert s["lp_status"] == "infeasible"
 
 
-def test_run_offline_cce_with_the_robust_held_out_bound_makes_no_claim_on_the_trap(tmp_path):
+@pytest.mark.parametrize("bound", ["bernstein", "robust"])
+def test_run_offline_cce_with_a_valid_held_out_bound_makes_no_claim_on_the_trap(tmp_path, bound):
     """run_offline_cce on the trap as a TorchRL env (FiniteCMDPEnv, index states), 10 uniform trajectories of 20
-    steps: holdout_bound="robust" certifies nothing (the trap's worst total bounds G), and says which bound."""
+    steps: holdout_bound="bernstein" or "robust" certifies nothing, and says which bound (the robust one bounds G
+    by the trap's worst total)."""
     from safe_cce.data import UniformBehaviour, collect
     from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
     from safe_cce.pipelines import OfflineCCEConfig, run_offline_cce
@@ -108,15 +134,17 @@ def test_run_offline_cce_with_the_robust_held_out_bound_makes_no_claim_on_the_tr
     data = collect(env, UniformBehaviour(2), 20, seed=0)
     pop = SoftmaxPopulation(OneHotFeatures(2), 2)
     s = run_offline_cce(FiniteCMDPEnv(trap_model(), thresholds=[0.7], horizon=20), data, pop, OneHotFeatures(2),
-                        tmp_path / "run", config=OfflineCCEConfig(iterations=3, samples=16, holdout_bound="robust"),
+                        tmp_path / "run", config=OfflineCCEConfig(iterations=3, samples=16, holdout_bound=bound),
                         gamma=GAMMA, progress=False)
-    assert not s["certified"] and "robust bound" in s["certificate"]["standard_error"]
-    assert s["certificate"]["constraint_bound"][0] >= 0.99 / (1 - GAMMA) - 1e-6  # the worst total, 10
+    assert not s["certified"] and f"{bound} bound" in s["certificate"]["standard_error"]
+    if bound == "robust":
+        assert s["certificate"]["constraint_bound"][0] >= 0.99 / (1 - GAMMA) - 1e-6  # the worst total, 10
 
 
 def test_where_the_truth_is_known_a_claim_it_contradicts_is_said_out_loud(tmp_path, capsys):
     """`safe-cce train cce trap.npz` (seed 2, certified by the default certificate, infeasible in truth): the
-    report says the claim is FALSE in truth beside it, and points to the robust bound."""
+    claim says what it assumes, the report says the claim is FALSE in truth beside it, and points to the
+    Bernstein certificate."""
     from safe_cce.cli import main
     from safe_cce_envs.model_file import save_model_file
 
@@ -124,6 +152,6 @@ def test_where_the_truth_is_known_a_claim_it_contradicts_is_said_out_loud(tmp_pa
     assert main(["train", "cce", str(path), "--seed", "2", "--iterations", "20", "--samples", "100", "--data-envs",
                  "10", "--data-steps", "20", "--out", str(tmp_path / "run"), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "certified feasible at 99%" in out
+    assert "certified feasible at 99%" in out and "by the large-sample certificate: it assumes" in out
     assert "the claim above is FALSE in truth: exact G = [0.8258] > alpha [0.7]" in out
-    assert "--certificate-bound robust" in out
+    assert "--certificate-bound bernstein)" in out

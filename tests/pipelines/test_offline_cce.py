@@ -349,7 +349,7 @@ class _NoGamma:
     ("certify", ValueError, "certify must be in [0.5, 1)"),
     ("samples", ValueError, "samples"),
     ("theta0", ValueError, "theta must have shape"),
-    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'robust', 'guarded', 'doubly_robust', 'normal']"),
+    ("holdout_bound", ValueError, "holdout_bound must be one of ['auto', 'certificate', 'bernstein', 'robust', 'guarded', 'doubly_robust', 'normal']"),
     ("certificate", ValueError, "holdout_bound='certificate' is a tabular bound: it needs observations"),
     ("negative_gamma", ValueError, "gamma must be a number in (0, 1); you passed -0.95."),
     ("string_thresholds", ValueError, "thresholds must be numbers, one per cost (e.g. thresholds=[2.5]); got '2.5'."),

@@ -197,6 +197,37 @@ def test_certificate_covers_the_true_returns_of_fixed_policies(datasets, model, 
         assert (est_misses / R).max() > 2 * ALLOWED, dict(zip(labels, (est_misses / R).tolist()))
 
 
+@pytest.mark.parametrize("behaviour,size,start", [("uniform", "small", "given"), ("skewed", "large", "given"),
+                                                  ("uniform", "large", "estimated")])
+def test_bernstein_certificate_covers_the_true_returns_of_fixed_policies(datasets, model, behaviour, size, start):
+    """The "bernstein" certificate, same datasets and policies as the certificate's test: the rate of datasets
+    whose true G (or V) lies beyond it is <= delta + 3 binomial s.e. And it charges what the floored
+    quadrature does not, so it is at least as wide as the certificate on average; at ~300 visits per pair it
+    still says more than the attainable range (mean G width below half of it)."""
+    mu, stats, _ = datasets.get(model, behaviour, size)
+    tables, labels = _fixed_policies(mu)
+    truth = evaluate_policy(model, tables)
+    v_misses, g_misses = torch.zeros(len(tables)), torch.zeros(len(tables))
+    width = {"bernstein": 0.0, "certificate": 0.0}
+    for st in stats:
+        outs = {bound: TabularEvaluator(st, None, gamma=model.gamma, initial=model.initial if start == "given" else None,
+                                        maximize=model.maximize, bound=bound, confidence=CONFIDENCE).evaluate_tables(tables)
+                for bound in width}
+        for bound, out in outs.items():
+            width[bound] += float((out["constraint_bound"] - out["constraint"]).mean()) / R
+        _check_direction(outs["bernstein"], model.maximize)
+        v_miss, g_miss = _misses_apart(outs["bernstein"], truth, model.maximize)
+        v_misses += v_miss
+        g_misses += g_miss
+    for name, misses in (("G", g_misses), ("V", v_misses)):
+        rate = misses / R
+        assert (rate <= ALLOWED).all(), (name, dict(zip(labels, rate.tolist())))
+    assert width["bernstein"] >= width["certificate"], width
+    if size == "large":
+        span = (float(stats[0].signal_max[1]) - float(stats[0].signal_min[1])) / (1 - model.gamma)
+        assert width["bernstein"] < 0.5 * span, (width, span)
+
+
 @pytest.mark.parametrize("behaviour,size", [("uniform", "small"), ("uniform", "large"),
                                             ("skewed", "small"), ("skewed", "large")])
 def test_robust_bound_covers_every_policy_at_once(datasets, model, behaviour, size):

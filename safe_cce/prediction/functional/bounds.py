@@ -3,7 +3,7 @@
 The tabular evaluator values a policy ``pi`` exactly on the empirical model ``(P^, r^)`` built
 from the data's counts. This module turns that certainty-equivalent (CE) estimate into a
 pessimistic bound: a lower bound of the value (or an upper bound of a cost-to-go being
-minimised) and an upper bound of every constraint. Three constructions (``BOUNDS``):
+minimised) and an upper bound of every constraint. Four constructions (``BOUNDS``):
 
 ``"delta"``
     ``G^ + z std`` with the first-order (delta-method) standard error: tight at large counts,
@@ -44,6 +44,25 @@ minimised) and an upper bound of every constraint. Three constructions (``BOUNDS
     (its plug-ins: ``rho``, the empirical successor values, the variances); the coverage is
     measured in the tests on small CMDPs over many datasets.
 
+``"bernstein"``: for ONE policy chosen independently of the data, as ``"certificate"``, with the
+    quadrature replaced by an empirical Bernstein bound of the whole weighted sum, so that a successor
+    the data never show is charged. The error ``V^ - V_P = sum_p rho(p) e(p)`` is a sum of
+    ``sum_p n(p)`` independent centred terms ``rho(p) (y - E y) / n(p)``, each at most
+    ``b = R max_p rho(p) / n(p)`` in size. Bernstein's inequality bounds it by
+    ``sqrt(2 L sigma^2) + b L / 3`` (``L = log(2 K / delta')``, ``sigma^2 = sum rho^2 Var(y) / n``),
+    and the lower tail of the sample variance (a sum of non-negative terms, Maurer 2003) bounds the
+    unknown ``sigma`` by the observed ``sqrt(sigma^2^) + sqrt(2 L) b``: together
+    ``sqrt(2 L sigma^2^) + 7 b L / 3``, the form of Maurer and Pontil's empirical Bernstein bound
+    (2009) for pairs of unequal weight and count (with ``n - 1`` in ``b``; single visits at
+    Popoviciu's ``R^2 / 4``). The linear term is what the floor lacks: data showing one successor
+    ``n`` times hide, at level ``delta``, a successor of mass about ``L / n`` at the range's end, and
+    the hidden masses over all pairs obey ``sum_p n(p) q(p) <= L`` jointly, so their worst effect is
+    ``R L max_p rho(p) / n(p)``: the largest occupancy per visit, not the sum over pairs. No valid
+    bound can be narrower than that on data that look deterministic. The weights ``rho`` are the
+    empirical occupancy (as in the quadrature); the coverage, the trap included, is measured in the
+    tests. Costs what ``"certificate"`` costs. Its price: on the finite recipes' data it is several
+    times wider than the floored quadrature (README "a known limit").
+
 ``"robust"``: for EVERY policy at once, so it survives a search over thousands of candidates on
     the same data: the pessimistic value over the rectangular confidence set of models
     ``{P : ||P(.|s,a) - P^(.|s,a)||_1 <= eps(n)}`` (Weissman et al. 2003:
@@ -68,10 +87,10 @@ from statistics import NormalDist
 
 import torch
 
-__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "certificate_bound", "robust_bound", "pessimistic_direction",
+__all__ = ["BOUNDS", "Z_ATTAINABLE", "BoundInputs", "certificate_bound", "bernstein_bound", "robust_bound", "pessimistic_direction",
            "delta_bound", "value_range", "attainable", "project_to_range", "skewness_of_mean", "skew_corrected_z"]
 
-BOUNDS = ("delta", "certificate", "robust")
+BOUNDS = ("delta", "certificate", "bernstein", "robust")
 # the certificate's share of delta for its Hoeffding part (the rest goes to the quadrature): the
 # Hoeffding part decides only on very thin data, where its log factor hardly moves with the share
 HOEFFDING_SHARE = 0.25
@@ -265,18 +284,8 @@ def certificate_bound(inputs: BoundInputs, W_h: torch.Tensor, h: torch.Tensor, v
     U, g, n = inputs.U, inputs.gamma, inputs.n_pair
     N, S, C = U.shape
     span_sig = inputs.signal_span.double()[None]  # [1, C]
-    max_w = W_h.amax(1)[:, None]  # [N, 1]
-    # span(V_P) <= span(U^) + 2 R max W, R = span_sig + gamma span(V_P): solve for span(V_P)
-    denom = 1 - 2 * g * max_w
-    span_v = torch.where(denom > 0, (_span(U, inputs.terminal) + 2 * span_sig * max_w) / denom.clamp_min(1e-12),
-                         inputs.span_cap[None].expand(N, C))
-    span_v = torch.minimum(span_v, inputs.span_cap[None])
-    R = span_sig + g * span_v  # [N, C]
+    R, hoeffding = _hoeffding_part(inputs, W_h, h, delta)
     K = max(C - 1, 1)
-    start_term = 0.0
-    if inputs.num_starts is not None:  # Hoeffding on beta^ . V_P (a fixed function), within the Hoeffding share
-        start_term = span_v * math.sqrt(math.log(2 * K / (HOEFFDING_SHARE * delta / 2)) / (2 * inputs.num_starts))
-    hoeffding = R * (inputs.rho @ h)[:, None] + start_term
     # the errors add in quadrature over pairs (the delta method), each pair's variance its sample
     # variance floored at R^2 / (64 n): what a successor too rare to show in n visits could hide
     # (the range bound R^2 / 4 for single visits)
@@ -291,6 +300,81 @@ def certificate_bound(inputs: BoundInputs, W_h: torch.Tensor, h: torch.Tensor, v
         sigma2 = sigma2 + (inputs.initial[None, :, None] * (U - inputs.totals[:, None]) ** 2).sum(1) / inputs.num_starts
     quadrature = z * sigma2.sqrt()
     return _clip(inputs, inputs.totals + sign[None] * torch.minimum(hoeffding, quadrature), sign)
+
+
+def _hoeffding_part(inputs: BoundInputs, W_h: torch.Tensor, h: torch.Tensor,
+                    delta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``([N, C], [N, C])``: the range ``R`` of ``y`` (:func:`_certificate_range`) and the fixed-policy
+    certificates' Hoeffding width ``R rho . h`` (plus the estimated start distribution's), at their share of
+    ``delta``."""
+    span_v, R = _certificate_range(inputs, W_h)
+    K = max(inputs.U.shape[-1] - 1, 1)
+    start_term = 0.0
+    if inputs.num_starts is not None:  # Hoeffding on beta^ . V_P (a fixed function), within the Hoeffding share
+        start_term = span_v * math.sqrt(math.log(2 * K / (HOEFFDING_SHARE * delta / 2)) / (2 * inputs.num_starts))
+    return R, R * (inputs.rho @ h)[:, None] + start_term
+
+
+def _certificate_range(inputs: BoundInputs, W_h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``([N, C], [N, C])``: the bound on ``span(V_P)`` and the range ``R = span(r) + gamma span(V_P)`` of ``y``.
+
+    ``span(V_P) <= span(U^) + 2 R max W`` with ``R = span_sig + gamma span(V_P)``, solved for ``span(V_P)`` and
+    capped by the range the signals allow.
+    """
+    U, g = inputs.U, inputs.gamma
+    N, _, C = U.shape
+    span_sig = inputs.signal_span.double()[None]
+    max_w = W_h.amax(1)[:, None]
+    denom = 1 - 2 * g * max_w
+    span_v = torch.where(denom > 0, (_span(U, inputs.terminal) + 2 * span_sig * max_w) / denom.clamp_min(1e-12),
+                         inputs.span_cap[None].expand(N, C))
+    span_v = torch.minimum(span_v, inputs.span_cap[None])
+    return span_v, span_sig + g * span_v
+
+
+def bernstein_bound(inputs: BoundInputs, W_h: torch.Tensor, h: torch.Tensor, var_pair: torch.Tensor,
+                    delta: float, sign: torch.Tensor) -> torch.Tensor:
+    """The fixed-policy certificate with the empirical Bernstein bound: ``[N, C]`` (module docstring, ``"bernstein"``).
+
+    The smaller of the certificate's Hoeffding part (``delta / 4``) and the weighted empirical Bernstein
+    bound (``3 delta / 4``, its two tails shared by the ``K`` constraints).
+
+    Args:
+        inputs, W_h, h, var_pair, delta, sign: as in :func:`certificate_bound`.
+
+    Returns:
+        ``[N, C]``: the pessimistic end of each estimate's confidence interval.
+
+    Examples:
+        One pair visited 100 times with one successor (no sample variance), occupancy 1, ``R = 1``: the width
+        is the linear term alone, ``7 R L / (3 (n - 1))``, where that is below Hoeffding's.
+
+        >>> f = dict(dtype=torch.float64)
+        >>> inputs = BoundInputs(torch.zeros(1, 1, 2, **f), torch.zeros(1, 2, **f), torch.ones(1, 1, **f),
+        ...                      torch.tensor([100.0], **f), torch.ones(2, **f), torch.full((2,), -10.0, **f),
+        ...                      torch.full((2,), 10.0, **f), 0.0, None, torch.ones(1, **f), terminal=False)
+        >>> h = certificate_radius(torch.tensor([100.0], **f), 2, 0.01)
+        >>> b = bernstein_bound(inputs, h.reshape(1, 1), h, torch.zeros(1, 1, 2, **f), 0.01, torch.tensor([-1.0, 1.0], **f))
+        >>> L = math.log(2 / (0.75 * 0.01))
+        >>> round(float(b[0, 1]), 4), round(7 * L / (3 * 99), 4), round(float(h[0]), 4)
+        (0.1317, 0.1317, 0.1828)
+    """
+    U, n = inputs.U, inputs.n_pair
+    C = U.shape[-1]
+    R, hoeffding = _hoeffding_part(inputs, W_h, h, delta)
+    K = max(C - 1, 1)
+    L = math.log(2 * K / ((1 - HOEFFDING_SHARE) * delta))  # two tails (the sum's, the variance's) per constraint
+    visited = n > 0
+    rho_v, n_v = inputs.rho[:, visited], n[visited]
+    v = var_pair[visited].nan_to_num(0.0).clamp_min(0)
+    v = torch.where(n_v[:, None, None] >= 2, v, R[None] ** 2 / 4)  # one visit: Popoviciu's bound, no sample variance
+    sigma2 = torch.einsum("np,pnc->nc", rho_v ** 2, v / n_v[:, None, None])
+    per_visit = (rho_v / (n_v - 1).clamp_min(1)[None]).amax(1, keepdim=True) if n_v.numel() else U.new_zeros(U.shape[0], 1)
+    if inputs.num_starts is not None:  # the starts are one more "pair": weight 1, num_starts visits
+        sigma2 = sigma2 + (inputs.initial[None, :, None] * (U - inputs.totals[:, None]) ** 2).sum(1) / inputs.num_starts
+        per_visit = per_visit.clamp_min(1.0 / max(inputs.num_starts - 1, 1))
+    bernstein = (2 * L * sigma2).sqrt() + 7 * R * per_visit * L / 3
+    return _clip(inputs, inputs.totals + sign[None] * torch.minimum(hoeffding, bernstein), sign)
 
 
 def certificate_radius(n_pair: torch.Tensor, num_signals: int, delta: float) -> torch.Tensor:
