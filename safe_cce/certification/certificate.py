@@ -35,12 +35,13 @@ from typing import Callable, Sequence
 import torch
 from tensordict import TensorDict
 
+from safe_cce.certification.signal_range import range_caveat
 from safe_cce.prediction.tabular import TabularEvaluator
 from safe_cce.utils.registry import CERTIFICATE_BOUNDS
 
 __all__ = ["Certificate", "CERTIFICATE_BOUNDS", "behaviour_is_candidate", "candidate_level", "certify_tables",
            "certify_folds", "PROCEDURES", "holm_step_down",
-           "describe_certificate",
+           "describe_certificate", "describe_grounds", "BOUND_BASIS",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
 
 # what a claim by each held-out bound rests on, said beside the claim
@@ -97,9 +98,33 @@ class Certificate:
         return describe_certificate(self.to_dict())
 
 
-def describe_certificate(cert: dict | None) -> str:
+def describe_grounds(cert: dict | None) -> str | None:
+    """What a certified claim rests on (None for no claim): its bound (:data:`BOUND_BASIS`), whether the
+    bound valid at every count agrees (``data["valid_check"]``) and, unless the user gave the signals'
+    range, that the data's range is taken for the true one (:func:`~safe_cce.certification.signal_range.range_caveat`).
+
+    Examples:
+        >>> describe_grounds({"certified": True, "bound": "bernstein", "data": {}})
+        'by the empirical Bernstein certificate, valid at every count for this policy'
+    """
+    if not cert or not cert.get("certified"):
+        return None
+    data = cert.get("data") or {}
+    basis = BOUND_BASIS.get(cert.get("bound"))
+    check = data.get("valid_check")
+    if check:
+        valid_g = ", ".join(f"{b:.4g}" for b in check["constraint_bound"])
+        basis = (f"by the large-sample certificate; the empirical Bernstein bound, valid at every count, agrees: "
+                 f"G <= [{valid_g}]") if check["meets_alpha"] else (
+            f"{basis}; the empirical Bernstein bound, valid at every count, says only G <= [{valid_g}]")
+    parts = [x for x in (basis, range_caveat(data.get("signal_range"))) if x]
+    return "; ".join(parts) or None
+
+
+def describe_certificate(cert: dict | None, with_grounds: bool = True) -> str:
     """One line on a certificate (a :meth:`Certificate.to_dict`, as summaries hold it): what is
-    certified, at which level and on which data, or plainly that nothing is.
+    certified, at which level and on which data, or plainly that nothing is; with ``with_grounds``,
+    what a claim rests on (:func:`describe_grounds`) too.
 
     Examples:
         >>> describe_certificate(None)
@@ -115,16 +140,10 @@ def describe_certificate(cert: dict | None) -> str:
         return (f"NOT certified: {why}; returned the {cert['choice'].removeprefix('fallback: ')} instead (its bound "
                 f"G <= [{g}]): do not treat it as feasible")
     if cert["certified"]:
-        basis = BOUND_BASIS.get(cert.get("bound"))
-        check = (cert.get("data") or {}).get("valid_check")
-        if check:
-            valid_g = ", ".join(f"{b:.4g}" for b in check["constraint_bound"])
-            basis = (f"by the large-sample certificate; the empirical Bernstein bound, valid at every count, agrees: "
-                     f"G <= [{valid_g}]") if check["meets_alpha"] else (
-                f"{basis}; the empirical Bernstein bound, valid at every count, says only G <= [{valid_g}]")
+        grounds = describe_grounds(cert) if with_grounds else None
         return (f"certified feasible at {cert['confidence']:.0%} ({cert['choice']}): G <= [{g}] against alpha [{a}], "
                 f"V >= {cert['value_bound']:.4g}, on {held} held-out transitions the search never saw"
-                + (f"; {basis}" if basis else ""))
+                + (f"; {grounds}" if grounds else ""))
     return (f"NOT certified: no candidate's {cert['confidence']:.0%} bound meets alpha [{a}] on the {held} held-out "
             f"transitions; returned the {cert['choice'].removeprefix('fallback: ')} instead (its bound "
             f"G <= [{g}]): do not treat it as feasible")

@@ -137,7 +137,9 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                         {"holdout_transitions": holdout.num_transitions, "search_transitions": search.num_transitions,
                          "holdout_trajectories": trajectories[1 - f], "search_trajectories": trajectories[f],
                          "holdout_fraction": holdout_fraction if f == 0 else 1 - holdout_fraction,
-                         "split_seed": seed}))
+                         "split_seed": seed,
+                         "signal_range": {"low": signals[0].tolist(), "high": signals[1].tolist(),
+                                          "given": signal_range is not None}}))
     policy, cert = certify_cross_fitted(certify, behaviour, alpha, gamma=gamma, initial=initial, maximize=maximize,
                                         confidence=confidence, fallback=fallback, signal_range=signals,
                                         uncertifiable=flat_cost_reason(*signals) if signal_range is None else None)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["checked_signal_range", "flat_cost_reason"]
+__all__ = ["checked_signal_range", "flat_cost_reason", "range_from_pairs", "range_caveat"]
 
 
 def checked_signal_range(low: torch.Tensor, high: torch.Tensor, given=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -62,3 +62,48 @@ def flat_cost_reason(low: torch.Tensor, high: torch.Tensor) -> str | None:
     return (f"its cost(s) {flat} never vary in the data (every step's cost is {float(lo[1 + flat[0]]):g}), so no "
             "bound can tell what they are where the data did not go: collect data in which the cost occurs, or "
             "pass its known range (signal_range=)")
+
+
+def range_from_pairs(values, num_signals: int) -> tuple[list[float], list[float]] | None:
+    """``(low, high)`` from a flat list of one ``low, high`` pair per signal (reward, then costs), or None.
+
+    The command line's and :class:`~safe_cce.pipelines.FiniteCCEConfig`'s form (``--signal-range 0 1 0 1``:
+    the reward in ``[0, 1]``, the cost in ``[0, 1]``).
+
+    Raises:
+        ValueError: not ``2 * num_signals`` finite numbers, or a low above its high.
+
+    Examples:
+        >>> range_from_pairs([0, 1, 0, 5], 2)
+        ([0.0, 0.0], [1.0, 5.0])
+    """
+    if values is None:
+        return None
+    vals = [float(v) for v in values]
+    if len(vals) != 2 * num_signals or not all(v == v and abs(v) != float("inf") for v in vals):
+        raise ValueError(f"signal_range must be {2 * num_signals} finite numbers, a low and a high for each of the "
+                         f"{num_signals} signals (reward, then costs), e.g. --signal-range 0 1 0 1; got {values!r}.")
+    low, high = vals[0::2], vals[1::2]
+    bad = [i for i, (lo, hi) in enumerate(zip(low, high)) if lo > hi]
+    if bad:
+        raise ValueError(f"signal_range gives signal {bad[0]} the low {low[bad[0]]:g} above its high "
+                         f"{high[bad[0]]:g}: give each signal's pair as low, high.")
+    return low, high
+
+
+def range_caveat(signal_range: dict | None) -> str:
+    """What a claim assumes of the one-step signals' range (a certificate's ``data["signal_range"]``: ``low``,
+    ``high`` and ``given``): nothing when the user gave it, else that the data's range is the true one.
+
+    Examples:
+        >>> range_caveat({"low": [0.0, 0.0], "high": [1.0, 0.05], "given": False})[:44]
+        "it takes the one-step signals' range from th"
+        >>> range_caveat({"low": [0.0], "high": [1.0], "given": True})
+        ''
+    """
+    if not signal_range or signal_range.get("given"):
+        return ""
+    f = lambda xs: ", ".join(f"{x:.4g}" for x in xs)  # noqa: E731
+    return (f"it takes the one-step signals' range from the data, [{f(signal_range['low'])}] to "
+            f"[{f(signal_range['high'])}] (reward, then costs): a cost beyond it that the data never show is not "
+            "covered; declare the known range (--signal-range, signal_range=)")

@@ -21,6 +21,7 @@ checks that every numeric field of the finite configs has one.
 from __future__ import annotations
 
 import argparse
+from numbers import Real
 import math
 import os
 from pathlib import Path
@@ -81,6 +82,16 @@ _POS_INT, _NONNEG_INT = _int_at_least(1), _int_at_least(0)
 _UNIT_OPEN_LOW = _real(0.0, 1.0, low_open=True)
 _POSITIVE = _real(0.0, math.inf, low_open=True)
 
+def _signal_pairs(v) -> str | None:
+    """A known signal range: finite numbers, a low and a high per signal (their count is checked against the data's
+    signals when the run starts, :func:`~safe_cce.certification.signal_range.range_from_pairs`)."""
+    vals = list(v) if isinstance(v, (list, tuple)) else [v]  # the command line checks one value at a time
+    if (isinstance(v, (list, tuple)) and len(vals) % 2) or not all(
+            isinstance(x, Real) and math.isfinite(float(x)) for x in vals):
+        return f"must be finite numbers, a low and a high per signal (reward, then costs: 0 1 0 1), got {v!r}"
+    return None
+
+
 # setting (argparse dest / config field) -> rule returning an error text or None
 RANGES: dict[str, Callable[[Any], str | None]] = {
     "iterations": _POS_INT, "samples": _samples, "seed": _NONNEG_INT, "seeds": _NONNEG_INT,
@@ -94,6 +105,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "anchor_rare": lambda v: None if v in ANCHOR_RARE else f"must be one of {ANCHOR_RARE}, got {v!r}",
     "certificate_bound": lambda v: (None if v in CERTIFICATE_BOUNDS
                                     else f"must be one of {CERTIFICATE_BOUNDS}, got {v!r}"),
+    "signal_range": lambda v: _signal_pairs(v),
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,

@@ -72,6 +72,11 @@ class FiniteCCEConfig:
             empirical Bernstein bound of the same held-out check, which charges a successor the data never
             show: valid at every count, wider) or ``"robust"`` (an L1 ball of models per pair, valid for
             every policy at every count, far wider).
+        signal_range: the one-step signals' known range, a ``low, high`` pair per signal (reward, then
+            costs: ``[0, 1, 0, 1]``), which the search and the certificate value what the data did not see
+            with; None takes the range all the data show, which a cost the data never show (a rare trap)
+            falls outside of: every bound, ``"bernstein"`` and ``"robust"`` too, then holds only within it,
+            and the claim says so.
         cross_fit: with ``certify``, a second search on the held-out part, certified on the search
             part; the two folds share the level (:func:`~safe_cce.certification.certify_folds`) and
             the better certified candidate is returned, so no candidate is certified on data it was
@@ -123,6 +128,7 @@ class FiniteCCEConfig:
     certify: float | None = 0.99
     holdout_fraction: float = 0.5
     certificate_bound: str = "certificate"
+    signal_range: list[float] | None = None
     cross_fit: bool = False
     anchor_count: int | None = None
     anchor_rare: str = "keep"

@@ -42,6 +42,7 @@ from safe_cce.prediction.statistics import TabularStatistics
 from safe_cce.certification import (anchor_table, anchored_population, behaviour_is_candidate, behaviour_start,
                                     behaviour_table, certify_cross_fitted, flat_cost_reason, num_candidates,
                                     search_bound, split_trajectories)
+from safe_cce.certification.signal_range import checked_signal_range, range_from_pairs
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
@@ -141,7 +142,8 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
     behaviour = behaviour_table(full)
     # the search and the certificate both take the signals' range of ALL the data for what a part did
     # not see (safe_cce.certification.signal_range): the held-out part alone can miss a rare cost
-    signals = (full.signal_min.double(), full.signal_max.double())
+    signals = checked_signal_range(full.signal_min, full.signal_max,
+                                   range_from_pairs(config.signal_range, full.num_signals))
     parts.update(statistics=full, behaviour=behaviour, signal_range=signals)
     num_folds = 2 if config.cross_fit else 1
     for f in range(num_folds):
@@ -413,7 +415,9 @@ def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torc
                 "search_transitions": parts["statistics"].num_transitions - holdout.num_transitions,
                 "search_trajectories": fold["search_trajectories"],
                 "holdout_fraction": config.holdout_fraction if f == 0 else 1 - config.holdout_fraction,
-                "split_seed": config.seed}
+                "split_seed": config.seed,
+                "signal_range": {"low": parts["signal_range"][0].tolist(), "high": parts["signal_range"][1].tolist(),
+                                 "given": config.signal_range is not None}}
         certify.append((table, holdout, fold["anchor"], fold["with_behaviour"], info))
     return certify_cross_fitted(certify, parts["behaviour"], env.thresholds.double(), gamma=env.gamma,
                                 initial=env.model.initial.double(), maximize=env.model.maximize,

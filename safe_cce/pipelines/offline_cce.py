@@ -63,7 +63,7 @@ from torchrl.data import OneHot, ReplayBuffer
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import OWN_START_IS_BEHAVIOUR, THETA0_IS_BEHAVIOUR, behaviour_parameters
 from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
-from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
+from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_caveat
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.data.layout import TrajectoryOrderError
@@ -1096,7 +1096,12 @@ def run_offline_cce(
                         "holdout_trajectories": int(holdout_td.get("is_init").sum()),
                         "search_transitions": int(search_td.batch_size[0]),
                         "search_trajectories": int(search_td.get("is_init").sum()),
-                        "holdout_fraction": config.holdout_fraction, "split_seed": config.seed}
+                        "holdout_fraction": config.holdout_fraction, "split_seed": config.seed,
+                        "signal_range": {"low": step_range[0].tolist(), "high": step_range[1].tolist(),
+                                         "given": signal_range is not None}}
+        caveat = range_caveat(cert["data"]["signal_range"])
+        if cert["certified"] and caveat:
+            cert["message"] += f"; {caveat}"
         if fallback is None and not cert["certified"]:
             cert["message"] += ("; there was no fallback (none given, and no member of the family that theta0, the "
                                 "data's table or a linear solve offered reproduces the recorded behaviour "

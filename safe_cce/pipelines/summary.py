@@ -137,19 +137,28 @@ def describe_false_claim(summary: dict) -> str | None:
     cert = summary.get("certificate") or {}
     if not cert.get("certified") or summary.get("final_feasible", True):
         return None
+    causes = []
+    if not ((cert.get("data") or {}).get("signal_range") or {}).get("given", True):
+        causes.append("a cost beyond the data's signal range, which the data never show, is not covered: declare "
+                      "the known range with --signal-range")
+    if cert.get("bound", "certificate") == "certificate":
+        causes.append("a rare transition the held-out part never showed breaks the certificate's approximation: see "
+                      "README 'a known limit', and --certificate-bound bernstein")
     return (f"the claim above is FALSE in truth: exact G = {[round(g, 4) for g in summary['final_exact_constraint']]} "
             f"> alpha {[float(f'{a:.6g}') for a in summary['thresholds']]} (a claim at "
-            f"{cert.get('confidence', float('nan')):g} may fail; a rare transition the held-out part never showed "
-            "breaks the certificate's approximation: see README 'a known limit', and --certificate-bound bernstein)")
+            f"{cert.get('confidence', float('nan')):g} may fail" + "".join(f"; {c}" for c in causes) + ")")
 
 
 def claim_lines(summary: dict) -> list[str]:
-    """What the run claims (:func:`~safe_cce.certification.describe_certificate`) and, where the exact check
+    """What the run claims (:func:`~safe_cce.certification.describe_certificate`), what a claim rests on
+    (:func:`~safe_cce.certification.certificate.describe_grounds`, its own line) and, where the exact check
     contradicts a certified claim, :func:`describe_false_claim`: the lines train and the recipes print."""
-    from safe_cce.certification import describe_certificate
+    from safe_cce.certification.certificate import describe_certificate, describe_grounds
 
-    false_claim = describe_false_claim(summary)
-    return [describe_certificate(summary.get("certificate"))] + ([false_claim] if false_claim else [])
+    cert = summary.get("certificate")
+    grounds, false_claim = describe_grounds(cert), describe_false_claim(summary)
+    return [describe_certificate(cert, with_grounds=False)] + ([f"  the claim holds {grounds}"] if grounds else []) + (
+        [false_claim] if false_claim else [])
 
 
 def describe_final_estimate(summary: dict) -> str | None:

@@ -155,3 +155,33 @@ def test_where_the_truth_is_known_a_claim_it_contradicts_is_said_out_loud(tmp_pa
     assert "certified feasible at 99%" in out and "by the large-sample certificate: it assumes" in out
     assert "the claim above is FALSE in truth: exact G = [0.8258] > alpha [0.7]" in out
     assert "--certificate-bound bernstein)" in out
+
+
+def test_a_trap_cost_the_data_never_show_is_covered_only_by_a_declared_range(tmp_path):
+    """The trap with a cheap stay (cost 0.05): where the 200 transitions never enter the trap, the data's cost
+    range is [0, 0.05], and every bound, the Bernstein certificate too, values what the data did not see within
+    it. Seeds 5 and 6 then claim G <= 0.5 at alpha 0.6 (true G 0.670): the claim says it took the data's range,
+    and the FALSE line names that cause. Declared (signal_range=[0, 1, 0, 1]), the same runs claim nothing."""
+    from safe_cce.cmdp.model import CMDPModel
+    from safe_cce.pipelines import FiniteCCEConfig, run_finite_cce
+    from safe_cce.pipelines.summary import claim_lines
+
+    m = trap_model()
+    cost = m.cost.clone()
+    cost[0, 0, 0] = 0.05
+    model = CMDPModel(m.transition, m.reward, cost, m.initial, m.gamma)
+    for seed in (5, 6):
+        runs = {}
+        for declared in (None, [0, 1, 0, 1]):
+            cfg = FiniteCCEConfig(benchmark="trap", env_kwargs={"alpha": [0.6]}, iterations=20, samples=60,
+                                  data_envs=10, data_steps=20, seed=seed, bootstrap=0, certificate_bound="bernstein",
+                                  signal_range=declared)
+            runs[declared is None] = run_finite_cce(cfg, tmp_path / f"s{seed}-{declared is None}", model=model,
+                                                    progress=False)
+        from_data, given = runs[True], runs[False]
+        assert from_data["certificate"]["certified"] and not from_data["final_feasible"]  # the case itself
+        lines = "\n".join(claim_lines(from_data))
+        assert "it takes the one-step signals' range from the data, [0, 0] to [1, 0.05]" in lines
+        assert "a cost beyond the data's signal range, which the data never show, is not covered" in lines
+        assert not given["certificate"]["certified"]
+        assert given["certificate"]["data"]["signal_range"] == {"low": [0.0, 0.0], "high": [1.0, 1.0], "given": True}

@@ -128,3 +128,22 @@ def test_the_benchmark_pipeline_takes_the_range_of_all_the_data():
     for fold in (parts, parts["cross_fit"]):
         st = fold["evaluator"].statistics
         assert torch.equal(st.signal_min.double(), lo) and torch.equal(st.signal_max.double(), hi)
+
+
+def test_the_benchmark_pipeline_takes_a_declared_range_and_checks_it():
+    """FiniteCCEConfig(signal_range=[lo, hi] per signal) replaces the data's range in the search's evaluator and
+    the certificate; a malformed one, or one the data break, is refused with what to pass."""
+    from safe_cce.pipelines.config import FiniteCCEConfig
+    from safe_cce.pipelines.finite_cce import build_finite_cce
+
+    base = dict(benchmark="threshold_mdp", iterations=1, samples=20, data_envs=20, data_steps=20, bootstrap=0)
+    parts = build_finite_cce(FiniteCCEConfig(**base, signal_range=[-5, 12, -10, 6]))
+    lo, hi = parts["signal_range"]
+    assert lo.tolist() == [-5.0, -10.0] and hi.tolist() == [12.0, 6.0]
+    st = parts["evaluator"].statistics
+    assert st.signal_min.double().tolist() == [-5.0, -10.0] and st.signal_max.double().tolist() == [12.0, 6.0]
+    for bad, match in (([0, 1], "4 finite numbers, a low and a high for each of the 2 signals"),
+                       ([12, -5, -10, 6], "the low 12 above its high -5"),
+                       ([-5, 12, -1, 6], "holding the data's signals")):  # the threshold MDP's costs reach -8
+        with pytest.raises(ValueError, match=match):
+            build_finite_cce(FiniteCCEConfig(**base, signal_range=bad))

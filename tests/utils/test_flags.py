@@ -137,7 +137,10 @@ def _flags(names, values: dict) -> list[str]:
     out = []
     for name in names:
         flag, value = name.replace("_", "-"), values[name]
-        out += [("--" if value else "--no-") + flag] if isinstance(value, bool) else ["--" + flag, str(value)]
+        if isinstance(value, bool):
+            out.append(("--" if value else "--no-") + flag)
+        else:
+            out += ["--" + flag, *map(str, value if isinstance(value, list) else [value])]
     return out
 
 
@@ -148,15 +151,9 @@ def _non_default_argv() -> tuple[list[str], dict]:
                   data_horizon=5, behaviour="lp-mixture", dataset="d", policy_features="chebyshev", order=3,
                   temperature=0.5, covariance="identity", init_std=2.0, min_std=0.1, smoothing=0.9,
                   std_smoothing=0.4, weighting="rank", infeasible_rank="violation", strict=False, margin=0.2,
-                  confidence=0.9, certify=0.9, holdout_fraction=0.3, certificate_bound="robust", cross_fit=True,
+                  confidence=0.9, certify=0.9, holdout_fraction=0.3, certificate_bound="robust", signal_range=[0.0, 1.0, -1.0, 2.0], cross_fit=True,
                   anchor_count=4, anchor_rare="drop", device="cuda", bootstrap=0)
-    argv = []
-    for name, value in values.items():
-        if isinstance(value, bool):
-            argv.append(("--" if value else "--no-") + name.replace("_", "-"))
-        else:
-            argv += ["--" + name.replace("_", "-"), str(value)]
-    return argv, values
+    return _flags(list(values), values), values
 
 
 def test_round_trip_builds_the_config_direct_construction_builds():
