@@ -9,6 +9,8 @@ never show varying gives no range at all, so it certifies nothing unless its ran
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = ["checked_signal_range", "flat_cost_reason", "range_from_pairs", "range_caveat"]
@@ -80,7 +82,7 @@ def range_from_pairs(values, num_signals: int) -> tuple[list[float], list[float]
     if values is None:
         return None
     vals = [float(v) for v in values]
-    if len(vals) != 2 * num_signals or not all(v == v and abs(v) != float("inf") for v in vals):
+    if len(vals) != 2 * num_signals or not all(math.isfinite(v) for v in vals):
         raise ValueError(f"signal_range must be {2 * num_signals} finite numbers, a low and a high for each of the "
                          f"{num_signals} signals (reward, then costs), e.g. --signal-range 0 1 0 1; got {values!r}.")
     low, high = vals[0::2], vals[1::2]

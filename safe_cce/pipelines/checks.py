@@ -21,9 +21,9 @@ checks that every numeric field of the finite configs has one.
 from __future__ import annotations
 
 import argparse
-from numbers import Real
 import math
 import os
+from numbers import Real
 from pathlib import Path
 from typing import Any, Callable
 
@@ -82,6 +82,7 @@ _POS_INT, _NONNEG_INT = _int_at_least(1), _int_at_least(0)
 _UNIT_OPEN_LOW = _real(0.0, 1.0, low_open=True)
 _POSITIVE = _real(0.0, math.inf, low_open=True)
 
+
 def _signal_pairs(v) -> str | None:
     """A known signal range: finite numbers, a low and a high per signal (their count is checked against the data's
     signals when the run starts, :func:`~safe_cce.certification.signal_range.range_from_pairs`)."""
@@ -105,7 +106,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "anchor_rare": lambda v: None if v in ANCHOR_RARE else f"must be one of {ANCHOR_RARE}, got {v!r}",
     "certificate_bound": lambda v: (None if v in CERTIFICATE_BOUNDS
                                     else f"must be one of {CERTIFICATE_BOUNDS}, got {v!r}"),
-    "signal_range": lambda v: _signal_pairs(v),
+    "signal_range": _signal_pairs,
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,
