@@ -88,7 +88,8 @@ def action_indices(action: torch.Tensor, T: int, name="'action'") -> torch.Tenso
                 + ("Several 1s are a torchrl OneHotCategorical actor's mode where its probabilities tie: it played "
                    "its mode, as actors do outside set_exploration_type(ExplorationType.RANDOM) (e.g. in "
                    "env.rollout(n, actor)); collect again inside `with set_exploration_type(ExplorationType.RANDOM):` "
-                   "or with a Collector, which samples." if tied else
+                   "or with a Collector at its default exploration_type (RANDOM, which samples; "
+                   "ExplorationType.DETERMINISTIC plays the mode too)." if tied else
                    "Store discrete actions as indices [T] (int64) or one-hot rows; for continuous actions collect "
                    "through torchrl's ActionDiscretizer (the data then hold the discrete choices)."))
         return action.to(torch.int64).argmax(-1)
@@ -453,7 +454,8 @@ def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, re
             "(a torchrl ProbabilisticActor does outside set_exploration_type(ExplorationType.RANDOM), e.g. in "
             "env.rollout(n, actor)), so the recorded behaviour probabilities are not the policy that acted. Collect "
             "again inside `with set_exploration_type(ExplorationType.RANDOM):` (torchrl.envs.utils) or with a "
-            "Collector, which samples.")
+            "Collector at its default exploration_type (RANDOM, which samples; ExplorationType.DETERMINISTIC plays "
+            "the mode too).")
 
 
 def check_recorded_probabilities(states: torch.Tensor, actions: torch.Tensor, mu: torch.Tensor, num_states: int,
