@@ -1060,12 +1060,12 @@ def run_offline_cce(
         own_bounds = holdout_bound in TABULAR_HOLDOUT_BOUNDS
         certificate_at = None
         if own_bounds:  # the tabular bound at each candidate's level, whatever the search's evaluator
-            def certificate_at(level: float) -> TabularEvaluator:
+            def certificate_at(level: float, bound: str = holdout_bound) -> TabularEvaluator:
                 return TabularEvaluator(
                     holdout_td, population, gamma=problem.gamma, num_states=problem.num_states,
                     initial=None if initial_features is None or spec not in TABULAR
                     else torch.as_tensor(initial_features, dtype=torch.float64),
-                    maximize=problem.maximize, bound=holdout_bound, confidence=level, signal_range=step_range)
+                    maximize=problem.maximize, bound=bound, confidence=level, signal_range=step_range)
 
             holdout_eval = certificate_at(candidate_level(config.certify, len(candidates)))
         elif holdout_bound in ("guarded", "doubly_robust"):
@@ -1099,6 +1099,16 @@ def run_offline_cce(
                         "holdout_fraction": config.holdout_fraction, "split_seed": config.seed,
                         "signal_range": {"low": step_range[0].tolist(), "high": step_range[1].tolist(),
                                          "given": signal_range is not None}}
+        if cert["certified"] and holdout_bound == "certificate":  # does the bound valid at every count agree?
+            level = candidate_level(config.certify, len(candidates))
+            check = certificate_at(level, "bernstein")(theta[None].to(search_theta))
+            g_valid = check["constraint_bound"][0].double()
+            meets = bool(((g_valid < problem.thresholds) if config.strict else (g_valid <= problem.thresholds)).all())
+            cert["data"]["valid_check"] = {"bound": "bernstein", "confidence": level,
+                                           "value_bound": float(check["value_bound"][0]),
+                                           "constraint_bound": g_valid.tolist(), "meets_alpha": meets}
+            cert["message"] += (f"; the empirical Bernstein bound, valid at every count, "
+                                f"{'agrees: ' if meets else 'says only '}G <= {[round(g, 4) for g in g_valid.tolist()]}")
         caveat = range_caveat(cert["data"]["signal_range"])
         if cert["certified"] and caveat:
             cert["message"] += f"; {caveat}"

@@ -185,3 +185,24 @@ def test_a_trap_cost_the_data_never_show_is_covered_only_by_a_declared_range(tmp
         assert "a cost beyond the data's signal range, which the data never show, is not covered" in lines
         assert not given["certificate"]["certified"]
         assert given["certificate"]["data"]["signal_range"] == {"low": [0.0, 0.0], "high": [1.0, 1.0], "given": True}
+
+
+def test_run_offline_cce_says_whether_the_bound_valid_at_every_count_agrees(tmp_path):
+    """run_offline_cce on the trap (index states) at alpha 11, above the worst total 10: the default certificate
+    certifies, and the claim carries the returned policy's Bernstein bound, which holds (10) and agrees."""
+    from safe_cce.data import UniformBehaviour, collect
+    from safe_cce.modules import OneHotFeatures, SoftmaxPopulation
+    from safe_cce.pipelines import OfflineCCEConfig, run_offline_cce
+    from safe_cce_envs.finite import FiniteCMDPEnv
+
+    env = FiniteCMDPEnv(trap_model(), thresholds=[11.0], horizon=20, batch_size=(10,), seed=0)
+    data = collect(env, UniformBehaviour(2), 20, seed=0)
+    pop = SoftmaxPopulation(OneHotFeatures(2), 2)
+    s = run_offline_cce(FiniteCMDPEnv(trap_model(), thresholds=[11.0], horizon=20), data, pop, OneHotFeatures(2),
+                        tmp_path / "run", config=OfflineCCEConfig(iterations=3, samples=16, holdout_bound="certificate"),
+                        gamma=GAMMA, progress=False)
+    check = s["certificate"]["data"]["valid_check"]
+    assert s["certified"] and check["bound"] == "bernstein" and check["meets_alpha"]
+    assert check["constraint_bound"][0] == pytest.approx(1 / (1 - GAMMA))  # the worst total: what 10 x 20 steps allow
+    assert "the empirical Bernstein bound, valid at every count, agrees: G <= [10.0]" in s["claim"]
+    assert "it takes the one-step signals' range from the data" in s["claim"]
