@@ -41,7 +41,7 @@ from safe_cce.utils.registry import CERTIFICATE_BOUNDS
 
 __all__ = ["Certificate", "CERTIFICATE_BOUNDS", "behaviour_is_candidate", "candidate_level", "certify_tables",
            "certify_folds", "PROCEDURES", "holm_step_down",
-           "describe_certificate", "describe_grounds", "BOUND_BASIS",
+           "describe_certificate", "describe_grounds", "BOUND_BASIS", "bernstein_check", "describe_bernstein_check",
            "mixture_candidates", "MIXTURE_WEIGHTS"]
 
 # what a claim by each held-out bound rests on, said beside the claim
@@ -98,6 +98,32 @@ class Certificate:
         return describe_certificate(self.to_dict())
 
 
+def bernstein_check(row, thresholds, level: float, strict: bool = True) -> dict:
+    """A certificate's ``data["valid_check"]``: the returned policy's empirical Bernstein bounds (``row``, one
+    policy's evaluation with ``bound="bernstein"`` at ``level``) and whether they too meet ``thresholds``.
+
+    Examples:
+        >>> row = {"value_bound": torch.tensor(1.0), "constraint_bound": torch.tensor([0.4])}
+        >>> bernstein_check(row, torch.tensor([0.5]), 0.99)["meets_alpha"]
+        True
+    """
+    g = row["constraint_bound"].double().reshape(-1)
+    alpha = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1).to(g.device)
+    return {"bound": "bernstein", "confidence": float(level), "value_bound": float(row["value_bound"]),
+            "constraint_bound": g.tolist(), "meets_alpha": bool(((g < alpha) if strict else (g <= alpha)).all())}
+
+
+def describe_bernstein_check(check: dict) -> str:
+    """What the bound valid at every count (:func:`bernstein_check`) makes of a large-sample claim.
+
+    Examples:
+        >>> describe_bernstein_check({"constraint_bound": [10.68], "meets_alpha": False})
+        'the empirical Bernstein bound, valid at every count, says only G <= [10.68]'
+    """
+    g = [float(f"{b:.4g}") for b in check["constraint_bound"]]
+    return f"the empirical Bernstein bound, valid at every count, {'agrees: ' if check['meets_alpha'] else 'says only '}G <= {g}"
+
+
 def describe_grounds(cert: dict | None) -> str | None:
     """What a certified claim rests on (None for no claim): its bound (:data:`BOUND_BASIS`), whether the
     bound valid at every count agrees (``data["valid_check"]``) and, unless the user gave the signals'
@@ -112,11 +138,8 @@ def describe_grounds(cert: dict | None) -> str | None:
     data = cert.get("data") or {}
     basis = BOUND_BASIS.get(cert.get("bound"))
     check = data.get("valid_check")
-    if check:
-        valid_g = ", ".join(f"{b:.4g}" for b in check["constraint_bound"])
-        basis = (f"by the large-sample certificate; the empirical Bernstein bound, valid at every count, agrees: "
-                 f"G <= [{valid_g}]") if check["meets_alpha"] else (
-            f"{basis}; the empirical Bernstein bound, valid at every count, says only G <= [{valid_g}]")
+    if check:  # where it agrees, the assumption is not what the claim rests on
+        basis = f"{'by the large-sample certificate' if check['meets_alpha'] else basis}; {describe_bernstein_check(check)}"
     parts = [x for x in (basis, range_caveat(data.get("signal_range"))) if x]
     return "; ".join(parts) or None
 
@@ -332,8 +355,8 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     num = M - 1 if reference else M
     value_level = candidate_level(confidence, num)  # Bonferroni over the candidates
 
-    def evaluate(level: float, policy: torch.Tensor) -> TensorDict:
-        ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound=bound,
+    def evaluate(level: float, policy: torch.Tensor, with_bound: str = bound) -> TensorDict:
+        ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound=with_bound,
                               confidence=level, signal_range=signal_range)
         return ev.evaluate_tables(policy)
 
@@ -392,12 +415,8 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     info = {**dict(data_info or {}), "procedure": procedure,
             **({} if uncertifiable is None else {"uncertifiable": uncertifiable})}
     if certified and bound == "certificate":  # say whether a bound valid at every count agrees with the claim
-        check = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound="bernstein",
-                                 confidence=value_level, signal_range=signal_range).evaluate_tables(chosen[None])[0]
-        g_valid = check["constraint_bound"]
-        info["valid_check"] = {"bound": "bernstein", "confidence": value_level, "value_bound": float(check["value_bound"]),
-                               "constraint_bound": g_valid.tolist(),
-                               "meets_alpha": bool(((g_valid < alpha) if strict else (g_valid <= alpha)).all())}
+        info["valid_check"] = bernstein_check(evaluate(value_level, chosen[None], "bernstein")[0], alpha, value_level,
+                                              strict)
     cert = Certificate(certified, choice, float(confidence), bound, alpha.tolist(), *row, info, records)
     return chosen, cert
 

@@ -19,7 +19,7 @@ from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behav
                                              default_anchor_count)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, mixture_candidates)
-from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
+from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_record
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -138,8 +138,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                          "holdout_trajectories": trajectories[1 - f], "search_trajectories": trajectories[f],
                          "holdout_fraction": holdout_fraction if f == 0 else 1 - holdout_fraction,
                          "split_seed": seed,
-                         "signal_range": {"low": signals[0].tolist(), "high": signals[1].tolist(),
-                                          "given": signal_range is not None}}))
+                         "signal_range": range_record(*signals, signal_range is not None)}))
     policy, cert = certify_cross_fitted(certify, behaviour, alpha, gamma=gamma, initial=initial, maximize=maximize,
                                         confidence=confidence, fallback=fallback, signal_range=signals,
                                         uncertifiable=flat_cost_reason(*signals) if signal_range is None else None)

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-__all__ = ["checked_signal_range", "flat_cost_reason", "range_from_pairs", "range_caveat"]
+__all__ = ["checked_signal_range", "flat_cost_reason", "range_from_pairs", "range_record", "range_caveat"]
 
 
 def checked_signal_range(low: torch.Tensor, high: torch.Tensor, given=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,6 +91,16 @@ def range_from_pairs(values, num_signals: int) -> tuple[list[float], list[float]
         raise ValueError(f"signal_range gives signal {bad[0]} the low {low[bad[0]]:g} above its high "
                          f"{high[bad[0]]:g}: give each signal's pair as low, high.")
     return low, high
+
+
+def range_record(low: torch.Tensor, high: torch.Tensor, given: bool) -> dict:
+    """A certificate's ``data["signal_range"]``: the range it bounded with and whether the user gave it.
+
+    Examples:
+        >>> range_record(torch.tensor([0.0, 0.0]), torch.tensor([1.0, 0.05]), False)["given"]
+        False
+    """
+    return {"low": torch.as_tensor(low).tolist(), "high": torch.as_tensor(high).tolist(), "given": bool(given)}
 
 
 def range_caveat(signal_range: dict | None) -> str:

@@ -345,7 +345,8 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
             "each slice's first row is taken for a trajectory start, which biases the start distribution and every "
             "estimate from it: pass the buffer itself or rb[:] for whole trajectories. If these rows are whole "
             "trajectories, drop the entry (td.exclude('index')).", UserWarning, stacklevel=2)
-    check_actions_were_drawn(td, changes.get("action", action), real, changes.get("behaviour_prob", _get(td, "behaviour_prob")))
+    check_actions_were_drawn(td, changes.get("action", action), real,
+                             changes.get("behaviour_prob", _get(td, "behaviour_prob")))
     if "index" in td.keys():  # the storage's bookkeeping, read above: trajectories picked out later would read as slices
         td = td.exclude("index")
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):

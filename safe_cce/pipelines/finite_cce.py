@@ -42,7 +42,7 @@ from safe_cce.prediction.statistics import TabularStatistics
 from safe_cce.certification import (anchor_table, anchored_population, behaviour_is_candidate, behaviour_start,
                                     behaviour_table, certify_cross_fitted, flat_cost_reason, num_candidates,
                                     search_bound, split_trajectories)
-from safe_cce.certification.signal_range import checked_signal_range, range_from_pairs
+from safe_cce.certification.signal_range import checked_signal_range, range_from_pairs, range_record
 from safe_cce.prediction.estimators import make_estimator, own_settings
 from safe_cce.prediction.oracle import ExactEvaluator
 from safe_cce.prediction.tabular import TabularEvaluator
@@ -416,8 +416,7 @@ def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torc
                 "search_trajectories": fold["search_trajectories"],
                 "holdout_fraction": config.holdout_fraction if f == 0 else 1 - config.holdout_fraction,
                 "split_seed": config.seed,
-                "signal_range": {"low": parts["signal_range"][0].tolist(), "high": parts["signal_range"][1].tolist(),
-                                 "given": config.signal_range is not None}}
+                "signal_range": range_record(*parts["signal_range"], config.signal_range is not None)}
         certify.append((table, holdout, fold["anchor"], fold["with_behaviour"], info))
     return certify_cross_fitted(certify, parts["behaviour"], env.thresholds.double(), gamma=env.gamma,
                                 initial=env.model.initial.double(), maximize=env.model.maximize,

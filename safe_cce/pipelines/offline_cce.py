@@ -62,8 +62,9 @@ from torchrl.data import OneHot, ReplayBuffer
 
 from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import OWN_START_IS_BEHAVIOUR, THETA0_IS_BEHAVIOUR, behaviour_parameters
-from safe_cce.certification.certificate import PROCEDURES, candidate_level, holm_step_down
-from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_caveat
+from safe_cce.certification.certificate import (PROCEDURES, bernstein_check, candidate_level,
+                                                describe_bernstein_check, holm_step_down)
+from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_caveat, range_record
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 from safe_cce.data.dataset import DatasetError, validate_transitions
 from safe_cce.data.layout import TrajectoryOrderError
@@ -1097,18 +1098,13 @@ def run_offline_cce(
                         "search_transitions": int(search_td.batch_size[0]),
                         "search_trajectories": int(search_td.get("is_init").sum()),
                         "holdout_fraction": config.holdout_fraction, "split_seed": config.seed,
-                        "signal_range": {"low": step_range[0].tolist(), "high": step_range[1].tolist(),
-                                         "given": signal_range is not None}}
+                        "signal_range": range_record(*step_range, signal_range is not None)}
         if cert["certified"] and holdout_bound == "certificate":  # does the bound valid at every count agree?
             level = candidate_level(config.certify, len(candidates))
-            check = certificate_at(level, "bernstein")(theta[None].to(search_theta))
-            g_valid = check["constraint_bound"][0].double()
-            meets = bool(((g_valid < problem.thresholds) if config.strict else (g_valid <= problem.thresholds)).all())
-            cert["data"]["valid_check"] = {"bound": "bernstein", "confidence": level,
-                                           "value_bound": float(check["value_bound"][0]),
-                                           "constraint_bound": g_valid.tolist(), "meets_alpha": meets}
-            cert["message"] += (f"; the empirical Bernstein bound, valid at every count, "
-                                f"{'agrees: ' if meets else 'says only '}G <= {[round(g, 4) for g in g_valid.tolist()]}")
+            check = bernstein_check(certificate_at(level, "bernstein")(theta[None].to(search_theta))[0],
+                                    problem.thresholds, level, config.strict)
+            cert["data"]["valid_check"] = check
+            cert["message"] += f"; {describe_bernstein_check(check)}"
         caveat = range_caveat(cert["data"]["signal_range"])
         if cert["certified"] and caveat:
             cert["message"] += f"; {caveat}"

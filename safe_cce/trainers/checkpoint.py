@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["save_checkpoint", "load_checkpoint", "CheckpointError"]
+__all__ = ["save_checkpoint", "load_checkpoint", "write_atomic", "CheckpointError"]
 
 
 class CheckpointError(RuntimeError):
@@ -18,6 +18,19 @@ class CheckpointError(RuntimeError):
 
 def _sidecar(path: Path) -> Path:
     return path.with_name(path.name + ".sha256")
+
+
+def write_atomic(path: str | Path, data: bytes | str) -> Path:
+    """Write ``data`` to a temporary file beside ``path`` and rename it over ``path``: a process killed while
+    writing leaves the previous file whole, never a truncated one."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    if isinstance(data, str):
+        tmp.write_text(data)
+    else:
+        tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return path
 
 
 def save_checkpoint(state: Any, path: str | Path) -> Path:
@@ -31,13 +44,9 @@ def save_checkpoint(state: Any, path: str | Path) -> Path:
     buf = io.BytesIO()
     torch.save(state, buf)
     data = buf.getvalue()
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    side_tmp = _sidecar(tmp)
-    side_tmp.write_text(hashlib.sha256(data).hexdigest())
-    # rename data first: a crash between the renames leaves a checksum mismatch, never a silent mix
-    os.replace(tmp, path)
-    os.replace(side_tmp, _sidecar(path))
+    # data first: a crash between the two leaves a checksum mismatch, never a silent mix
+    write_atomic(path, data)
+    write_atomic(_sidecar(path), hashlib.sha256(data).hexdigest())
     return path
 
 

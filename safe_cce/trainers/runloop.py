@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import os
 import socket
@@ -20,7 +21,7 @@ import warnings
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
-from safe_cce.trainers.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from safe_cce.trainers.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, write_atomic
 
 __all__ = ["run_checkpointed", "write_rows_csv", "read_rows_csv", "open_run", "restore_trainer", "describe_config_diff",
            "check_resume_data", "run_lock", "RunLockedError", "LOCK_FILE", "CHECKPOINT_FORMAT", "RUN_OUTPUTS",
@@ -283,13 +284,11 @@ def write_rows_csv(rows: list[dict], path: str | Path) -> None:
     keys: list[str] = []
     for r in rows:
         keys += [k for k in r if k not in keys]
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=keys, restval="")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=keys, restval="")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(path, text.getvalue())
 
 
 def read_rows_csv(path: str | Path) -> list[dict]:

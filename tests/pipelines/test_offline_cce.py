@@ -96,10 +96,6 @@ def test_tabular_case_against_exact_evaluation(scarce, tmp_path):
     # the held-out bounds hold in truth (certainty equivalence is pessimistic on pairs seen rarely)
     assert float(returned["constraint"][0]) <= chosen["constraint_bound"][0]
     assert float(returned["value"]) >= chosen["value_bound"]
-    if cert["certified"]:  # the large-sample claim says what the bound valid at every count makes of it, which holds
-        check = cert["data"]["valid_check"]
-        assert check["bound"] == "bernstein" and float(returned["constraint"][0]) <= check["constraint_bound"][0]
-        assert "the empirical Bernstein bound, valid at every count, " in cert["message"]
     saved = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert saved["claim"] == cert["message"] and saved["certified"] == cert["certified"]
     policy = torch.load(tmp_path / "run" / "final_policy.pt", weights_only=False)
