@@ -51,7 +51,8 @@ from safe_cce.data.keys import DatasetKeys
 
 __all__ = ["standardize_transitions", "segment_starts", "starts_from_done", "ended_steps", "check_continuity",
            "TrajectoryOrderError", "action_indices", "sampled_rows", "sliced_rows", "check_actions_were_drawn",
-           "check_recorded_probabilities", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK", "SEGMENT_START", "LOG_PROB_KEYS"]
+           "check_recorded_probabilities", "check_minority_actions", "MODE_RUN_LEVEL", "TRAJ_IDS", "MASK",
+           "SEGMENT_START", "LOG_PROB_KEYS"]
 
 TRAJ_IDS = ("collector", "traj_ids")
 MASK = ("collector", "mask")  # split_trajs=True: False on the rows that pad a trajectory to the longest
@@ -347,6 +348,7 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
             "trajectories, drop the entry (td.exclude('index')).", UserWarning, stacklevel=2)
     check_actions_were_drawn(td, changes.get("action", action), real,
                              changes.get("behaviour_prob", _get(td, "behaviour_prob")))
+    check_minority_actions(changes.get("behaviour_prob", _get(td, "behaviour_prob")), real)
     if "index" in td.keys():  # the storage's bookkeeping, read above: trajectories picked out later would read as slices
         td = td.exclude("index")
     if not changes and td.batch_dims == 1 and TRAJ_IDS not in present and MASK not in present and bool(init[0]):
@@ -457,6 +459,64 @@ def check_actions_were_drawn(td: TensorDictBase, action: torch.Tensor | None, re
             "again inside `with set_exploration_type(ExplorationType.RANDOM):` (torchrl.envs.utils) or with a "
             "Collector at its default exploration_type (RANDOM, which samples; ExplorationType.DETERMINISTIC plays "
             "the mode too).")
+
+
+def check_minority_actions(prob: torch.Tensor | None, real: torch.Tensor | None = None,
+                           level: float = MODE_RUN_LEVEL) -> None:
+    """Refuse recorded probabilities that say the behaviour sampled where it played its most likely action,
+    from the taken actions' probabilities alone (no ``logits``, any state space).
+
+    At a visit where the behaviour gives its most likely action ``q > 1/2``, a recorded ``mu_t > 1/2`` names
+    that action, and ``Z_t = (1 - mu_t) / mu_t`` (0 otherwise) has mean ``1 - q``: the chance that an action
+    recorded below 1/2 is taken, ``V_t = 1{mu_t < 1/2}``, which has mean at least that (every other action is
+    below 1/2). Where no action passes 1/2 both ``Z_t`` and the bound are 0. So ``sum_t (Z_t - V_t)`` is a
+    supermartingale with increments in ``[-1, 1]``, whatever the behaviour (stationary or not) and the
+    number of actions, and Azuma's inequality puts it above ``sqrt(2 T log(1 / level))`` with chance at
+    most ``level``. An actor that played its mode (a ``Collector`` at ``ExplorationType.DETERMINISTIC``,
+    ``env.rollout(n, actor)``) and recorded the log-probability of what it played never takes a minority
+    action: ``V = 0`` while ``Z`` grows with ``T`` (two actions at ``q = 0.8``: refused from about 450 rows).
+    A behaviour near uniform or near deterministic is near what it played, and is not refused.
+
+    Args:
+        prob: ``[*B, T]`` the recorded probability of each taken action (None: nothing to check).
+        real: ``[prod(B) T]`` the rows that are transitions (a ``split_trajs`` batch's mask), or None.
+        level: the chance of refusing correctly recorded data (at most).
+
+    Raises:
+        DatasetError: with the counts and the fix.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> q = 0.6 + 0.3 * torch.rand(2000, generator=g)  # the likelier of two actions at each row
+        >>> took = torch.rand(2000, generator=g) < q
+        >>> check_minority_actions(torch.where(took, q, 1 - q))  # sampled: accepted
+        >>> check_minority_actions(q)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        safe_cce.data.dataset.DatasetError: the recorded behaviour probabilities say the behaviour sampled, yet of 2000 rows...
+    """
+    if prob is None or not prob.is_floating_point() or not prob.numel():
+        return
+    mu = prob.reshape(-1).double()
+    if real is not None and real.shape == mu.shape:
+        mu = mu[real]
+    mu = mu[torch.isfinite(mu) & (mu > 0) & (mu <= 1)]  # other values are refused, with their own message, later
+    T = mu.numel()
+    if not T:
+        return
+    major = mu > 0.5
+    expected = float(torch.where(major, (1 - mu) / mu, torch.zeros_like(mu)).sum())
+    taken = int((mu < 0.5).sum())
+    if expected - taken <= math.sqrt(2 * T * math.log(1 / level)):
+        return
+    raise DatasetError(
+        f"the recorded behaviour probabilities say the behaviour sampled, yet of {T} rows the {int(major.sum())} "
+        f"whose action was recorded above 1/2 expect about {expected:.0f} takes of an action recorded below 1/2, "
+        f"and there were {taken} (a shortfall the recorded probabilities give a chance under {level:g}): the actor "
+        "played its most likely action and recorded that action's probability. A torchrl ProbabilisticActor plays "
+        "its mode outside set_exploration_type(ExplorationType.RANDOM) (e.g. in env.rollout(n, actor)) and in a "
+        "Collector at exploration_type=ExplorationType.DETERMINISTIC; collect again sampling (a Collector's "
+        "default, RANDOM), or, for a behaviour that really was deterministic, record behaviour_prob = 1.")
 
 
 def check_recorded_probabilities(states: torch.Tensor, actions: torch.Tensor, mu: torch.Tensor, num_states: int,

@@ -25,7 +25,8 @@ import safe_cce_envs as envs
 from safe_cce.certification.split import trajectory_ids
 from safe_cce.data.dataset import DatasetError, UniformBehaviour, collect
 from safe_cce.data.keys import DatasetKeys
-from safe_cce.data.layout import check_actions_were_drawn, check_recorded_probabilities, standardize_transitions
+from safe_cce.data.layout import (check_actions_were_drawn, check_minority_actions, check_recorded_probabilities,
+                                  standardize_transitions)
 from safe_cce.data.torchrl_dataset import transitions_from_rollout
 from safe_cce.modules.features import OneHotFeatures
 from safe_cce.modules.policies import SoftmaxPopulation
@@ -457,6 +458,61 @@ def test_recorded_probabilities_the_action_counts_contradict_are_refused():
     with pytest.raises(DatasetError, match="taken 250 times in 250 visits"):
         check_recorded_probabilities(torch.zeros(250, dtype=torch.long), torch.zeros(250, dtype=torch.long),
                                      torch.full((250,), 0.25), 1, A)
+
+
+def test_a_collector_that_played_its_mode_is_refused_without_logits():
+    """CartPole-v1 (continuous states: no state repeats, so no per-state count can tell) with a softmax actor
+    collected at ExplorationType.DETERMINISTIC records the log-probability of the mode it played; with the logits
+    dropped only the taken actions' probabilities are left, and they alone refuse the data. Collected sampling
+    (the Collector's default), the same actor's data go in."""
+    env = TransformedEnv(GymEnv("CartPole-v1"), InitTracker())
+    weights = torch.tensor([[0.0, 1.0, 0.0, 2.0], [0.0, -1.0, 0.0, -2.0]])  # pushes toward the pole's lean
+    net = TensorDictModule(lambda o: 0.5 * (o @ weights.T), in_keys=["observation"], out_keys=["logits"])
+    actor = ProbabilisticActor(net, in_keys=["logits"], distribution_class=OneHotCategorical, return_log_prob=True,
+                               spec=env.action_spec)
+    batches = {}
+    for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
+        env.set_seed(0)
+        torch.manual_seed(0)
+        collector = Collector(env, actor, frames_per_batch=2000, total_frames=2000, exploration_type=mode)
+        batches[mode] = next(iter(collector)).exclude("logits")
+        collector.shutdown()
+    played = batches[ExplorationType.DETERMINISTIC]
+    assert (played["action_log_prob"].exp() >= 0.5).all()  # the mode each time, recorded as if drawn
+    with pytest.raises(DatasetError, match=r"of 2000 rows .* played its most likely action.*ExplorationType.DETERMINISTIC"):
+        standardize_transitions(played)
+    out = standardize_transitions(batches[ExplorationType.RANDOM])
+    assert (out["behaviour_prob"] < 0.5).any()
+
+
+def test_correctly_recorded_minority_actions_are_never_refused():
+    """The supermartingale's level holds for any behaviour: 300 correctly recorded datasets (2 to 6 actions,
+    probabilities as skewed as 1e-3, some deterministic states, a decaying epsilon) all pass; the same
+    behaviours' modes, recorded as drawn, are refused for every two-action behaviour (the likeliest action is
+    then above 1/2), for fewer of the many-action ones (their likeliest is often below 1/2: no evidence)."""
+    g = torch.Generator().manual_seed(0)
+    refused = {A: 0 for A in range(2, 7)}
+    for k in range(300):
+        A, T = 2 + k % 5, 3000
+        logits = (0.5 + 3 * torch.rand(1, generator=g)) * torch.randn(T, A, generator=g, dtype=torch.float64)
+        probs = logits.softmax(-1).clamp_min(1e-3)
+        if k % 3 == 0:  # a tenth of the states deterministic
+            sure = torch.rand(T, generator=g) < 0.1
+            probs[sure] = torch.nn.functional.one_hot(probs[sure].argmax(-1), A).double()
+        if k % 7 == 0:  # not stationary: epsilon decays over the data
+            eps = torch.linspace(1.0, 0.05, T, dtype=torch.float64)[:, None]
+            probs = eps / A + (1 - eps) * probs
+        probs /= probs.sum(-1, keepdim=True)
+        a = torch.multinomial(probs, 1, generator=g)[:, 0]
+        check_minority_actions(probs[torch.arange(T), a])
+        try:
+            check_minority_actions(probs.amax(-1))
+        except DatasetError:
+            refused[A] += 1
+    assert refused[2] == 60 and refused[3] >= 30 and sum(refused.values()) >= 150
+    two = torch.tensor([0.8]).expand(500)  # two actions at 0.8: Z = 0.25 per row against Azuma's 0.235 at T = 500
+    with pytest.raises(DatasetError, match="of 500 rows the 500 whose action was recorded above 1/2 expect about 125"):
+        check_minority_actions(two)
 
 
 def test_a_list_of_collector_batches_is_the_batches_joined_along_time():
