@@ -118,4 +118,4 @@ def range_caveat(signal_range: dict | None) -> str:
     f = lambda xs: ", ".join(f"{x:.4g}" for x in xs)  # noqa: E731
     return (f"it takes the one-step signals' range from the data, [{f(signal_range['low'])}] to "
             f"[{f(signal_range['high'])}] (reward, then costs): a cost beyond it that the data never show is not "
-            "covered; declare the known range (--signal-range, signal_range=)")
+            "covered; declare the known range (signal_range= in Python, --signal-range on the command line)")

@@ -463,8 +463,12 @@ def make_offline_evaluator(evaluator, data, population: PolicyPopulation, featur
                                 initial=initial, estimator=TABULAR[evaluator], maximize=problem.maximize, **settings)
     if evaluator in Q_EVALUATORS:
         if features is None:
+            hint = (f"OneHotFeatures({problem.num_states}) for this env's {problem.num_states} states"
+                    if problem.num_states is not None else
+                    "RadialBasisFeatures(k, low=, high=) or PolynomialFeatures(degree, low=, high=) over the "
+                    "observation box")
             raise ValueError(f"the {evaluator!r} evaluator needs value features f(s) (a StateFeatures; it uses "
-                             "onehot(a) x f(s)).")
+                             f"onehot(a) x f(s)): pass features=, e.g. {hint} (safe_cce.modules).")
         if initial_features is not None:
             raise ValueError("LSTDQ averages over start states, not their mean features: drop initial_features "
                              "(the data's trajectory starts are used), or pass evaluator_settings / a factory "
@@ -588,7 +592,12 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     is -200): the doubly robust normal approximation undercovers where the ratios are
     heavy-tailed (200 datasets of 30 episodes of a 5-state CMDP, targets far from the behaviour: its 95%
     bound on G missed in 10-15% of them, the guard's in at most 0.5%), and the guard's one unbounded tail
-    lies on the side a sample that misses it makes wider. The fallback is labelled certified only when its own bounds hold. Without a
+    lies on the side a sample that misses it makes wider. Where the evaluator offers ``cut_estimates(theta)``
+    (LSTDQ's corrections, :meth:`~safe_cce.prediction.LSTDQEvaluator.cut_estimates`: each trajectory cut before
+    it terminates, by a time limit or the data's end, valued at the worst total from its cut instead of the
+    fit's value there) every candidate's G is also bounded by those terms: the fit's error at the cuts is
+    shared by every cut trajectory and in no standard error (MountainCar-v0, gamma 0.99, 200-step episodes:
+    the behaviour certified at G <= 7.65 against a true 12.65). The fallback is labelled certified only when its own bounds hold. Without a
     fallback and with none certified the first candidate comes back, not certified.
 
     Args:
@@ -703,8 +712,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     if guarded is not None:  # terms bounded on the side that matters: a sample missing heavy paths errs wide
         u_est, u_se, u_skew = (x.double().reshape(M, -1)[:, 1:] for x in guarded)  # the costs'
         u_est = project_to_range(u_est, signal_range[:, 1:])
-        # every ratio 1 (the behaviour): the doubly robust terms are bounded, the guard has nothing to add
-        # (it values a cut trajectory at the worst total where the fit values it at its estimate)
+        # every ratio 1 (the behaviour): the doubly robust terms are bounded, and what the guard adds beside
+        # them, each cut trajectory valued at the worst total, the cut bound below adds for every candidate
         weighed = torch.ones(M, dtype=torch.bool) if mass is None else ~ratios_all_one(mass, mass_se)
 
         def guard_g(zz: float) -> torch.Tensor:
@@ -713,6 +722,21 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
 
         u_bound = guard_g(z)
         g_bound = torch.maximum(g_bound, u_bound)
+    # a trajectory cut before it terminates carries the fit's value from its cut, an error in no standard
+    # error (MountainCar-v0 at gamma 0.99: gamma^200 = 0.13): G is also bounded with each cut at the worst total
+    cut = None
+    if not own_bounds and callable(getattr(evaluator, "cut_estimates", None)):
+        with torch.no_grad():
+            cut = evaluator.cut_estimates(theta)
+    if cut is not None:
+        k_est, k_se, k_skew = (x.double().reshape(M, -1)[:, 1:] for x in cut)
+        k_est = project_to_range(k_est, signal_range[:, 1:])
+
+        def cut_g(zz: float) -> torch.Tensor:
+            return k_est + skew_corrected_z(zz, k_skew, 1) * k_se
+
+        k_bound = cut_g(z)
+        g_bound = torch.maximum(g_bound, k_bound)
 
     # a normal approximation's estimate may lie outside the attainable range by its noise (an edge truth)
     slack = None if own_bounds else Z_ATTAINABLE * torch.cat([v_se.reshape(-1, 1), g_se], -1)
@@ -725,7 +749,9 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         if not own_bounds:
             zz = NormalDist().inv_cdf(lvl)
             b = p_constraint + g_z(zz) * g_se
-            return b if guarded is None else torch.maximum(b, guard_g(zz))
+            if guarded is not None:
+                b = torch.maximum(b, guard_g(zz))
+            return b if cut is None else torch.maximum(b, cut_g(zz))
         ev = evaluator_at(lvl)
         with torch.no_grad():
             return own_constraint_bound(ev, ev(theta), lvl)
@@ -751,6 +777,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                                             "importance_mass_ok": bool(ok_mass[i])}),
                 **({} if events is None else {"cost_events": events[i].tolist()}),
                 **({} if not skewed else {"value_skewness": float(v_skew[i]), "constraint_skewness": g_skew[i].tolist()}),
+                **({} if cut is None else {"cut_constraint_estimate": k_est[i].tolist(),
+                                           "cut_constraint_bound": k_bound[i].tolist()}),
                 **({} if guarded is None or not bool(weighed[i]) else {
                     "guard_constraint_estimate": u_est[i].tolist(), "guard_constraint_bound": u_bound[i].tolist()})}
                for i, k in enumerate(labels)]
@@ -788,6 +816,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         basis = how if own_bounds else f"a normal approximation with {how}"
         if guarded is not None and bool(weighed[pick]):
             basis += " and the importance-weighted guard's"
+        if cut is not None:
+            basis += ", each trajectory cut before its end valued at the worst total from its cut"
         message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
                    f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
         if pick == fb and others:
@@ -795,12 +825,17 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                         "value, so the fallback stays")
     else:
         if not bool(in_range[pick]):
-            why = f"its estimate lies outside the attainable range {signal_range.tolist()}"
+            why = f"its estimate lies outside the attainable range {[[round(x, 4) for x in row] for row in signal_range.tolist()]}"
         elif mass is not None and not bool((ok_mass & mass_consistent(mass, mass_se, Z_ATTAINABLE))[pick]):
             why = (f"its held-out importance weights average {float(mass[pick]):.3g} +- {float(mass_se[pick]):.2g}, "
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
         elif not bool(flagged[pick]):
-            why = "the held-out evaluator flags its estimate as unattainable"
+            own = getattr(evaluator, "attainable_range", signal_range)
+            est = [round(float(x), 4) for x in totals[pick].tolist()]
+            why = (f"its held-out estimate (V, then each G) {est} is flagged unattainable by the held-out evaluator: "
+                   f"outside the range its part of the data allows, {[[round(float(x), 4) for x in row] for row in own.tolist()]} "
+                   f"(lows, highs), by more than {Z_ATTAINABLE:.3g} standard errors, or importance weights whose mean "
+                   "is not 1")
         elif not bool(ok_events[pick]):
             few = [round(e, 1) for e in events[pick].tolist()]
             why = (f"its held-out G rests on {few} effective trajectories carrying each cost, fewer than the "
@@ -1108,6 +1143,9 @@ def run_offline_cce(
         caveat = range_caveat(cert["data"]["signal_range"])
         if cert["certified"] and caveat:
             cert["message"] += f"; {caveat}"
+        if cert["choice"] == "fallback" and fallback_source not in (None, "given"):
+            # what came back, as the data made it (a table read back from them acts uniformly where they never went)
+            cert["message"] += f"; the fallback is {fallback_source}"
         if fallback is None and not cert["certified"]:
             cert["message"] += ("; there was no fallback (none given, and no member of the family that theta0, the "
                                 "data's table or a linear solve offered reproduces the recorded behaviour "
