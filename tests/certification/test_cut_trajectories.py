@@ -90,3 +90,18 @@ def test_the_held_out_check_refuses_a_behaviour_whose_fitted_tail_is_wrong():
     assert not cert["certified"] and cert["message"].startswith("NOT certified")
     assert cert["constraint_bound"][0] >= G0
     assert cert["candidates"][0]["cut_constraint_bound"][0] >= G0
+
+
+def test_data_whose_episodes_all_terminate_have_no_cut_bound():
+    """Every episode ends in a termination (nothing follows, worth 0): there is no cut to value, so
+    ``cut_estimates`` gives None and the held-out check is the doubly robust one alone."""
+    g = torch.Generator().manual_seed(2)
+    td = dataset(20, g)
+    td["next", "terminated"] = td["next", "truncated"].clone()
+    td["next", "truncated"] = torch.zeros_like(td["next", "truncated"])
+    pop = SoftmaxPopulation(PolynomialFeatures(1, low=[0.0], high=[1.0]), 2)
+    ev = LSTDQEvaluator(td, pop, Constant(), gamma=GAMMA, correction="doubly_robust")
+    assert not ev.dr_cut.any() and ev.cut_estimates(torch.zeros(1, pop.param_dim)) is None
+    # cut by the data's end instead: the last episode's last row is the one cut
+    ev = LSTDQEvaluator(td[:-3], pop, Constant(), gamma=GAMMA, correction="doubly_robust")
+    assert ev.dr_cut.nonzero().flatten().tolist() == [td.shape[0] - 4]
