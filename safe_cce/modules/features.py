@@ -106,8 +106,9 @@ class OneHotFeatures(StateFeatures):
             raise TypeError("OneHotFeatures expects integer state indices, got a floating-point tensor.")
         if obs.numel() and (obs.min() < 0 or obs.max() >= self.num_states):
             raise ValueError(
-                f"state index out of range [0, {self.num_states}): got min {obs.min().item()}, max {obs.max().item()}."
-            )
+                f"state index out of range [0, {self.num_states}): got min {obs.min().item()}, max {obs.max().item()}. "
+                f"These OneHotFeatures were built for {self.num_states} states; build them (and the population over "
+                "them) with the env's number of states (its observation spec's n).")
         return torch.nn.functional.one_hot(obs.long(), self.num_states).float()
 
 

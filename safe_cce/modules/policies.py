@@ -219,7 +219,10 @@ class SoftmaxPopulation(PolicyPopulation):
         if isinstance(self.features, OneHotFeatures):
             # tabular: keep the (validated) state indices; a gather replaces the one-hot matmul
             if obs.numel() and (obs.min() < 0 or obs.max() >= self.feature_dim):
-                raise ValueError(f"state index out of range [0, {self.feature_dim}).")
+                raise ValueError(f"state index out of range [0, {self.feature_dim}): got min {int(obs.min())}, max "
+                                 f"{int(obs.max())}. This population's OneHotFeatures were built for "
+                                 f"{self.feature_dim} states; build them with the env's number of states (its "
+                                 "observation spec's n).")
             return obs.long()
         return self.features.features(obs)
 

@@ -173,3 +173,12 @@ def test_neural_population_over_state_indices_feeds_the_network_one_hot_rows():
         pop.log_probs(theta, torch.eye(3))
     with pytest.raises(ValueError, match="pass one"):
         NeuralPopulation(net, 2, num_states=3, obs_scale=([0.0], [1.0]))
+
+
+def test_a_family_built_for_fewer_states_says_how_many_it_was_built_for():
+    """CliffWalking has 48 states; a family built for 47 meets state 47: the error names both counts."""
+    states = torch.tensor([0, 47])
+    with pytest.raises(ValueError, match=r"got min 0, max 47\. These OneHotFeatures were built for 47 states"):
+        OneHotFeatures(47).features(states)
+    with pytest.raises(ValueError, match=r"got min 0, max 47\. This population's OneHotFeatures were built for 47"):
+        SoftmaxPopulation(OneHotFeatures(47), num_actions=4).preprocess(states)
