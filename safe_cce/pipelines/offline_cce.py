@@ -1000,6 +1000,12 @@ def run_offline_cce(
                          f"{num_costs} cost(s) (('next', 'cost') is [T, {num_costs}]): pass one alpha per cost.")
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
     step_range = _step_range(td, signal_range)
+    lowest = _signal_range(td, problem.gamma, step_range)[0, 1:]
+    if bool((problem.thresholds.double() < lowest).any()):
+        warnings.warn(f"thresholds {problem.thresholds.tolist()} lie below the lowest discounted cost the signals' range "
+                      f"allows, {lowest.tolist()} (each cost's smallest step over 1 - gamma, or 0 where episodes "
+                      "terminate): no policy can meet them, so nothing will be certified. Check each alpha's sign and "
+                      "scale against the costs.", UserWarning, stacklevel=2)
     theta0_source, behaviour = "given", None
     if theta0 is None:
         own = population.initial_theta() if hasattr(population, "initial_theta") else torch.zeros(population.param_dim)

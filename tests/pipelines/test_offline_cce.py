@@ -425,6 +425,17 @@ def test_a_run_folder_is_not_overwritten_and_a_resume_must_match(threshold_unifo
                         resume=True)
 
 
+def test_a_threshold_no_policy_can_meet_is_warned_of(threshold_uniform, tmp_path):
+    """alpha below the lowest discounted cost the signals allow (here far below: a sign slip) is warned of
+    before the search, and nothing is certified."""
+    env, population, data = threshold_uniform
+    lowest = float(data["next", "cost"].min()) / (1 - 0.99)
+    with pytest.warns(UserWarning, match=r"lie below the lowest discounted cost the signals' range allows"):
+        res = run_offline_cce(env, data, population, None, tmp_path / "run", config=_cfg(iterations=1), gamma=0.99,
+                              thresholds=[lowest - 1.0])
+    assert not res["certified"]
+
+
 def test_a_users_network_or_actor_is_a_population():
     net = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
     from tensordict.nn import TensorDictModule
