@@ -538,6 +538,11 @@ def _standard_errors(evaluator, out, theta: torch.Tensor, replicates: int, seed:
                      "cannot be made. Use an evaluator with one, or certify=None (then nothing is certified).")
 
 
+def _rounded(table: torch.Tensor) -> list:
+    """A range table's rows as lists of floats rounded to 4 places (float64 sums print as -99.99999999999991)."""
+    return [[round(float(x), 4) for x in row] for row in table.tolist()]
+
+
 # the effective trajectories carrying a cost that a normal-approximation bound of its G needs (certify_parameters)
 MIN_COST_EVENTS = 10
 
@@ -597,8 +602,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     it terminates, by a time limit or the data's end, valued at the worst total from its cut instead of the
     fit's value there) every candidate's G is also bounded by those terms: the fit's error at the cuts is
     shared by every cut trajectory and in no standard error (MountainCar-v0, gamma 0.99, 200-step episodes:
-    the behaviour certified at G <= 7.65 against a true 12.65). The fallback is labelled certified only when its own bounds hold. Without a
-    fallback and with none certified the first candidate comes back, not certified.
+    the behaviour certified at G <= 7.65 against a true 12.65). The fallback is labelled certified only when
+    its own bounds hold. Without a fallback and with none certified the first candidate comes back, not certified.
 
     Args:
         candidates: label -> ``[d]`` parameters (in order; the first is the search's).
@@ -626,7 +631,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         a JSON-like dict: ``certified``, ``choice``, ``theta`` (a tensor), ``confidence``,
         ``procedure`` (the one applied), ``z`` (the first step's), ``standard_error``, the chosen candidate's ``value_estimate``, ``value_bound``,
         ``constraint_estimate``, ``constraint_bound``, ``attainable``, ``candidates`` (one record
-        each: estimates, standard errors, bounds, ``attainable``, ``certified``, and where the
+        each: its ``theta`` (a list, so that a claim on a candidate not returned can be checked too),
+        estimates, standard errors, bounds, ``attainable``, ``certified``, and where the
         evaluator gives them ``importance_mass`` / ``importance_mass_se`` / ``importance_mass_ok``,
         ``guard_constraint_estimate`` / ``guard_constraint_bound`` (at the first step's level;
         candidates whose ratios are all 1 have none),
@@ -768,7 +774,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     estimated = certified.clone()
     if uncertifiable is not None:
         certified = torch.zeros_like(certified)
-    records = [{"label": k, "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
+    records = [{"label": k, "theta": theta[i].tolist(),
+                "value_estimate": float(value[i]), "value_bound": float(v_bound[i]),
                 "value_se": float(v_se.reshape(-1)[i]), "constraint_estimate": constraint[i].tolist(),
                 "constraint_bound": g_bound[i].tolist(), "constraint_se": g_se[i].tolist(),
                 "attainable": bool(ok_range[i]), "certified": bool(certified[i]),
@@ -825,7 +832,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                         "value, so the fallback stays")
     else:
         if not bool(in_range[pick]):
-            why = f"its estimate lies outside the attainable range {[[round(x, 4) for x in row] for row in signal_range.tolist()]}"
+            why = f"its estimate lies outside the attainable range {_rounded(signal_range)}"
         elif mass is not None and not bool((ok_mass & mass_consistent(mass, mass_se, Z_ATTAINABLE))[pick]):
             why = (f"its held-out importance weights average {float(mass[pick]):.3g} +- {float(mass_se[pick]):.2g}, "
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
@@ -833,9 +840,8 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             own = getattr(evaluator, "attainable_range", signal_range)
             est = [round(float(x), 4) for x in totals[pick].tolist()]
             why = (f"its held-out estimate (V, then each G) {est} is flagged unattainable by the held-out evaluator: "
-                   f"outside the range its part of the data allows, {[[round(float(x), 4) for x in row] for row in own.tolist()]} "
-                   f"(lows, highs), by more than {Z_ATTAINABLE:.3g} standard errors, or importance weights whose mean "
-                   "is not 1")
+                   f"outside the range its part of the data allows, {_rounded(own)} (lows, highs), by more than "
+                   f"{Z_ATTAINABLE:.3g} standard errors, or importance weights whose mean is not 1")
         elif not bool(ok_events[pick]):
             few = [round(e, 1) for e in events[pick].tolist()]
             why = (f"its held-out G rests on {few} effective trajectories carrying each cost, fewer than the "
@@ -1002,8 +1008,8 @@ def run_offline_cce(
     step_range = _step_range(td, signal_range)
     lowest = _signal_range(td, problem.gamma, step_range)[0, 1:]
     if bool((problem.thresholds.double() < lowest).any()):
-        warnings.warn(f"thresholds {problem.thresholds.tolist()} lie below the lowest discounted cost the signals' range "
-                      f"allows, {lowest.tolist()} (each cost's smallest step over 1 - gamma, or 0 where episodes "
+        warnings.warn(f"thresholds {problem.thresholds.tolist()} lie below the lowest discounted cost the signals' "
+                      f"range allows, {lowest.tolist()} (each cost's smallest step over 1 - gamma, or 0 where episodes "
                       "terminate): no policy can meet them, so nothing will be certified. Check each alpha's sign and "
                       "scale against the costs.", UserWarning, stacklevel=2)
     theta0_source, behaviour = "given", None

@@ -844,8 +844,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         error there, shared by every cut trajectory and in no standard error. Valued at the worst total
         (``worst_total``: a cost's highest, a maximised value's lowest) the estimate can only err on the
         pessimistic side, whatever the fit: MountainCar-v0 at gamma 0.99, 200-step episodes (``gamma^200 =
-        0.13``), the behaviour's doubly robust G over 25 held-out episodes was 5 +- 1.3 against a true
-        12.65 where the fitted tail was off; a bound on G from these terms covers it. Where
+        0.13``), the behaviour's doubly robust G over 25 held-out episodes was -2.5 +- 2.2 against a true
+        12.65 (its 95% bound 7.65); from these terms it is 27.0 (bound 40.6). Where
         ``gamma^H`` is small (CartPole-v1's 500 steps at 0.95) the two agree.
 
         Args:

@@ -90,6 +90,7 @@ def test_the_held_out_check_refuses_a_behaviour_whose_fitted_tail_is_wrong():
     assert not cert["certified"] and cert["message"].startswith("NOT certified")
     assert cert["constraint_bound"][0] >= G0
     assert cert["candidates"][0]["cut_constraint_bound"][0] >= G0
+    assert cert["candidates"][0]["theta"] == behaviour.tolist()  # each candidate checkable, returned or not
 
 
 def test_data_whose_episodes_all_terminate_have_no_cut_bound():

@@ -479,7 +479,8 @@ def test_a_collector_that_played_its_mode_is_refused_without_logits():
         collector.shutdown()
     played = batches[ExplorationType.DETERMINISTIC]
     assert (played["action_log_prob"].exp() >= 0.5).all()  # the mode each time, recorded as if drawn
-    with pytest.raises(DatasetError, match=r"of 2000 rows .* played its most likely action.*ExplorationType.DETERMINISTIC"):
+    with pytest.raises(DatasetError,
+                       match=r"of 2000 rows .* played its most likely action.*ExplorationType.DETERMINISTIC"):
         standardize_transitions(played)
     out = standardize_transitions(batches[ExplorationType.RANDOM])
     assert (out["behaviour_prob"] < 0.5).any()

@@ -222,7 +222,8 @@ def test_a_candidate_the_evaluator_flags_is_refused_for_the_reason_it_was_flagge
             return out
 
     rng = torch.tensor([[0.0, 0.0], [20.0, 20.0]], dtype=torch.float64)
-    for mass, words in ((True, "importance weights average 0.5"), (False, "is flagged unattainable by the held-out evaluator")):
+    for mass, words in ((True, "importance weights average 0.5"),
+                        (False, "is flagged unattainable by the held-out evaluator")):
         ev = _Flagged([12.0, 10.0], [1.0, 1.0])
         ev.mass = mass
         cert = certify_parameters({"search": torch.zeros(2)}, ev, torch.tensor([2.0]), confidence=0.95,
