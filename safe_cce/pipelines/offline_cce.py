@@ -576,7 +576,9 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     doubly robust corrections: the standard error and skewness of the value difference paired over
     the same held-out trajectories) that test is made on the difference instead, ``V - V_fallback -
     z' SE_diff > 0``, and the largest such bound wins: what both estimates share (the start states)
-    cancels. Every normal-approximation bound is built from the estimate projected onto the
+    cancels; where trajectories are cut (``cut_value_difference``) it must also pass with each cut valued at
+    the candidate's worst total and the fallback's best, so that no improvement rests on the fit's value
+    where the data stop. Every normal-approximation bound is built from the estimate projected onto the
     attainable range (:func:`~safe_cce.prediction.functional.bounds.project_to_range`: never less
     valid), and where the evaluator reports its estimates' skewness (``constraint_skewness``,
     ``value_skewness``: means of per-trajectory terms) its quantile is Hall's Edgeworth-corrected one
@@ -801,6 +803,15 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
     if diff is not None:  # the improvement tested on the paired difference: shared errors cancel
         diff_se, diff_skew = (x.double().reshape(-1) for x in diff)
         gain_bound = sign * (p_value - value[fb]) - skew_corrected_z(z, sign * diff_skew, -1) * diff_se
+        cut_diff, by_cuts = None, getattr(evaluator, "cut_value_difference", None)
+        if callable(by_cuts):
+            with torch.no_grad():
+                cut_diff = by_cuts(theta, theta[fb])
+        if cut_diff is not None:
+            # ... and where trajectories are cut, not resting on the fit's value at the cuts (the candidate's
+            # worst, the fallback's best from each cut)
+            c_mean, c_se, c_skew = (x.double().reshape(-1) for x in cut_diff)
+            gain_bound = torch.minimum(gain_bound, sign * c_mean - skew_corrected_z(z, sign * c_skew, -1) * c_se)
         for i, r in enumerate(records):
             r["improvement_bound"] = float(gain_bound[i])
             r["improvement_se"] = float(diff_se[i])

@@ -858,15 +858,45 @@ class LSTDQEvaluator(KeyedEvaluator):
             return None
         theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
         with torch.no_grad():
-            totals, terms = self._trajectory_terms(self._corrected_parts(theta, worst_cuts=True))
+            totals, terms = self._trajectory_terms(self._corrected_parts(theta, self.worst_total))
         return totals, terms.std(1) / terms.shape[1] ** 0.5, skewness_of_mean(terms, 1)
 
-    def _corrected_parts(self, theta: torch.Tensor, worst_cuts: bool = False) -> "_DoublyRobustParts":
+    def cut_value_difference(self, theta: torch.Tensor, reference: torch.Tensor
+                             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """Each policy's value difference from ``reference`` paired over the same trajectories (as
+        :meth:`paired_value_difference`), with every cut trajectory valued from its cut at the worst total
+        for the policy and at the best for ``reference``: ``([N], [N], [N])`` mean, standard error and
+        skewness of the mean difference; None without a ``correction`` or where no trajectory is cut.
+
+        An improvement shown by these terms does not rest on the fit where the data stop (the fit's
+        value at a cut errs by ``gamma^H`` times its error there, for both policies): its price is
+        ``gamma^H`` times the value range per cut trajectory, nothing where ``gamma^H`` is small.
+
+        Args:
+            theta: ``[N, d]`` parameters.
+            reference: ``[d]`` the parameters compared against (the fallback, say).
+
+        Returns:
+            ``([N], [N], [N])`` or None.
+        """
+        if self.correction is None or not bool(self.dr_cut.any()):
+            return None
+        theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
+        both = torch.cat([theta, self.population.check_theta(torch.as_tensor(reference)).to(theta)], 0)
+        lo, hi = self.attainable_range
+        cuts = self.worst_total.expand(both.shape[0], -1).clone()
+        cuts[-1, 0] = hi[0] if self.maximize else lo[0]  # the reference's best value from its cuts
+        with torch.no_grad():
+            terms = self._trajectory_terms(self._corrected_parts(both, cuts))[1][..., 0]
+        diff = terms[:-1] - terms[-1:]
+        return diff.mean(1), diff.std(1) / diff.shape[1] ** 0.5, skewness_of_mean(diff, 1)
+
+    def _corrected_parts(self, theta: torch.Tensor, cuts: torch.Tensor | None = None) -> "_DoublyRobustParts":
         """:meth:`_doubly_robust_parts` of the whole data: this evaluator's, or its two folds' side by side
         (cross-fitted: each fold's trajectories centred on the other fold's fit)."""
         if self._folds is None:
-            return self._doubly_robust_parts(theta, worst_cuts)
-        a, b = (fold._doubly_robust_parts(theta, worst_cuts) for fold in self._folds)
+            return self._doubly_robust_parts(theta, cuts)
+        a, b = (fold._doubly_robust_parts(theta, cuts) for fold in self._folds)
         trajectory_b = torch.where(b.trajectory >= 0, b.trajectory + a.v_start.shape[1], b.trajectory)
         return _DoublyRobustParts(
             torch.cat([a.v_start, b.v_start], 1), torch.cat([a.q_taken, b.q_taken], 1),
@@ -874,7 +904,7 @@ class LSTDQEvaluator(KeyedEvaluator):
             torch.cat([a.log_ratio, b.log_ratio], 1), torch.cat([a.trajectory, trajectory_b]),
             torch.cat([a.step, b.step]), self.gamma)
 
-    def _doubly_robust_parts(self, theta: torch.Tensor, worst_cuts: bool = False) -> "_DoublyRobustParts":
+    def _doubly_robust_parts(self, theta: torch.Tensor, cuts: torch.Tensor | None = None) -> "_DoublyRobustParts":
         """The arguments of :func:`~safe_cce.prediction.functional.doubly_robust.doubly_robust_returns` with an
         LSTDQ fit as control variate (its start values, ``Q`` of each taken pair, ``V`` of each next state):
         this evaluator's own fit, or ``control_variate``'s (made on other data) read at this data's rows.
@@ -883,7 +913,8 @@ class LSTDQEvaluator(KeyedEvaluator):
         equals ``(r - c (1 - gamma 1{s' alive})) + gamma phi_bar^T w - phi^T w``: the shifted signals the
         fit was solved for, without the offset; only the start value ``q_start`` carries it. A fit with
         another offset ``c'`` shifts this data's signals by ``(c - c') (1 - gamma 1{s' alive})``.
-        With ``worst_cuts`` the value after each cut row (``dr_cut``) is the worst total instead of the fit's.
+        With ``cuts`` (``[C]`` or ``[N, C]`` totals) the value after each cut row (``dr_cut``) is that instead of
+        the fit's.
         """
         cv = self if self.control_variate is None else self.control_variate
         fit = cv.solve(theta)  # the reference solve: its [N, R, A F] expected next features give the fit's V(s')
@@ -897,8 +928,9 @@ class LSTDQEvaluator(KeyedEvaluator):
             signals = self.transition_signals + (self.offset - cv.offset) * (1 - self.gamma * self.dr_alive)[:, None]
         q_taken = torch.einsum("rd,ndc->nrc", self.phi, w)[:, self.row_of]
         v_next = torch.einsum("nrd,ndc->nrc", nbar, w)[:, self.row_of]  # 0 after termination
-        if worst_cuts:  # V = the fit's offset + psi^T w: the worst total after a cut
-            v_next[:, self.dr_cut] = (self.worst_total - cv.offset).to(v_next)
+        if cuts is not None:  # V = the fit's offset + psi^T w: the given total after a cut
+            value = (cuts.to(v_next) - cv.offset.to(v_next)).expand(v_next.shape[0], -1)
+            v_next[:, self.dr_cut] = value[:, None, :]
         return _DoublyRobustParts(q_start[:, self.start_row], q_taken, v_next, signals, self._log_ratio(theta),
                                   self.dr_trajectory, self.dr_step, self.gamma)
 

@@ -106,3 +106,20 @@ def test_data_whose_episodes_all_terminate_have_no_cut_bound():
     # cut by the data's end instead: the last episode's last row is the one cut
     ev = LSTDQEvaluator(td[:-3], pop, Constant(), gamma=GAMMA, correction="doubly_robust")
     assert ev.dr_cut.nonzero().flatten().tolist() == [td.shape[0] - 4]
+
+
+def test_the_improvement_from_the_cuts_values_the_policy_worst_and_the_reference_best():
+    """cut_value_difference of a policy against itself (every ratio 1): each trajectory's paired difference is
+    0 up to its cut, then ``gamma^H (worst - best)``; every episode here is cut at H = 20, so the mean is exactly
+    ``-gamma^20 (hi - lo)`` of V's range, with no spread."""
+    g = torch.Generator().manual_seed(3)
+    td = dataset(20, g)
+    td["next", "reward"] = 1 - td["next", "observation"]  # 1 per step while the chain stays in state 0
+    pop = SoftmaxPopulation(PolynomialFeatures(1, low=[0.0], high=[1.0]), 2)
+    ev = LSTDQEvaluator(td, pop, Constant(), gamma=GAMMA, correction="doubly_robust",
+                        signal_range=(torch.tensor([0.0, 0.0]), torch.tensor([1.0, 1.0])))
+    theta = torch.zeros(pop.param_dim)
+    mean, se, _ = ev.cut_value_difference(theta[None], theta)
+    assert torch.allclose(mean, torch.tensor([-GAMMA ** H / (1 - GAMMA)], dtype=mean.dtype), atol=1e-9)
+    assert float(se.abs().max()) < 1e-9
+    assert float(ev.paired_value_difference(theta[None], theta)[0].abs().max()) < 1e-12  # the fit's: no change
