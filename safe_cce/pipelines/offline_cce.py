@@ -834,10 +834,10 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
         basis = how if own_bounds else f"a normal approximation with {how}"
         if guarded is not None and bool(weighed[pick]):
             basis += " and the importance-weighted guard's"
+        basis += " on the held-out part"
         if cut is not None:
             basis += ", each trajectory cut before its end valued at the worst total from its cut"
-        message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis} "
-                   f"on the held-out part): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
+        message = (f"certified feasible at {overall} ({records[pick]['label']}; {basis}): G bound {[round(g, 4) for g in g_bound[pick].tolist()]} vs alpha {alphas}")
         if pick == fb and others:
             message += (f"; {', '.join(others)} also certified feasible, but not shown to improve on the fallback's "
                         "value, so the fallback stays")
