@@ -843,7 +843,7 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
                         "value, so the fallback stays")
     else:
         if not bool(in_range[pick]):
-            why = f"its estimate lies outside the attainable range {_rounded(signal_range)}"
+            why = f"its estimate lies outside the attainable range {_rounded(signal_range)} (lows, highs)"
         elif mass is not None and not bool((ok_mass & mass_consistent(mass, mass_se, Z_ATTAINABLE))[pick]):
             why = (f"its held-out importance weights average {float(mass[pick]):.3g} +- {float(mass_se[pick]):.2g}, "
                    "not 1: the data do not hold the paths it takes, so no estimate of it is trusted")
