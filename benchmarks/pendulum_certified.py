@@ -144,7 +144,8 @@ def run(args) -> None:
                   f"{c['constraint_estimate'][0]:7.3f} +- {c['constraint_se'][0]:.3f} (guard's bound "
                   f"{(c.get('guard_constraint_bound') or [float('nan')])[0]:.3f}), importance mass "
                   f"{c.get('importance_mass', float('nan')):.3f} +- {c.get('importance_mass_se', float('nan')):.3f}, "
-                  f"gain bound {c.get('improvement_bound', float('nan')):+7.2f}, skewness of V "
+                  f"gain bound {c.get('improvement_bound') if c.get('improvement_bound') is not None else float('nan'):+7.2f}, "
+                  f"skewness of V "
                   f"{c.get('value_skewness', float('nan')):+.2f} and G {(c.get('constraint_skewness') or [float('nan')])[0]:+.2f}; "
                   f"{'certified' if c['certified'] else 'not certified'}")
     values = [x["V"] for x in rows]

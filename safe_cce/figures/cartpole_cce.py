@@ -51,9 +51,11 @@ DEFAULTS = {"gamma": 0.95, "alpha": 2.5, "cost_radius": 0.1, "frames": 20_000, "
 def default_evaluator() -> str:
     """The recipe's search evaluator: LSTDQ's doubly robust correction (``"lstdq-dr"``; the collector
     records the behaviour's probabilities). Unbiased whatever the value features, where LSTDQ alone
-    put CartPole's G 131-143% high: seeds 0-4 returned Monte Carlo V 15.09 (the behaviour) / 18.23 /
-    17.27 / 17.71 / 19.12, all feasible, against 16.84 / 16.57 / 14.97 / 15.26 / 16.36 with LSTDQ
-    (whose seeds 2 and 3 found nothing better than the behaviour)."""
+    put CartPole's G 131-143% high. At the defaults, seeds 0-4, the held-out check (guarded, the default)
+    returns seed 2's search policy (Monte Carlo V 17.29 against the behaviour's 14.97) and the behaviour
+    in the others (V 15.09 / 14.84 / 15.26 / 15.17), all feasible: the guard refuses the other search
+    policies (README, the CartPole table); without it (``--holdout-bound doubly_robust``) seeds 0-3
+    return search policies of V 16.82-18.07."""
     return "lstdq-dr"
 
 

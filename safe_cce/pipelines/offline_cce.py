@@ -812,9 +812,9 @@ def certify_parameters(candidates: dict[str, torch.Tensor], evaluator, threshold
             # worst, the fallback's best from each cut)
             c_mean, c_se, c_skew = (x.double().reshape(-1) for x in cut_diff)
             gain_bound = torch.minimum(gain_bound, sign * c_mean - skew_corrected_z(z, sign * c_skew, -1) * c_se)
-        for i, r in enumerate(records):
-            r["improvement_bound"] = float(gain_bound[i])
-            r["improvement_se"] = float(diff_se[i])
+        for i, r in enumerate(records):  # the fallback's own: no improvement on itself to bound
+            r["improvement_bound"] = None if i == fb else float(gain_bound[i])
+            r["improvement_se"] = None if i == fb else float(diff_se[i])
         score = torch.where(certified, gain_bound, torch.full_like(gain_bound, -math.inf))
     if fb is not None:  # the fallback stays unless a certified candidate surely improves on it
         # (also when the data do not certify the fallback: a certified candidate not shown better may be worse in V;
