@@ -1017,7 +1017,8 @@ def run_offline_cce(
                          f"{num_costs} cost(s) (('next', 'cost') is [T, {num_costs}]): pass one alpha per cost.")
     holdout_bound = _holdout_bound(config.holdout_bound, problem, td, features)
     step_range = _step_range(td, signal_range)
-    lowest = _signal_range(td, problem.gamma, step_range)[0, 1:]
+    attainable_totals = _signal_range(td, problem.gamma, step_range)  # [2, 1 + K]: what any policy can total
+    lowest = attainable_totals[0, 1:]
     if bool((problem.thresholds.double() < lowest).any()):
         warnings.warn(f"thresholds {problem.thresholds.tolist()} lie below the lowest discounted cost the signals' "
                       f"range allows, {lowest.tolist()} (each cost's smallest step over 1 - gamma, or 0 where episodes "
@@ -1145,7 +1146,7 @@ def run_offline_cce(
                                                   initial_features=initial_features, settings=settings,
                                                   seed=config.seed)
         cert = certify_parameters(candidates, holdout_eval, problem.thresholds, confidence=config.certify,
-                                  signal_range=_signal_range(td, problem.gamma, step_range), maximize=problem.maximize,
+                                  signal_range=attainable_totals, maximize=problem.maximize,
                                   strict=config.strict, fallback="fallback" if fallback is not None else None,
                                   replicates=config.bootstrap, seed=config.seed, own_bounds=own_bounds,
                                   evaluator_at=certificate_at, guard=holdout_bound == "guarded",

@@ -757,12 +757,23 @@ class LSTDQEvaluator(KeyedEvaluator):
         """
         if self.correction is None:
             return None
+        diff = self._value_differences(theta, reference)
+        return diff.std(1) / diff.shape[1] ** 0.5, skewness_of_mean(diff, 1)
+
+    def _value_differences(self, theta: torch.Tensor, reference: torch.Tensor, cut_pessimism: bool = False
+                           ) -> torch.Tensor:
+        """``[N, J]`` each trajectory's value term of ``theta`` less ``reference``'s; with ``cut_pessimism``
+        each cut valued at the worst total for ``theta`` and at the best for ``reference``."""
         theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
         both = torch.cat([theta, self.population.check_theta(torch.as_tensor(reference)).to(theta)], 0)
+        cuts = None
+        if cut_pessimism:
+            lo, hi = self.attainable_range
+            cuts = self.worst_total.expand(both.shape[0], -1).clone()
+            cuts[-1, 0] = hi[0] if self.maximize else lo[0]  # the reference's best value from its cuts
         with torch.no_grad():
-            terms = self._trajectory_terms(self._corrected_parts(both))[1][..., 0]
-        diff = terms[:-1] - terms[-1:]
-        return diff.std(1) / diff.shape[1] ** 0.5, skewness_of_mean(diff, 1)
+            terms = self._trajectory_terms(self._corrected_parts(both, cuts))[1][..., 0]
+        return terms[:-1] - terms[-1:]
 
     def guard_estimates(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
         """The guard: each policy's estimates ``[N, C]`` (value, then each cost), their standard errors and
@@ -881,14 +892,7 @@ class LSTDQEvaluator(KeyedEvaluator):
         """
         if self.correction is None or not bool(self.dr_cut.any()):
             return None
-        theta = self.population.check_theta(torch.as_tensor(theta)).to(self.phi.device)
-        both = torch.cat([theta, self.population.check_theta(torch.as_tensor(reference)).to(theta)], 0)
-        lo, hi = self.attainable_range
-        cuts = self.worst_total.expand(both.shape[0], -1).clone()
-        cuts[-1, 0] = hi[0] if self.maximize else lo[0]  # the reference's best value from its cuts
-        with torch.no_grad():
-            terms = self._trajectory_terms(self._corrected_parts(both, cuts))[1][..., 0]
-        diff = terms[:-1] - terms[-1:]
+        diff = self._value_differences(theta, reference, cut_pessimism=True)
         return diff.mean(1), diff.std(1) / diff.shape[1] ** 0.5, skewness_of_mean(diff, 1)
 
     def _corrected_parts(self, theta: torch.Tensor, cuts: torch.Tensor | None = None) -> "_DoublyRobustParts":
