@@ -396,7 +396,7 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         m = int(score.argmax() if maximize else score.argmin())
         chosen, choice, certified = tables[m], labels[m], True
     elif fallback is None and bool((fb_row["constraint"] > alpha).any()):
-        # the behaviour's own held-out estimate breaks a threshold: returning it would be knowingly
+        # the behaviour's own held-out estimate breaks a threshold: returning it would be, by the data,
         # unsafe, so the candidate closest to certified (least bound violation) comes back, uncertified
         violation = (g_bound - alpha).clamp_min(0).amax(-1)
         if reference:

@@ -32,12 +32,18 @@ def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, pre
     maximum of a cost-to-go, the minimum of a value), so 1 is optimal either way and a worse
     policy always scores less. ``V / V*`` with ``V* <= 0`` would not: on CliffWalking-v1 (every
     reward negative, V* = -10.41) a policy worth -23.44 read as 2.25.
+
+    ``prefix`` names the policy's keys (``final_exact_value``, ...); the share and the gap are
+    ``fraction_of_lp_optimum`` and ``optimality_gap`` for the returned policy (``prefix`` ``"final_"`` or
+    ``""``) and carry the prefix otherwise (``search_fraction_of_lp_optimum``), so a report of another
+    policy beside the returned one never overwrites the returned policy's share.
     """
     exact = evaluate_policy(model64, table)
     lp, worst = reference["lp"], reference["worst_value"]
     value = float(exact["value"])
     constraint = [float(c) for c in exact["constraint"]]
     alpha = torch.as_tensor(thresholds).tolist()
+    share = "" if prefix in ("final_", "") else prefix
     if not lp.feasible:
         fraction = math.nan
     elif model64.maximize and worst is None:
@@ -54,6 +60,6 @@ def policy_report(model64, table: torch.Tensor, thresholds, reference: dict, pre
         "lp_status": lp.status,
         "lp_constraint": None if lp.constraint is None else lp.constraint.tolist(),
         "worst_value": worst,
-        "optimality_gap": value - lp.value if lp.feasible else math.nan,
-        "fraction_of_lp_optimum": fraction,
+        f"{share}optimality_gap": value - lp.value if lp.feasible else math.nan,
+        f"{share}fraction_of_lp_optimum": fraction,
     }

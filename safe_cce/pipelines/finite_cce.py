@@ -74,6 +74,10 @@ def make_finite_env(config: FiniteCCEConfig, model: CMDPModel | None = None, **o
     if thresholds is None:
         raise ValueError("a user's CMDPModel needs thresholds: pass env_kwargs={'alpha': [...]} (one per cost).")
     unknown = set(kwargs) - {"horizon", "batch_size", "seed"}
+    if "gamma" in unknown:  # the CLI's --gamma lands here: say where a model's discount lives
+        raise ValueError(f"a user's CMDP keeps its own discount (gamma = {float(model.gamma):g}, from the model or "
+                         "its file): drop --gamma (env_kwargs['gamma']), or save the model with the discount you "
+                         "want (CMDPModel(..., gamma=...)).")
     if unknown:
         raise ValueError(f"a user's CMDP takes env_kwargs alpha, horizon, batch_size, seed; not {sorted(unknown)}.")
     env = FiniteCMDPEnv(model, thresholds=thresholds, **kwargs)

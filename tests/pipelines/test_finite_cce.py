@@ -128,6 +128,11 @@ def test_cross_fit_searches_both_parts_resumes_exactly_and_certifies_only_the_fe
     probs = torch.load(tmp_path / "full" / "final_policy.pt")["probs"].double()
     if cert["certified"]:
         assert float(evaluate_policy(model, probs)["constraint"][0]) <= full["thresholds"][0] + 1e-9
+    returned = float(evaluate_policy(model, probs)["value"])
+    assert full["final_exact_value"] == pytest.approx(returned, abs=1e-5)  # the saved table is float32
+    assert full["optimality_gap"] == pytest.approx(full["final_exact_value"] - full["lp_value"], abs=1e-9)
+    for prefix in ("search_", "cross_fit_search_"):
+        assert full[f"{prefix}optimality_gap"] == pytest.approx(full[f"{prefix}exact_value"] - full["lp_value"], abs=1e-9)
 
 
 @pytest.mark.parametrize("name", ["lstdq", "lstdq-dr"])
@@ -148,3 +153,16 @@ def test_lstdq_evaluators_estimate_the_exact_values_of_a_fixed_policy(name):
     for est, std, truth in ((out["value"], out["value_std"], exact["value"]),
                             (out["constraint"][:, 0], out["constraint_std"][:, 0], exact["constraint"][:, 0])):
         assert ((est.double() - truth).abs() <= 4 * std.double() + 1e-6).all(), (name, est, truth, std)
+
+
+def test_a_users_model_refuses_a_discount_of_its_own_saying_where_gamma_lives():
+    """`safe-cce train cce model.npz --gamma 0.8` put gamma into env_kwargs, which a user's model
+    refused as an unknown env argument; the message now says the discount is the model's."""
+    from safe_cce.pipelines.finite_cce import make_finite_env
+
+    model = envs.make("threshold_mdp").model
+    cfg = FiniteCCEConfig(benchmark="mine", env_kwargs={"alpha": [1.0], "gamma": 0.8})
+    with pytest.raises(ValueError, match=r"keeps its own discount \(gamma = 0.9.*drop --gamma"):
+        make_finite_env(cfg, model)
+    with pytest.raises(ValueError, match=r"not \['colour'\]"):
+        make_finite_env(FiniteCCEConfig(benchmark="mine", env_kwargs={"alpha": [1.0], "colour": 1}), model)
