@@ -7,6 +7,8 @@
   the fallback when none holds, and of several cross-fitted folds at one level;
 * :mod:`~safe_cce.certification.signal_range`: the one-step signal range every bound takes (all
   the data's, or a known one), and when a cost that never varies certifies nothing;
+* :mod:`~safe_cce.certification.ladder`: the search continued at narrower predicted widths, its
+  rungs tested after the candidates in a fixed sequence;
 * :mod:`~safe_cce.certification.search`: all of it on any tabular dataset
   (:func:`certified_tabular_cce`: data in, a certified policy or a said fallback out).
 """
@@ -16,9 +18,10 @@ from safe_cce.certification.behaviour import (RARE_PAIRS, BehaviourAnchoredPopul
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, describe_certificate,
                                                 holm_step_down, mixture_candidates)
+from safe_cce.certification.ladder import climb_ladder, rung_iterations
 from safe_cce.certification.search import (CertifiedResult, anchor_table, anchored_population,
                                            certified_tabular_cce, certify_cross_fitted, certify_search_policy,
-                                           num_candidates, search_bound)
+                                           ladder_rungs, num_candidates, search_bound)
 from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason
 from safe_cce.certification.split import split_trajectories, trajectory_ids
 
@@ -29,4 +32,5 @@ __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "a
            "default_anchor_count", "RARE_PAIRS", "Certificate",
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "holm_step_down", "split_trajectories",
-           "trajectory_ids", "checked_signal_range", "flat_cost_reason"]
+           "trajectory_ids", "checked_signal_range", "flat_cost_reason", "climb_ladder", "rung_iterations",
+           "ladder_rungs"]

@@ -279,7 +279,9 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
                    strict: bool = False, fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy",
                    signal_range=None, data_info: dict | None = None,
                    reference: bool = False, procedure: str = "holm",
-                   uncertifiable: str | None = None, bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
+                   uncertifiable: str | None = None, bound: str = "certificate",
+                   rungs: torch.Tensor | None = None,
+                   rung_labels: Sequence[str] = ()) -> tuple[torch.Tensor, Certificate]:
     """Certify candidate policy tables on held-out statistics; return the chosen table and its certificate.
 
     Two ways to share ``delta`` between the ``M`` candidates (``procedure``), both valid whichever
@@ -293,10 +295,20 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
       never certifying less than Bonferroni: when the behaviour and its mixtures are safely
       feasible, the search's own policy is tested at the whole level.
 
+    The ladder (``rungs``, a fixed-sequence test after the step-down): policies chosen, like the
+    candidates, without the held-out data, in an order fixed beforehand (the search continued at narrower
+    predicted widths, each bolder than the last). Only when every candidate is certified do the rungs get
+    the error, all of it: each is tested in turn at the whole ``1 - delta``, stopping at the first that
+    fails. Valid whichever are true: a graphical procedure (Bretz et al. 2009) whose candidates pass their
+    weight to the ladder only once all of them are rejected. If any candidate is infeasible, a false
+    claim needs its own false pass first (the step-down's ``delta``); if none is, a false claim needs the
+    first infeasible rung to pass at ``1 - delta``. The rungs cost nothing until then, and the candidates
+    are tested exactly as without them.
+
     Each candidate's constraint bound is the one of the last level it was tested at (the level it
     passed at, when certified). The value bounds (which choose among the certified candidates and
-    decide the improvement over a safe fallback) are made at ``1 - delta / M``: simultaneous over
-    the candidates.
+    decide the improvement over a safe fallback) are made at ``1 - delta / (M + L)``: simultaneous over
+    the candidates and the rungs.
 
     Args:
         tables: ``[M, S, A]`` candidates, chosen without the held-out data.
@@ -326,9 +338,11 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
             limit"), ``"bernstein"`` (an empirical Bernstein bound that charges a successor the data never
             show: valid at every count for the returned policy, wider) or ``"robust"`` (valid at every count
             for every policy, far wider).
+        rungs: ``[L, S, A]`` the ladder (above), in the order it is tested; None: no ladder.
+        rung_labels: ``L`` names for them.
 
     Returns:
-        ``(table [S, A], certificate)``.
+        ``(table [S, A], certificate)``; a rung's record has ``rung`` (its place in the ladder) and ``tested``.
 
     Examples:
         >>> import safe_cce_envs as envs
@@ -352,55 +366,73 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
         raise ValueError(f"procedure must be one of {PROCEDURES}, got {procedure!r}.")
     if bound not in CERTIFICATE_BOUNDS:
         raise ValueError(f"bound must be one of {CERTIFICATE_BOUNDS}, got {bound!r}.")
+    L = 0 if rungs is None else int(rungs.shape[0])
+    if len(rung_labels) != L:
+        raise ValueError(f"{L} rung tables but {len(rung_labels)} rung labels.")
     num = M - 1 if reference else M
-    value_level = candidate_level(confidence, num)  # Bonferroni over the candidates
+    value_level = candidate_level(confidence, num + L)  # Bonferroni over the candidates and the rungs
+    everything = tables if L == 0 else torch.cat([tables, torch.as_tensor(rungs, dtype=torch.float64)])
+    labels = list(labels) + list(rung_labels)
 
     def evaluate(level: float, policy: torch.Tensor, with_bound: str = bound) -> TensorDict:
         ev = TabularEvaluator(holdout, None, gamma=gamma, initial=initial, maximize=maximize, bound=with_bound,
                               confidence=level, signal_range=signal_range)
         return ev.evaluate_tables(policy)
 
-    out = evaluate(value_level, tables)
+    out = evaluate(value_level, everything)
     value_bound, g_bound = out["value_bound"], out["constraint_bound"].clone()
+    if L:  # the candidates' first test shares delta between them alone (the rungs wait for the whole level)
+        g_bound[:M] = evaluate(candidate_level(confidence, num), tables)["constraint_bound"]
     if g_bound.shape[1] != alpha.numel():
         raise ValueError(f"thresholds has {alpha.numel()} entries; the data hold {g_bound.shape[1]} costs.")
 
     def passes(bound: torch.Tensor) -> torch.Tensor:
         ok = ((bound < alpha) if strict else (bound <= alpha)).all(-1)
-        if reference:
-            ok[-1] = False
+        if reference and ok.shape[0] == M:
+            ok[M - 1] = False
         return ok & (uncertifiable is None)
 
-    ok = passes(g_bound)
+    ok = torch.zeros(M + L, dtype=torch.bool)
+    ok[:M] = passes(g_bound[:M])
     if procedure == "holm":
-        ok, g_bound = holm_step_down(ok, g_bound, passes, lambda level: evaluate(level, tables)["constraint_bound"],
-                                     num, confidence)
+        ok[:M], g_bound[:M] = holm_step_down(ok[:M], g_bound[:M], passes,
+                                             lambda level: evaluate(level, tables)["constraint_bound"], num, confidence)
+    tested = 0
+    if L and bool(ok[:num].all()):  # every candidate certified: the ladder gets the whole level, rung by rung
+        ladder = evaluate(float(confidence), everything[M:])["constraint_bound"]
+        for k in range(L):
+            tested += 1
+            g_bound[M + k] = ladder[k]
+            if not bool(passes(ladder[k:k + 1])[0]):
+                break
+            ok[M + k] = True
     records = [{"label": labels[m], "value_estimate": float(out["value"][m]), "value_bound": float(value_bound[m]),
                 "constraint_estimate": out["constraint"][m].tolist(), "constraint_bound": g_bound[m].tolist(),
-                "certified": bool(ok[m]), "candidate": not (reference and m == M - 1)}
-               for m in range(M)]
+                "certified": bool(ok[m]), "candidate": not (reference and m == M - 1),
+                **({} if m < M else {"rung": m - M, "tested": m - M < tested})}
+               for m in range(M + L)]
     # Safe improvement: when the fallback is safe (given by the user, or the behaviour certified
     # here), a candidate must beat the fallback's estimated value with its pessimistic one
     fb = tables[-1] if fallback is None else torch.as_tensor(fallback, dtype=torch.float64)
     fb_row = out[M - 1] if fallback is None else evaluate(value_level, fb[None])[0]
     sign = 1.0 if maximize else -1.0
     improves = sign * value_bound >= sign * fb_row["value"]
-    reference_safe = fallback is not None or bool(ok[-1])
+    reference_safe = fallback is not None or bool(ok[M - 1])
     eligible = ok & improves if reference_safe else ok.clone()
-    if fallback is None and bool(ok[-1]):
-        eligible[-1] = True  # the certified behaviour is always a candidate
+    if fallback is None and bool(ok[M - 1]):
+        eligible[M - 1] = True  # the certified behaviour is always a candidate
     for m, rec in enumerate(records):
         rec["improves_on_fallback"] = bool(improves[m])
     if eligible.any():
         score = value_bound.masked_fill(~eligible, -torch.inf if maximize else torch.inf)
         m = int(score.argmax() if maximize else score.argmin())
-        chosen, choice, certified = tables[m], labels[m], True
+        chosen, choice, certified = everything[m], labels[m], True
     elif fallback is None and bool((fb_row["constraint"] > alpha).any()):
         # the behaviour's own held-out estimate breaks a threshold: returning it would be, by the data,
         # unsafe, so the candidate closest to certified (least bound violation) comes back, uncertified
-        violation = (g_bound - alpha).clamp_min(0).amax(-1)
+        violation = (g_bound[:M] - alpha).clamp_min(0).amax(-1)  # the rungs are no fallback
         if reference:
-            violation[-1] = torch.inf
+            violation[M - 1] = torch.inf
         m = int(violation.argmin())
         chosen = tables[m]
         choice, certified = f"fallback: {labels[m]} (the behaviour's own estimate is infeasible)", False
@@ -427,7 +459,9 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                   data_info: Sequence[dict] | None = None,
                   references: Sequence[bool] | None = None,
                   procedure: str = "holm", uncertifiable: str | None = None,
-                  bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
+                  bound: str = "certificate",
+                  rungs: Sequence[tuple[torch.Tensor, Sequence[str]] | None] | None = None
+                  ) -> tuple[torch.Tensor, Certificate]:
     """Certify several candidate sets, each on its own held-out statistics, with one overall level.
 
     Fold ``f`` holds ``M_f`` candidates chosen without its held-out data (a search on the other
@@ -451,6 +485,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
         references: per fold, whether its last table is a reference only (:func:`certify_tables`).
         procedure: how each fold shares its level between its candidates (:func:`certify_tables`).
         bound: the held-out bound (:func:`certify_tables`).
+        rungs: per fold, ``(tables [L, S, A], labels)`` of its ladder (:func:`certify_tables`), or None.
 
     Returns:
         ``(table [S, A], certificate)``; each candidate record names its ``fold``, and a
@@ -472,9 +507,10 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
         raise ValueError("certify_folds needs at least one fold of (tables, labels, holdout statistics).")
     infos = list(data_info) if data_info is not None else [{} for _ in folds]
     refs = list(references) if references is not None else [False] * len(folds)
-    if len(infos) != len(folds) or len(refs) != len(folds):
-        raise ValueError(f"{len(folds)} folds but {len(infos)} data_info and {len(refs)} references entries: give "
-                         "one per fold.")
+    ladders = list(rungs) if rungs is not None else [None] * len(folds)
+    if len(infos) != len(folds) or len(refs) != len(folds) or len(ladders) != len(folds):
+        raise ValueError(f"{len(folds)} folds but {len(infos)} data_info, {len(refs)} references and {len(ladders)} "
+                         "rungs entries: give one per fold.")
     per_fold = 1 - (1 - float(confidence)) / len(folds)
     results = []
     for f, (tables, labels, holdout) in enumerate(folds):
@@ -482,7 +518,8 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                                      maximize=maximize, confidence=per_fold, strict=strict, fallback=fallback,
                                      fallback_label=fallback_label, signal_range=signal_range,
                                      data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f],
-                                     procedure=procedure, uncertifiable=uncertifiable, bound=bound)
+                                     procedure=procedure, uncertifiable=uncertifiable, bound=bound,
+                                     **({} if ladders[f] is None else dict(zip(("rungs", "rung_labels"), ladders[f]))))
         results.append((table, cert))
     sign = 1.0 if maximize else -1.0
     certified = [f for f, (_, c) in enumerate(results) if c.certified]

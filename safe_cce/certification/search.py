@@ -9,6 +9,7 @@ with ``cross_fit`` it also searches on the other part and certifies that search 
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -19,6 +20,7 @@ from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behav
                                              default_anchor_count)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, mixture_candidates)
+from safe_cce.certification.ladder import climb_ladder, rung_iterations
 from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_record
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
@@ -27,7 +29,7 @@ from safe_cce.prediction.statistics import TabularStatistics, as_transitions
 from safe_cce.prediction.tabular import TabularEvaluator
 
 __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "search_bound",
-           "certify_search_policy", "certify_cross_fitted", "anchor_table", "num_candidates"]
+           "certify_search_policy", "certify_cross_fitted", "anchor_table", "num_candidates", "ladder_rungs"]
 
 
 @dataclass
@@ -57,7 +59,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                           iterations: int = 100,
                           samples: int = 200, elite_fraction: float = 0.1, seed: int = 0,
                           fallback: torch.Tensor | None = None, keys=None, cross_fit: bool = False,
-                          signal_range=None, **cem_kwargs) -> CertifiedResult:
+                          signal_range=None, ladder=(1.25, 1.0), ladder_iterations: int | None = None,
+                          **cem_kwargs) -> CertifiedResult:
     """Search on part of the trajectories, certify on the rest, and return a certified policy or the fallback.
 
     Args:
@@ -91,6 +94,10 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
             the range of ALL the data, which the search and the certificate both take for what the
             data did not see (:mod:`~safe_cce.certification.signal_range`); a cost the data never
             show varying then certifies nothing.
+        ladder: widths at which each search, once done, continues ``ladder_iterations`` more (its rungs,
+            :mod:`~safe_cce.certification.ladder`), tested in order after every candidate is certified;
+            ``()`` for none.
+        ladder_iterations: per rung; None: a fifth of ``iterations``; 0: no ladder.
 
     Returns:
         :class:`CertifiedResult`.
@@ -124,21 +131,30 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         anchor = anchor_table(population, behaviour)
         with_behaviour = behaviour_is_candidate(search, behaviour if anchor is None else anchor, alpha,
                                                 gamma=gamma, initial=initial, maximize=maximize)
+        num = num_folds * num_candidates(anchor, with_behaviour)
         evaluator = TabularEvaluator(search, population, gamma=gamma, initial=initial, maximize=maximize,
-                                     signal_range=signals, **search_bound(search, holdout, confidence,
-                                                    num_folds * num_candidates(anchor, with_behaviour)))
-        trainer = ConstrainedCEM(evaluator, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
-                                 alpha.float(), num_samples=samples, elite_fraction=elite_fraction, maximize=maximize,
-                                 seed=seed, bound_key="constraint_bound", **cem_kwargs)
+                                     signal_range=signals, **search_bound(search, holdout, confidence, num))
+
+        def make_trainer(ev):
+            return ConstrainedCEM(ev, GaussianSearchDistribution(behaviour_start(behaviour), covariance="diagonal"),
+                                  alpha.float(), num_samples=samples, elite_fraction=elite_fraction,
+                                  maximize=maximize, seed=seed, bound_key="constraint_bound", **cem_kwargs)
+
+        trainer = make_trainer(evaluator)
         trainer.run(iterations)
         search_policy = population.probs_table(trainer.mean[None].double(), S)[0]
         folds.append((search_policy, trainer))
+        rungs, per_rung = {}, rung_iterations(iterations, ladder_iterations) if ladder else 0
+        if per_rung:
+            thetas, _ = climb_ladder(trainer, make_trainer(copy.copy(evaluator)), list(ladder), per_rung,
+                                     lambda w: search_bound(search, holdout, confidence, num, width=w)["bound_scale"])
+            rungs = {w: population.probs_table(t[None].double(), S)[0] for w, t in zip(ladder, thetas)}
         certify.append((search_policy, holdout, anchor, with_behaviour,
                         {"holdout_transitions": holdout.num_transitions, "search_transitions": search.num_transitions,
                          "holdout_trajectories": trajectories[1 - f], "search_trajectories": trajectories[f],
                          "holdout_fraction": holdout_fraction if f == 0 else 1 - holdout_fraction,
                          "split_seed": seed,
-                         "signal_range": range_record(*signals, signal_range is not None)}))
+                         "signal_range": range_record(*signals, signal_range is not None)}, rungs))
     policy, cert = certify_cross_fitted(certify, behaviour, alpha, gamma=gamma, initial=initial, maximize=maximize,
                                         confidence=confidence, fallback=fallback, signal_range=signals,
                                         uncertifiable=flat_cost_reason(*signals) if signal_range is None else None)
@@ -176,7 +192,8 @@ def anchor_table(population, behaviour: torch.Tensor) -> torch.Tensor | None:
 
 
 def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float,
-                 num_candidates: int = len(MIXTURE_WEIGHTS) + 1, bound: str = "certificate") -> dict:
+                 num_candidates: int = len(MIXTURE_WEIGHTS) + 1, bound: str = "certificate",
+                 width: float = 1.5) -> dict:
     """The :class:`~safe_cce.prediction.TabularEvaluator` settings of a search that predicts the
     held-out test: the certificate's bound at the level the search's policy is first tested at
     (Bonferroni's; Holm's step-down, :func:`~safe_cce.certification.certify_tables`, may test it
@@ -185,8 +202,9 @@ def search_bound(search: TabularStatistics, holdout: TabularStatistics, confiden
     Predicting Holm's last step instead (the whole level) moved the threshold MDP's seeds 0-4 from
     99.0 / 99.1 / 99.1 / 99.0 / 99.1% to 98.5 / 99.2 / 99.2 / 99.1 / 99.2% of the optimum and the
     data-scarce benchmark at 1000 trajectories (seeds 0-9) from 0.974 to 0.973 of V*: no gain. ``bound``: the
-    held-out bound the prediction is of (:data:`~safe_cce.certification.certificate.CERTIFICATE_BOUNDS`)."""
-    scale = max(1.0, 1.5 * math.sqrt(search.num_transitions / holdout.num_transitions))
+    held-out bound the prediction is of (:data:`~safe_cce.certification.certificate.CERTIFICATE_BOUNDS`);
+    ``width``: the factor (1.5), which the ladder's rungs narrow (:mod:`~safe_cce.certification.ladder`)."""
+    scale = max(1.0, float(width) * math.sqrt(search.num_transitions / holdout.num_transitions))
     return dict(bound=bound, confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
 
 
@@ -204,20 +222,41 @@ def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, 
                           confidence: float, strict: bool = False, fallback: torch.Tensor | None = None,
                           data_info: dict | None = None, anchor: torch.Tensor | None = None,
                           with_behaviour: bool = True, signal_range=None,
-                          uncertifiable: str | None = None, bound: str = "certificate") -> tuple[torch.Tensor, Certificate]:
+                          uncertifiable: str | None = None, bound: str = "certificate",
+                          ladder: dict | None = None) -> tuple[torch.Tensor, Certificate]:
     """Certify the search's policy, its mixtures with the behaviour (or with ``anchor``, the behaviour
     as the anchored family holds it, :func:`anchor_table`), ``anchor`` and the behaviour on the held-out
     part (:func:`~safe_cce.certification.certify_tables`); returns ``(table [S, A], certificate)``.
     With ``with_behaviour`` False the search's policy is the only candidate and the behaviour a
     reference (:func:`~safe_cce.certification.behaviour_is_candidate`). ``signal_range`` and
     ``uncertifiable``: as :func:`~safe_cce.certification.certify_tables` (the range of all the data,
-    :mod:`~safe_cce.certification.signal_range`); ``bound``: the held-out bound, as there."""
+    :mod:`~safe_cce.certification.signal_range`); ``bound``: the held-out bound, as there; ``ladder``:
+    ``{width: table [S, A]}`` the search continued at each narrower predicted width (:func:`ladder_rungs`),
+    tested after every candidate passes (``certify_tables(rungs=...)``)."""
     tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
     return certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                           confidence=confidence, strict=strict, fallback=fallback,
                           fallback_label="behaviour policy" if fallback is None else "your fallback policy",
                           data_info=data_info, reference=not with_behaviour, signal_range=signal_range,
-                          uncertifiable=uncertifiable, bound=bound)
+                          uncertifiable=uncertifiable, bound=bound, **_rung_kwargs(ladder))
+
+
+def ladder_rungs(ladder: dict | None) -> tuple[torch.Tensor, list[str]] | None:
+    """``(tables [L, S, A], labels)`` of a ladder ``{width: table}`` in its order (None for none).
+
+    Examples:
+        >>> t, labels = ladder_rungs({1.25: torch.eye(2), 1.0: torch.eye(2)})
+        >>> t.shape, labels
+        (torch.Size([2, 2, 2]), ['search at width 1.25', 'search at width 1'])
+    """
+    if not ladder:
+        return None
+    return torch.stack([t.double() for t in ladder.values()]), [f"search at width {w:g}" for w in ladder]
+
+
+def _rung_kwargs(ladder: dict | None) -> dict:
+    rungs = ladder_rungs(ladder)
+    return {} if rungs is None else {"rungs": rungs[0], "rung_labels": rungs[1]}
 
 
 def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):
@@ -237,21 +276,23 @@ def certify_cross_fitted(folds, behaviour: torch.Tensor, thresholds, *, gamma: f
             per fold: each search's policy, the part of the data that search never saw, the
             behaviour as its anchored family holds it (:func:`anchor_table`), whether the behaviour
             and its mixtures are candidates (:func:`~safe_cce.certification.behaviour_is_candidate`
-            on the search part) and the sizes of its parts.
+            on the search part) and the sizes of its parts; a sixth entry, the fold's ladder
+            ``{width: table}`` (:func:`certify_search_policy`), may follow.
         behaviour, thresholds, gamma, initial, maximize, confidence, strict, fallback, signal_range,
             uncertifiable, bound: as :func:`certify_search_policy`.
 
     Returns:
         ``(table [S, A], certificate)``.
     """
-    candidates, infos, references = [], [], []
-    for search_policy, holdout, anchor, with_behaviour, info in folds:
+    candidates, infos, references, ladders = [], [], [], []
+    for search_policy, holdout, anchor, with_behaviour, info, *ladder in folds:
         tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
         candidates.append((tables, labels, holdout))
         infos.append(info)
         references.append(not with_behaviour)
+        ladders.append(ladder_rungs(ladder[0] if ladder else None))
     return certify_folds(candidates, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                          confidence=confidence, strict=strict, fallback=fallback,
                          fallback_label="behaviour policy" if fallback is None else "your fallback policy",
                          data_info=infos, references=references, signal_range=signal_range,
-                         uncertifiable=uncertifiable, bound=bound)
+                         uncertifiable=uncertifiable, bound=bound, rungs=ladders)

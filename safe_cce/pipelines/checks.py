@@ -93,6 +93,16 @@ def _signal_pairs(v) -> str | None:
     return None
 
 
+def _ladder(v) -> str | None:
+    """The ladder's widths: finite numbers >= 1, each below the one before (the command line checks one at a time)."""
+    vals = list(v) if isinstance(v, (list, tuple)) else [v]
+    if not all(isinstance(x, Real) and math.isfinite(float(x)) and float(x) >= 1.0 for x in vals):
+        return f"must be widths >= 1 (factors of the certificate's width; the search's own is 1.5), got {v!r}"
+    if any(b >= a for a, b in zip(vals, vals[1:])):
+        return f"must narrow rung by rung (each width below the one before, e.g. 1.25 1.0), got {v!r}"
+    return None
+
+
 # setting (argparse dest / config field) -> rule returning an error text or None
 RANGES: dict[str, Callable[[Any], str | None]] = {
     "iterations": _POS_INT, "samples": _samples, "seed": _NONNEG_INT, "seeds": _NONNEG_INT,
@@ -106,7 +116,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "anchor_rare": lambda v: None if v in ANCHOR_RARE else f"must be one of {ANCHOR_RARE}, got {v!r}",
     "certificate_bound": lambda v: (None if v in CERTIFICATE_BOUNDS
                                     else f"must be one of {CERTIFICATE_BOUNDS}, got {v!r}"),
-    "signal_range": _signal_pairs,
+    "signal_range": _signal_pairs, "ladder": _ladder, "ladder_iterations": _NONNEG_INT,
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,

@@ -82,6 +82,13 @@ class FiniteCCEConfig:
             the better certified candidate is returned, so no candidate is certified on data it was
             chosen on; a fold whose search part estimates the behaviour infeasible tests its search's
             policy alone (``behaviour_is_candidate``). Twice the search time.
+        ladder: with ``certify`` and a tabular evaluator, the widths (factors of the certificate's width,
+            as the search's 1.5) at which each fold's search, once done, continues ``ladder_iterations``
+            more, each end a rung (:mod:`~safe_cce.certification.ladder`); once every candidate is certified,
+            the held-out test tries the rungs in order at the whole level, stopping at the first that fails
+            (a fixed-sequence test, ``certify_tables(rungs=...)``), and the best certified is returned.
+            Each width at least 1 and narrower than the one before.
+        ladder_iterations: iterations per rung; None: a fifth of ``iterations``; 0: no ladder.
         anchor_count: with ``certify``, a pair the search data visit fewer times keeps the
             behaviour's probability (SPIBB's ``N_wedge``, :class:`~safe_cce.certification.BehaviourAnchoredPopulation`);
             None derives it from the level: the visits below which the certificate's Hoeffding
@@ -130,6 +137,8 @@ class FiniteCCEConfig:
     certificate_bound: str = "certificate"
     signal_range: list[float] | None = None
     cross_fit: bool = False
+    ladder: list[float] = field(default_factory=lambda: [1.25, 1.0])
+    ladder_iterations: int | None = None
     anchor_count: int | None = None
     anchor_rare: str = "keep"
     device: str = "cpu"

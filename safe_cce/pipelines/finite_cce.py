@@ -17,6 +17,7 @@ Recipes and the command line are thin layers over this function. Its settings
 """
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any, Callable
@@ -51,6 +52,7 @@ from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.trainers.runloop import check_resume_data, open_run, restore_trainer, run_checkpointed, run_lock
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
+from safe_cce.certification import climb_ladder, rung_iterations
 
 __all__ = ["build_finite_cce", "run_finite_cce", "make_finite_env", "dataset_record", "model_record"]
 
@@ -167,7 +169,8 @@ def build_finite_cce(config: FiniteCCEConfig, out: Path | None = None, *, progre
         tabular = config.evaluator in TABULAR
         start = behaviour_start(behaviour) if config.policy_features == "onehot" else None  # start at the behaviour
         fold = {"population": fold_pop, "anchor": anchor, "holdout": holdout, "evaluator": evaluator,
-                "with_behaviour": with_behaviour,
+                "with_behaviour": with_behaviour, "search_statistics": search_stats,
+                "num_candidates": num_folds * num_candidates(anchor, with_behaviour),
                 "search_trajectories": int(tds[f].get("is_init").sum()),
                 "holdout_trajectories": int(tds[1 - f].get("is_init").sum()),
                 "trainer": _trainer(config, env, fold_pop, evaluator, bound_key="constraint_bound" if tabular else None,
@@ -345,10 +348,19 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
     if cross is not None:  # the second fold's search (on the held-out part), checkpointed in its own folder
         elapsed = _run_cross_fold(cross, config, env, out, resume=resume, progress=progress, elapsed=elapsed,
                                   data=data, model64=model64)
+    sources = {"search": (parts["evaluator"], final_theta)}  # choice -> (its search part's evaluator, theta)
+    if cross is not None:
+        sources["search (fold 1)"] = (cross["evaluator"], cross["theta"])
+    if _has_ladder(config, parts):  # each fold's search continued at narrower widths (safe_cce.certification.ladder)
+        for f, (fold, folder) in enumerate(((parts, out / "ladder"), (cross, out / "cross_fit" / "ladder"))):
+            if fold is not None:
+                elapsed += _climb(fold, config, env, folder, resume=resume, progress=progress, data=data,
+                                  model64=model64, sources=sources, suffix="" if f == 0 else " (fold 1)")
     reference = optimum_reference(model64, env.thresholds)
     certificate = None
     if parts["holdout"] is not None:
         table, certificate = certify_search(parts, config, env, search_table, fallback)
+        parts["evaluator"], final_theta = sources.get(certificate.choice, sources["search"])
     summary = {
         "benchmark": config.benchmark,
         "config": config.to_dict(),
@@ -397,8 +409,43 @@ def _run_cross_fold(fold: dict, config: FiniteCCEConfig, env, out: Path, *, resu
                              elapsed=spent, metrics_csv=folder / "metrics.csv", progress=progress,
                              desc=f"{config.benchmark} (cross-fit)", postfix=("exact_value", "exact_constraint_0"),
                              algorithm="cce", extra={"dataset": data})
-    fold["search_table"] = population.probs_table(trainer.mean.clone(), env.num_states)[0].double()
+    fold["theta"] = trainer.mean.clone()
+    fold["search_table"] = population.probs_table(fold["theta"], env.num_states)[0].double()
     return elapsed + spent
+
+
+def _has_ladder(config: FiniteCCEConfig, parts: dict) -> bool:
+    """Whether the run climbs a ladder: certified, searched on the tabular bound, with widths and iterations."""
+    return (parts["holdout"] is not None and config.evaluator in TABULAR and bool(config.ladder)
+            and rung_iterations(config.iterations, config.ladder_iterations) > 0)
+
+
+def _climb(fold: dict, config: FiniteCCEConfig, env, folder: Path, *, resume: bool, progress: bool, data: dict | None,
+           model64, sources: dict, suffix: str) -> float:
+    """Climb ``fold``'s ladder (:func:`~safe_cce.certification.ladder.climb_ladder`) into ``fold["ladder"]``
+    (``{width: table}``), recording each rung's evaluator and theta in ``sources``; returns the seconds spent."""
+    population = fold["population"]
+    climber = _trainer(config, env, population, copy.copy(fold["evaluator"]), bound_key="constraint_bound")
+
+    def scale(width: float) -> float:
+        return search_bound(fold["search_statistics"], fold["holdout"], config.confidence or config.certify,
+                            fold["num_candidates"], config.certificate_bound, width=width)["bound_scale"]
+
+    def make_row(metrics) -> dict:
+        table = population.probs_table(climber.mean, env.num_states)[0].double()
+        return metrics_row(metrics, evaluate_policy(model64, table), env.num_constraints)
+
+    thetas, spent = climb_ladder(fold["trainer"], climber, config.ladder,
+                                 rung_iterations(config.iterations, config.ladder_iterations), scale, folder,
+                                 config=config.to_dict(), make_row=make_row, resume=resume, progress=progress,
+                                 desc=f"{config.benchmark} (ladder{suffix})", extra={"dataset": data})
+    fold["ladder"] = {}
+    for width, theta in zip(config.ladder, thetas):
+        fold["ladder"][width] = population.probs_table(theta, env.num_states)[0].double()
+        rung = copy.copy(climber.evaluator)
+        rung.bound_scale = scale(width)
+        sources[f"search at width {width:g}{suffix}"] = (rung, theta)
+    return spent
 
 
 def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torch.Tensor,
@@ -421,7 +468,7 @@ def certify_search(parts: dict, config: FiniteCCEConfig, env, search_table: torc
                 "holdout_fraction": config.holdout_fraction if f == 0 else 1 - config.holdout_fraction,
                 "split_seed": config.seed,
                 "signal_range": range_record(*parts["signal_range"], config.signal_range is not None)}
-        certify.append((table, holdout, fold["anchor"], fold["with_behaviour"], info))
+        certify.append((table, holdout, fold["anchor"], fold["with_behaviour"], info, fold.get("ladder")))
     return certify_cross_fitted(certify, parts["behaviour"], env.thresholds.double(), gamma=env.gamma,
                                 initial=env.model.initial.double(), maximize=env.model.maximize,
                                 confidence=config.certify, strict=config.strict, fallback=fallback,

@@ -675,7 +675,7 @@ def test_cross_fitted_certified_policies_are_feasible_in_truth(cmdp):
         data = collect(FiniteCMDPEnv(model, batch_size=[300], horizon=20), UniformBehaviour(A), 20, seed=80 + seed)
         res = certified_tabular_cce(data, S, A, [ALPHA], gamma=model.gamma, initial=model.initial, maximize=False,
                                     confidence=0.9, iterations=8, samples=40, elite_fraction=0.2, seed=seed,
-                                    cross_fit=True)
+                                    cross_fit=True, ladder=())  # no rungs (tests/certification/test_ladder.py)
         cert = res.certificate
         assert [(r["label"], r["fold"], r["candidate"]) for r in cert.candidates] == [
             ("search", 0, True), ("behaviour", 0, False), ("search", 1, True), ("behaviour", 1, False)]

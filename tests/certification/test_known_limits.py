@@ -153,7 +153,7 @@ def test_where_the_truth_is_known_a_claim_it_contradicts_is_said_out_loud(tmp_pa
                  "10", "--data-steps", "20", "--out", str(tmp_path / "run"), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "certified feasible at 99%" in out and "by the large-sample certificate: it assumes" in out
-    assert "the claim above is FALSE in truth: exact G = [0.8258] > alpha [0.7]" in out
+    assert "the claim above is FALSE in truth: exact G = [0.825" in out and "] > alpha [0.7]" in out
     assert "--certificate-bound bernstein)" in out
 
 

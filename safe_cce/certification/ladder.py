@@ -1,0 +1,99 @@
+"""The certificate ladder: a finished search continued at narrower predicted widths, each a bolder rung.
+
+The search tests its candidates' bound widened by ``1.5 sqrt(T_search / T_holdout)``
+(:func:`~safe_cce.certification.search_bound`) so that its policy passes the held-out test with room to
+spare; what that room costs is value (on the chain walk each 0.01 of G is worth 0.3 points of V*). The
+ladder continues the search from where it ended, ``iterations`` more at each narrower width in turn,
+and keeps each end as a rung. The held-out test then tries the rungs in their fixed order, each at the
+whole level, only once every candidate is certified, stopping at the first that fails
+(``certify_tables(rungs=...)``: a fixed-sequence test, valid whichever rung is returned). The rungs cost
+search time and nothing in the level: the candidates are tested exactly as without them.
+
+Measured on the chain walk (seeds 0-4, the recipe's data, exact evaluation) in the closing notes and
+README ("Safe means certified").
+"""
+from __future__ import annotations
+
+import copy
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+
+from safe_cce.trainers.checkpoint import load_checkpoint
+from safe_cce.trainers.runloop import restore_trainer, run_checkpointed
+
+__all__ = ["climb_ladder", "rung_iterations"]
+
+
+def rung_iterations(iterations: int, ladder_iterations: int | None) -> int:
+    """How many iterations the search continues at each width: ``ladder_iterations``, or by default a
+    fifth of the search's own (at least 1).
+
+    Examples:
+        >>> rung_iterations(150, None), rung_iterations(150, 10), rung_iterations(3, None)
+        (30, 10, 1)
+    """
+    return max(1, int(iterations) // 5) if ladder_iterations is None else int(ladder_iterations)
+
+
+def climb_ladder(trainer, climber, widths: Sequence[float], iterations: int, scale_of: Callable[[float], float],
+                 folder: str | Path | None = None, *, config: dict | None = None,
+                 make_row: Callable[[object], dict] | None = None, resume: bool = False, progress: bool = False,
+                 desc: str = "ladder", extra: dict | None = None) -> tuple[list[torch.Tensor], float]:
+    """Continue ``trainer``'s finished search at each width of ``widths``, checkpointed in ``folder``.
+
+    ``climber`` is a second trainer built like ``trainer`` (same population and settings) over its own
+    copy of the search's evaluator, whose ``bound_scale`` is set to ``scale_of(width)`` for each rung;
+    it starts from ``trainer``'s state (left untouched) and runs ``iterations`` per rung, writing
+    ``folder/metrics.csv`` and a checkpoint after every iteration, so a stopped run resumes mid-rung
+    (``resume``). A checkpoint that continued another end of the search (``iterations`` grew on a
+    resume) is discarded.
+
+    Args:
+        trainer: the finished search (a :class:`~safe_cce.cem.ConstrainedCEM`).
+        climber: the trainer that continues it.
+        widths: the rungs' widths, in the order they will be tested (each narrower than the last).
+        iterations: per rung (:func:`rung_iterations`).
+        scale_of: width -> the evaluator's ``bound_scale``.
+        folder: where the ladder's metrics and checkpoint go; None: in memory, no checkpoint.
+
+    Keyword Args:
+        config: stored with the checkpoint (with ``folder``).
+        make_row: metrics -> a metrics row (the climber's mean is the current policy; with ``folder``).
+        resume, progress, desc: as :func:`~safe_cce.trainers.runloop.run_checkpointed`.
+        extra: further checkpoint entries (the dataset's hash).
+
+    Returns:
+        ``(thetas, seconds)``: each rung's parameters ``[d]`` in order, and the seconds spent.
+    """
+    start = int(trainer.iteration)
+    climber.load_state_dict(copy.deepcopy(trainer.state_dict()))  # a copy: the search's own end stays a candidate
+    if folder is None:
+        began, thetas = time.perf_counter(), []
+        for width in widths:
+            climber.evaluator.bound_scale = float(scale_of(width))
+            climber.run(iterations)
+            thetas.append(climber.mean.detach().clone())
+        return thetas, time.perf_counter() - began
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt = folder / "checkpoint.pt"
+    rows, spent, thetas = [], 0.0, []
+    if resume and ckpt.is_file():
+        state = load_checkpoint(ckpt)
+        if state.get("start_iteration") == start:
+            restore_trainer(climber, state, ckpt)
+            rows, spent, thetas = state["rows"], state["elapsed"], [t.clone() for t in state.get("rungs", [])]
+    for k, width in enumerate(widths):
+        if k < len(thetas):
+            continue
+        climber.evaluator.bound_scale = float(scale_of(width))
+        spent = run_checkpointed(climber, start + (k + 1) * iterations, ckpt, config=config or {}, make_row=make_row,
+                                 rows=rows, elapsed=spent, metrics_csv=folder / "metrics.csv", progress=progress,
+                                 desc=f"{desc} (width {width:g})", postfix=("exact_value", "exact_constraint_0"),
+                                 algorithm="cce",
+                                 extra={**(extra or {}), "start_iteration": start, "rungs": list(thetas)})
+        thetas.append(climber.mean.detach().clone())
+    return thetas, spent
