@@ -357,10 +357,10 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
                 elapsed += _climb(fold, config, env, folder, resume=resume, progress=progress, data=data,
                                   model64=model64, sources=sources, suffix="" if f == 0 else " (fold 1)")
     reference = optimum_reference(model64, env.thresholds)
-    certificate = None
+    certificate, estimator = None, parts["evaluator"]
     if parts["holdout"] is not None:
         table, certificate = certify_search(parts, config, env, search_table, fallback)
-        parts["evaluator"], final_theta = sources.get(certificate.choice, sources["search"])
+        estimator, final_theta = sources.get(certificate.choice, sources["search"])
     summary = {
         "benchmark": config.benchmark,
         "config": config.to_dict(),
@@ -371,7 +371,7 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
         "dataset_transitions": 0 if parts["dataset"] is None else len(parts["dataset"]),
         **policy_report(model64, table, env.thresholds, reference),
         "iterations_infeasible_after_first_feasible": infeasible_after_first(rows, env.thresholds.tolist()),
-        "final_estimate": final_estimate(parts["evaluator"], final_theta, config),
+        "final_estimate": final_estimate(estimator, final_theta, config),
     }
     if certificate is not None:
         summary["certificate"] = certificate.to_dict()
