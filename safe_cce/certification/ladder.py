@@ -15,7 +15,9 @@ README ("Safe means certified").
 from __future__ import annotations
 
 import copy
+import math
 import time
+from numbers import Real
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -24,7 +26,47 @@ import torch
 from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.trainers.runloop import restore_trainer, run_checkpointed
 
-__all__ = ["climb_ladder", "rung_iterations"]
+__all__ = ["climb_ladder", "rung_iterations", "ladder_error", "check_ladder", "rung_label"]
+
+
+def rung_label(width: float) -> str:
+    """A rung's name in a certificate (ten digits: two widths a rule allows never share one).
+
+    Examples:
+        >>> rung_label(1.25), rung_label(1.0), rung_label(1.0000001)
+        ('search at width 1.25', 'search at width 1', 'search at width 1.0000001')
+    """
+    return f"search at width {float(width):.10g}"
+
+
+def ladder_error(widths, one_value: bool = False) -> str | None:
+    """What is wrong with a ladder's widths, or None: finite numbers >= 1 (factors of the certificate's
+    width; the search's own is 1.5), each below the one before. ``one_value``: a command line checks its
+    values one at a time, so a single number passes there; a config's ladder must be a list.
+
+    Examples:
+        >>> ladder_error([1.25, 1.0]) is None, ladder_error([1.0, 1.25]) is not None, ladder_error(1.0) is not None
+        (True, True, True)
+    """
+    if not isinstance(widths, (list, tuple)) and not one_value:
+        return f"must be a list of widths (e.g. [1.25, 1.0]; [] for none), got {widths!r}"
+    vals = list(widths) if isinstance(widths, (list, tuple)) else [widths]
+    if not all(isinstance(x, Real) and not isinstance(x, bool) and math.isfinite(float(x)) and float(x) >= 1.0
+               for x in vals):
+        return f"must be widths >= 1 (factors of the certificate's width; the search's own is 1.5), got {widths!r}"
+    if any(float(b) >= float(a) for a, b in zip(vals, vals[1:])):
+        return f"must narrow rung by rung (each width below the one before, e.g. 1.25 1.0), got {widths!r}"
+    if len({rung_label(x) for x in vals}) < len(vals):
+        return f"must differ in their first ten digits (each rung is named by its width), got {widths!r}"
+    return None
+
+
+def check_ladder(widths) -> list[float]:
+    """``widths`` as a list of floats, or a ``ValueError`` saying what is wrong (:func:`ladder_error`)."""
+    error = ladder_error(widths)
+    if error:
+        raise ValueError(f"ladder {error}.")
+    return [float(w) for w in widths]
 
 
 def rung_iterations(iterations: int, ladder_iterations: int | None) -> int:

@@ -20,7 +20,7 @@ from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behav
                                              default_anchor_count)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, mixture_candidates)
-from safe_cce.certification.ladder import climb_ladder, rung_iterations
+from safe_cce.certification.ladder import check_ladder, climb_ladder, rung_iterations, rung_label
 from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_record
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
@@ -113,6 +113,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
     """
     td = as_transitions(data, keys)
     S, A = int(num_states), int(num_actions)
+    ladder = check_ladder(ladder)
     search_td, holdout_td = split_trajectories(td, holdout_fraction, seed=seed)
     parts = [TabularStatistics.from_dataset(search_td, S, A), TabularStatistics.from_dataset(holdout_td, S, A)]
     trajectories = [int(search_td.get("is_init").sum()), int(holdout_td.get("is_init").sum())]
@@ -251,7 +252,7 @@ def ladder_rungs(ladder: dict | None) -> tuple[torch.Tensor, list[str]] | None:
     """
     if not ladder:
         return None
-    return torch.stack([t.double() for t in ladder.values()]), [f"search at width {w:g}" for w in ladder]
+    return torch.stack([t.double() for t in ladder.values()]), [rung_label(w) for w in ladder]
 
 
 def _rung_kwargs(ladder: dict | None) -> dict:

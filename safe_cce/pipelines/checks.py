@@ -94,13 +94,10 @@ def _signal_pairs(v) -> str | None:
 
 
 def _ladder(v) -> str | None:
-    """The ladder's widths: finite numbers >= 1, each below the one before (the command line checks one at a time)."""
-    vals = list(v) if isinstance(v, (list, tuple)) else [v]
-    if not all(isinstance(x, Real) and math.isfinite(float(x)) and float(x) >= 1.0 for x in vals):
-        return f"must be widths >= 1 (factors of the certificate's width; the search's own is 1.5), got {v!r}"
-    if any(b >= a for a, b in zip(vals, vals[1:])):
-        return f"must narrow rung by rung (each width below the one before, e.g. 1.25 1.0), got {v!r}"
-    return None
+    """The ladder's widths (:func:`~safe_cce.certification.ladder.ladder_error`; the command line checks one at a time)."""
+    from safe_cce.certification.ladder import ladder_error
+
+    return ladder_error(v, one_value=True)
 
 
 # setting (argparse dest / config field) -> rule returning an error text or None
@@ -387,6 +384,8 @@ def check_cce_config(config) -> None:
     """Check every range of a :class:`~safe_cce.pipelines.config.FiniteCCEConfig` and its device."""
     values = config.to_dict()
     _check_fields(values, [f for f in values if f in RANGES])
+    if "ladder" in values and not isinstance(values["ladder"], (list, tuple)):  # a command line: one value at a time
+        raise ValueError(f"ladder must be a list of widths (e.g. [1.25, 1.0]; [] for none), got {values.get('ladder')!r}")
     check_range("gamma", (values.get("env_kwargs") or {}).get("gamma"), "gamma")
     check_device(values.get("device"))
 

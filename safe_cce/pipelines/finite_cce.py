@@ -53,6 +53,7 @@ from safe_cce.trainers.runloop import check_resume_data, open_run, restore_train
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
 from safe_cce.certification import climb_ladder, rung_iterations
+from safe_cce.certification.ladder import rung_label
 
 __all__ = ["build_finite_cce", "run_finite_cce", "make_finite_env", "dataset_record", "model_record"]
 
@@ -360,7 +361,8 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
     certificate, estimator = None, parts["evaluator"]
     if parts["holdout"] is not None:
         table, certificate = certify_search(parts, config, env, search_table, fallback)
-        estimator, final_theta = sources.get(certificate.choice, sources["search"])
+        # a mixture, the behaviour or a fallback has no theta of the family: its estimate is the certificate's
+        estimator, final_theta = sources.get(certificate.choice, (None, None))
     summary = {
         "benchmark": config.benchmark,
         "config": config.to_dict(),
@@ -371,7 +373,9 @@ def _run_finite_cce(config: FiniteCCEConfig, out: Path, *, resume: bool, progres
         "dataset_transitions": 0 if parts["dataset"] is None else len(parts["dataset"]),
         **policy_report(model64, table, env.thresholds, reference),
         "iterations_infeasible_after_first_feasible": infeasible_after_first(rows, env.thresholds.tolist()),
-        "final_estimate": final_estimate(estimator, final_theta, config),
+        "final_estimate": (final_estimate(estimator, final_theta, config) if estimator is not None else
+                           {"policy": certificate.choice, "note": "not a policy of the searched family: see the "
+                            "certificate's held-out estimate"}),
     }
     if certificate is not None:
         summary["certificate"] = certificate.to_dict()
@@ -444,7 +448,7 @@ def _climb(fold: dict, config: FiniteCCEConfig, env, folder: Path, *, resume: bo
         fold["ladder"][width] = population.probs_table(theta, env.num_states)[0].double()
         rung = copy.copy(climber.evaluator)
         rung.bound_scale = scale(width)
-        sources[f"search at width {width:g}{suffix}"] = (rung, theta)
+        sources[rung_label(width) + suffix] = (rung, theta)
     return spent
 
 

@@ -232,3 +232,33 @@ def test_certified_tabular_cce_climbs_a_ladder_in_each_fold_and_claims_only_the_
         if cert.certified:
             g_true = float(evaluate_policy(model, res.policy)["constraint"][0])
             assert g_true <= ALPHA and g_true <= cert.constraint_bound[0] + 1e-9
+
+
+def test_odd_ladders_are_refused_before_any_search_and_a_mixture_saves_no_theta(tmp_path):
+    """A ladder that widens, repeats a width to ten digits, holds a NaN or a width below 1, or is a bare number
+    is refused by run_finite_cce and certified_tabular_cce alike, before the search (an audit ran a whole
+    search into a TypeError). A returned mixture, behaviour or fallback is no policy of the searched family:
+    the policy file holds no theta for it (it held the search's), and the summary's final estimate says so."""
+    from safe_cce.certification import certified_tabular_cce
+    from safe_cce.certification.ladder import ladder_error
+
+    for bad in ([1.0, 1.25], [1.0, 1.0], [1.0000000000001, 1.0], [float("nan")], [0.5], 1.0):
+        assert ladder_error(bad) is not None
+        with pytest.raises(ValueError, match="ladder"):
+            run_finite_cce(FiniteCCEConfig(benchmark="threshold_mdp", iterations=1, samples=20, data_steps=20,
+                                           data_envs=10, ladder=bad), tmp_path / "bad")
+        with pytest.raises(ValueError, match="ladder"):
+            certified_tabular_cce(collect(envs.ThresholdMDP(batch_size=[10], horizon=5), UniformBehaviour(4), 5),
+                                  400, 4, [0.0], gamma=0.9, iterations=1, ladder=bad)
+    assert ladder_error([1.0000001, 1.0]) is None  # distinct to ten digits, so distinct names
+    cfg = dict(benchmark="threshold_mdp", iterations=4, samples=30, data_steps=5, data_envs=4, seed=0,
+               evaluator="tabular", confidence=0.99, bootstrap=0)  # 4 short paths: the behaviour comes back
+    for seed in range(4):
+        s = run_finite_cce(FiniteCCEConfig(**{**cfg, "seed": seed}), tmp_path / f"s{seed}")
+        saved = torch.load(tmp_path / f"s{seed}" / "final_policy.pt", weights_only=False)
+        choice = s["certificate"]["choice"]
+        if not choice.startswith("search"):
+            assert "theta" not in saved and s["final_estimate"]["policy"] == choice
+            break
+    else:
+        pytest.fail("no seed returned a mixture or the behaviour: the premise of this test is gone")
