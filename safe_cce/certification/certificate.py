@@ -453,6 +453,11 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
     return chosen, cert
 
 
+def rung_kwargs(rungs: tuple[torch.Tensor, Sequence[str]] | None) -> dict:
+    """:func:`certify_tables`'s keywords for a ladder ``(tables [L, S, A], labels)`` (none for None)."""
+    return {} if rungs is None else {"rungs": rungs[0], "rung_labels": list(rungs[1])}
+
+
 def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], thresholds, *, gamma: float,
                   initial: torch.Tensor | None, maximize: bool = True, confidence: float = 0.99, strict: bool = False,
                   fallback: torch.Tensor | None = None, fallback_label: str = "behaviour policy", signal_range=None,
@@ -519,7 +524,7 @@ def certify_folds(folds: Sequence[tuple[torch.Tensor, Sequence[str], object]], t
                                      fallback_label=fallback_label, signal_range=signal_range,
                                      data_info={**infos[f], "fold": f, "folds": len(folds)}, reference=refs[f],
                                      procedure=procedure, uncertifiable=uncertifiable, bound=bound,
-                                     **({} if ladders[f] is None else dict(zip(("rungs", "rung_labels"), ladders[f]))))
+                                     **rung_kwargs(ladders[f]))
         results.append((table, cert))
     sign = 1.0 if maximize else -1.0
     certified = [f for f, (_, c) in enumerate(results) if c.certified]

@@ -19,7 +19,8 @@ from safe_cce.cem import ConstrainedCEM, GaussianSearchDistribution
 from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behaviour_start, behaviour_table,
                                              default_anchor_count)
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
-                                                candidate_level, certify_folds, certify_tables, mixture_candidates)
+                                                candidate_level, certify_folds, certify_tables, mixture_candidates,
+                                                rung_kwargs)
 from safe_cce.certification.ladder import check_ladder, climb_ladder, rung_iterations, rung_label
 from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_record
 from safe_cce.certification.split import split_trajectories
@@ -239,7 +240,7 @@ def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, 
                           confidence=confidence, strict=strict, fallback=fallback,
                           fallback_label="behaviour policy" if fallback is None else "your fallback policy",
                           data_info=data_info, reference=not with_behaviour, signal_range=signal_range,
-                          uncertifiable=uncertifiable, bound=bound, **_rung_kwargs(ladder))
+                          uncertifiable=uncertifiable, bound=bound, **rung_kwargs(ladder_rungs(ladder)))
 
 
 def ladder_rungs(ladder: dict | None) -> tuple[torch.Tensor, list[str]] | None:
@@ -253,11 +254,6 @@ def ladder_rungs(ladder: dict | None) -> tuple[torch.Tensor, list[str]] | None:
     if not ladder:
         return None
     return torch.stack([t.double() for t in ladder.values()]), [rung_label(w) for w in ladder]
-
-
-def _rung_kwargs(ladder: dict | None) -> dict:
-    rungs = ladder_rungs(ladder)
-    return {} if rungs is None else {"rungs": rungs[0], "rung_labels": rungs[1]}
 
 
 def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):

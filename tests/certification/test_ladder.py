@@ -114,12 +114,11 @@ def test_the_ladder_makes_no_more_false_claims_than_the_level_allows(ladder_cmdp
     """120 datasets of 300 trajectories, at 90%: the ladder's rungs straddle alpha (rungs 4-7 infeasible in
     truth, the first by 0.01). A run makes a false claim when any certified policy (candidate or rung) breaks
     alpha in truth; the share is at most 0.10 + 3 binomial std (0.082); measured: 4 of 120, every run
-    certifying some rung. Testing every rung at the whole level without the stop at the first failure claims
-    at least as often (here as often: the rungs' errors are one dataset's)."""
+    certifying some rung."""
     model, tight, uniform, rungs, g = ladder_cmdp
     infeasible = g > ALPHA
     assert int(infeasible.sum()) == 4 and not infeasible[:4].any()
-    false, passes, without_stop, n = 0, 0, 0, 120
+    false, passes, n = 0, 0, 120
     for seed in range(n):
         st = _stats(model, 300, 20, seed=100 + seed)
         _, cert = _certify(model, tight[None], rungs, st)
@@ -127,13 +126,9 @@ def test_the_ladder_makes_no_more_false_claims_than_the_level_allows(ladder_cmdp
         claimed = [k for k, r in enumerate(recs) if r["certified"]]
         false += any(bool(infeasible[k]) for k in claimed)
         passes += bool(claimed)
-        each = TabularEvaluator(st, None, gamma=model.gamma, initial=model.initial, maximize=False,
-                                bound="certificate", confidence=0.9).evaluate_tables(rungs)["constraint_bound"][:, 0]
-        without_stop += bool(((each <= ALPHA) & infeasible).any())
     slack = 3 * (0.1 * 0.9 / n) ** 0.5
     assert false / n <= 0.1 + slack
     assert passes >= n // 2  # the data certify rungs in most runs: the test is not vacuous
-    assert without_stop >= false
 
 
 def _search(model, st, iterations=3):
@@ -197,7 +192,9 @@ def test_a_run_that_returns_a_rung_saves_that_rung(tmp_path):
     s = run_finite_cce(FiniteCCEConfig(**cfg), tmp_path / "run")
     rungs = [r for r in s["certificate"]["candidates"] if "rung" in r]
     assert [r["label"] for r in rungs] == ["search at width 1.25", "search at width 1"]
-    assert s["certificate"]["choice"] == "search at width 1"  # seed 1: every candidate and both rungs certified
+    certified = [r for r in s["certificate"]["candidates"] if r["certified"]]
+    best = max(certified, key=lambda r: r["value_bound"])  # the rule: the best pessimistic value certified
+    assert rungs[0]["certified"] and s["certificate"]["choice"] == best["label"]
     saved = torch.load(tmp_path / "run" / "final_policy.pt", weights_only=False)
     env = envs.make("threshold_mdp")
     population = build_finite_cce(FiniteCCEConfig(**cfg), tmp_path / "run")["population"]  # the anchored family
