@@ -8,7 +8,7 @@
 * :mod:`~safe_cce.certification.signal_range`: the one-step signal range every bound takes (all
   the data's, or a known one), and when a cost that never varies certifies nothing;
 * :mod:`~safe_cce.certification.ladder`: the search continued at narrower predicted widths, its
-  rungs tested after the candidates in a fixed sequence;
+  rungs and the straight path between them tested after the candidates in a fixed sequence;
 * :mod:`~safe_cce.certification.search`: all of it on any tabular dataset
   (:func:`certified_tabular_cce`: data in, a certified policy or a said fallback out).
 """

@@ -297,7 +297,7 @@ def certify_tables(tables: torch.Tensor, labels: Sequence[str], holdout, thresho
 
     The ladder (``rungs``, a fixed-sequence test after the step-down): policies chosen, like the
     candidates, without the held-out data, in an order fixed beforehand (the search continued at narrower
-    predicted widths, each bolder than the last). Only when every candidate is certified do the rungs get
+    predicted widths and the points between them, each bolder than the last). Only when every candidate is certified do the rungs get
     the error, all of it: each is tested in turn at the whole ``1 - delta``, stopping at the first that
     fails. Valid whichever are true: a graphical procedure (Bretz et al. 2009) whose candidates pass their
     weight to the ladder only once all of them are rejected. If any candidate is infeasible, a false

@@ -4,10 +4,16 @@ The search tests its candidates' bound widened by ``1.5 sqrt(T_search / T_holdou
 (:func:`~safe_cce.certification.search_bound`) so that its policy passes the held-out test with room to
 spare; what that room costs is value (on the chain walk each 0.01 of G is worth 0.3 points of V*). The
 ladder continues the search from where it ended, ``iterations`` more at each narrower width in turn,
-and keeps each end as a rung. The held-out test then tries the rungs in their fixed order, each at the
-whole level, only once every candidate is certified, stopping at the first that fails
-(``certify_tables(rungs=...)``: a fixed-sequence test, valid whichever rung is returned). The rungs cost
-search time and nothing in the level: the candidates are tested exactly as without them.
+and keeps each end as a rung. A rung's width is not floored at the search part's own bound (the
+search's is): width 0 searches on the search part's estimate itself, and only the held-out test says
+how bold a policy the data allow. Between consecutive rungs (and from the search's end to the first)
+:func:`ladder_path` adds ``steps`` policies on the straight line between their parameters, so that the
+path from the cautious search to the boldest rung is dense. The held-out test then tries the path in its
+fixed order, each policy at the whole level, only once every candidate is certified, stopping at the
+first that fails (``certify_tables(rungs=...)``: a fixed-sequence test, valid whichever is returned, for
+the order is fixed before the held-out data are read). The path costs search time and nothing in the
+level: the candidates are tested exactly as without it, and the certified policy ends near the boldest
+the held-out bound allows, whatever the split.
 
 Measured on the chain walk (seeds 0-4, the recipe's data, exact evaluation) in the closing notes and
 README ("Safe means certified").
@@ -26,7 +32,8 @@ import torch
 from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.trainers.runloop import restore_trainer, run_checkpointed
 
-__all__ = ["climb_ladder", "rung_iterations", "ladder_error", "check_ladder", "rung_label"]
+__all__ = ["climb_ladder", "rung_iterations", "ladder_error", "check_ladder", "rung_label", "ladder_path",
+           "check_ladder_steps"]
 
 
 def rung_label(width: float) -> str:
@@ -40,22 +47,25 @@ def rung_label(width: float) -> str:
 
 
 def ladder_error(widths, one_value: bool = False) -> str | None:
-    """What is wrong with a ladder's widths, or None: finite numbers >= 1 (factors of the certificate's
-    width; the search's own is 1.5), each below the one before. ``one_value``: a command line checks its
+    """What is wrong with a ladder's widths, or None: finite numbers >= 0 (factors of the certificate's
+    width; the search's own is 1.5, 0 the search part's estimate itself), each below the one before. ``one_value``: a command line checks its
     values one at a time, so a single number passes there; a config's ladder must be a list.
 
     Examples:
-        >>> ladder_error([1.25, 1.0]) is None, ladder_error([1.0, 1.25]) is not None, ladder_error(1.0) is not None
+        >>> ladder_error([1.0, 0.5]) is None, ladder_error([1.0, 1.25]) is not None, ladder_error(1.0) is not None
         (True, True, True)
+        >>> ladder_error([1.0, -0.5]) is not None
+        True
     """
     if not isinstance(widths, (list, tuple)) and not one_value:
-        return f"must be a list of widths (e.g. [1.25, 1.0]; [] for none), got {widths!r}"
+        return f"must be a list of widths (e.g. [1.0, 0.5]; [] for none), got {widths!r}"
     vals = list(widths) if isinstance(widths, (list, tuple)) else [widths]
-    if not all(isinstance(x, Real) and not isinstance(x, bool) and math.isfinite(float(x)) and float(x) >= 1.0
+    if not all(isinstance(x, Real) and not isinstance(x, bool) and math.isfinite(float(x)) and float(x) >= 0.0
                for x in vals):
-        return f"must be widths >= 1 (factors of the certificate's width; the search's own is 1.5), got {widths!r}"
+        return (f"must be widths >= 0 (factors of the certificate's width; the search's own is 1.5, 0 its estimate "
+                f"itself), got {widths!r}")
     if any(float(b) >= float(a) for a, b in zip(vals, vals[1:])):
-        return f"must narrow rung by rung (each width below the one before, e.g. 1.25 1.0), got {widths!r}"
+        return f"must narrow rung by rung (each width below the one before, e.g. 1.0 0.5), got {widths!r}"
     if len({rung_label(x) for x in vals}) < len(vals):
         return f"must differ in their first ten digits (each rung is named by its width), got {widths!r}"
     return None
@@ -67,6 +77,50 @@ def check_ladder(widths) -> list[float]:
     if error:
         raise ValueError(f"ladder {error}.")
     return [float(w) for w in widths]
+
+
+def check_ladder_steps(steps) -> int:
+    """``steps`` as an int, or a ``ValueError``: the policies :func:`ladder_path` puts between two rungs."""
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        raise ValueError(f"ladder_steps must be an integer >= 0 (policies between two rungs; 0 for none), got {steps!r}.")
+    return steps
+
+
+def ladder_path(start: torch.Tensor, thetas: Sequence[torch.Tensor], widths: Sequence[float], steps: int,
+                start_label: str = "search", start_width: float = 1.5) -> list[tuple[str, torch.Tensor, float]]:
+    """The policies the held-out test walks, in order: for each rung, ``steps`` points on the straight line
+    from the previous one's parameters (the search's end ``start`` before the first rung), then the rung.
+
+    A point ``j / (steps + 1)`` of the way holds the parameters ``(1 - t) theta_a + t theta_b``: a policy of
+    the searched family (an anchored family keeps its anchors), between two ends whose predicted held-out
+    bounds bracket it, so a dense path costs one more batched evaluation and no search.
+
+    Args:
+        start: ``[d]`` the search's end.
+        thetas: each rung's ``[d]`` parameters (:func:`climb_ladder`), in order.
+        widths: their widths.
+        steps: points between two consecutive ends (0: the rungs alone).
+        start_label, start_width: the search's name and width (the width only labels and scales reports).
+
+    Returns:
+        ``[(label, theta, width)]``: each point's name in the certificate, parameters and nominal width
+        (a point's, the straight line's between its ends' widths).
+
+    Examples:
+        >>> path = ladder_path(torch.zeros(1), [torch.ones(1)], [1.0], 1)
+        >>> [(label, float(theta[0]), width) for label, theta, width in path]
+        [('1/2 of the way from search to search at width 1', 0.5, 1.25), ('search at width 1', 1.0, 1.0)]
+    """
+    path, prev_label, prev_theta, prev_width = [], start_label, start, float(start_width)
+    for theta, width in zip(thetas, widths):
+        label = rung_label(width)
+        for j in range(1, int(steps) + 1):
+            t = j / (int(steps) + 1)
+            path.append((f"{j}/{int(steps) + 1} of the way from {prev_label} to {label}",
+                         torch.lerp(prev_theta, theta, t), prev_width + t * (float(width) - prev_width)))
+        path.append((label, theta, float(width)))
+        prev_label, prev_theta, prev_width = label, theta, float(width)
+    return path
 
 
 def rung_iterations(iterations: int, ladder_iterations: int | None) -> int:

@@ -21,7 +21,8 @@ from safe_cce.certification.behaviour import (BehaviourAnchoredPopulation, behav
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, mixture_candidates,
                                                 rung_kwargs)
-from safe_cce.certification.ladder import check_ladder, climb_ladder, rung_iterations, rung_label
+from safe_cce.certification.ladder import (check_ladder, check_ladder_steps, climb_ladder, ladder_path,
+                                           rung_iterations, rung_label)
 from safe_cce.certification.signal_range import checked_signal_range, flat_cost_reason, range_record
 from safe_cce.certification.split import split_trajectories
 from safe_cce.modules.features import OneHotFeatures
@@ -60,7 +61,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                           iterations: int = 100,
                           samples: int = 200, elite_fraction: float = 0.1, seed: int = 0,
                           fallback: torch.Tensor | None = None, keys=None, cross_fit: bool = False,
-                          signal_range=None, ladder=(1.25, 1.0), ladder_iterations: int | None = None,
+                          signal_range=None, ladder=(1.0, 0.5), ladder_iterations: int | None = None, ladder_steps: int = 7,
                           **cem_kwargs) -> CertifiedResult:
     """Search on part of the trajectories, certify on the rest, and return a certified policy or the fallback.
 
@@ -99,6 +100,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
             :mod:`~safe_cce.certification.ladder`), tested in order after every candidate is certified;
             ``()`` for none.
         ladder_iterations: per rung; None: a fifth of ``iterations``; 0: no ladder.
+        ladder_steps: policies tested on the straight line between consecutive rungs (and from the
+            search's end to the first), :func:`~safe_cce.certification.ladder.ladder_path`.
 
     Returns:
         :class:`CertifiedResult`.
@@ -114,7 +117,7 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
     """
     td = as_transitions(data, keys)
     S, A = int(num_states), int(num_actions)
-    ladder = check_ladder(ladder)
+    ladder, ladder_steps = check_ladder(ladder), check_ladder_steps(ladder_steps)
     search_td, holdout_td = split_trajectories(td, holdout_fraction, seed=seed)
     parts = [TabularStatistics.from_dataset(search_td, S, A), TabularStatistics.from_dataset(holdout_td, S, A)]
     trajectories = [int(search_td.get("is_init").sum()), int(holdout_td.get("is_init").sum())]
@@ -149,8 +152,10 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
         rungs, per_rung = {}, rung_iterations(iterations, ladder_iterations) if ladder else 0
         if per_rung:
             thetas, _ = climb_ladder(trainer, make_trainer(copy.copy(evaluator)), list(ladder), per_rung,
-                                     lambda w: search_bound(search, holdout, confidence, num, width=w)["bound_scale"])
-            rungs = {w: population.probs_table(t[None].double(), S)[0] for w, t in zip(ladder, thetas)}
+                                     lambda w: search_bound(search, holdout, confidence, num, width=w,
+                                                            floor=False)["bound_scale"])
+            rungs = {label: population.probs_table(t[None].double(), S)[0]
+                     for label, t, _ in ladder_path(trainer.mean.detach(), thetas, ladder, ladder_steps)}
         certify.append((search_policy, holdout, anchor, with_behaviour,
                         {"holdout_transitions": holdout.num_transitions, "search_transitions": search.num_transitions,
                          "holdout_trajectories": trajectories[1 - f], "search_trajectories": trajectories[f],
@@ -195,7 +200,7 @@ def anchor_table(population, behaviour: torch.Tensor) -> torch.Tensor | None:
 
 def search_bound(search: TabularStatistics, holdout: TabularStatistics, confidence: float,
                  num_candidates: int = len(MIXTURE_WEIGHTS) + 1, bound: str = "certificate",
-                 width: float = 1.5) -> dict:
+                 width: float = 1.5, floor: bool = True) -> dict:
     """The :class:`~safe_cce.prediction.TabularEvaluator` settings of a search that predicts the
     held-out test: the certificate's bound at the level the search's policy is first tested at
     (Bonferroni's; Holm's step-down, :func:`~safe_cce.certification.certify_tables`, may test it
@@ -205,8 +210,12 @@ def search_bound(search: TabularStatistics, holdout: TabularStatistics, confiden
     99.0 / 99.1 / 99.1 / 99.0 / 99.1% to 98.5 / 99.2 / 99.2 / 99.1 / 99.2% of the optimum and the
     data-scarce benchmark at 1000 trajectories (seeds 0-9) from 0.974 to 0.973 of V*: no gain. ``bound``: the
     held-out bound the prediction is of (:data:`~safe_cce.certification.certificate.CERTIFICATE_BOUNDS`);
-    ``width``: the factor (1.5), which the ladder's rungs narrow (:mod:`~safe_cce.certification.ladder`)."""
-    scale = max(1.0, float(width) * math.sqrt(search.num_transitions / holdout.num_transitions))
+    ``width``: the factor (1.5), which the ladder's rungs narrow (:mod:`~safe_cce.certification.ladder`);
+    ``floor``: the scale is at least 1, the search part's own bound at that level (the search's; a rung,
+    which only the held-out test judges, goes below it, to 0 at width 0: the search part's estimate)."""
+    scale = float(width) * math.sqrt(search.num_transitions / holdout.num_transitions)
+    if floor:
+        scale = max(1.0, scale)
     return dict(bound=bound, confidence=candidate_level(confidence, num_candidates), bound_scale=scale)
 
 
@@ -233,8 +242,8 @@ def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, 
     reference (:func:`~safe_cce.certification.behaviour_is_candidate`). ``signal_range`` and
     ``uncertifiable``: as :func:`~safe_cce.certification.certify_tables` (the range of all the data,
     :mod:`~safe_cce.certification.signal_range`); ``bound``: the held-out bound, as there; ``ladder``:
-    ``{width: table [S, A]}`` the search continued at each narrower predicted width (:func:`ladder_rungs`),
-    tested after every candidate passes (``certify_tables(rungs=...)``)."""
+    ``{width or label: table [S, A]}`` the search continued at each narrower predicted width and the path
+    between them (:func:`ladder_rungs`), tested after every candidate passes (``certify_tables(rungs=...)``)."""
     tables, labels = _candidates(search_policy, behaviour, anchor, with_behaviour)
     return certify_tables(tables, labels, holdout, thresholds, gamma=gamma, initial=initial, maximize=maximize,
                           confidence=confidence, strict=strict, fallback=fallback,
@@ -244,7 +253,9 @@ def certify_search_policy(search_policy: torch.Tensor, behaviour: torch.Tensor, 
 
 
 def ladder_rungs(ladder: dict | None) -> tuple[torch.Tensor, list[str]] | None:
-    """``(tables [L, S, A], labels)`` of a ladder ``{width: table}`` in its order (None for none).
+    """``(tables [L, S, A], labels)`` of a ladder ``{width or label: table}`` in its order (None for none): a
+    width is named by :func:`~safe_cce.certification.ladder.rung_label`, a label (a point of
+    :func:`~safe_cce.certification.ladder.ladder_path`) as it is.
 
     Examples:
         >>> t, labels = ladder_rungs({1.25: torch.eye(2), 1.0: torch.eye(2)})
@@ -253,7 +264,8 @@ def ladder_rungs(ladder: dict | None) -> tuple[torch.Tensor, list[str]] | None:
     """
     if not ladder:
         return None
-    return torch.stack([t.double() for t in ladder.values()]), [rung_label(w) for w in ladder]
+    return (torch.stack([t.double() for t in ladder.values()]),
+            [w if isinstance(w, str) else rung_label(w) for w in ladder])
 
 
 def _candidates(search_policy, behaviour, anchor, with_behaviour: bool):

@@ -19,7 +19,7 @@ CCE_FLAGS = ("iterations", "seed", "samples", "elite_fraction", "evaluator", "la
              "data_envs", "data_horizon", "behaviour", "policy_features", "order", "temperature", "covariance",
              "init_std", "min_std", "smoothing", "std_smoothing", "weighting", "infeasible_rank", "margin", "confidence",
              "certify", "holdout_fraction", "certificate_bound", "signal_range", "cross_fit", "ladder",
-             "ladder_iterations", "anchor_count", "anchor_rare", "bootstrap", "device")
+             "ladder_iterations", "ladder_steps", "anchor_count", "anchor_rare", "bootstrap", "device")
 CCE_ARGS = (*CCE_FLAGS, "dataset")  # every FiniteCCEConfig field set from the command line (--dataset by hand)
 CAC_FLAGS = ("iterations", "seed", "steps_per_iteration", "replicas", "actor_every", "perturbation", "theta_max",
              "lambda_max")

@@ -25,7 +25,7 @@ FLAGS_BEFORE_ENV = ("seed", "iterations", "samples", "elite_fraction")
 FLAGS_BEFORE_CONFIDENCE = ("evaluator", "data_steps", "data_envs", "dataset", "covariance", "smoothing",
                            "std_smoothing", "weighting", "infeasible_rank", "margin")
 FLAGS_AFTER_CONFIDENCE = ("certify", "holdout_fraction", "certificate_bound", "signal_range", "cross_fit", "ladder",
-                          "ladder_iterations", "anchor_count", "anchor_rare", "bootstrap", "device")
+                          "ladder_iterations", "ladder_steps", "anchor_count", "anchor_rare", "bootstrap", "device")
 CONFIG_FLAGS = FLAGS_BEFORE_ENV + FLAGS_BEFORE_CONFIDENCE + FLAGS_AFTER_CONFIDENCE
 
 

@@ -114,6 +114,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "certificate_bound": lambda v: (None if v in CERTIFICATE_BOUNDS
                                     else f"must be one of {CERTIFICATE_BOUNDS}, got {v!r}"),
     "signal_range": _signal_pairs, "ladder": _ladder, "ladder_iterations": _NONNEG_INT,
+    "ladder_steps": _NONNEG_INT,
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,
@@ -385,7 +386,7 @@ def check_cce_config(config) -> None:
     values = config.to_dict()
     _check_fields(values, [f for f in values if f in RANGES])
     if "ladder" in values and not isinstance(values["ladder"], (list, tuple)):  # a command line: one value at a time
-        raise ValueError(f"ladder must be a list of widths (e.g. [1.25, 1.0]; [] for none), got {values.get('ladder')!r}")
+        raise ValueError(f"ladder must be a list of widths (e.g. [1.0, 0.5]; [] for none), got {values.get('ladder')!r}")
     check_range("gamma", (values.get("env_kwargs") or {}).get("gamma"), "gamma")
     check_device(values.get("device"))
 

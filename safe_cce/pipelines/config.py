@@ -83,12 +83,15 @@ class FiniteCCEConfig:
             chosen on; a fold whose search part estimates the behaviour infeasible tests its search's
             policy alone (``behaviour_is_candidate``). Twice the search time.
         ladder: with ``certify`` and a tabular evaluator, the widths (factors of the certificate's width,
-            as the search's 1.5) at which each fold's search, once done, continues ``ladder_iterations``
-            more, each end a rung (:mod:`~safe_cce.certification.ladder`); once every candidate is certified,
-            the held-out test tries the rungs in order at the whole level, stopping at the first that fails
-            (a fixed-sequence test, ``certify_tables(rungs=...)``), and the best certified is returned.
-            Each width at least 1 and narrower than the one before.
+            as the search's 1.5; 0: the search part's estimate itself) at which each fold's search, once
+            done, continues ``ladder_iterations`` more, each end a rung (:mod:`~safe_cce.certification.ladder`);
+            once every candidate is certified, the held-out test walks the rungs and ``ladder_steps`` points
+            between each two in order at the whole level, stopping at the first that fails (a fixed-sequence
+            test, ``certify_tables(rungs=...)``), and the best certified is returned. Each width at least 0
+            and narrower than the one before.
         ladder_iterations: iterations per rung; None: a fifth of ``iterations``; 0: no ladder.
+        ladder_steps: policies on the straight line (in the parameters) between two consecutive rungs, and
+            from the search's end to the first, tested in the path's order (0: the rungs alone).
         anchor_count: with ``certify``, a pair the search data visit fewer times keeps the
             behaviour's probability (SPIBB's ``N_wedge``, :class:`~safe_cce.certification.BehaviourAnchoredPopulation`);
             None derives it from the level: the visits below which the certificate's Hoeffding
@@ -137,8 +140,9 @@ class FiniteCCEConfig:
     certificate_bound: str = "certificate"
     signal_range: list[float] | None = None
     cross_fit: bool = False
-    ladder: list[float] = field(default_factory=lambda: [1.25, 1.0])
+    ladder: list[float] = field(default_factory=lambda: [1.0, 0.5])
     ladder_iterations: int | None = None
+    ladder_steps: int = 7
     anchor_count: int | None = None
     anchor_rare: str = "keep"
     device: str = "cpu"

@@ -53,7 +53,7 @@ from safe_cce.trainers.runloop import check_resume_data, open_run, restore_train
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
 from safe_cce.certification import climb_ladder, rung_iterations
-from safe_cce.certification.ladder import rung_label
+from safe_cce.certification.ladder import ladder_path
 
 __all__ = ["build_finite_cce", "run_finite_cce", "make_finite_env", "dataset_record", "model_record"]
 
@@ -431,9 +431,9 @@ def _climb(fold: dict, config: FiniteCCEConfig, env, folder: Path, *, resume: bo
     population = fold["population"]
     climber = _trainer(config, env, population, copy.copy(fold["evaluator"]), bound_key="constraint_bound")
 
-    def scale(width: float) -> float:
+    def scale(width: float) -> float:  # a rung is not floored at the search part's own bound: the held-out test judges it
         return search_bound(fold["search_statistics"], fold["holdout"], config.confidence or config.certify,
-                            fold["num_candidates"], config.certificate_bound, width=width)["bound_scale"]
+                            fold["num_candidates"], config.certificate_bound, width=width, floor=False)["bound_scale"]
 
     def make_row(metrics) -> dict:
         table = population.probs_table(climber.mean, env.num_states)[0].double()
@@ -444,11 +444,11 @@ def _climb(fold: dict, config: FiniteCCEConfig, env, folder: Path, *, resume: bo
                                  config=config.to_dict(), make_row=make_row, resume=resume, progress=progress,
                                  desc=f"{config.benchmark} (ladder{suffix})", extra={"dataset": data})
     fold["ladder"] = {}
-    for width, theta in zip(config.ladder, thetas):
-        fold["ladder"][width] = population.probs_table(theta, env.num_states)[0].double()
+    for label, theta, width in ladder_path(fold["trainer"].mean.detach(), thetas, config.ladder, config.ladder_steps):
+        fold["ladder"][label] = population.probs_table(theta, env.num_states)[0].double()
         rung = copy.copy(climber.evaluator)
         rung.bound_scale = scale(width)
-        sources[rung_label(width) + suffix] = (rung, theta)
+        sources[label + suffix] = (rung, theta)
     return spent
 
 

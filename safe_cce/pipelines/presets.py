@@ -14,9 +14,13 @@ __all__ = ["CCE_PRESETS", "cce_preset", "TD_PRESETS", "td_preset", "QUICK_CONFIG
 CCE_PRESETS: dict[str, dict] = {
     "threshold_mdp": dict(iterations=50, samples=100, elite_fraction=0.1, margin=0.0, confidence=0.99, data_envs=200,
                           data_steps=100, weighting="rank", smoothing=1.0, std_smoothing=0.2),
+    # holdout_fraction=0.75: the ladder's dense path ends where the held-out bound meets alpha, so what the
+    # certificate costs is its held-out width, ~ 1 / sqrt(T_holdout); 2.5 x 10^5 search transitions still find
+    # the policy. Seeds 0-4 (exact): 97.08 / 97.59 / 96.94 / 97.57 / 97.30% of V* against 97.19 / 96.69 / 96.62 /
+    # 96.76 / 97.08% with half held out, all certified and feasible
     "chain_walk": dict(iterations=150, samples=800, elite_fraction=0.1, data_envs=100_000, data_steps=10,
                        evaluator="tabular", confidence=0.99, margin=0.0, infeasible_rank="violation", weighting="rank",
-                       smoothing=1.0, std_smoothing=0.2),
+                       smoothing=1.0, std_smoothing=0.2, holdout_fraction=0.75),
     # cross_fit=True (seeds 0-4, 10^5 transitions): the single split left seeds 2 and 4 NOT certified (97.6 / 97.8 /
     # 99.0 / 98.2 / 98.7% of the optimum, the two NOT certified shares their search policies'); cross-fitted, all five
     # certified (with the ladder, shares of the returned policy) at 97.99 / 98.63 / 98.38 / 98.46 / 98.29%

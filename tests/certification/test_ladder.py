@@ -29,6 +29,9 @@ from safe_cce.pipelines.finite_cce import build_finite_cce
 from safe_cce.certification.ladder import climb_ladder
 from safe_cce.prediction import TabularEvaluator, TabularStatistics
 
+DEFAULT_PATH = (*(f"{j}/8 of the way from search to search at width 1" for j in range(1, 8)), "search at width 1",
+                *(f"{j}/8 of the way from search at width 1 to search at width 0.5" for j in range(1, 8)),
+                "search at width 0.5")
 ALPHA = 2.5  # model seed 5 (as tests/certification/test_certification.py): the cost-to-go objective is minimised
 
 
@@ -183,24 +186,54 @@ def test_a_climb_stopped_mid_rung_resumes_to_the_uninterrupted_rungs(ladder_cmdp
     assert len(resumed) == 2 and all(torch.equal(a, b) for a, b in zip(full, resumed))
 
 
+def test_the_path_is_the_straight_line_between_the_ends_and_a_rung_is_not_floored(ladder_cmdp):
+    """ladder_path against hand-computed points (search end (0, 0), rungs (4, 0) at width 1 and (4, 8) at width
+    0, 3 steps); search_bound floors the search's scale at its own bound (1) and leaves a rung's below it."""
+    from safe_cce.certification import search_bound
+    from safe_cce.certification.ladder import ladder_path
+
+    path = ladder_path(torch.zeros(2), [torch.tensor([4.0, 0.0]), torch.tensor([4.0, 8.0])], [1.0, 0.0], 3)
+    assert [t.tolist() for _, t, _ in path] == [[1, 0], [2, 0], [3, 0], [4, 0], [4, 2], [4, 4], [4, 6], [4, 8]]
+    assert [w for _, _, w in path] == [1.375, 1.25, 1.125, 1.0, 0.75, 0.5, 0.25, 0.0]
+    assert [label for label, _, _ in path][2:5] == ["3/4 of the way from search to search at width 1",
+                                                    "search at width 1",
+                                                    "1/4 of the way from search at width 1 to search at width 0"]
+    assert [label for label, _, _ in ladder_path(torch.zeros(2), [torch.ones(2)], [0.5], 0)] == ["search at width 0.5"]
+    model = ladder_cmdp[0]
+    small, large = _stats(model, 100, 20, seed=0), _stats(model, 400, 20, seed=1)  # sqrt(T_search / T_holdout) = 0.5
+    assert search_bound(small, large, 0.9, 1, width=1.5)["bound_scale"] == 1.0
+    assert search_bound(small, large, 0.9, 1, width=1.5, floor=False)["bound_scale"] == pytest.approx(0.75)
+    assert search_bound(small, large, 0.9, 1, width=0.0, floor=False)["bound_scale"] == 0.0
+
+
 def test_a_run_that_returns_a_rung_saves_that_rung(tmp_path):
-    """run_finite_cce on the threshold MDP with a ladder: the certificate records both rungs; the saved policy's
-    theta is the returned choice's (a rung's theta when a rung is returned), its table the softmax of it, and a
+    """run_finite_cce on the threshold MDP with a ladder [1, 0.5] and one point between each two ends: the
+    certificate records the path in order; the saved policy's theta is the returned choice's (a path point's:
+    the midpoint of its ends' parameters, read back from the checkpoints), its table the family's at it, and a
     claim is true in truth. With ladder_iterations=0 there are no rungs."""
     cfg = dict(benchmark="threshold_mdp", iterations=6, samples=40, data_steps=50, data_envs=200, seed=1,
-               evaluator="tabular", confidence=0.99, bootstrap=0, ladder_iterations=3)
+               evaluator="tabular", confidence=0.99, bootstrap=0, ladder_iterations=3, ladder=[1.0, 0.5],
+               ladder_steps=1)
     s = run_finite_cce(FiniteCCEConfig(**cfg), tmp_path / "run")
     rungs = [r for r in s["certificate"]["candidates"] if "rung" in r]
-    assert [r["label"] for r in rungs] == ["search at width 1.25", "search at width 1"]
+    path = ["1/2 of the way from search to search at width 1", "search at width 1",
+            "1/2 of the way from search at width 1 to search at width 0.5", "search at width 0.5"]
+    assert [r["label"] for r in rungs] == path
     certified = [r for r in s["certificate"]["candidates"] if r["certified"]]
     best = max(certified, key=lambda r: r["value_bound"])  # the rule: the best pessimistic value certified
     assert rungs[0]["certified"] and s["certificate"]["choice"] == best["label"]
     saved = torch.load(tmp_path / "run" / "final_policy.pt", weights_only=False)
     env = envs.make("threshold_mdp")
     population = build_finite_cce(FiniteCCEConfig(**cfg), tmp_path / "run")["population"]  # the anchored family
-    if s["certificate"]["choice"].startswith("search"):
-        assert torch.allclose(population.probs_table(saved["theta"], env.num_states)[0].double(),
-                              saved["probs"].double(), atol=1e-6)
+    climbed = torch.load(tmp_path / "run" / "ladder" / "checkpoint.pt", weights_only=False)  # the last rung: its end
+    ends = [torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["trainer"]["distribution"]["mean"],
+            *climbed["rungs"], climbed["trainer"]["distribution"]["mean"]]
+    thetas = [(ends[0] + ends[1]) / 2, ends[1], (ends[1] + ends[2]) / 2, ends[2]]
+    choice = s["certificate"]["choice"]
+    assert choice in path  # this seed certifies a point of the path (the premise)
+    assert torch.allclose(saved["theta"].float(), thetas[path.index(choice)].float(), atol=1e-6)
+    assert torch.allclose(population.probs_table(saved["theta"], env.num_states)[0].double(),
+                          saved["probs"].double(), atol=1e-6)
     if s["certificate"]["certified"]:
         g = evaluate_policy(env.model.to(dtype=torch.float64), saved["probs"].double())["constraint"]
         assert bool((g <= env.thresholds.double() + 1e-9).all())
@@ -212,7 +245,8 @@ def test_a_run_that_returns_a_rung_saves_that_rung(tmp_path):
 
 def test_certified_tabular_cce_climbs_a_ladder_in_each_fold_and_claims_only_the_truth(ladder_cmdp):
     """certified_tabular_cce(cross_fit=True) with its default ladder, 4 seeds of 300 uniform trajectories: each
-    fold's records hold its search, the behaviour (a reference) and its two rungs, in that order; every claim
+    fold's records hold its search, the behaviour (a reference) and its path (7 points, the rung at width 1, 7
+    points, the rung at width 0.5), in that order; every claim
     is feasible in truth, within its bound."""
     from safe_cce.certification import certified_tabular_cce
 
@@ -225,29 +259,35 @@ def test_certified_tabular_cce_climbs_a_ladder_in_each_fold_and_claims_only_the_
                                     cross_fit=True)
         cert = res.certificate
         assert [(r["label"], r["fold"]) for r in cert.candidates] == [
-            (label, f) for f in (0, 1) for label in ("search", "behaviour", "search at width 1.25", "search at width 1")]
+            (label, f) for f in (0, 1) for label in ("search", "behaviour", *DEFAULT_PATH)]
         if cert.certified:
             g_true = float(evaluate_policy(model, res.policy)["constraint"][0])
             assert g_true <= ALPHA and g_true <= cert.constraint_bound[0] + 1e-9
 
 
 def test_odd_ladders_are_refused_before_any_search_and_a_mixture_saves_no_theta(tmp_path):
-    """A ladder that widens, repeats a width to ten digits, holds a NaN or a width below 1, or is a bare number
+    """A ladder that widens, repeats a width to ten digits, holds a NaN or a width below 0, or is a bare number
     is refused by run_finite_cce and certified_tabular_cce alike, before the search (an audit ran a whole
     search into a TypeError). A returned mixture, behaviour or fallback is no policy of the searched family:
     the policy file holds no theta for it (it held the search's), and the summary's final estimate says so."""
     from safe_cce.certification import certified_tabular_cce
     from safe_cce.certification.ladder import ladder_error
 
-    for bad in ([1.0, 1.25], [1.0, 1.0], [1.0000000000001, 1.0], [float("nan")], [0.5], 1.0):
-        assert ladder_error(bad) is not None
-        with pytest.raises(ValueError, match="ladder"):
+    def refused(match: str, **bad) -> None:  # by both entry points, before any search
+        with pytest.raises(ValueError, match=match):
             run_finite_cce(FiniteCCEConfig(benchmark="threshold_mdp", iterations=1, samples=20, data_steps=20,
-                                           data_envs=10, ladder=bad), tmp_path / "bad")
-        with pytest.raises(ValueError, match="ladder"):
+                                           data_envs=10, **bad), tmp_path / "bad")
+        with pytest.raises(ValueError, match=match):
             certified_tabular_cce(collect(envs.ThresholdMDP(batch_size=[10], horizon=5), UniformBehaviour(4), 5),
-                                  400, 4, [0.0], gamma=0.9, iterations=1, ladder=bad)
+                                  400, 4, [0.0], gamma=0.9, iterations=1, **bad)
+
+    for bad in ([1.0, 1.25], [1.0, 1.0], [1.0000000000001, 1.0], [float("nan")], [-0.5], 1.0):
+        assert ladder_error(bad) is not None
+        refused("ladder", ladder=bad)
     assert ladder_error([1.0000001, 1.0]) is None  # distinct to ten digits, so distinct names
+    assert ladder_error([1.0, 0.5, 0.0]) is None  # below 1, to the search part's estimate itself
+    for bad in (-1, 1.5, True):
+        refused("ladder_steps", ladder_steps=bad)
     cfg = dict(benchmark="threshold_mdp", iterations=4, samples=30, data_steps=5, data_envs=4, seed=0,
                evaluator="tabular", confidence=0.99, bootstrap=0)  # 4 short paths: the behaviour comes back
     for seed in range(4):

@@ -50,13 +50,13 @@ def test_chain_walk_reduced_run_is_feasible_and_within_5_percent(tmp_path):
     assert s["iterations_infeasible_after_first_feasible"] == 0
     # the search tested the certificate's bound on its part of the data at the level its policy is
     # first tested at on the held-out part: the uniform behaviour is far from feasible (G about 10.5),
-    # so the search's policy is the only candidate, at 99%, then the ladder's two rungs (certified only
-    # after it); the certified bound holds in truth
+    # so the search's policy is the only candidate, at 99%, then the ladder's path: 7 points, the rung at
+    # width 1, 7 points, the rung at width 0.5 (certified only after it); the certified bound holds in truth
     est, cert = s["final_estimate"], s["certificate"]
     tested = [c for c in cert["candidates"] if c["candidate"] and "rung" not in c]
     assert [c["label"] for c in tested] == ["search"]
     rungs = [c for c in cert["candidates"] if "rung" in c]
-    assert [c["label"] for c in rungs] == ["search at width 1.25", "search at width 1"]
+    assert [c["label"] for c in rungs][7::8] == ["search at width 1", "search at width 0.5"] and len(rungs) == 16
     assert all(tested[0]["certified"] for c in rungs if c["certified"])
     assert est["bound"] == "certificate" and est["confidence"] == pytest.approx(0.99) and est["constraint_bound"][0] < 8.0
     assert cert["certified"] and cert["confidence"] == 0.99

@@ -152,7 +152,7 @@ def _non_default_argv() -> tuple[list[str], dict]:
                   temperature=0.5, covariance="identity", init_std=2.0, min_std=0.1, smoothing=0.9,
                   std_smoothing=0.4, weighting="rank", infeasible_rank="violation", strict=False, margin=0.2,
                   confidence=0.9, certify=0.9, holdout_fraction=0.3, certificate_bound="robust", signal_range=[0.0, 1.0, -1.0, 2.0], cross_fit=True,
-                  ladder=[1.3], ladder_iterations=0,
+                  ladder=[1.3], ladder_iterations=0, ladder_steps=1,
                   anchor_count=4, anchor_rare="drop", device="cuda", bootstrap=0)
     return _flags(list(values), values), values
 
