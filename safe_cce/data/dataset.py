@@ -130,7 +130,7 @@ def validate_transitions(td: TensorDictBase, *, num_actions: int | None = None, 
     if bad.any():
         t = bad.nonzero()[0].item()
         raise DatasetError(
-            f"behaviour_prob[{t}] = {prob[t].item():.3g}: the behaviour probability of a taken action must lie in "
+            f"behaviour_prob[{t}] = {prob[t].item():.10g}: the behaviour probability of a taken action must lie in "
             "(0, 1]; importance ratios pi/mu are undefined otherwise. Record mu(a_t|s_t) of the policy that acted"
             " (an action_log_prob of -inf is a probability of 0)."
         )

@@ -8,7 +8,7 @@ actions, ``behaviour_prob`` = mu(a_t|s_t), ``is_init`` at true trajectory starts
 - the behaviour probability as torchrl actors record it, ``action_log_prob`` (a log), or under
   any key named by :class:`~safe_cce.data.keys.DatasetKeys` (``behaviour_prob_is_log`` says which);
 - one-hot actions ``[T, A]`` (torchrl's default for discrete gym spaces), turned into indices;
-- costs ``[T]`` or ``[T, K]`` of any dtype (rewards stay TorchRL's ``[T, 1]``);
+- costs ``[T]`` or ``[T, K]`` of any dtype, rewards ``[T]`` or TorchRL's ``[T, 1]``;
 - data ``[*B, T]`` of B env copies (``SerialEnv``, ``ParallelEnv``, a Collector over several
   envs), each copy's time series after the other's;
 - a collector's ``split_trajs=True`` batch ``[trajectories, longest]``: the padding rows, where
@@ -290,6 +290,9 @@ def standardize_transitions(td: TensorDictBase, keys: DatasetKeys | None = None,
     cost = _get(td, ("next", "cost"))
     if cost is not None and cost.shape == td.batch_size:
         changes[("next", "cost")] = cost.unsqueeze(-1)  # one constraint [T] -> [T, 1]
+    reward = _get(td, ("next", "reward"))
+    if reward is not None and reward.shape == td.batch_size:
+        changes[("next", "reward")] = reward.unsqueeze(-1)  # [T] -> TorchRL's [T, 1], as a cost [T] is read
     if ("next", "cost") not in present and "cost" in present:
         raise DatasetError(
             "the data hold a top-level 'cost' but no ('next', 'cost'): a top-level cost is an observation-spec "

@@ -301,21 +301,41 @@ def as_population(policy, num_actions: int, one_hot_states: int | None = None) -
     return population
 
 
-def _warn_index_actions_in_one_hot_env(env, dataset, num_actions: int) -> None:
+def _check_observation_shape(env, td: TensorDictBase, problem: "OfflineProblem") -> None:
+    """Refuse data whose observations have another shape than the env's observation spec (data of another
+    env, or an env transformed since the data were collected): the search would value policies the env
+    cannot run. State indices (a ``Categorical`` / ``OneHot`` spec) are read either way."""
+    obs_spec = optional_attribute(env, "observation_spec")
+    if problem.num_states is not None or obs_spec is None or "observation" not in obs_spec.keys():
+        return
+    shape = tuple(obs_spec["observation"].shape)
+    batch = tuple(optional_attribute(env, "batch_size") or ())
+    if shape[:len(batch)] == batch:
+        shape = shape[len(batch):]  # a batched env's spec leads with its copies
+    data = tuple(td.get("observation").shape[1:])
+    if data != shape:
+        raise ValueError(
+            f"the data's observations are {list(data)} per row but the env's observation spec is {list(shape)}: the "
+            "data come from another env, or a transform changed the observation since they were collected. Collect "
+            "the data with this env (the same transforms), or pass the env they were collected with.")
+
+
+def _warn_index_actions_in_one_hot_env(env, dataset, num_actions: int) -> str | None:
     """Warn when the data's actions are indices but the env reads one-hot actions: an actor that wrote
     indices into it ran action 0 at every step, whatever the data record (torchrl reads a one-hot action
-    by its argmax; FrozenLake-v1 collected so never left its first column)."""
+    by its argmax; FrozenLake-v1 collected so never left its first column). Returns the caveat a claim
+    made on such data carries (None when there is nothing to warn of)."""
     spec = optional_attribute(env, "action_spec")
     if spec is None or discrete_actions(spec).encoding not in ("one_hot", "box_one_hot"):
-        return
+        return None
     if isinstance(dataset, TensorDictBase):
         action = dataset.get("action", None)
     elif isinstance(dataset, ReplayBuffer) and len(dataset):
         action = dataset[:1].get("action", None)
     else:
-        return  # the library's own datasets hold what the env read
+        return None  # the library's own datasets hold what the env read
     if action is None or action.is_floating_point() or (action.dim() >= 2 and action.shape[-1] == num_actions):
-        return  # one-hot rows (or no integer actions to judge)
+        return None  # one-hot rows (or no integer actions to judge)
     warnings.warn(
         f"the env reads one-hot actions ({type(spec).__name__}, {num_actions} actions: torchrl's default for a "
         f"gymnasium Discrete space) but the data's actions are indices (shape {tuple(action.shape)}). An actor that "
@@ -324,6 +344,9 @@ def _warn_index_actions_in_one_hot_env(env, dataset, num_actions: int) -> None:
         "population.actor(theta, env=env) (it writes what the env reads) or GymEnv(..., "
         "categorical_action_encoding=True). If you made these indices from the env's one-hot actions, ignore this.",
         UserWarning, stacklevel=3)
+    return ("it holds for the data as recorded, and the env reads one-hot actions while the data hold indices: if "
+            "the actor wrote those indices into the env, every step ran action 0 and the data describe another "
+            "policy than the one that acted (the warning above)")
 
 
 def _check_reads_indices(name: str, num_states: int, read, width: int, fix: str) -> None:
@@ -1002,7 +1025,7 @@ def run_offline_cce(
         raise ValueError(f"bootstrap must be at least 2 replicates, got {config.bootstrap}.")
     problem = OfflineProblem.from_env(env, gamma=gamma, thresholds=thresholds, maximize=maximize)
     population = as_population(policy, problem.num_actions, problem.num_states if problem.one_hot_states else None)
-    _warn_index_actions_in_one_hot_env(env, dataset, problem.num_actions)
+    action_caveat = _warn_index_actions_in_one_hot_env(env, dataset, problem.num_actions)
     if problem.one_hot_states and features is not None:
         _check_reads_indices(f"the value features {type(features).__name__}", problem.num_states, features.features,
                              features.dim,
@@ -1010,6 +1033,7 @@ def run_offline_cce(
     spec = config.evaluator if evaluator is None else evaluator
     td = offline_transitions(dataset, dataset_keys, num_actions=problem.num_actions, num_states=problem.num_states,
                              one_hot_states=problem.one_hot_states)
+    _check_observation_shape(env, td, problem)
     spec = resolve_evaluator(spec, problem, td)
     num_costs = td.get(("next", "cost")).shape[-1]
     if problem.thresholds.numel() != num_costs:
@@ -1167,6 +1191,10 @@ def run_offline_cce(
         caveat = range_caveat(cert["data"]["signal_range"])
         if cert["certified"] and caveat:
             cert["message"] += f"; {caveat}"
+        if action_caveat is not None:
+            cert["data"]["action_caveat"] = action_caveat
+            if cert["certified"]:
+                cert["message"] += f"; {action_caveat}"
         if cert["choice"] == "fallback" and fallback_source not in (None, "given"):
             # what came back, as the data made it (a table read back from them acts uniformly where they never went)
             cert["message"] += f"; the fallback is {fallback_source}"

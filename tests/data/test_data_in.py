@@ -97,6 +97,21 @@ def test_one_hot_actions_and_float_costs_of_any_shape(canon):
     _same(_estimates(theirs, pop, theta), ref)
     with pytest.raises(DatasetError, match="top-level 'cost'.*DatasetKeys\\(cost='cost'\\)"):
         _estimates(theirs.exclude(("next", "cost")), pop, theta)
+    # a reward [T] (float64) is read as TorchRL's [T, 1], as a cost [T] is
+    theirs = td.clone()
+    theirs.set(("next", "reward"), td["next", "reward"][:, 0].double())
+    _same(_estimates(theirs, pop, theta), ref)
+
+
+def test_a_probability_above_one_is_named_with_its_digits(canon):
+    """A probability of 1.00001 (past the rounding allowance) was said to be '1', then refused as outside (0, 1]."""
+    _, td, pop, theta = canon
+    bad = td.clone()
+    prob = bad["behaviour_prob"].clone()
+    prob[5] = 1.00001
+    bad.set("behaviour_prob", prob)
+    with pytest.raises(DatasetError, match=r"behaviour_prob\[5\] = 1\.00001\d*: .* must lie in \(0, 1\]"):
+        _estimates(bad, pop, theta)
 
 
 def test_bad_action_rows_are_refused_with_the_fix(canon):

@@ -392,7 +392,7 @@ def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_unifor
         from torchrl.data import Composite, Unbounded
 
         specs = _NoGamma(env)
-        specs.observation_spec = Composite(observation=Unbounded(shape=(3,)))
+        specs.observation_spec = Composite(observation=Unbounded(shape=()))
         args.update(env=specs, gamma=0.9, thresholds=[1.0], config=_cfg(holdout_bound="certificate"))
     elif case == "negative_gamma":
         args.update(env=_NoGamma(env), gamma=-0.95, thresholds=[1.0])
@@ -402,7 +402,7 @@ def test_bad_inputs_say_what_is_wrong_and_how_to_fix_it(scarce, threshold_unifor
         from torchrl.data import Composite, Unbounded
 
         specs = _NoGamma(env)
-        specs.observation_spec = Composite(observation=Unbounded(shape=(3,)))
+        specs.observation_spec = Composite(observation=Unbounded(shape=()))
         args.update(env=specs, gamma=0.9, thresholds=[1.0])
     elif case == "state_range":  # the last row's next state, which no later row must continue
         td = data.transitions().clone()
@@ -488,6 +488,14 @@ def test_gym_cartpole_path_with_a_tiny_budget(tmp_path):
         assert rec["constraint_se"][0] == pytest.approx(float(out["constraint_std"][m, 0]), rel=1e-6)
     if not res["certified"]:
         assert "NOT certified" in res["claim"] and torch.equal(res["theta"], theta_b)
+    # data of another env (an audit ran MountainCar's [2] observations against Acrobot's [6] spec without a word)
+    other = data.clone()
+    other.set("observation", other["observation"][:, :3])
+    other.set(("next", "observation"), other["next", "observation"][:, :3])
+    with pytest.raises(ValueError, match=r"the data's observations are \[3\] per row but the env's observation spec "
+                                         r"is \[4\].*Collect the data with this env"):
+        run_offline_cce(cp.make_env(0.1), other, population, cp.value_features(), tmp_path / "other", config=cfg,
+                        gamma=0.95, thresholds=[2.5], theta0=theta_b, fallback=theta_b)
     mc = episode_returns(cp.make_env(0.1, num_envs=20), population.actor(theta_b), gamma=0.95, steps=100, seed=0)
     assert 0.0 < mc["value_mean"] <= 20.0 and mc["episodes"] == 20
     # `safe-cce evaluate` on the run: it cannot build the user's env, so it reports the claim and says how
@@ -665,8 +673,8 @@ def test_a_map_that_cannot_read_state_indices_is_refused_with_the_fix(tmp_path):
 def test_index_actions_collected_in_an_env_that_reads_one_hot_ones_are_warned_of(tmp_path):
     """FrozenLake-v1 as GymEnv writes it (one-hot actions), its states made float vectors by a transform: an
     actor without env= writes indices, which torchrl reads by their argmax, so every step ran action 0 (the
-    data never leave the left column, whatever actions they record). Warned, with the fix; the actor built
-    with env= writes one-hot actions and is not."""
+    data never leave the left column, whatever actions they record). Warned, with the fix, and the summary's
+    certificate keeps the caveat (a claim carries it); the actor built with env= writes one-hot actions and is not."""
     from torchrl.collectors import Collector
     from torchrl.envs import Compose, GymEnv, InitTracker, TransformedEnv, UnaryTransform
 
@@ -698,12 +706,14 @@ def test_index_actions_collected_in_an_env_that_reads_one_hot_ones_are_warned_of
             assert left_column and batch["action"].dim() == 1 and bool((batch["action"] != 0).any())
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            run_offline_cce(make(), batch, pop, Raw(), tmp_path / f"run{with_env}", **kw)
+            s = run_offline_cce(make(), batch, pop, Raw(), tmp_path / f"run{with_env}", **kw)
         said = [str(w.message) for w in caught if "reads one-hot actions" in str(w.message)]
         if with_env:
-            assert not left_column and not said
-        else:
+            assert not left_column and not said and "action_caveat" not in s["certificate"]["data"]
+        else:  # the summary keeps the caveat, and a claim made on such data carries it
             assert said and "population.actor(theta, env=env)" in said[0]
+            assert "every step ran action 0" in s["certificate"]["data"]["action_caveat"]
+            assert not s["certificate"]["certified"] or "the data as recorded" in s["claim"]
 
 
 def test_a_bound_is_built_from_the_estimate_projected_onto_the_attainable_range():

@@ -103,10 +103,16 @@ def test_missing_keys(small_data):
 
 
 def test_wrong_reward_shape(small_data):
+    """Two rewards per row are refused; one per row, [T] (as a cost [T]), is read as TorchRL's [T, 1]."""
     td = small_data.clone()
-    td["next", "reward"] = td["next", "reward"][:, 0]
-    with pytest.raises(DatasetError, match=r"\('next', 'reward'\) must be \[T, 1\] = \[200, 1\]; got \(200,\)"):
+    td["next", "reward"] = td["next", "reward"].expand(200, 2).clone()
+    with pytest.raises(DatasetError, match=r"\('next', 'reward'\) must be \[T, 1\] = \[200, 1\]; got \(200, 2\)"):
         _evaluator(td)
+    flat = small_data.clone()
+    flat["next", "reward"] = flat["next", "reward"][:, 0]
+    theta = torch.randn(2, 18, generator=torch.Generator().manual_seed(0))
+    out, ref = _evaluator(flat)(theta), _evaluator(small_data)(theta)
+    assert torch.equal(out["value"], ref["value"]) and torch.equal(out["constraint"], ref["constraint"])
 
 
 def test_zero_behaviour_probability_of_a_taken_action(small_data):
