@@ -67,12 +67,14 @@ def overrides(benchmark: str, method: str, args) -> dict:
     std, no bootstrap; the tabular evaluator and the LP test the one-sided ``--confidence`` bound,
     ETD (no standard error) the estimate itself with margin 0. One split (``cross_fit=False``, which
     the random MDP's preset turns on): the study's figures were measured so, and it runs many trials.
+    Half held out (the chain walk's preset holds out 3/4, a choice for its 10^6 transitions; the study's
+    smallest datasets need half for the search).
     """
     spec = BENCHMARKS[benchmark]
     return dict(iterations=args.iterations, samples=args.samples, data_steps=spec["data_steps"],
                 confidence=None if method == "cce-etd-lstd" else args.confidence,
                 infeasible_rank=spec["infeasible_rank"], weighting="rank", smoothing=1.0, std_smoothing=0.2,
-                bootstrap=0, cross_fit=False)
+                bootstrap=0, cross_fit=False, holdout_fraction=0.5)
 
 
 def data_envs(benchmark: str, size: int) -> int:
