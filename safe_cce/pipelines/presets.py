@@ -23,7 +23,7 @@ CCE_PRESETS: dict[str, dict] = {
                        smoothing=1.0, std_smoothing=0.2, holdout_fraction=0.75),
     # cross_fit=True (seeds 0-4, 10^5 transitions): the single split left seeds 2 and 4 NOT certified (97.6 / 97.8 /
     # 99.0 / 98.2 / 98.7% of the optimum, the two NOT certified shares their search policies'); cross-fitted, all five
-    # certified (with the ladder, shares of the returned policy) at 97.99 / 98.63 / 98.38 / 98.46 / 98.29%
+    # certified (with the ladder's dense path, shares of the returned policy) at 98.05 / 98.62 / 98.67 / 98.57 / 98.62%
     "random_mdp": dict(iterations=200, samples=400, elite_fraction=0.1, data_envs=5000, data_steps=20, weighting="rank",
                        smoothing=1.0, std_smoothing=0.2, confidence=0.99, margin=0.0, infeasible_rank="violation",
                        cross_fit=True),
