@@ -18,7 +18,7 @@ from safe_cce.certification.behaviour import (RARE_PAIRS, BehaviourAnchoredPopul
 from safe_cce.certification.certificate import (MIXTURE_WEIGHTS, PROCEDURES, Certificate, behaviour_is_candidate,
                                                 candidate_level, certify_folds, certify_tables, describe_certificate,
                                                 holm_step_down, mixture_candidates)
-from safe_cce.certification.ladder import climb_ladder, rung_iterations
+from safe_cce.certification.ladder import climb_ladder, ladder_path, rung_iterations
 from safe_cce.certification.search import (CertifiedResult, anchor_table, anchored_population,
                                            certified_tabular_cce, certify_cross_fitted, certify_search_policy,
                                            ladder_rungs, num_candidates, search_bound)
@@ -33,4 +33,4 @@ __all__ = ["CertifiedResult", "certified_tabular_cce", "anchored_population", "a
            "behaviour_is_candidate", "candidate_level", "certify_folds", "certify_tables", "describe_certificate",
            "mixture_candidates", "MIXTURE_WEIGHTS", "PROCEDURES", "holm_step_down", "split_trajectories",
            "trajectory_ids", "checked_signal_range", "flat_cost_reason", "climb_ladder", "rung_iterations",
-           "ladder_rungs"]
+           "ladder_path", "ladder_rungs"]

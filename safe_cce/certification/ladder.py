@@ -33,7 +33,7 @@ from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.trainers.runloop import restore_trainer, run_checkpointed
 
 __all__ = ["climb_ladder", "rung_iterations", "ladder_error", "check_ladder", "rung_label", "ladder_path",
-           "check_ladder_steps"]
+           "ladder_steps_error", "check_ladder_steps"]
 
 
 def rung_label(width: float) -> str:
@@ -48,8 +48,9 @@ def rung_label(width: float) -> str:
 
 def ladder_error(widths, one_value: bool = False) -> str | None:
     """What is wrong with a ladder's widths, or None: finite numbers >= 0 (factors of the certificate's
-    width; the search's own is 1.5, 0 the search part's estimate itself), each below the one before. ``one_value``: a command line checks its
-    values one at a time, so a single number passes there; a config's ladder must be a list.
+    width; the search's own is 1.5, 0 the search part's estimate itself), each below the one before.
+    ``one_value``: a command line checks its values one at a time, so a single number passes there; a
+    config's ladder must be a list.
 
     Examples:
         >>> ladder_error([1.0, 0.5]) is None, ladder_error([1.0, 1.25]) is not None, ladder_error(1.0) is not None
@@ -79,10 +80,23 @@ def check_ladder(widths) -> list[float]:
     return [float(w) for w in widths]
 
 
-def check_ladder_steps(steps) -> int:
-    """``steps`` as an int, or a ``ValueError``: the policies :func:`ladder_path` puts between two rungs."""
+def ladder_steps_error(steps) -> str | None:
+    """What is wrong with ``ladder_steps`` (the policies :func:`ladder_path` puts between two rungs), or None.
+
+    Examples:
+        >>> ladder_steps_error(7) is None, ladder_steps_error(-1) is not None, ladder_steps_error(True) is not None
+        (True, True, True)
+    """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        raise ValueError(f"ladder_steps must be an integer >= 0 (policies between two rungs; 0 for none), got {steps!r}.")
+        return f"must be an integer >= 0 (policies between two rungs; 0 for none), got {steps!r}"
+    return None
+
+
+def check_ladder_steps(steps) -> int:
+    """``steps`` as an int, or a ``ValueError`` saying what is wrong (:func:`ladder_steps_error`)."""
+    error = ladder_steps_error(steps)
+    if error:
+        raise ValueError(f"ladder_steps {error}.")
     return steps
 
 

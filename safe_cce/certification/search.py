@@ -61,7 +61,8 @@ def certified_tabular_cce(data, num_states: int, num_actions: int, thresholds, *
                           iterations: int = 100,
                           samples: int = 200, elite_fraction: float = 0.1, seed: int = 0,
                           fallback: torch.Tensor | None = None, keys=None, cross_fit: bool = False,
-                          signal_range=None, ladder=(1.0, 0.5), ladder_iterations: int | None = None, ladder_steps: int = 7,
+                          signal_range=None, ladder=(1.0, 0.5), ladder_iterations: int | None = None,
+                          ladder_steps: int = 7,
                           **cem_kwargs) -> CertifiedResult:
     """Search on part of the trajectories, certify on the rest, and return a certified policy or the fallback.
 

@@ -100,6 +100,13 @@ def _ladder(v) -> str | None:
     return ladder_error(v, one_value=True)
 
 
+def _ladder_steps(v) -> str | None:
+    """The policies between two rungs (:func:`~safe_cce.certification.ladder.ladder_steps_error`)."""
+    from safe_cce.certification.ladder import ladder_steps_error
+
+    return ladder_steps_error(v)
+
+
 # setting (argparse dest / config field) -> rule returning an error text or None
 RANGES: dict[str, Callable[[Any], str | None]] = {
     "iterations": _POS_INT, "samples": _samples, "seed": _NONNEG_INT, "seeds": _NONNEG_INT,
@@ -114,7 +121,7 @@ RANGES: dict[str, Callable[[Any], str | None]] = {
     "certificate_bound": lambda v: (None if v in CERTIFICATE_BOUNDS
                                     else f"must be one of {CERTIFICATE_BOUNDS}, got {v!r}"),
     "signal_range": _signal_pairs, "ladder": _ladder, "ladder_iterations": _NONNEG_INT,
-    "ladder_steps": _NONNEG_INT,
+    "ladder_steps": _ladder_steps,
     # collect / evaluate / the recipes' own flags
     "steps": _POS_INT, "envs": _POS_INT, "horizon": _POS_INT, "episodes": _POS_INT, "visit_steps": _POS_INT,
     "cce_iterations": _POS_INT, "cac_steps": _POS_INT, "cac_replicas": _POS_INT, "cac_horizon": _POS_INT,
@@ -385,8 +392,10 @@ def check_cce_config(config) -> None:
     """Check every range of a :class:`~safe_cce.pipelines.config.FiniteCCEConfig` and its device."""
     values = config.to_dict()
     _check_fields(values, [f for f in values if f in RANGES])
-    if "ladder" in values and not isinstance(values["ladder"], (list, tuple)):  # a command line: one value at a time
-        raise ValueError(f"ladder must be a list of widths (e.g. [1.0, 0.5]; [] for none), got {values.get('ladder')!r}")
+    if "ladder" in values:  # the rule above reads a command line's values one at a time; a config's must be a list
+        from safe_cce.certification.ladder import check_ladder
+
+        check_ladder(values["ladder"])
     check_range("gamma", (values.get("env_kwargs") or {}).get("gamma"), "gamma")
     check_device(values.get("device"))
 

@@ -52,8 +52,7 @@ from safe_cce.trainers.checkpoint import load_checkpoint
 from safe_cce.trainers.runloop import check_resume_data, open_run, restore_trainer, run_checkpointed, run_lock
 from safe_cce.cmdp.model import CMDPModel
 from safe_cce.pipelines.checks import check_cce_config, check_sample_memory
-from safe_cce.certification import climb_ladder, rung_iterations
-from safe_cce.certification.ladder import ladder_path
+from safe_cce.certification import climb_ladder, ladder_path, rung_iterations
 
 __all__ = ["build_finite_cce", "run_finite_cce", "make_finite_env", "dataset_record", "model_record"]
 
@@ -431,7 +430,7 @@ def _climb(fold: dict, config: FiniteCCEConfig, env, folder: Path, *, resume: bo
     population = fold["population"]
     climber = _trainer(config, env, population, copy.copy(fold["evaluator"]), bound_key="constraint_bound")
 
-    def scale(width: float) -> float:  # a rung is not floored at the search part's own bound: the held-out test judges it
+    def scale(width: float) -> float:  # not floored at the search part's own bound: the held-out test judges a rung
         return search_bound(fold["search_statistics"], fold["holdout"], config.confidence or config.certify,
                             fold["num_candidates"], config.certificate_bound, width=width, floor=False)["bound_scale"]
 
